@@ -1,0 +1,118 @@
+"""Surfel PLY files in the 2DGS/3DGS layout plus a ``layer`` property.
+
+Vertex properties, all float32 except ``layer`` (uint8): ``x y z nx ny nz f_dc_0..2 f_rest_0..M-1 opacity
+scale_0 scale_1 rot_0..3 layer``, raw pre-activation values (log scales, opacity logit, quaternion w x y z).
+``f_rest`` is channel-major, as 3DGS writes it: index c·(C−1) + (i−1) holds channel c of SH coefficient i.
+Splat viewers that read 2DGS files open these; 3DGS files (with ``scale_2``) load too, the third scale is
+dropped.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+_PLY_TYPES = {"float": "f4", "float32": "f4", "double": "f8", "float64": "f8", "uchar": "u1", "uint8": "u1",
+              "char": "i1", "int8": "i1", "ushort": "u2", "uint16": "u2", "short": "i2", "int16": "i2",
+              "uint": "u4", "uint32": "u4", "int": "i4", "int32": "i4"}
+
+
+def write_surfel_ply(path, d: dict) -> None:
+    n = d["means"].shape[0]
+    c = d["sh"].shape[1]
+    names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
+    names += [f"f_rest_{i}" for i in range(3 * (c - 1))]
+    names += ["opacity", "scale_0", "scale_1", "rot_0", "rot_1", "rot_2", "rot_3"]
+    dtype = [(nm, "<f4") for nm in names] + [("layer", "u1")]
+    if d["layers"].max(initial=0) > 255:
+        raise ValueError("layer labels above 255 do not fit the PLY 'layer' uchar property")
+    arr = np.zeros(n, dtype=dtype)
+    arr["x"], arr["y"], arr["z"] = d["means"].T
+    sh = d["sh"]
+    for ch in range(3):
+        arr[f"f_dc_{ch}"] = sh[:, 0, ch]
+        for i in range(1, c):
+            arr[f"f_rest_{ch * (c - 1) + i - 1}"] = sh[:, i, ch]
+    arr["opacity"] = d["opacity_logits"]
+    arr["scale_0"], arr["scale_1"] = d["log_scales"].T
+    for i in range(4):
+        arr[f"rot_{i}"] = d["quats"][:, i]
+    arr["layer"] = d["layers"]
+    header = ["ply", "format binary_little_endian 1.0", "comment lgs-mi 2D Gaussian surfels (2DGS layout + layer)",
+              f"element vertex {n}"]
+    header += [f"property float {nm}" for nm in names] + ["property uchar layer", "end_header"]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(arr.tobytes())
+    tmp.replace(path)
+
+
+def read_surfel_ply(path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such surfel PLY file")
+    with open(path, "rb") as f:
+        if f.readline().strip() != b"ply":
+            raise ValueError(f"{path}: not a PLY file (missing 'ply' magic)")
+        fmt, n, props, in_vertex = None, None, [], False
+        while True:
+            line = f.readline()
+            if not line:
+                raise ValueError(f"{path}: PLY header has no end_header")
+            tok = line.decode("ascii", "replace").split()
+            if not tok or tok[0] in ("comment", "obj_info"):
+                continue
+            if tok[0] == "format":
+                fmt = tok[1]
+            elif tok[0] == "element":
+                in_vertex = tok[1] == "vertex"
+                if in_vertex:
+                    n = int(tok[2])
+                elif n is not None:
+                    raise ValueError(f"{path}: only a single 'vertex' element is supported for surfel PLYs")
+            elif tok[0] == "property" and in_vertex:
+                if tok[1] == "list":
+                    raise ValueError(f"{path}: list properties are not supported in surfel PLYs")
+                if tok[1] not in _PLY_TYPES:
+                    raise ValueError(f"{path}: unknown PLY property type {tok[1]!r}")
+                props.append((tok[2], _PLY_TYPES[tok[1]]))
+            elif tok[0] == "end_header":
+                break
+        if fmt != "binary_little_endian":
+            raise ValueError(f"{path}: PLY format {fmt!r} not supported (need binary_little_endian)")
+        if n is None:
+            raise ValueError(f"{path}: no vertex element")
+        dtype = np.dtype([(nm, "<" + t) for nm, t in props])
+        raw = f.read(dtype.itemsize * n)
+        if len(raw) != dtype.itemsize * n:
+            raise ValueError(f"{path}: truncated ({len(raw)} of {dtype.itemsize * n} data bytes)")
+        arr = np.frombuffer(raw, dtype=dtype)
+    names = set(arr.dtype.names)
+    need = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1",
+            "rot_0", "rot_1", "rot_2", "rot_3"]
+    missing = [nm for nm in need if nm not in names]
+    if missing:
+        raise ValueError(f"{path}: missing surfel properties {missing}")
+    rest = sorted((nm for nm in names if nm.startswith("f_rest_")), key=lambda s: int(s.split("_")[-1]))
+    if len(rest) % 3:
+        raise ValueError(f"{path}: {len(rest)} f_rest properties is not a multiple of 3")
+    c = 1 + len(rest) // 3
+    if c not in (1, 4, 9, 16):
+        raise ValueError(f"{path}: {c} SH coefficients per channel is not (d+1)^2 for d in 0..3")
+    g = lambda nm: arr[nm].astype(np.float64)
+    sh = np.zeros((n, c, 3))
+    for ch in range(3):
+        sh[:, 0, ch] = g(f"f_dc_{ch}")
+        for i in range(1, c):
+            sh[:, i, ch] = g(f"f_rest_{ch * (c - 1) + i - 1}")
+    return {
+        "means": np.stack([g("x"), g("y"), g("z")], 1),
+        "quats": np.stack([g(f"rot_{i}") for i in range(4)], 1),
+        "log_scales": np.stack([g("scale_0"), g("scale_1")], 1),
+        "opacity_logits": g("opacity"),
+        "sh": sh,
+        "layers": arr["layer"].astype(np.int64) if "layer" in names else np.zeros(n, np.int64),
+    }

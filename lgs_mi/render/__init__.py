@@ -1,0 +1,237 @@
+"""The ray-traced 2D Gaussian surfel renderer. One public entry point: :func:`render`.
+
+Algorithm (DESIGN §3): every surfel is a proxy quad in one Mitsuba mesh (``proxies``); pass 1 gathers, without
+AD, a K-buffer of surfel ids per ray in depth order (``tracer``); pass 2 recomputes the exact ray–plane
+intersection of every recorded hit from the parameters and composites front to back in vectorised form with
+Dr.Jit AD (``composite``).
+
+**Low-pass rule** (the ray-traced counterpart of 2DGS's object-space filter). A surfel's response to a ray is
+G = exp(−ρ/2) with ρ = min(ρ3D, ρ2D): ρ3D = (ξ/s_u)² + (η/s_v)² at the exact ray–plane hit (ξ, η in-plane
+offsets from the centre, metres), and ρ2D = 2‖π(p) − pixel‖², the squared distance in pixels between the ray's
+pixel and the projected centre, i.e. a screen-space Gaussian of σ = 1/√2 px (2DGS FilterInvSquare = 2). So a
+sub-pixel or steeply tilted surfel still answers with at least a σ = 0.7 px blob around its centre, and its
+position gets gradients through ρ2D. The ray must find the surfel: the proxy half-extents are
+E = 3.33·max(s, ℓ) (3.33 = sqrt(2 ln 255): beyond it α < 1/255 in the ρ3D branch for o ≤ 1), with the
+world-space floor ℓ = ``lowpass_extent`` (default: σ_lp pixels at the distance from the camera to the cloud's
+centre), so a face-on sub-pixel surfel's whole blob is inside its proxy. A hit counts only inside the proxy
+rectangle |ξ| ≤ E_u, |η| ≤ E_v; the torch reference applies the same rule. What stays out of reach: a surfel seen
+exactly edge-on has no area and is not hit at all (a rasteriser would still show its 0.7 px blob), and at
+grazing angles the blob is cut to the pixels whose ray meets the plane inside the proxy.
+
+Depth is the camera-space z of the ray–plane hit everywhere (upstream 2DGS), so the compositing order, the
+expected and median depth and the distortion all use the same per-ray hit.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import backend
+from .camera import Camera
+from .options import RenderOptions
+
+__all__ = ["render", "RenderOutput", "RenderOptions", "Camera", "SurfelStatistics"]
+
+
+@dataclass
+class RenderOutput:
+    """Everything one render call produces. Image tensors are ``mi.TensorXf`` of shape (H, W, C), differentiable.
+
+    rgb (H,W,3) composited colour with background; alpha (H,W,1) = Σ w; depth (H,W,1) expected camera-space
+    z = Σ w z / alpha (0 where alpha = 0); median_depth (H,W,1) z of the last hit with T > 0.5; normal (H,W,3)
+    Σ w n (world frame, each n flipped to face the camera, not normalised); distortion (H,W,1) 2DGS depth
+    distortion; labels (H,W,L) Σ w over the surfels of each layer label (constant layer colours, same pass);
+    background the RGB used; stats ray statistics (hits per ray, fraction of rays that filled K while still
+    transmissive, mean residual transmittance, proxy build time).
+    """
+
+    rgb: object
+    alpha: object
+    depth: object
+    median_depth: object
+    normal: object
+    distortion: object
+    labels: object
+    background: tuple
+    stats: dict
+    _probe: object = field(default=None, repr=False)
+    _max_weight: object = field(default=None, repr=False)
+
+    def surfel_stats(self) -> dict:
+        """Per-surfel statistics for densification, valid after the backward pass (numpy arrays, length N).
+
+        grad2d: norm of the gradient w.r.t. the surfel's screen-space centre (pixels), this view;
+        max_weight: largest blending weight it had in any pixel; visible: it contributed to some pixel.
+        """
+        import drjit as dr
+        g = dr.grad(self._probe)
+        gx, gy = np.asarray(g.x.numpy()), np.asarray(g.y.numpy())
+        mw = np.asarray(self._max_weight.numpy())
+        return {"grad2d": np.sqrt(gx * gx + gy * gy), "max_weight": mw, "visible": mw > 0}
+
+    def numpy(self, name: str) -> np.ndarray:
+        return np.asarray(getattr(self, name).numpy())
+
+
+class SurfelStatistics:
+    """Accumulates :meth:`RenderOutput.surfel_stats` over views (what 2DGS/3DGS densification reads)."""
+
+    def __init__(self, n: int):
+        self.grad2d_sum = np.zeros(n)
+        self.max_weight = np.zeros(n)
+        self.views_seen = np.zeros(n, dtype=np.int64)
+
+    def add(self, out: RenderOutput) -> None:
+        s = out.surfel_stats()
+        self.grad2d_sum += np.where(s["visible"], s["grad2d"], 0.0)
+        self.max_weight = np.maximum(self.max_weight, s["max_weight"])
+        self.views_seen += s["visible"]
+
+    def mean_grad2d(self) -> np.ndarray:
+        return self.grad2d_sum / np.maximum(self.views_seen, 1)
+
+
+def _check_cloud(cloud, check_finite: bool) -> None:
+    import drjit as dr
+    n = len(cloud)
+    if n == 0:
+        raise ValueError("SurfelCloud.means: the cloud is empty (N = 0)")
+    shapes = {"means": (n, 3), "quats": (n, 4), "log_scales": (n, 2), "opacity_logits": (n,)}
+    for name, shp in shapes.items():
+        if tuple(getattr(cloud, name).shape) != shp:
+            raise ValueError(f"SurfelCloud.{name}: expected shape {shp}, got {tuple(getattr(cloud, name).shape)}")
+    if len(cloud.sh.shape) != 3 or cloud.sh.shape[0] != n or cloud.sh.shape[2] != 3 or cloud.sh.shape[1] not in (1, 4, 9, 16):
+        raise ValueError(f"SurfelCloud.sh: expected shape (N, (d+1)^2, 3), got {tuple(cloud.sh.shape)}")
+    if dr.width(cloud.layers) != n:
+        raise ValueError(f"SurfelCloud.layers: expected {n} labels, got {dr.width(cloud.layers)}")
+    if check_finite:
+        for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
+            if not bool(dr.all(dr.isfinite(dr.detach(getattr(cloud, name).array)))):
+                raise ValueError(f"SurfelCloud.{name}: contains NaN/inf")
+
+
+def _lowpass_floor(cloud, camera: Camera, opts: RenderOptions) -> float:
+    if opts.lowpass_extent is not None:
+        return float(opts.lowpass_extent)
+    m = np.asarray(cloud.means.numpy(), dtype=np.float64)
+    centre = 0.5 * (m.min(0) + m.max(0))
+    dist = float(np.linalg.norm(centre - camera.center))
+    return opts.lowpass_sigma_px * max(dist, opts.near) / (0.5 * (camera.fx + camera.fy))
+
+
+def render(clouds, camera: Camera, options: RenderOptions | None = None) -> RenderOutput:
+    """Render one or several surfel clouds (layers) from ``camera``.
+
+    clouds: a SurfelCloud or a sequence of them (concatenated; each keeps its ``layers`` labels).
+    camera: pinhole ``Camera`` (OpenCV, pixel centres at +0.5).
+    options: ``RenderOptions`` (K, background, thresholds, low-pass). Returns a :class:`RenderOutput`.
+
+    Gradients flow to every parameter tensor that has gradients enabled. After ``dr.backward(loss)``,
+    ``out.surfel_stats()`` gives the per-surfel screen-space gradient, max weight and visibility.
+    """
+    backend.init()
+    import drjit as dr
+    import mitsuba as mi
+
+    from ..surfels import SurfelCloud
+    from .composite import composite
+    from .proxies import CACHE
+    from .surfel_math import surfel_frame
+    from .tracer import record
+
+    opts = options or RenderOptions()
+    opts.validate()
+    if not isinstance(camera, Camera):
+        raise ValueError(f"render: camera must be a lgs_mi.render.Camera, got {type(camera).__name__}")
+    if isinstance(clouds, SurfelCloud):
+        clouds = [clouds]
+    clouds = list(clouds)
+    if not clouds or not all(isinstance(c, SurfelCloud) for c in clouds):
+        raise ValueError("render: clouds must be a SurfelCloud or a non-empty sequence of SurfelClouds")
+    for c in clouds:
+        _check_cloud(c, opts.check_finite)
+    cloud = SurfelCloud.concat(clouds)
+    n = len(cloud)
+    num_labels = opts.num_labels or int(dr.max(cloud.layers)[0]) + 1
+
+    if opts.background == "random":
+        bg = tuple(float(v) for v in np.random.default_rng(opts.seed).random(3))
+    else:
+        bg = tuple(float(v) for v in opts.background)
+
+    probe = dr.zeros(mi.Vector2f, n)
+    dr.enable_grad(probe)
+    floor = _lowpass_floor(cloud, camera, opts)
+    S = surfel_frame(cloud, camera, floor, opts.support_sigmas, probe)
+    proxy, built = CACHE.get(S)
+
+    o, d, pix = camera.rays()
+    fwd = tuple(dr.opaque(mi.Float, float(v)) for v in camera.forward)
+    kb = record(proxy.scene, S, o, d, pix, fwd, opts)
+    R = camera.width * camera.height
+    has_hits = int(dr.count(kb.hits > 0)[0]) > 0 if R > 0 else False
+
+    H, W = camera.height, camera.width
+    if has_hits:
+        c = composite(S, kb, o, d, pix, fwd, bg, num_labels, opts)
+        inv = dr.zeros(mi.UInt32, R)
+        dr.scatter(inv, dr.arange(mi.UInt32, dr.width(kb.rays)), kb.rays)
+        hitmask = kb.hits > 0
+        expand = lambda x: dr.gather(type(x), x, inv, hitmask)
+        bgc = mi.Color3f(*bg)
+        rgb = dr.select(hitmask, expand(c["rgb"]), bgc)
+        fields = {k: expand(c[k]) for k in ("alpha", "depth", "median_depth", "distortion")}
+        normal = expand(c["normal"])
+        labels = [expand(x) for x in c["labels"]]
+        max_w = c["max_weight"]
+        T_final = c["T_final"]
+    else:
+        rgb = dr.zeros(mi.Color3f, R) + mi.Color3f(*bg)
+        fields = {k: dr.zeros(mi.Float, R) for k in ("alpha", "depth", "median_depth", "distortion")}
+        normal = dr.zeros(mi.Vector3f, R)
+        labels = [dr.zeros(mi.Float, R) for _ in range(num_labels)]
+        max_w = dr.zeros(mi.Float, n)
+        T_final = mi.Float(1.0)
+
+    def tensor(x, ch):
+        if ch == 1:
+            return mi.TensorXf(x, shape=(H, W, 1))
+        return mi.TensorXf(dr.ravel(x), shape=(H, W, ch))
+
+    lab = _stack_channels(labels, H, W)
+    dr.eval(max_w)
+    hits_np = np.asarray(kb.hits.numpy())
+    sat = float(dr.count(kb.saturated)[0]) if has_hits else 0.0
+    nhit_rays = int((hits_np > 0).sum())
+    stats = {
+        "rays": R,
+        "rays_hit": nhit_rays,
+        "hits_per_ray": float(hits_np.mean()),
+        "hits_per_hit_ray": float(hits_np[hits_np > 0].mean()) if nhit_rays else 0.0,
+        "max_hits": int(hits_np.max(initial=0)),
+        "saturated_rays": int(sat),
+        "saturated_fraction": sat / R,
+        "residual_T_mean": float(dr.mean(T_final)[0]) if has_hits else 1.0,
+        "K": int(opts.K),
+        "proxy_built": bool(built),
+        "proxy_build_ms": proxy.build_ms if built else 0.0,
+        "lowpass_extent": floor,
+    }
+    return RenderOutput(tensor(rgb, 3), tensor(fields["alpha"], 1), tensor(fields["depth"], 1),
+                        tensor(fields["median_depth"], 1), tensor(normal, 3), tensor(fields["distortion"], 1),
+                        lab, bg, stats, probe, max_w)
+
+
+def _stack_channels(chans, H, W):
+    import drjit as dr
+    import mitsuba as mi
+    L = len(chans)
+    if L == 1:
+        return mi.TensorXf(chans[0], shape=(H, W, 1))
+    j = dr.arange(mi.UInt32, H * W * L)
+    pixel, chan = j // L, j % L
+    flat = dr.zeros(mi.Float, H * W * L)
+    for l, ch in enumerate(chans):
+        flat = dr.select(chan == l, dr.gather(mi.Float, ch, pixel), flat)
+    return mi.TensorXf(flat, shape=(H, W, L))

@@ -1,0 +1,74 @@
+"""Render options: every knob of the surfel renderer with its default and meaning."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional, Sequence, Union
+
+
+@dataclass
+class RenderOptions:
+    """Options of :func:`lgs_mi.render.render`.
+
+    K: K-buffer depth, the most surfel hits gathered per ray (rays that fill K while still transmissive are
+        counted in ``RenderOutput.stats['saturated_fraction']``).
+    background: RGB in [0,1], or ``"random"`` (one colour per call drawn from ``seed``).
+    near: camera-space depth (metres) below which hits are ignored (2DGS: 0.2).
+    alpha_max / alpha_min / T_min: α clamp (0.99), skip below 1/255, stop when T·(1−α) < 1e-4 (2DGS).
+    lowpass: apply the screen-space low-pass (see ``lgs_mi.render`` docstring).
+    lowpass_sigma_px: σ of the screen-space low-pass Gaussian in pixels (2DGS: 1/√2, FilterInvSquare = 2).
+    lowpass_extent: world-space floor ℓ (metres) of the proxy half-extents, ``3.33·max(s, ℓ)``; ``None`` takes
+        ``lowpass_sigma_px`` pixels at the distance from the camera to the cloud's bounding-box centre.
+    support_sigmas: proxy half-extent in units of σ: sqrt(2 ln 255) ≈ 3.33 (beyond it α < 1/255 for o ≤ 1).
+    advance_eps: distance (metres) a ray is moved past each recorded hit.
+    dist_near / dist_far: the NDC-like depth mapping of the 2DGS distortion, m = f/(f−n)·(1 − n/z).
+    num_labels: channels of the label image (default: max layer label + 1).
+    check_finite: reject NaN/inf parameters before tracing (one reduction per parameter).
+    seed: seed for ``background="random"``.
+    """
+
+    K: int = 32
+    background: Union[Sequence[float], str] = (0.0, 0.0, 0.0)
+    near: float = 0.2
+    alpha_max: float = 0.99
+    alpha_min: float = 1.0 / 255.0
+    T_min: float = 1e-4
+    lowpass: bool = True
+    lowpass_sigma_px: float = 1.0 / math.sqrt(2.0)
+    lowpass_extent: Optional[float] = None
+    support_sigmas: float = math.sqrt(2.0 * math.log(255.0))
+    advance_eps: float = 1e-5
+    dist_near: float = 0.2
+    dist_far: float = 100.0
+    num_labels: Optional[int] = None
+    check_finite: bool = True
+    seed: int = 0
+
+    def validate(self) -> None:
+        if int(self.K) != self.K or self.K < 1:
+            raise ValueError(f"RenderOptions.K: must be a positive integer, got {self.K!r}")
+        if not (0 < self.alpha_min < self.alpha_max < 1):
+            raise ValueError("RenderOptions.alpha_min/alpha_max: need 0 < alpha_min < alpha_max < 1")
+        if not (0 < self.T_min < 1):
+            raise ValueError("RenderOptions.T_min: must lie in (0, 1)")
+        if self.near < 0 or not math.isfinite(self.near):
+            raise ValueError("RenderOptions.near: must be finite and >= 0")
+        if self.lowpass_sigma_px <= 0:
+            raise ValueError("RenderOptions.lowpass_sigma_px: must be > 0")
+        if self.lowpass_extent is not None and not (self.lowpass_extent >= 0 and math.isfinite(self.lowpass_extent)):
+            raise ValueError("RenderOptions.lowpass_extent: must be None or a finite value >= 0")
+        if self.support_sigmas <= 0:
+            raise ValueError("RenderOptions.support_sigmas: must be > 0")
+        if self.advance_eps <= 0:
+            raise ValueError("RenderOptions.advance_eps: must be > 0")
+        if not (0 < self.dist_near < self.dist_far):
+            raise ValueError("RenderOptions.dist_near/dist_far: need 0 < dist_near < dist_far")
+        if isinstance(self.background, str):
+            if self.background != "random":
+                raise ValueError(f"RenderOptions.background: a string must be 'random', got {self.background!r}")
+        else:
+            bg = list(self.background)
+            if len(bg) != 3 or not all(math.isfinite(float(v)) for v in bg):
+                raise ValueError(f"RenderOptions.background: expected 3 finite values, got {self.background!r}")
+        if self.num_labels is not None and (int(self.num_labels) != self.num_labels or self.num_labels < 1):
+            raise ValueError("RenderOptions.num_labels: must be None or a positive integer")

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Idempotent set-up for lgs-mi on Debian 12: system LLVM >= 17, .venv, torch CPU wheel first, then the package.
+# Usage: bash scripts/setup.sh        (safe to run again; does only what is missing)
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+PY="${LGS_MI_PYTHON:-python3}"
+
+have_llvm() { ls /usr/lib/*-linux-gnu/libLLVM-1[7-9]*.so* /usr/lib/*-linux-gnu/libLLVM-2[0-9]*.so* >/dev/null 2>&1 \
+              || ls /usr/lib/*-linux-gnu/libLLVM.so.1[7-9]* /usr/lib/*-linux-gnu/libLLVM.so.2[0-9]* >/dev/null 2>&1; }
+if ! have_llvm; then
+  echo "[setup] installing libllvm19 (Dr.Jit's llvm backend needs LLVM >= 17)"
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libllvm19 >/dev/null
+fi
+
+if [ ! -x .venv/bin/python ]; then
+  echo "[setup] creating .venv"
+  "$PY" -m venv .venv
+fi
+VPY=.venv/bin/python
+if ! $VPY -c "import torch, sys; sys.exit(0 if torch.__version__.startswith('2.13.0') else 1)" 2>/dev/null; then
+  echo "[setup] installing torch==2.13.0 (CPU wheel) first"
+  $VPY -m pip install -q "torch==2.13.0"
+fi
+STAMP=.venv/.lgs_mi_installed
+if [ ! -f "$STAMP" ] || [ pyproject.toml -nt "$STAMP" ] || ! [ -x .venv/bin/lgs-mi ]; then
+  echo "[setup] installing lgs-mi and its pinned dependencies"
+  $VPY -m pip install -q -e ".[test]"
+  touch "$STAMP"
+fi
