@@ -124,6 +124,7 @@ def render_reference(params: dict, layers, camera, *, K: int = 32, background=(0
     M2 = torch.zeros(nP, dtype=dt)
     dist = torch.zeros(nP, dtype=dt)
     med = torch.zeros(nP, dtype=dt)
+    med_id = torch.full((nP,), -1, dtype=torch.long)
     lab = torch.zeros(nP, L, dtype=dt)
     active_set = torch.zeros(nP, n, dtype=torch.bool)
     eye = cam_c
@@ -149,7 +150,9 @@ def render_reference(params: dict, layers, camera, *, K: int = 32, background=(0
         M1 = M1 + wk * m
         M2 = M2 + wk * m * m
         A = A + wk
-        med = torch.where(use & (T.detach() > 0.5), zk, med)
+        is_med = use & (T.detach() > 0.5)
+        med = torch.where(is_med, zk, med)
+        med_id = torch.where(is_med, j, med_id)
         lab = lab + wk[:, None] * torch.nn.functional.one_hot(layers[j], L).to(dt)
         T = torch.where(use, T * (1 - ak), T)
         if return_active:
@@ -167,4 +170,6 @@ def render_reference(params: dict, layers, camera, *, K: int = 32, background=(0
     }
     if return_active:
         out["active"] = active_set
+        out["median_id"] = med_id
+        out["saturated"] = (lst_k.sum(1) >= K) & ~done & (T.detach() >= T_min)
     return out

@@ -20,7 +20,8 @@ class RenderOptions:
     lowpass_extent: world-space floor ℓ (metres) of the proxy half-extents, ``3.33·max(s, ℓ)``; ``None`` takes
         ``lowpass_sigma_px`` pixels at the distance from the camera to the cloud's bounding-box centre.
     support_sigmas: proxy half-extent in units of σ: sqrt(2 ln 255) ≈ 3.33 (beyond it α < 1/255 for o ≤ 1).
-    advance_eps: distance (metres) a ray is moved past each recorded hit.
+    advance_eps: distance (metres) a ray is moved past each hit; two hits closer than this along a ray count
+        as one (float32 resolves ~2.5e-7 m at 3 m).
     dist_near / dist_far: the NDC-like depth mapping of the 2DGS distortion, m = f/(f−n)·(1 − n/z).
     num_labels: channels of the label image (default: max layer label + 1).
     check_finite: reject NaN/inf parameters before tracing (one reduction per parameter).
@@ -37,7 +38,7 @@ class RenderOptions:
     lowpass_sigma_px: float = 1.0 / math.sqrt(2.0)
     lowpass_extent: Optional[float] = None
     support_sigmas: float = math.sqrt(2.0 * math.log(255.0))
-    advance_eps: float = 1e-5
+    advance_eps: float = 1e-6
     dist_near: float = 0.2
     dist_far: float = 100.0
     num_labels: Optional[int] = None
