@@ -23,7 +23,7 @@ class BackendError(RuntimeError):
 
 LLVM_FIX = (
     "Dr.Jit's llvm backend needs LLVM >= 17 (Debian 12's default libLLVM 14/15 crash while compiling kernels).\n"
-    "Fix: install it with `apt-get install libllvm19` (or run `bash scripts/setup.sh`), or point\n"
+    "Fix: install it with `apt-get install libllvm19` (or run `bash .ci/setup.sh`), or point\n"
     "DRJIT_LIBLLVM_PATH at a libLLVM.so of version 17 or newer."
 )
 

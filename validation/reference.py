@@ -8,7 +8,7 @@ h_y = y·H₃ − H₂ (rows of H), whose intersection h_x × h_y gives (u, v) i
 
 Rules (the same contract as ``lgs_mi.render``): ρ = min(u² + v², 2‖c − pixel‖²) with c the projected centre,
 α = min(α_max, o·exp(−ρ/2)); a surfel is in a pixel's list when |u·s_u| ≤ E_u, |v·s_v| ≤ E_v (E = 3.33·max(s, ℓ))
-and z ≥ near; the list is sorted by z and cut to its first K entries; entries with α < α_min are skipped; the
+and z ≥ near and α ≥ α_min; the list is sorted by z and cut to its first K entries; the
 walk stops, excluding the entry, once T·(1 − α) < T_min. Outputs are composited with a sequential loop, as a
 rasteriser does (no prefix sums), so the two implementations share no code path.
 """
@@ -107,6 +107,8 @@ def render_reference(params: dict, layers, camera, *, K: int = 32, background=(0
     listed = ok & ((u * s[None, :, 0]).detach().abs() <= ext[None, :, 0]) \
         & ((v * s[None, :, 1]).detach().abs() <= ext[None, :, 1]) & (z.detach() >= near)
 
+    # only entries that can contribute take one of the K places (α ≥ α_min)
+    listed = listed & (alpha.detach() >= alpha_min)
     # per-pixel depth sort of the listed surfels, cut to K
     key = torch.where(listed, z.detach(), torch.full_like(z, float("inf")))
     order = torch.argsort(key, dim=1)[:, :min(K, n)]

@@ -5,6 +5,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lgs_mi.geometry import quats_from_normals
 from lgs_mi.render.camera import Camera
 
 GROUPS = ("means", "quats", "log_scales", "opacity_logits", "sh")
@@ -27,35 +28,7 @@ def _camera(rng, size=(32, 28), dist=2.5):
 
 
 def _quat_from_normal(normals, rng):
-    """Quaternions (w x y z) whose rotation maps e_z to ``normals``, with a random spin about it."""
-    out = []
-    for nrm in normals:
-        nrm = nrm / np.linalg.norm(nrm)
-        a = np.array([1.0, 0, 0]) if abs(nrm[0]) < 0.9 else np.array([0, 1.0, 0])
-        tu = np.cross(a, nrm)
-        tu /= np.linalg.norm(tu)
-        tv = np.cross(nrm, tu)
-        phi = rng.uniform(0, 2 * np.pi)
-        tu, tv = np.cos(phi) * tu + np.sin(phi) * tv, -np.sin(phi) * tu + np.cos(phi) * tv
-        R = np.stack([tu, tv, nrm], 1)
-        out.append(_rotmat_to_quat(R))
-    return np.array(out)
-
-
-def _rotmat_to_quat(R):
-    t = np.trace(R)
-    if t > 0:
-        s = 0.5 / np.sqrt(t + 1)
-        return np.array([0.25 / s, (R[2, 1] - R[1, 2]) * s, (R[0, 2] - R[2, 0]) * s, (R[1, 0] - R[0, 1]) * s])
-    i = int(np.argmax(np.diag(R)))
-    j, k = (i + 1) % 3, (i + 2) % 3
-    s = 2 * np.sqrt(1 + R[i, i] - R[j, j] - R[k, k])
-    q = np.zeros(4)
-    q[0] = (R[k, j] - R[j, k]) / s
-    q[1 + i] = 0.25 * s
-    q[1 + j] = (R[j, i] + R[i, j]) / s
-    q[1 + k] = (R[k, i] + R[i, k]) / s
-    return q
+    return quats_from_normals(np.asarray(normals, dtype=np.float64), rng)
 
 
 def _part(rng, means, quats, scales, opac, sh_deg=0, layer=0):
@@ -102,7 +75,7 @@ def dense_overlap(seed):
     normals = -fwd[None] + rng.normal(0, 0.25, (n, 3))
     p = _part(rng, means, _quat_from_normal(normals, rng), rng.uniform(0.12, 0.25, (n, 2)),
               rng.uniform(0.08, 0.25, n))
-    return Scene("dense_overlap", [p], cam, {"K": 8}, "48 stacked translucent surfels, K = 8 (saturates)")
+    return Scene("dense_overlap", [p], cam, {"K": 8, "max_steps": 64}, "48 stacked translucent surfels, K = 8 (saturates)")
 
 
 def subpixel(seed):

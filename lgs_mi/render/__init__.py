@@ -42,8 +42,8 @@ class RenderOutput:
     z = Σ w z / alpha (0 where alpha = 0); median_depth (H,W,1) z of the last hit with T > 0.5; normal (H,W,3)
     Σ w n (world frame, each n flipped to face the camera, not normalised); distortion (H,W,1) 2DGS depth
     distortion; labels (H,W,L) Σ w over the surfels of each layer label (constant layer colours, same pass);
-    background the RGB used; stats ray statistics (hits per ray, fraction of rays that filled K while still
-    transmissive, mean residual transmittance, proxy build time).
+    background the RGB used; stats ray statistics (hits per ray, rays that filled K while still transmissive,
+    rays that spent ``max_steps`` casts while still transmissive, mean residual transmittance, proxy build time).
     """
 
     rgb: object
@@ -212,6 +212,8 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None) -> Rend
         "max_hits": int(hits_np.max(initial=0)),
         "saturated_rays": int(sat),
         "saturated_fraction": sat / R,
+        "out_of_steps_rays": int(dr.count(kb.out_of_steps)[0]),
+        "casts_per_ray": kb.casts / R,
         "residual_T_mean": float(dr.mean(T_final)[0]) if has_hits else 1.0,
         "K": int(opts.K),
         "proxy_built": bool(built),

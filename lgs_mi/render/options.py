@@ -10,8 +10,9 @@ from typing import Optional, Sequence, Union
 class RenderOptions:
     """Options of :func:`lgs_mi.render.render`.
 
-    K: K-buffer depth, the most surfel hits gathered per ray (rays that fill K while still transmissive are
-        counted in ``RenderOutput.stats['saturated_fraction']``).
+    K: K-buffer depth, the most contributing surfel hits (α ≥ alpha_min) gathered per ray; rays that fill K
+        while still transmissive are counted in ``RenderOutput.stats['saturated_fraction']``.
+    max_steps: cap on ray casts per ray (default 4·K): hits that do not contribute cost a cast, not a slot.
     background: RGB in [0,1], or ``"random"`` (one colour per call drawn from ``seed``).
     near: camera-space depth (metres) below which hits are ignored (2DGS: 0.2).
     alpha_max / alpha_min / T_min: α clamp (0.99), skip below 1/255, stop when T·(1−α) < 1e-4 (2DGS).
@@ -29,6 +30,7 @@ class RenderOptions:
     """
 
     K: int = 32
+    max_steps: Optional[int] = None
     background: Union[Sequence[float], str] = (0.0, 0.0, 0.0)
     near: float = 0.2
     alpha_max: float = 0.99
@@ -48,6 +50,8 @@ class RenderOptions:
     def validate(self) -> None:
         if int(self.K) != self.K or self.K < 1:
             raise ValueError(f"RenderOptions.K: must be a positive integer, got {self.K!r}")
+        if self.max_steps is not None and (int(self.max_steps) != self.max_steps or self.max_steps < self.K):
+            raise ValueError(f"RenderOptions.max_steps: must be None or an integer >= K, got {self.max_steps!r}")
         if not (0 < self.alpha_min < self.alpha_max < 1):
             raise ValueError("RenderOptions.alpha_min/alpha_max: need 0 < alpha_min < alpha_max < 1")
         if not (0 < self.T_min < 1):

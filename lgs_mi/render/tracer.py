@@ -1,11 +1,12 @@
 """Pass 1 (no AD): the K-buffer of surfel ids per ray, in depth order.
 
-Successive ``ray_intersect_preliminary`` calls (up to K recorded hits), each from just past the previous hit, as
-a wavefront:
-one kernel and one ``dr.eval`` per layer, so that the recorded ids are materialised and the backward pass never
-re-traces (``reference/mitsuba_drjit_findings.md`` §2.4). The primal transmittance is tracked with the same
-α as the compositor so a ray stops as soon as T·(1−α) < T_min. Only the rays that hit something enter the
-flat buffer, and its block size is the deepest layer any ray used, not K.
+One symbolic Dr.Jit loop (a single kernel; the ray cast is allowed there because nothing is differentiated)
+casts ``ray_intersect_preliminary`` from just past each hit and scatters the ids of contributing hits into a
+flat [R·K] buffer, which is then evaluated, so the backward pass never re-traces
+(``reference/mitsuba_drjit_findings.md`` §2.4; a wavefront loop with one ``dr.eval`` per step measured 1.7×
+slower on the human-scale scene). The primal transmittance uses the same α as the compositor, so a ray stops
+as soon as T·(1−α) < T_min. Only the rays that hit something are kept, in blocks of the deepest slot any ray
+used rather than K.
 """
 from __future__ import annotations
 
@@ -26,53 +27,60 @@ class KBuffer:
     block: int              # slots per ray in ``ids``
     hits: mi.UInt32         # [R] recorded hits per ray
     saturated: mi.Bool      # [R] filled K while still transmissive
-    iterations: int          # wavefront steps taken (recorded hits + skipped re-hits)
+    out_of_steps: mi.Bool   # [R] still transmissive and looking when max_steps casts were spent
+    casts: int              # ray casts in all (recorded, non-contributing and skipped re-hits, misses)
 
 
 def record(scene: mi.Scene, S: SurfelFrame, o: mi.Point3f, d: mi.Vector3f, pix: mi.Point2f, fwd: tuple,
            opts) -> KBuffer:
     R = dr.width(d)
+    K = int(opts.K)
+    steps = int(opts.max_steps or 4 * K)
     with dr.suspend_grad():
         Sd = S.detached()
-        t_acc = opts.near / dr.maximum(d.x * fwd[0] + d.y * fwd[1] + d.z * fwd[2], 1e-6)
-        T = dr.full(mi.Float, 1.0, R)
-        active = dr.full(mi.Bool, True, R)
-        count = dr.zeros(mi.UInt32, R)
-        last = dr.full(mi.UInt32, INVALID, R)
-        layers = []
-        # A ray is moved only ε past each hit, so hits closer than ε along the ray are not lost; float32 error
-        # can then return the surfel just recorded once more: such a re-hit is skipped (not recorded) and the
-        # ray advances again. Iterations are capped at 2K + 4 so skipped re-hits cannot loop forever.
-        for it in range(2 * int(opts.K) + 4):
-            ray = mi.Ray3f(o + t_acc * d, d)
-            pi = scene.ray_intersect_preliminary(ray, active=active)
+        flat = dr.full(mi.UInt32, INVALID, R * K)
+        base = dr.arange(mi.UInt32, R) * K
+        t_near = opts.near / dr.maximum(d.x * fwd[0] + d.y * fwd[1] + d.z * fwd[2], 1e-6)
+
+        def cond(t_acc, T, count, last, active, cut, it):
+            return active
+
+        def body(t_acc, T, count, last, active, cut, it):
+            # find the next proxy along the ray
+            pi = scene.ray_intersect_preliminary(mi.Ray3f(o + t_acc * d, d), active=active)
             hit = active & pi.is_valid()
             sid = pi.prim_index >> 1
-            new = hit & (sid != last)
-            ids = dr.select(new, sid, INVALID)
-            he, _ = eval_hits(Sd, ids, new, o, d, pix, fwd, opts)
+            fresh = hit & (sid != last)          # not a float32 re-hit of the surfel just seen
+            # evaluate it exactly; only contributing hits take a slot
+            he, _ = eval_hits(Sd, dr.select(fresh, sid, 0), fresh, o, d, pix, fwd, opts)
+            new = fresh & he.contrib
+            dr.scatter(flat, sid, base + count, new)
             T = dr.select(new, T * (1.0 - he.alpha), T)
-            slot = count
             count = count + dr.select(new, 1, 0)
-            last = dr.select(new, sid, last)
+            last = dr.select(hit, sid, last)
             t_acc = dr.select(hit, t_acc + pi.t + opts.advance_eps, t_acc)
-            active = hit & (T >= opts.T_min) & (count < int(opts.K))
-            dr.eval(ids, slot, T, count, last, t_acc, active)
-            layers.append((ids, slot))
-            if not dr.any(active):
-                break
-        # still transmissive when the K-buffer filled: the rest of the ray is dropped, and counted
-        saturated = (count >= int(opts.K)) & (T >= opts.T_min)
+            it = it + 1
+            go_on = hit & (T >= opts.T_min) & (count < K)
+            cut = go_on & (it >= steps)
+            return t_acc, T, count, last, go_on & (it < steps), cut, it
+
+        state = (t_near, dr.full(mi.Float, 1.0, R), dr.zeros(mi.UInt32, R), dr.full(mi.UInt32, INVALID, R),
+                 dr.full(mi.Bool, True, R), dr.full(mi.Bool, False, R), dr.zeros(mi.UInt32, R))
+        _, T, count, _, _, cut, it = dr.while_loop(state, cond, body, label="lgs_mi_kbuffer")
+        saturated = (count >= K) & (T >= opts.T_min)
+        dr.eval(flat, count, saturated, cut, it)
+
+        # keep only the rays that hit, in blocks of the deepest slot any ray used
         used = int(dr.max(count)[0])
         rays = dr.compress(count > 0)
         rh = dr.width(rays)
         block = max(used, 1)
-        flat = dr.full(mi.UInt32, INVALID, max(rh, 1) * block)
         if rh > 0:
-            # the compacted position of every ray that hit (others are never written)
-            inv = dr.zeros(mi.UInt32, R)
-            dr.scatter(inv, dr.arange(mi.UInt32, rh), rays)
-            for ids, slot in layers:
-                dr.scatter(flat, ids, inv * block + slot, ids != INVALID)
-        dr.eval(flat, saturated)
-    return KBuffer(flat, rays, block, count, saturated, it + 1)
+            j = dr.arange(mi.UInt32, rh * block)
+            src = dr.gather(mi.UInt32, rays, j // block) * K + j % block
+            ids = dr.gather(mi.UInt32, flat, src)
+        else:
+            ids = dr.full(mi.UInt32, INVALID, block)
+        dr.eval(ids)
+        casts = int(dr.sum(it)[0])
+    return KBuffer(ids, rays, block, count, saturated, cut, casts)

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Idempotent set-up for lgs-mi on Debian 12: system LLVM >= 17, .venv, torch CPU wheel first, then the package.
-# Usage: bash scripts/setup.sh        (safe to run again; does only what is missing)
+# Usage: bash .ci/setup.sh        (safe to run again; does only what is missing)
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"

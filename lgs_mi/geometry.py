@@ -1,0 +1,46 @@
+"""Small numpy geometry helpers (rotations, frames) shared by scene builders."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
+    """(…,3,3) rotation matrices → (…,4) unit quaternions w x y z (Shepperd's method, w ≥ 0)."""
+    R = np.asarray(R, dtype=np.float64)
+    flat = R.reshape(-1, 3, 3)
+    q = np.empty((len(flat), 4))
+    for idx, m in enumerate(flat):
+        t = np.trace(m)
+        if t > 0:
+            s = 0.5 / np.sqrt(t + 1)
+            q[idx] = [0.25 / s, (m[2, 1] - m[1, 2]) * s, (m[0, 2] - m[2, 0]) * s, (m[1, 0] - m[0, 1]) * s]
+        else:
+            i = int(np.argmax(np.diag(m)))
+            j, k = (i + 1) % 3, (i + 2) % 3
+            s = 2 * np.sqrt(1 + m[i, i] - m[j, j] - m[k, k])
+            v = np.zeros(4)
+            v[0] = (m[k, j] - m[j, k]) / s
+            v[1 + i] = 0.25 * s
+            v[1 + j] = (m[j, i] + m[i, j]) / s
+            v[1 + k] = (m[k, i] + m[i, k]) / s
+            q[idx] = v
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    return q.reshape(R.shape[:-2] + (4,))
+
+
+def frames_from_normals(normals: np.ndarray, rng=None) -> np.ndarray:
+    """(N,3) normals → (N,3,3) rotations whose third column is the normal, with a random spin if ``rng``."""
+    nrm = np.asarray(normals, dtype=np.float64)
+    nrm = nrm / np.linalg.norm(nrm, axis=1, keepdims=True)
+    a = np.where(np.abs(nrm[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    tu = np.cross(a, nrm)
+    tu /= np.linalg.norm(tu, axis=1, keepdims=True)
+    tv = np.cross(nrm, tu)
+    if rng is not None:
+        phi = rng.uniform(0, 2 * np.pi, (len(nrm), 1))
+        tu, tv = np.cos(phi) * tu + np.sin(phi) * tv, -np.sin(phi) * tu + np.cos(phi) * tv
+    return np.stack([tu, tv, nrm], 2)
+
+
+def quats_from_normals(normals: np.ndarray, rng=None) -> np.ndarray:
+    return rotmat_to_quat(frames_from_normals(normals, rng))
