@@ -82,7 +82,7 @@ def _shell(parts, n, offset, rng):
 
 
 def humanoid(n: int = 30000, *, garment: bool = True, garment_fraction: float = 0.3, seed: int = 0,
-             opacity: float = 0.9):
+             opacity: float = 0.98):
     """Surfel clouds (body, garment) of the built-in humanoid; ``n`` surfels in all. Returns a list of clouds."""
     from .surfels import SurfelCloud
     if n < 100:

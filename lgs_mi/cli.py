@@ -1,0 +1,132 @@
+"""The ``lgs-mi`` command line.
+
+  lgs-mi [--variant V] [--threads N] demo [-o DIR] [--quick] [--config YAML]
+  lgs-mi validate renderer [--json FILE] [--families F ...] [--seeds N]
+  lgs-mi render SURFELS.ply [MORE.ply ...] -o OUT.png [--size W H] [--eye X Y Z] [--target X Y Z] [--fov DEG]
+  lgs-mi info
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lgs-mi", description="Layered 2D Gaussian surfels on Mitsuba 3 / Dr.Jit.")
+    p.add_argument("--variant", choices=["llvm_ad_rgb", "cuda_ad_rgb"],
+                   help="Mitsuba variant (default: $LGS_MI_VARIANT or llvm_ad_rgb)")
+    p.add_argument("--threads", type=int, help="Dr.Jit CPU threads (default: all cores)")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("demo", help="cross-check the renderer, render the built-in scene, fit it; write a report")
+    d.add_argument("-o", "--out", default="runs/demo", help="output folder (default: runs/demo)")
+    d.add_argument("--quick", action="store_true", help="smaller scene and one validation seed (about a minute)")
+    d.add_argument("--config", help="demo scene YAML (default: scenes/demo.yaml when present)")
+
+    v = sub.add_parser("validate", help="cross-checks")
+    vs = v.add_subparsers(dest="what", required=True)
+    vr = vs.add_parser("renderer", help="Dr.Jit renderer vs torch reference vs finite differences")
+    vr.add_argument("--json", help="write the full results as JSON")
+    vr.add_argument("--families", nargs="+", help="scene families (default: all)")
+    vr.add_argument("--seeds", type=int, default=3, help="seeds per family (default 3)")
+
+    r = sub.add_parser("render", help="render surfel PLY files (2DGS layout) to a PNG")
+    r.add_argument("ply", nargs="+", help="surfel PLY file(s); several render together as layers")
+    r.add_argument("-o", "--out", required=True, help="output PNG (depth, normal, labels written beside it)")
+    r.add_argument("--size", nargs=2, type=int, default=[512, 512], metavar=("W", "H"))
+    r.add_argument("--eye", nargs=3, type=float, help="camera position (default: in front of the cloud, -Y)")
+    r.add_argument("--target", nargs=3, type=float, help="look-at point (default: the cloud's centre)")
+    r.add_argument("--fov", type=float, default=45.0, help="vertical field of view, degrees")
+    r.add_argument("--K", type=int, default=32, help="K-buffer depth")
+    r.add_argument("--background", nargs=3, type=float, default=[1.0, 1.0, 1.0])
+
+    sub.add_parser("info", help="print the backend, LLVM and package versions")
+    return p
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    from . import backend
+    try:
+        backend.init(args.variant, args.threads)
+    except backend.BackendError as e:
+        print(f"lgs-mi: {e}", file=sys.stderr)
+        return 2
+    try:
+        return _COMMANDS[args.command](args)
+    except ValueError as e:
+        print(f"lgs-mi: error: {e}", file=sys.stderr)
+        return 2
+
+
+def _cmd_demo(args) -> int:
+    from .demo import REPO_SCENE, DemoConfig, run_demo
+    if args.config:
+        cfg = DemoConfig.from_yaml(args.config)
+    elif REPO_SCENE.is_file():
+        cfg = DemoConfig.from_yaml(REPO_SCENE)
+    else:
+        cfg = DemoConfig()
+    if args.quick:
+        cfg = cfg.quick()
+    s = run_demo(args.out, cfg)
+    print(f"report: {Path(args.out) / 'report.html'}  ({s['elapsed_s']:.0f} s; "
+          f"fit PSNR {s['fit']['psnr'][0]:.1f} -> {s['fit']['psnr'][-1]:.1f} dB; "
+          f"validation {'PASS' if s['validation']['pass'] else 'FAIL'})")
+    return 0 if s["pass"] else 1
+
+
+def _cmd_validate(args) -> int:
+    from lgs_mi_validation import crosscheck
+    s = crosscheck.run(args.families, seeds=tuple(range(args.seeds)))
+    print(crosscheck.format_table(s))
+    if args.json:
+        crosscheck.write_json(s, args.json)
+        print(f"wrote {args.json}")
+    return 0 if s["pass"] else 1
+
+
+def _cmd_render(args) -> int:
+    import numpy as np
+
+    from .render import Camera, RenderOptions, render
+    from .report import output_images
+    from .surfels import SurfelCloud
+    clouds = [SurfelCloud.load_ply(p) for p in args.ply]
+    pts = np.concatenate([np.asarray(c.means.numpy()) for c in clouds])
+    lo, hi = pts.min(0), pts.max(0)
+    target = np.array(args.target) if args.target else 0.5 * (lo + hi)
+    if args.eye:
+        eye = np.array(args.eye)
+    else:
+        extent = float(np.linalg.norm(hi - lo))
+        eye = target + np.array([0.0, -1.2 * extent / np.tan(np.radians(args.fov) / 2) / 2 - extent / 2, 0.0])
+    w, h = args.size
+    cam = Camera.look_at(eye, target, width=w, height=h, fov_y_deg=args.fov)
+    out = render(clouds, cam, RenderOptions(K=args.K, background=tuple(args.background)))
+    stem = Path(args.out)
+    paths = output_images(out, stem.with_suffix(""))
+    paths["rgb"].replace(stem)
+    st = out.stats
+    print(f"wrote {stem} (+ depth/normal/labels); {len(pts)} surfels, {st['hits_per_hit_ray']:.1f} hits per hit ray, "
+          f"{st['saturated_rays']} rays saturated K={st['K']}")
+    return 0
+
+
+def _cmd_info(args) -> int:
+    import drjit as dr
+    import mitsuba as mi
+
+    from . import __version__, backend
+    v = backend.variant()
+    print(f"lgs-mi {__version__}; Mitsuba {mi.__version__}; Dr.Jit {dr.__version__}; variant {v}")
+    if v.startswith("llvm"):
+        print(f"LLVM {'.'.join(map(str, dr.detail.llvm_version()))}; threads {dr.thread_count()}")
+    return 0
+
+
+_COMMANDS = {"demo": _cmd_demo, "validate": _cmd_validate, "render": _cmd_render, "info": _cmd_info}
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,236 @@
+"""``lgs-mi demo``: what the toolkit can do today, on the built-in scene, with a report.
+
+1. the renderer cross-check (``lgs-mi validate renderer``) over every scene family;
+2. renders of the built-in two-layer humanoid from a ring of cameras: rgb, depth, normals, layer labels, the body
+   layer alone, and the ray statistics of each view;
+3. a renderer smoke fit: a copy of the subject with perturbed colours, opacities and positions is fitted back to
+   target views with Adam through the renderer's gradients (proxies rebuilt as the surfels move), with the loss
+   and PSNR curve. (The stage trainer with densification comes with the stage-1 issue.)
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from . import backend
+
+REPO_SCENE = Path(__file__).resolve().parents[1] / "scenes" / "demo.yaml"
+
+
+@dataclass
+class DemoConfig:
+    subject: str = "humanoid"
+    surfels: int = 30000
+    garment_fraction: float = 0.3
+    views: int = 4
+    resolution: int = 256
+    camera_distance: float = 2.2
+    fov_y_deg: float = 50.0
+    K: int = 32
+    validation_seeds: int = 3
+    fit_surfels: int = 6000
+    fit_views: int = 4
+    fit_resolution: int = 128
+    fit_iterations: int = 60
+
+    @classmethod
+    def from_yaml(cls, path) -> "DemoConfig":
+        import yaml
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"{path}: demo scene file not found")
+        data = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a mapping of DemoConfig fields")
+        names = {f.name: f.type for f in fields(cls)}
+        unknown = sorted(set(data) - set(names))
+        if unknown:
+            raise ValueError(f"{path}: unknown keys {unknown}; known: {sorted(names)}")
+        cfg = cls(**data)
+        if cfg.subject != "humanoid":
+            raise ValueError(f"{path}: subject {cfg.subject!r} is not built in (only 'humanoid')")
+        return cfg
+
+    def quick(self) -> "DemoConfig":
+        return DemoConfig(**{**asdict(self), "surfels": min(self.surfels, 10000), "resolution": 128,
+                             "validation_seeds": 1, "fit_surfels": 3000, "fit_resolution": 96,
+                             "fit_iterations": 25})
+
+
+def ring_cameras(count, distance, resolution, fov, height=1.0, look_z=0.95, phase=0.0):
+    from .render import Camera
+    cams = []
+    for i in range(count):
+        az = phase + 2 * np.pi * i / count
+        eye = [distance * np.sin(az), -distance * np.cos(az), height]
+        cams.append(Camera.look_at(eye, [0, 0, look_z], width=resolution, height=resolution, fov_y_deg=fov,
+                                   name=f"view_{i:02d}"))
+    return cams
+
+
+def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
+    import drjit as dr
+    import mitsuba as mi
+
+    from lgs_mi_validation import crosscheck
+
+    from .render import RenderOptions, render
+    from .report import HtmlReport, output_images, save_png, write_json
+    from .shapes import humanoid
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    variant = backend.init()
+    llvm = ".".join(map(str, dr.detail.llvm_version())) if variant.startswith("llvm") else "n/a"
+    rep = HtmlReport("lgs-mi demo")
+    rep.p(f"variant {variant}, LLVM {llvm}, Mitsuba {mi.__version__}, Dr.Jit {dr.__version__}")
+    summary = {"config": asdict(cfg), "variant": variant, "llvm": llvm}
+
+    # 1. cross-check
+    progress("[1/3] renderer cross-check (Dr.Jit vs torch reference vs finite differences)")
+    xc = crosscheck.run(None, seeds=tuple(range(cfg.validation_seeds)), progress=progress)
+    table = crosscheck.format_table(xc)
+    progress(table)
+    crosscheck.write_json(xc, out / "validation_renderer.json")
+    rep.h2("Renderer cross-check")
+    rep.p("Every output and the gradient of a random linear functional of all outputs, for each parameter group, "
+          "compared between the Dr.Jit renderer (float32) and the torch reference (float64), and both against "
+          "central finite differences of the reference in float64. Worst case over seeds.")
+    rep.pre(table)
+    summary["validation"] = {"pass": xc["pass"], "elapsed_s": xc["elapsed_s"],
+                             "families": {k: {kk: v[kk] for kk in ("forward", "grad_vs_reference", "reference_vs_fd",
+                                                                     "drjit_vs_fd", "pass")}
+                                          for k, v in xc["families"].items()}}
+
+    # 2. showcase renders
+    progress(f"[2/3] rendering the built-in humanoid ({cfg.surfels} surfels, {cfg.views} views, {cfg.resolution}²)")
+    body, garment = humanoid(cfg.surfels, garment_fraction=cfg.garment_fraction)
+    body.save_ply(out / "humanoid_body.ply")
+    garment.save_ply(out / "humanoid_garment.ply")
+    opts = RenderOptions(K=cfg.K, background=(1.0, 1.0, 1.0))
+    cams = ring_cameras(cfg.views, cfg.camera_distance, cfg.resolution, cfg.fov_y_deg, phase=0.3)
+    rep.h2("Built-in two-layer humanoid")
+    rep.p(f"{len(body)} body surfels (layer 0) + {len(garment)} garment surfels (layer 1), rendered together. "
+          "Columns: rgb, expected depth, normals, layer labels (red body, green garment), body layer alone.")
+    rows = []
+    view_stats = []
+    for cam in cams:
+        t0 = time.perf_counter()
+        o = render([body, garment], cam, opts)
+        dr.eval(o.rgb.array)
+        dt = time.perf_counter() - t0
+        paths = output_images(o, out / "views" / cam.name)
+        ob = render(body, cam, RenderOptions(K=cfg.K, background=(1.0, 1.0, 1.0), num_labels=2))
+        pb = out / "views" / f"{cam.name}_body_only.png"
+        save_png(pb, ob.numpy("rgb"))
+        rep.images([paths["rgb"], paths["depth"], paths["normal"], paths["labels"], pb], out,
+                   [f"{cam.name} rgb", "depth", "normal", "labels", "body layer alone"], width=180)
+        st = o.stats
+        rows.append([cam.name, f"{1e3 * dt:.0f}", st["rays_hit"], f"{st['hits_per_hit_ray']:.1f}", st["max_hits"],
+                     f"{st['saturated_rays'] / max(st['rays_hit'], 1):.3f}", f"{st['residual_T_mean']:.4f}",
+                     f"{st['casts_per_ray']:.2f}", "yes" if st["proxy_built"] else "cached"])
+        view_stats.append({"camera": cam.name, "render_ms": 1e3 * dt, **st})
+    rep.table(["view", "render ms", "rays hit", "hits / hit ray", "max hits", "saturated / hit rays",
+               "mean residual T", "casts / ray", "proxy build"], rows)
+    summary["views"] = view_stats
+
+    # 3. smoke fit
+    progress(f"[3/3] renderer smoke fit ({cfg.fit_surfels} surfels, {cfg.fit_views} views, "
+             f"{cfg.fit_iterations} iterations)")
+    fit = smoke_fit(cfg, out)
+    rep.h2("Renderer smoke fit")
+    rep.p("Targets: the humanoid rendered from a ring of views. Start: the same surfels with colours replaced by "
+          "noise, opacities lowered to 0.5 and centres jittered by 4 mm. Adam on every parameter group through the "
+          "renderer's gradients; proxies are rebuilt whenever the surfels moved. PSNR is over all pixels of the "
+          "training views.")
+    rep.images([out / "fit" / "curve.png", out / "fit" / "start.png", out / "fit" / "end.png",
+                out / "fit" / "target.png"], out, ["loss and PSNR", "start", "after fit", "target"], width=220)
+    rep.table(["PSNR start (dB)", "PSNR end (dB)", "iterations", "s / iteration", "proxy builds"],
+              [[f"{fit['psnr'][0]:.2f}", f"{fit['psnr'][-1]:.2f}", len(fit["psnr"]) - 1,
+                f"{fit['seconds_per_iteration']:.2f}", fit["proxy_builds"]]])
+    summary["fit"] = fit
+    summary["elapsed_s"] = time.perf_counter() - t_start
+    summary["pass"] = bool(xc["pass"] and fit["psnr"][-1] > fit["psnr"][0] + 3.0)
+    rep.p(f"Total {summary['elapsed_s']:.0f} s. Overall: {'PASS' if summary['pass'] else 'FAIL'}.")
+    rep.write(out / "report.html")
+    write_json(out / "summary.json", summary)
+    return summary
+
+
+def smoke_fit(cfg: DemoConfig, out: Path) -> dict:
+    import drjit as dr
+    import mitsuba as mi
+
+    from .render import RenderOptions, render
+    from .render.proxies import CACHE
+    from .report import save_png
+    from .shapes import humanoid
+    from .surfels import SurfelCloud
+
+    target = SurfelCloud.concat(humanoid(cfg.fit_surfels, garment_fraction=cfg.garment_fraction, seed=1))
+    cams = ring_cameras(cfg.fit_views, cfg.camera_distance, cfg.fit_resolution, cfg.fov_y_deg, phase=0.1)
+    opts = RenderOptions(K=cfg.K, background=(1.0, 1.0, 1.0), lowpass_extent=0.004)
+    with dr.suspend_grad():
+        targets = [render(target, c, opts).rgb for c in cams]
+        dr.eval(targets)
+    rng = np.random.default_rng(7)
+    d = target.to_numpy()
+    n = len(target)
+    start = SurfelCloud.from_numpy(d["means"] + rng.normal(0, 0.004, (n, 3)), d["quats"], d["log_scales"],
+                                   np.full(n, 0.0), rgb=rng.random((n, 3)), layers=d["layers"])
+    opt = mi.ad.Adam(lr=0.01)
+    lrs = {"means": 2e-4, "quats": 2e-3, "log_scales": 5e-3, "opacity_logits": 0.05, "sh": 0.05}
+    for k, v in start.parameters().items():
+        opt[k] = v
+        opt.set_learning_rate({k: lrs[k]})
+    losses, psnrs = [], []
+    builds0 = CACHE.builds
+    t0 = time.perf_counter()
+    cur = start
+    for it in range(cfg.fit_iterations + 1):
+        cur = SurfelCloud(opt["means"], opt["quats"], opt["log_scales"], opt["opacity_logits"], opt["sh"],
+                          start.layers)
+        loss = mi.Float(0.0)
+        mse = 0.0
+        for c, tgt in zip(cams, targets):
+            o = render(cur, c, opts)
+            diff = o.rgb - tgt
+            l2 = dr.mean(dr.square(diff.array))
+            loss += dr.mean(dr.abs(diff.array))
+            mse += float(l2[0])
+            if it == 0 and c is cams[0]:
+                save_png(out / "fit" / "start.png", o.numpy("rgb"))
+        losses.append(float(loss[0]) / len(cams))
+        psnrs.append(float(-10 * np.log10(mse / len(cams))))
+        if it == cfg.fit_iterations:
+            break
+        dr.backward(loss)
+        opt.step()
+    elapsed = time.perf_counter() - t0
+    with dr.suspend_grad():
+        save_png(out / "fit" / "end.png", render(cur, cams[0], opts).numpy("rgb"))
+        save_png(out / "fit" / "target.png", np.asarray(targets[0].numpy()))
+    _plot_curve(out / "fit" / "curve.png", losses, psnrs)
+    return {"loss": losses, "psnr": psnrs, "seconds_per_iteration": elapsed / cfg.fit_iterations,
+            "proxy_builds": CACHE.builds - builds0}
+
+
+def _plot_curve(path, losses, psnrs):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(4.2, 3.0), dpi=100)
+    ax.plot(losses, color="tab:blue")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("L1 loss", color="tab:blue")
+    ax2 = ax.twinx()
+    ax2.plot(psnrs, color="tab:red")
+    ax2.set_ylabel("PSNR (dB)", color="tab:red")
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,14 @@
+# The built-in demo scene of `lgs-mi demo` (fields of lgs_mi.demo.DemoConfig; CLI: --quick shrinks it).
+subject: humanoid          # procedural two-layer surfel subject (lgs_mi.shapes.humanoid)
+surfels: 30000             # body + garment surfels
+garment_fraction: 0.3
+views: 4                   # cameras on a ring around the subject, for the showcase renders
+resolution: 256
+camera_distance: 2.2       # metres from the subject's vertical axis
+fov_y_deg: 50
+K: 32
+validation_seeds: 3        # seeds per scene family of the renderer cross-check
+fit_surfels: 6000          # renderer smoke fit: perturbed copy fitted back to target views
+fit_views: 4
+fit_resolution: 128
+fit_iterations: 60

@@ -1,0 +1,123 @@
+"""Properties of the renderer that the cross-check does not cover: statistics, caching, bad input."""
+import numpy as np
+import pytest
+
+import drjit as dr
+import mitsuba as mi
+
+from lgs_mi.render import Camera, RenderOptions, SurfelStatistics, render
+from lgs_mi.render.proxies import CACHE
+from lgs_mi.surfels import SurfelCloud
+
+
+def _cloud(n=30, seed=0, layer=0, offset=(0, 0, 0)):
+    rng = np.random.default_rng(seed)
+    return SurfelCloud.from_numpy(rng.normal(0, 0.2, (n, 3)) + np.asarray(offset), rng.normal(size=(n, 4)),
+                                  np.log(rng.uniform(0.04, 0.1, (n, 2))), rng.normal(1, 1, n),
+                                  rgb=rng.random((n, 3)), layer=layer)
+
+
+CAM = Camera.look_at([0, -2.5, 0.3], [0, 0, 0], width=32, height=24, fov_y_deg=40)
+
+
+def test_empty_view_gives_background():
+    far = _cloud(offset=(0, 0, 50))
+    out = render(far, CAM, RenderOptions(background=(0.1, 0.2, 0.3)))
+    np.testing.assert_allclose(out.numpy("rgb"), np.broadcast_to([0.1, 0.2, 0.3], (24, 32, 3)), atol=1e-6)
+    assert out.numpy("alpha").max() == 0 and out.stats["rays_hit"] == 0
+
+
+def test_layers_render_together_like_their_concatenation():
+    a, b = _cloud(seed=1, layer=0), _cloud(seed=2, layer=1)
+    o1 = render([a, b], CAM)
+    o2 = render(SurfelCloud.concat([a, b]), CAM)
+    for k in ("rgb", "alpha", "depth", "labels"):
+        np.testing.assert_array_equal(o1.numpy(k), o2.numpy(k))
+    lab = o1.numpy("labels")
+    assert lab.shape == (24, 32, 2) and lab[..., 0].max() > 0.1 and lab[..., 1].max() > 0.1
+    np.testing.assert_allclose(lab.sum(-1), o1.numpy("alpha")[..., 0], atol=1e-5)
+
+
+def test_proxy_cache_reuses_and_rebuilds_when_parameters_move():
+    c = _cloud(seed=3)
+    o1 = render(c, CAM, RenderOptions(lowpass_extent=0.01))
+    o2 = render(c, Camera.look_at([0.5, -2.5, 0.3], [0, 0, 0], width=32, height=24, fov_y_deg=40),
+                RenderOptions(lowpass_extent=0.01))
+    assert not o2.stats["proxy_built"]  # same surfels, another camera: no rebuild
+    c.means = c.means + mi.TensorXf(np.full((len(c), 3), 0.01, np.float32))
+    o3 = render(c, CAM, RenderOptions(lowpass_extent=0.01))
+    assert o3.stats["proxy_built"]
+    # the moved cloud must not be rendered with stale proxies
+    shift = np.abs(o3.numpy("rgb") - o1.numpy("rgb")).max()
+    assert shift > 0.05
+
+
+def test_saturation_is_counted_not_dropped():
+    n = 40
+    rng = np.random.default_rng(0)
+    means = np.zeros((n, 3))
+    means[:, 1] = np.linspace(-0.3, 0.3, n)  # a stack along the view axis
+    c = SurfelCloud.from_numpy(means, np.tile([np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0], (n, 1)),
+                               np.log(np.full((n, 2), 0.3)), np.full(n, -2.0), rgb=rng.random((n, 3)))
+    cam = Camera.look_at([0, -2.5, 0], [0, 0, 0], width=8, height=8, fov_y_deg=10)
+    small = render(c, cam, RenderOptions(K=4, max_steps=64))
+    big = render(c, cam, RenderOptions(K=64))
+    assert small.stats["saturated_rays"] == 64 and small.stats["max_hits"] == 4
+    assert big.stats["saturated_rays"] == 0 and big.stats["max_hits"] == n
+    assert small.numpy("alpha").max() < big.numpy("alpha").min()
+
+
+def test_surfel_statistics_after_backward():
+    c = _cloud(seed=4)
+    c.means = c.means + mi.TensorXf(np.where(np.arange(len(c))[:, None] == 0, 10.0, 0.0).astype(np.float32)
+                                    * np.array([[1, 0, 0]], np.float32))  # surfel 0 far out of view
+    dr.enable_grad(c.means)
+    out = render(c, CAM)
+    dr.backward(dr.sum(out.rgb.array))
+    s = out.surfel_stats()
+    assert not s["visible"][0] and s["grad2d"][0] == 0 and s["max_weight"][0] == 0
+    assert s["visible"][1:].sum() >= 20
+    assert (s["grad2d"][s["visible"]] > 0).all() and (s["max_weight"] <= 0.99 + 1e-6).all()
+    acc = SurfelStatistics(len(c))
+    acc.add(out)
+    acc.add(out)
+    np.testing.assert_array_equal(acc.views_seen, 2 * s["visible"])
+    np.testing.assert_allclose(acc.mean_grad2d(), np.where(s["visible"], s["grad2d"], 0), rtol=1e-12)
+
+
+def test_screen_gradient_matches_projected_position_gradient():
+    c = _cloud(seed=5)
+    dr.enable_grad(c.means)
+    out = render(c, CAM)
+    dr.backward(dr.sum(out.rgb.array * out.rgb.array))
+    g = np.asarray(dr.grad(c.means).numpy())
+    _, z = CAM.project(c.to_numpy()["means"])
+    gx = g @ CAM.c2w[:3, 0] * z / CAM.fx
+    gy = g @ CAM.c2w[:3, 1] * z / CAM.fy
+    np.testing.assert_allclose(out.surfel_stats()["grad2d"], np.hypot(gx, gy), rtol=2e-3, atol=1e-6)
+
+
+def test_random_background_is_reported_and_seeded():
+    c = _cloud(seed=6)
+    o1 = render(c, CAM, RenderOptions(background="random", seed=3))
+    o2 = render(c, CAM, RenderOptions(background="random", seed=3))
+    o3 = render(c, CAM, RenderOptions(background="random", seed=4))
+    assert o1.background == o2.background != o3.background
+    corner = o1.numpy("rgb")[0, 0]
+    np.testing.assert_allclose(corner, o1.background, atol=1e-6)
+
+
+@pytest.mark.parametrize("kw", [dict(K=0), dict(alpha_min=0.995), dict(T_min=0), dict(background="white"),
+                                dict(background=(1, 1)), dict(near=-1), dict(max_steps=2)])
+def test_bad_options(kw):
+    with pytest.raises(ValueError, match="RenderOptions"):
+        render(_cloud(), CAM, RenderOptions(**kw))
+
+
+def test_bad_cloud_values_are_caught_before_tracing():
+    c = _cloud()
+    c.means = mi.TensorXf(np.full((len(c), 3), np.nan, np.float32))
+    with pytest.raises(ValueError, match="SurfelCloud.means"):
+        render(c, CAM)
+    with pytest.raises(ValueError, match="camera"):
+        render(_cloud(), "not a camera")
