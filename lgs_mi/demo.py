@@ -91,8 +91,10 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     summary = {"config": asdict(cfg), "variant": variant, "llvm": llvm}
 
     # 1. cross-check
+    xc_progress = progress
+    progress = progress or (lambda *a: None)
     progress("[1/3] renderer cross-check (Dr.Jit vs torch reference vs finite differences)")
-    xc = crosscheck.run(None, seeds=tuple(range(cfg.validation_seeds)), progress=progress)
+    xc = crosscheck.run(None, seeds=tuple(range(cfg.validation_seeds)), progress=xc_progress)
     table = crosscheck.format_table(xc)
     progress(table)
     crosscheck.write_json(xc, out / "validation_renderer.json")

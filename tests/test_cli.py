@@ -1,0 +1,67 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lgs_mi.cli import main
+from lgs_mi.demo import REPO_SCENE, DemoConfig
+
+LGS = [sys.executable, "-m", "lgs_mi.cli"]
+
+
+def test_validate_renderer_writes_json(tmp_path):
+    js = tmp_path / "v.json"
+    rc = main(["validate", "renderer", "--families", "random_cloud", "two_layers", "--seeds", "1", "--json", str(js)])
+    assert rc == 0
+    d = json.loads(js.read_text())
+    assert d["pass"] and set(d["families"]) == {"random_cloud", "two_layers"}
+    fam = d["families"]["random_cloud"]
+    assert set(fam["grad_vs_reference"]) == {"means", "quats", "log_scales", "opacity_logits", "sh"}
+    assert d["tolerances"]["forward_max_abs"] == 1e-4
+
+
+def test_unknown_family_is_a_clear_error(capsys):
+    assert main(["validate", "renderer", "--families", "nope"]) == 2
+    assert "unknown scene families" in capsys.readouterr().err
+
+
+def test_render_command_writes_images(tmp_path):
+    from lgs_mi.shapes import humanoid
+    body, garment = humanoid(2000)
+    body.save_ply(tmp_path / "b.ply")
+    garment.save_ply(tmp_path / "g.ply")
+    out = tmp_path / "r.png"
+    assert main(["render", str(tmp_path / "b.ply"), str(tmp_path / "g.ply"), "-o", str(out), "--size", "48", "40"]) == 0
+    from PIL import Image
+    img = np.asarray(Image.open(out))
+    assert img.shape == (40, 48, 3)
+    assert (img < 250).any() and (tmp_path / "r_labels.png").is_file()
+
+
+def test_render_command_reports_a_bad_ply(tmp_path, capsys):
+    bad = tmp_path / "bad.ply"
+    bad.write_text("hello")
+    assert main(["render", str(bad), "-o", str(tmp_path / "x.png")]) == 2
+    assert "bad.ply" in capsys.readouterr().err
+
+
+def test_demo_scene_file_matches_config():
+    cfg = DemoConfig.from_yaml(REPO_SCENE)
+    assert cfg.subject == "humanoid" and cfg.K >= 1
+    q = cfg.quick()
+    assert q.surfels <= cfg.surfels and q.validation_seeds == 1
+
+
+def test_demo_config_rejects_unknown_keys(tmp_path):
+    p = tmp_path / "d.yaml"
+    p.write_text("surfels: 10\nbogus: 1\n")
+    with pytest.raises(ValueError, match="bogus"):
+        DemoConfig.from_yaml(p)
+
+
+def test_console_script_help():
+    r = subprocess.run(LGS + ["--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "demo" in r.stdout and "validate" in r.stdout

@@ -1,0 +1,17 @@
+import json
+
+from lgs_mi.demo import DemoConfig, run_demo
+
+
+def test_demo_runs_end_to_end_and_reports(tmp_path):
+    cfg = DemoConfig(surfels=3000, views=2, resolution=64, validation_seeds=1, fit_surfels=1500, fit_views=2,
+                     fit_resolution=64, fit_iterations=15)
+    s = run_demo(tmp_path, cfg, progress=None)
+    assert s["validation"]["pass"]
+    assert s["fit"]["psnr"][-1] > s["fit"]["psnr"][0] + 3.0, s["fit"]["psnr"]
+    assert s["fit"]["proxy_builds"] >= cfg.fit_iterations  # the surfels move, so proxies follow them
+    html = (tmp_path / "report.html").read_text()
+    assert "Renderer cross-check" in html and "view_00_rgb.png" in html
+    assert json.loads((tmp_path / "summary.json").read_text())["pass"] is True
+    for f in ("views/view_01_labels.png", "fit/curve.png", "humanoid_body.ply", "validation_renderer.json"):
+        assert (tmp_path / f).is_file(), f
