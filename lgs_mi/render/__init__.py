@@ -42,8 +42,9 @@ class RenderOutput:
     z = Σ w z / alpha (0 where alpha = 0); median_depth (H,W,1) z of the last hit with T > 0.5; normal (H,W,3)
     Σ w n (world frame, each n flipped to face the camera, not normalised); distortion (H,W,1) 2DGS depth
     distortion; labels (H,W,L) Σ w over the surfels of each layer label (constant layer colours, same pass);
-    background the RGB used; stats ray statistics (hits per ray, rays that filled K while still transmissive,
-    rays that spent ``max_steps`` casts while still transmissive, mean residual transmittance, proxy build time).
+    background the RGB used; stats ray statistics: hits per ray (all rays, and rays that hit), rays that filled
+    K while still transmissive (count, fraction of all rays and of hit rays), rays that spent ``max_steps`` casts
+    while still transmissive, casts per ray, mean residual transmittance of the rays that hit, proxy build.
     """
 
     rgb: object
@@ -159,6 +160,7 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None) -> Rend
         bg = tuple(float(v) for v in np.random.default_rng(opts.seed).random(3))
     else:
         bg = tuple(float(v) for v in opts.background)
+    bg_dr = mi.Color3f(*[dr.opaque(mi.Float, v) for v in bg])  # opaque: no recompilation per background
 
     probe = dr.zeros(mi.Vector2f, n)
     dr.enable_grad(probe)
@@ -170,24 +172,23 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None) -> Rend
     fwd = tuple(dr.opaque(mi.Float, float(v)) for v in camera.forward)
     kb = record(proxy.scene, S, o, d, pix, fwd, opts)
     R = camera.width * camera.height
-    has_hits = int(dr.count(kb.hits > 0)[0]) > 0 if R > 0 else False
+    has_hits = dr.width(kb.rays) > 0
 
     H, W = camera.height, camera.width
     if has_hits:
-        c = composite(S, kb, o, d, pix, fwd, bg, num_labels, opts)
+        c = composite(S, kb, o, d, pix, fwd, bg_dr, num_labels, opts)
         inv = dr.zeros(mi.UInt32, R)
         dr.scatter(inv, dr.arange(mi.UInt32, dr.width(kb.rays)), kb.rays)
         hitmask = kb.hits > 0
         expand = lambda x: dr.gather(type(x), x, inv, hitmask)
-        bgc = mi.Color3f(*bg)
-        rgb = dr.select(hitmask, expand(c["rgb"]), bgc)
+        rgb = dr.select(hitmask, expand(c["rgb"]), bg_dr)
         fields = {k: expand(c[k]) for k in ("alpha", "depth", "median_depth", "distortion")}
         normal = expand(c["normal"])
         labels = [expand(x) for x in c["labels"]]
         max_w = c["max_weight"]
         T_final = c["T_final"]
     else:
-        rgb = dr.zeros(mi.Color3f, R) + mi.Color3f(*bg)
+        rgb = dr.zeros(mi.Color3f, R) + bg_dr
         fields = {k: dr.zeros(mi.Float, R) for k in ("alpha", "depth", "median_depth", "distortion")}
         normal = dr.zeros(mi.Vector3f, R)
         labels = [dr.zeros(mi.Float, R) for _ in range(num_labels)]
@@ -212,9 +213,10 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None) -> Rend
         "max_hits": int(hits_np.max(initial=0)),
         "saturated_rays": int(sat),
         "saturated_fraction": sat / R,
+        "saturated_fraction_of_hit_rays": sat / max(nhit_rays, 1),
         "out_of_steps_rays": int(dr.count(kb.out_of_steps)[0]),
         "casts_per_ray": kb.casts / R,
-        "residual_T_mean": float(dr.mean(T_final)[0]) if has_hits else 1.0,
+        "residual_T_mean": float(dr.mean(T_final)[0]) if has_hits else 1.0,  # over the rays that hit
         "K": int(opts.K),
         "proxy_built": bool(built),
         "proxy_build_ms": proxy.build_ms if built else 0.0,

@@ -22,7 +22,7 @@ from .tracer import INVALID, KBuffer
 
 
 def composite(S: SurfelFrame, kb: KBuffer, o: mi.Point3f, d: mi.Vector3f, pix: mi.Point2f, fwd: tuple,
-              bg, num_labels: int, opts) -> dict:
+              bg: mi.Color3f, num_labels: int, opts) -> dict:
     B = kb.block
     nslot = dr.width(kb.ids)
     slot = dr.arange(mi.UInt32, nslot)
@@ -34,7 +34,7 @@ def composite(S: SurfelFrame, kb: KBuffer, o: mi.Point3f, d: mi.Vector3f, pix: m
     d_s = dr.gather(mi.Vector3f, d, ray)
     pix_s = dr.gather(mi.Point2f, pix, ray)
     o_s = dr.gather(mi.Point3f, o, ray)
-    he, _ = eval_hits(S, ids, valid, o_s, d_s, pix_s, fwd, opts)
+    he = eval_hits(S, ids, valid, o_s, d_s, pix_s, fwd, opts)
     alpha = he.alpha
     log1m = dr.log(1.0 - alpha)
     T_before = dr.exp(dr.block_prefix_sum(log1m, B, exclusive=True))
@@ -44,7 +44,7 @@ def composite(S: SurfelFrame, kb: KBuffer, o: mi.Point3f, d: mi.Vector3f, pix: m
     bsum = lambda x: dr.block_sum(x, B)
     col = dr.gather(type(S.color), S.color, ids, valid)
     a_sum = bsum(w)
-    rgb = mi.Color3f(bsum(w * col.x), bsum(w * col.y), bsum(w * col.z)) + (1.0 - a_sum) * mi.Color3f(*[dr.opaque(mi.Float, float(v)) for v in bg])
+    rgb = mi.Color3f(bsum(w * col.x), bsum(w * col.y), bsum(w * col.z)) + (1.0 - a_sum) * bg
     z = he.z
     wz = bsum(w * z)
     depth = wz / dr.maximum(a_sum, 1e-10)

@@ -114,7 +114,7 @@ class HitEval:
 
 
 def eval_hits(S: SurfelFrame, ids: mi.UInt32, valid: mi.Bool, o: mi.Point3f, d: mi.Vector3f, pix: mi.Point2f,
-              fwd: tuple, opts, support_tol: float = 1e-3) -> tuple[HitEval, dict]:
+              fwd: tuple, opts, support_tol: float = 1e-3) -> HitEval:
     """Exact ray–plane evaluation of hits (one per lane); ``fwd`` is the camera's forward axis (3 floats).
 
     (Python floats rather than a width-1 Dr.Jit vector: such a vector shared between kernels of different
@@ -142,4 +142,4 @@ def eval_hits(S: SurfelFrame, ids: mi.UInt32, valid: mi.Bool, o: mi.Point3f, d: 
     contrib = ok & inside & (t > 0) & (dr.detach(z) >= opts.near) & (dr.detach(alpha) >= opts.alpha_min)
     alpha = dr.select(contrib, alpha, 0.0)
     n_facing = dr.select(denom < 0, n, -n)
-    return HitEval(alpha, z, n_facing, contrib), {"ids": ids}
+    return HitEval(alpha, z, n_facing, contrib)

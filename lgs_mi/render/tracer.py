@@ -52,7 +52,7 @@ def record(scene: mi.Scene, S: SurfelFrame, o: mi.Point3f, d: mi.Vector3f, pix: 
             sid = pi.prim_index >> 1
             fresh = hit & (sid != last)          # not a float32 re-hit of the surfel just seen
             # evaluate it exactly; only contributing hits take a slot
-            he, _ = eval_hits(Sd, dr.select(fresh, sid, 0), fresh, o, d, pix, fwd, opts)
+            he = eval_hits(Sd, dr.select(fresh, sid, 0), fresh, o, d, pix, fwd, opts)
             new = fresh & he.contrib
             dr.scatter(flat, sid, base + count, new)
             T = dr.select(new, T * (1.0 - he.alpha), T)
