@@ -2,7 +2,7 @@
 
   lgs-mi [--variant V] [--threads N] demo [-o DIR] [--quick] [--config YAML]
   lgs-mi validate renderer [--json FILE] [--families F ...] [--seeds N]
-  lgs-mi render SURFELS.ply [MORE.ply ...] -o OUT.png [--size W H] [--eye X Y Z] [--target X Y Z] [--fov DEG]
+  lgs-mi view SURFELS.ply [MORE.ply ...] -o OUT.png [--size W H] [--eye X Y Z] [--target X Y Z] [--fov DEG]
   lgs-mi info
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ def _parser() -> argparse.ArgumentParser:
     vr.add_argument("--families", nargs="+", help="scene families (default: all)")
     vr.add_argument("--seeds", type=int, default=3, help="seeds per family (default 3)")
 
-    r = sub.add_parser("render", help="render surfel PLY files (2DGS layout) to a PNG")
+    r = sub.add_parser("view", help="render surfel PLY files (2DGS layout) to PNGs")
     r.add_argument("ply", nargs="+", help="surfel PLY file(s); several render together as layers")
     r.add_argument("-o", "--out", required=True, help="output PNG (depth, normal, labels written beside it)")
     r.add_argument("--size", nargs=2, type=int, default=[512, 512], metavar=("W", "H"))
@@ -87,7 +87,7 @@ def _cmd_validate(args) -> int:
     return 0 if s["pass"] else 1
 
 
-def _cmd_render(args) -> int:
+def _cmd_view(args) -> int:
     import numpy as np
 
     from .render import Camera, RenderOptions, render
@@ -126,7 +126,7 @@ def _cmd_info(args) -> int:
     return 0
 
 
-_COMMANDS = {"demo": _cmd_demo, "validate": _cmd_validate, "render": _cmd_render, "info": _cmd_info}
+_COMMANDS = {"demo": _cmd_demo, "validate": _cmd_validate, "view": _cmd_view, "info": _cmd_info}
 
 if __name__ == "__main__":
     sys.exit(main())

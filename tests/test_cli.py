@@ -28,23 +28,23 @@ def test_unknown_family_is_a_clear_error(capsys):
     assert "unknown scene families" in capsys.readouterr().err
 
 
-def test_render_command_writes_images(tmp_path):
+def test_view_command_writes_images(tmp_path):
     from lgs_mi.shapes import humanoid
     body, garment = humanoid(2000)
     body.save_ply(tmp_path / "b.ply")
     garment.save_ply(tmp_path / "g.ply")
     out = tmp_path / "r.png"
-    assert main(["render", str(tmp_path / "b.ply"), str(tmp_path / "g.ply"), "-o", str(out), "--size", "48", "40"]) == 0
+    assert main(["view", str(tmp_path / "b.ply"), str(tmp_path / "g.ply"), "-o", str(out), "--size", "48", "40"]) == 0
     from PIL import Image
     img = np.asarray(Image.open(out))
     assert img.shape == (40, 48, 3)
     assert (img < 250).any() and (tmp_path / "r_labels.png").is_file()
 
 
-def test_render_command_reports_a_bad_ply(tmp_path, capsys):
+def test_view_command_reports_a_bad_ply(tmp_path, capsys):
     bad = tmp_path / "bad.ply"
     bad.write_text("hello")
-    assert main(["render", str(bad), "-o", str(tmp_path / "x.png")]) == 2
+    assert main(["view", str(bad), "-o", str(tmp_path / "x.png")]) == 2
     assert "bad.ply" in capsys.readouterr().err
 
 

@@ -19,8 +19,8 @@ def test_family_agrees_with_reference_and_finite_differences(family):
     assert r["fd_used"] >= 10
 
 
-def test_reference_detects_a_wrong_gradient():
-    """The check can fail: a renderer whose colour is off by a factor is caught in forward and gradients."""
+def test_forward_tolerance_catches_a_small_colour_error():
+    """The check can fail: a 0.1 % colour error is far above the 1e-4 forward tolerance."""
     import numpy as np
     import torch
 
