@@ -3,6 +3,8 @@
   lgs-mi [--variant V] [--threads N] demo [-o DIR] [--quick] [--config YAML]
   lgs-mi validate renderer [--json FILE] [--families F ...] [--seeds N]
   lgs-mi view SURFELS.ply [MORE.ply ...] -o OUT.png [--size W H] [--eye X Y Z] [--target X Y Z] [--fov DEG]
+  lgs-mi dataset SCENE.yaml -o DIR [--res N] [--shading lit|albedo] [--force]   |   lgs-mi dataset --check DIR
+  lgs-mi scan SCENE.yaml -o DIR        lgs-mi render SCAN -o DIR [--res N] [--up z|y]
   lgs-mi info
 """
 from __future__ import annotations
@@ -40,6 +42,27 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--fov", type=float, default=45.0, help="vertical field of view, degrees")
     r.add_argument("--K", type=int, default=32, help="K-buffer depth")
     r.add_argument("--background", nargs=3, type=float, default=[1.0, 1.0, 1.0])
+
+    ds = sub.add_parser("dataset", help="build a layered scan from a scene spec and render its dataset; or --check")
+    ds.add_argument("scene", nargs="?", help="scene spec YAML (scenes/*.yaml)")
+    ds.add_argument("-o", "--out", help="output dataset folder")
+    ds.add_argument("--res", type=int, help="image resolution (default: the spec's, else 256)")
+    ds.add_argument("--shading", choices=["lit", "albedo"], default="lit")
+    ds.add_argument("--force", action="store_true", help="replace an existing different dataset")
+    ds.add_argument("--check", metavar="DIR", help="validate an existing dataset folder instead")
+
+    sc = sub.add_parser("scan", help="build the layered scan of a scene spec and export its meshes")
+    sc.add_argument("scene", help="scene spec YAML")
+    sc.add_argument("-o", "--out", required=True, help="output folder (scan.ply, one file per layer, scan.json)")
+    sc.add_argument("--force", action="store_true")
+
+    rs = sub.add_parser("render", help="render a scan (file or 'lgs-mi scan' folder) into a dataset")
+    rs.add_argument("scan", help="PLY / OBJ / GLB scan, or a folder written by 'lgs-mi scan'")
+    rs.add_argument("-o", "--out", required=True)
+    rs.add_argument("--res", type=int, default=256)
+    rs.add_argument("--up", choices=["z", "y"], default="z", help="up axis of the input file (y: converted)")
+    rs.add_argument("--shading", choices=["lit", "albedo"], default="lit")
+    rs.add_argument("--force", action="store_true")
 
     sub.add_parser("info", help="print the backend, LLVM and package versions")
     return p
@@ -114,6 +137,73 @@ def _cmd_view(args) -> int:
     return 0
 
 
+def _cmd_dataset(args) -> int:
+    from .dataset.check import check_dataset
+    if args.check:
+        r = check_dataset(args.check)
+        cc = r["convention_check"]
+        print(f"{args.check}: {r['frames']} frames {r['size'][0]}x{r['size'][1]}, labels {r['labels_seen']}"
+              + (f"; convention check {cc['fraction']:.4f} of {cc['visible_face_centres']} visible face centres "
+                 f"on their own label" if cc else ""))
+        for p in r["problems"]:
+            print(f"  problem: {p}")
+        print("OK" if r["ok"] else "FAILED")
+        return 0 if r["ok"] else 1
+    if not args.scene or not args.out:
+        raise ValueError("dataset: give SCENE.yaml and -o DIR (or --check DIR)")
+    from .dataset.rig import RigConfig
+    from .dataset.writer import write_dataset
+    from .scan.layered import build_scan, load_spec
+    spec = load_spec(args.scene)
+    rig = _rig(spec, args.res)
+    rig.validate()
+    from .dataset.writer import prepare_output, spec_hash
+    prepare_output(Path(args.out), spec_hash(spec, rig, args.shading), args.force)
+    print(f"building scan {spec['name']} ...")
+    scan = build_scan(spec)
+    meta = write_dataset(scan, args.out, rig, shading=args.shading, force=args.force)
+    print(f"wrote {args.out}: {meta['views']} views at {rig.resolution}², {meta['seconds']:.0f} s; checks {meta['checks']}")
+    r = check_dataset(args.out)
+    print("dataset check:", "OK" if r["ok"] else "FAILED " + "; ".join(r["problems"]))
+    return 0 if r["ok"] else 1
+
+
+def _rig(spec, res):
+    from .dataset.rig import RigConfig
+    rcfg = dict(spec.get("render", {}) or {})
+    unknown = sorted(set(rcfg) - {"resolution", "fov_y_deg", "elevations_deg", "azimuths", "distance"})
+    if unknown:
+        raise ValueError(f"scene render: unknown keys {unknown}")
+    if res:
+        rcfg["resolution"] = res
+    if "elevations_deg" in rcfg:
+        rcfg["elevations_deg"] = tuple(rcfg["elevations_deg"])
+    return RigConfig(**rcfg)
+
+
+def _cmd_scan(args) -> int:
+    from .scan.layered import build_scan, load_spec
+    spec = load_spec(args.scene)
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()) and not args.force:
+        raise ValueError(f"{out}: not empty; use --force to overwrite")
+    scan = build_scan(spec)
+    files = scan.export(out)
+    print(f"wrote {out}: {', '.join(files.values())}; checks {scan.checks}")
+    return 0
+
+
+def _cmd_render_scan(args) -> int:
+    from .dataset.rig import RigConfig
+    from .dataset.writer import write_dataset
+    from .scan.loaders import load_scan
+    scan = load_scan(args.scan, up=args.up)
+    rig = RigConfig(resolution=args.res)
+    meta = write_dataset(scan, args.out, rig, shading=args.shading, force=args.force)
+    print(f"wrote {args.out}: {meta['views']} views at {args.res}², {meta['seconds']:.0f} s")
+    return 0
+
+
 def _cmd_info(args) -> int:
     import drjit as dr
     import mitsuba as mi
@@ -126,7 +216,8 @@ def _cmd_info(args) -> int:
     return 0
 
 
-_COMMANDS = {"demo": _cmd_demo, "validate": _cmd_validate, "view": _cmd_view, "info": _cmd_info}
+_COMMANDS = {"demo": _cmd_demo, "validate": _cmd_validate, "view": _cmd_view, "dataset": _cmd_dataset,
+             "scan": _cmd_scan, "render": _cmd_render_scan, "info": _cmd_info}
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -85,6 +85,7 @@ class BodyModel:
         anny.paths.set_anny_cache_path(str(cache)) if hasattr(anny.paths, "set_anny_cache_path") else None
         self.cache_dir = cache
         self.model = anny.Anny(topology=TOPOLOGY, skinning_method="lbs").to(dtype=torch.float32)
+        _prune_cache(cache)
         m = self.model
         self.bone_labels = list(m.bone_labels)
         self.faces = m.faces.cpu().numpy().astype(np.int64)
@@ -137,6 +138,15 @@ class BodyModel:
         return BodyInstance(ph, pose, verts, out["rest_vertices"][0].double().numpy(), self.faces, self.weights,
                             T[0].double().numpy(), self.bone_labels, self.vertex_part, self.face_part,
                             self.kp_weights @ verts, self.kp_labels)
+
+
+def _prune_cache(cache: Path) -> None:
+    """Keep only Anny's compact model file (~50 MB): the intermediate build files (~0.75 GB) are needed only to
+    build it, and a cache holding the compact file alone loads in under a second."""
+    for sub in cache.glob("v*"):
+        if any(sub.glob("build_compact_model_data_*.safetensors")):
+            for f in list(sub.glob("load_data_*.safetensors")) + list(sub.glob("build_model_data_*.safetensors")):
+                f.unlink(missing_ok=True)
 
 
 _MODEL: BodyModel | None = None

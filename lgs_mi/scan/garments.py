@@ -82,7 +82,7 @@ def _boundary_edges(faces: np.ndarray) -> np.ndarray:
 
 def build_garment(body, bm, kind: str, texture: dict, *, looseness: float | None = None,
                   thickness: float | None = None, wrinkles: float = 0.003, seed: int = 0,
-                  texture_size: int = 1024) -> TexturedMesh:
+                  texture_size: int = 1024, extra_offset: float = 0.0) -> TexturedMesh:
     """A garment shell for ``body`` (BodyInstance) from the body model ``bm`` (for UVs)."""
     if kind not in KINDS:
         raise ValueError(f"unknown garment kind {kind!r}; known: {sorted(KINDS)}")
@@ -106,7 +106,7 @@ def build_garment(body, bm, kind: str, texture: dict, *, looseness: float | None
     k = rng.normal(0, 9.0, (5, 3))
     ph = rng.uniform(0, 2 * np.pi, 5)
     wr = wrinkles * sum(np.sin(p_rest @ k[i] + ph[i]) for i in range(5)) / np.sqrt(5)
-    offset = base + loose * profile ** 1.5 + wr * (0.3 + profile)
+    offset = base + extra_offset + loose * profile ** 1.5 + wr * (0.3 + profile)
     outer = p_rest + n_rest * offset[:, None]
     inner = p_rest + n_rest * np.maximum(offset - thick, 0.5 * base)[:, None]
     nv = len(vid)
@@ -140,7 +140,8 @@ def build_garment(body, bm, kind: str, texture: dict, *, looseness: float | None
 def _chest_point(body) -> np.ndarray:
     rv = body.rest_vertices
     up = rv[body.vertex_part == PART_NAMES.index("torso_upper")]
-    c = np.array([np.median(up[:, 0]), up[:, 1].min(), np.percentile(up[:, 2], 55)])
+    # the print sits on the left chest, clear of the UV seam on the midline
+    c = np.array([np.median(up[:, 0]) + 0.07, up[:, 1].min(), np.percentile(up[:, 2], 60)])
     return c
 
 

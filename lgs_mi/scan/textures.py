@@ -72,7 +72,7 @@ def pattern_colors(p: np.ndarray, n: np.ndarray, spec: dict, chest: np.ndarray |
         if chest is not None:
             text = str(spec.get("text", "LGS-MI"))
             mask = _text_mask(text)
-            w = float(spec.get("print_width", 0.22))
+            w = float(spec.get("print_width", 0.12))
             h = w * mask.shape[0] / mask.shape[1]
             u = (x - chest[0]) / w + 0.5
             v = 0.5 - (z - chest[2]) / h

@@ -1,0 +1,116 @@
+"""Scans from elsewhere: PLY / OBJ / GLB meshes with a texture or vertex colours, optional per-face or per-vertex
+labels, Y-up conversion; and folders written by ``lgs-mi scan``.
+
+Labels: a side file ``<mesh>.labels.npz`` (``face_labels`` (F,) or ``vertex_labels`` (V,)), else every face gets
+``default_label`` (1, body). Y-up inputs (most scans, SMPL-X) are rotated to lgs-mi's Z-up frame with
+(x, y, z) → (x, −z, y), which keeps a subject facing +Z facing −Y.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .layered import LayeredScan
+from .mesh import TexturedMesh
+from .textures import srgb_to_linear
+
+Y_UP_TO_Z_UP = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], dtype=np.float64)
+
+
+def load_mesh_file(path, *, up: str = "z", default_label: int = 1, name: str | None = None) -> list:
+    """Load a mesh file into TexturedMeshes, one per label present. Raises ValueError for unreadable files,
+    a texture that is referenced but missing, or a labels file that does not match the mesh."""
+    import trimesh
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such scan file")
+    if path.suffix.lower() not in (".ply", ".obj", ".glb", ".gltf"):
+        raise ValueError(f"{path}: unsupported scan format {path.suffix!r} (PLY, OBJ, GLB)")
+    if up not in ("z", "y"):
+        raise ValueError(f"up must be 'z' or 'y', got {up!r}")
+    try:
+        loaded = trimesh.load(path, process=False, maintain_order=True)
+    except Exception as e:  # trimesh raises many types
+        raise ValueError(f"{path}: cannot read mesh ({e})") from None
+    if isinstance(loaded, trimesh.Scene):
+        geoms = list(loaded.dump()) if hasattr(loaded, "dump") else list(loaded.geometry.values())
+        if not geoms:
+            raise ValueError(f"{path}: the file holds no mesh")
+        loaded = trimesh.util.concatenate(geoms) if len(geoms) > 1 else geoms[0]
+    v = np.asarray(loaded.vertices, dtype=np.float64)
+    f = np.asarray(loaded.faces, dtype=np.int64)
+    if up == "y":
+        v = v @ Y_UP_TO_Z_UP.T
+    vis = loaded.visual
+    kw = {}
+    if isinstance(vis, trimesh.visual.TextureVisuals) and vis.uv is not None:
+        img = getattr(vis.material, "image", None) or getattr(vis.material, "baseColorTexture", None)
+        if img is None:
+            raise ValueError(f"{path}: has UVs but its texture image is missing (check the MTL / texture path)")
+        tex = srgb_to_linear(np.asarray(img.convert("RGB"), dtype=np.float64) / 255.0)
+        kw = {"uv": np.asarray(vis.uv, dtype=np.float64), "face_uv": f.copy(), "texture": tex}
+    else:
+        try:
+            cols = np.asarray(vis.vertex_colors)[:, :3] / 255.0
+        except Exception:
+            cols = np.full((len(v), 3), 0.7)
+        kw = {"vertex_colors": srgb_to_linear(cols)}
+    labels = np.full(len(f), default_label, np.int64)
+    side = path.with_suffix(".labels.npz")
+    if side.is_file():
+        d = np.load(side)
+        if "face_labels" in d:
+            labels = np.asarray(d["face_labels"], np.int64)
+            if labels.shape != (len(f),):
+                raise ValueError(f"{side}: {labels.shape[0]} face labels for {len(f)} faces")
+        elif "vertex_labels" in d:
+            vl = np.asarray(d["vertex_labels"], np.int64)
+            if vl.shape != (len(v),):
+                raise ValueError(f"{side}: {vl.shape[0]} vertex labels for {len(v)} vertices")
+            labels = np.array([np.bincount(r).argmax() for r in vl[f]])
+        else:
+            raise ValueError(f"{side}: expected face_labels or vertex_labels")
+    base = name or path.stem
+    meshes = []
+    for lab in np.unique(labels):
+        sel = labels == lab
+        meshes.append(_submesh(f"{base}_{lab}" if len(np.unique(labels)) > 1 else base, v, f, sel, int(lab), kw))
+    return meshes
+
+
+def _submesh(name, v, f, sel, label, kw):
+    vid, inv = np.unique(f[sel], return_inverse=True)
+    faces = inv.reshape(-1, 3)
+    if "texture" in kw:
+        fuv = kw["face_uv"][sel]
+        del fuv  # trimesh gives one uv per vertex (seams are split vertices), so corners share vertex indices
+        return TexturedMesh(name, v[vid], faces, label, uv=kw["uv"][vid], face_uv=faces.copy(), texture=kw["texture"])
+    return TexturedMesh(name, v[vid], faces, label, vertex_colors=kw["vertex_colors"][vid])
+
+
+def load_scan(path, *, up: str = "z") -> LayeredScan:
+    """A scan file, or a folder written by ``lgs-mi scan`` (its ``scan.json`` lists the layer files)."""
+    path = Path(path)
+    if path.is_dir():
+        meta = path / "scan.json"
+        if not meta.is_file():
+            raise ValueError(f"{path}: folder has no scan.json (write one with 'lgs-mi scan')")
+        info = json.loads(meta.read_text())
+        meshes = []
+        for entry in info["layers"]:
+            ms = load_mesh_file(path / entry["file"], default_label=entry["label"], name=entry["name"])
+            for m in ms:
+                m.meta["layer"] = entry["layer"]
+            meshes += ms
+        body = [m for m in meshes if m.meta.get("layer") == "inner" and m.face_labels[0] == 1]
+        rest = [m for m in meshes if not (body and m is body[0])]
+        scan = LayeredScan(info["name"], body[0] if body else rest.pop(0), rest, None, info.get("spec", {}))
+        return scan
+    meshes = load_mesh_file(path, up=up)
+    for m in meshes:
+        m.meta["layer"] = "outer" if m.face_labels[0] == 2 else "inner"
+    body = [m for m in meshes if m.face_labels[0] == 1]
+    first = body[0] if body else meshes[0]
+    return LayeredScan(path.stem, first, [m for m in meshes if m is not first], None, {"name": path.stem})
