@@ -1,0 +1,117 @@
+"""Layered scans, the Mitsuba ground-truth renderer and the dataset format, on the tiny scene."""
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lgs_mi.dataset.check import check_dataset
+from lgs_mi.dataset.mitsuba_gt import GTScene
+from lgs_mi.dataset.rig import RigConfig
+from lgs_mi.dataset.writer import write_dataset
+from lgs_mi.render import Camera
+from lgs_mi.scan.layered import build_scan, load_spec, validate_spec
+from lgs_mi.scan.loaders import load_scan
+from lgs_mi.scan.mesh import TexturedMesh
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny_scan():
+    return build_scan(load_spec(ROOT / "scenes" / "tiny.yaml"), texture_size=256)
+
+
+def test_every_scene_spec_is_valid():
+    specs = sorted((ROOT / "scenes").glob("*.yaml"))
+    specs = [s for s in specs if s.name != "demo.yaml"]
+    assert len(specs) >= 7
+    for s in specs:
+        load_spec(s)
+
+
+@pytest.mark.parametrize("patch,msg", [
+    ({"garments": [{"kind": "cape"}]}, "garments\\[0\\].kind"),
+    ({"garments": [{"kind": "tshirt", "texture": {"pattern": "polka"}}]}, "pattern"),
+    ({"garments": [{"kind": "tshirt", "texture": {"color": "#12"}}]}, "colour"),
+    ({"subject": {"phenotype": {"weight": 2}}}, "weight"),
+    ({"subject": {"pose": "moonwalk"}}, "unknown pose"),
+    ({"garments": [{"kind": "tshirt"}, {"kind": "sweater"}]}, "one outer"),
+    ({"colour": 1}, "unknown keys"),
+])
+def test_bad_specs_fail_before_work(patch, msg):
+    spec = {"name": "x", **patch}
+    with pytest.raises(ValueError, match=msg):
+        validate_spec(spec)
+
+
+def test_texture_orientation_in_mitsuba():
+    """v = 1 is the top row of a texture (OBJ convention) in the GT renderer."""
+    tex = np.zeros((4, 4, 3))
+    tex[:2] = [1, 0, 0]
+    tex[2:] = [0, 0, 1]
+    quad = TexturedMesh("q", [[-1, 0, -1], [1, 0, -1], [1, 0, 1], [-1, 0, 1]], [[0, 1, 2], [0, 2, 3]], 5,
+                        uv=[[0, 0], [1, 0], [1, 1], [0, 1]], face_uv=[[0, 1, 2], [0, 2, 3]], texture=tex)
+    cam = Camera.look_at([0, -3, 0], [0, 0, 0], width=16, height=16, fov_y_deg=20)
+    v = GTScene([quad]).render(cam, shading="albedo")
+    assert v.rgb[2, 8, 0] > 0.9 and v.rgb[13, 8, 2] > 0.9  # red on top, blue below
+    assert (v.labels == 5).all() and abs(v.depth[8, 8] - 3.0) < 1e-4
+    np.testing.assert_allclose(v.normal[8, 8], [0, -1, 0], atol=1e-5)
+
+
+def test_scan_has_layers_and_no_penetration(tiny_scan):
+    assert [m.face_labels[0] for m in tiny_scan.meshes()] == [1, 3, 2]
+    assert tiny_scan.checks == {"shorts_body_penetrations": 0, "tshirt_body_penetrations": 0}
+    shirt = tiny_scan.garments[-1]
+    assert shirt.texture.shape == (256, 256, 3) and shirt.texture.std() > 0.1  # stripes were baked
+
+
+def test_scan_export_roundtrip(tiny_scan, tmp_path):
+    tiny_scan.export(tmp_path / "scan")
+    back = load_scan(tmp_path / "scan")
+    assert [int(m.face_labels[0]) for m in back.meshes()] == [1, 3, 2]
+    for a, b in zip(tiny_scan.meshes(), back.meshes()):
+        assert len(a.faces) == len(b.faces)
+    with pytest.raises(ValueError, match="no scan.json"):
+        load_scan(tmp_path)
+    with pytest.raises(ValueError, match="no such scan file"):
+        load_scan(tmp_path / "missing.ply")
+
+
+def test_dataset_write_check_and_refuse_overwrite(tiny_scan, tmp_path):
+    rig = RigConfig(resolution=48, elevations_deg=(0.0, 20.0), azimuths=3)
+    out = tmp_path / "ds"
+    meta = write_dataset(tiny_scan, out, rig, progress=False)
+    assert meta["views"] == {"train": 6, "test": 6}
+    r = check_dataset(out)
+    assert r["ok"], r["problems"]
+    assert r["labels_seen"] == [0, 1, 2, 3] and r["convention_check"]["fraction"] > 0.97
+    tf = json.loads((out / "transforms.json").read_text())
+    assert len(tf["frames"]) == 6 and len(tf["test_frames"]) == 6
+    for p in ("body.json", "contact_sheet.png", "gt/body/test_000.png", "gt/garment/test_000.png",
+              "gt/meshes/posed/scan.ply", "gt/meshes/canonical/scan.ply", "gt/depth/train_000.npz"):
+        assert (out / p).is_file(), p
+    # deterministic for a given seed
+    again = tmp_path / "ds2"
+    write_dataset(tiny_scan, again, rig, progress=False)
+    from PIL import Image
+    a, b = (np.asarray(Image.open(d / "images" / "test_004.png")) for d in (out, again))
+    assert np.array_equal(a, b)
+    # a different dataset is not written over without force
+    with pytest.raises(ValueError, match="different dataset"):
+        write_dataset(tiny_scan, out, RigConfig(resolution=32, elevations_deg=(0.0,), azimuths=2), progress=False)
+
+
+def test_convention_check_catches_a_wrong_camera(tiny_scan, tmp_path):
+    rig = RigConfig(resolution=48, elevations_deg=(10.0,), azimuths=4)
+    out = tmp_path / "ds"
+    write_dataset(tiny_scan, out, rig, progress=False)
+    tf = json.loads((out / "transforms.json").read_text())
+    for f in tf["frames"] + tf["test_frames"]:
+        m = np.array(f["transform_matrix"])
+        m[:3, :3] = m[:3, :3] @ np.diag([-1.0, 1.0, -1.0])  # mirrored camera: a convention error
+        f["transform_matrix"] = m.tolist()
+    (out / "transforms.json").write_text(json.dumps(tf))
+    r = check_dataset(out)
+    assert not r["ok"] and any("convention" in p for p in r["problems"])
