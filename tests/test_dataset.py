@@ -115,3 +115,28 @@ def test_convention_check_catches_a_wrong_camera(tiny_scan, tmp_path):
     (out / "transforms.json").write_text(json.dumps(tf))
     r = check_dataset(out)
     assert not r["ok"] and any("convention" in p for p in r["problems"])
+
+
+def test_4d_dress_loader_maps_labels_and_axes(tmp_path):
+    import pickle
+    from lgs_mi.scan.loaders import load_4d_dress
+    # a tiny 4D-DRESS-like frame: two triangles of skin, two of upper, two of outer; Y-up
+    v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0], [2, 1, 0], [3, 0, 0], [3, 1, 0]], float)
+    f = np.array([[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2], [4, 6, 7], [4, 7, 5]])
+    (tmp_path / "Meshes_pkl").mkdir()
+    (tmp_path / "Semantic" / "labels").mkdir(parents=True)
+    with open(tmp_path / "Meshes_pkl" / "mesh-f00011.pkl", "wb") as fh:
+        pickle.dump({"vertices": v, "faces": f, "colors": np.full((8, 3), 200, np.uint8)}, fh)
+    with open(tmp_path / "Semantic" / "labels" / "label-f00011.pkl", "wb") as fh:
+        pickle.dump({"scan_labels": np.array([0, 0, 3, 0, 3, 3, 5, 5])}, fh)
+    scan = load_4d_dress(tmp_path / "Meshes_pkl" / "mesh-f00011.pkl")
+    labels = sorted(int(m.face_labels[0]) for m in scan.meshes())
+    assert labels == [1, 2, 3]  # skin -> body, upper -> inner garment (outfit has an outer), outer -> outer
+    assert scan.spec["label_map"]["outer"] == 2 and scan.spec["label_map"]["upper"] == 3
+    # Y-up (0,1,0) becomes Z-up (0,0,1)
+    body = scan.body
+    assert np.isclose(body.vertices[:, 2].max(), 1.0) and np.isclose(body.vertices[:, 1].max(), 0.0)
+    with open(tmp_path / "Semantic" / "labels" / "label-f00011.pkl", "wb") as fh:
+        pickle.dump({"scan_labels": np.array([0, 0, 9, 0, 3, 3, 5, 5])}, fh)
+    with pytest.raises(ValueError, match="outside 0..5"):
+        load_4d_dress(tmp_path / "Meshes_pkl" / "mesh-f00011.pkl")

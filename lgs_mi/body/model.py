@@ -126,6 +126,15 @@ class BodyModel:
             rows.append(w / w.sum())
         return labels, np.stack(rows)
 
+    def base_mesh(self) -> "BaseMeshModel":
+        if getattr(self, "_base", None) is None:
+            self._base = BaseMeshModel(self.cache_dir)
+        return self._base
+
+    def base_vertex_index(self) -> np.ndarray:
+        """hm08 base-mesh index of each vertex of the single-surface topology."""
+        return self.model.base_mesh_vertex_indices.cpu().numpy()
+
     def instance(self, phenotype="male", pose="canonical") -> BodyInstance:
         """A body for a phenotype (preset name or dict) in a pose (name, 'random-<seed>' or bone dict)."""
         import torch
@@ -138,6 +147,36 @@ class BodyModel:
         return BodyInstance(ph, pose, verts, out["rest_vertices"][0].double().numpy(), self.faces, self.weights,
                             T[0].double().numpy(), self.bone_labels, self.vertex_part, self.face_part,
                             self.kp_weights @ verts, self.kp_labels)
+
+
+class BaseMeshModel:
+    """Anny's ``anny-full`` topology: every vertex of the MakeHuman hm08 base mesh (19,158, clothing helpers
+    included) in base-mesh order, for fitting ``.mhclo`` garments. Built on first use (~1.5 min, cached)."""
+
+    def __init__(self, cache_dir):
+        import torch
+
+        import anny
+        from anny.skinning.skinning import dense_bone_weights
+        self.model = anny.Anny(topology="anny-full", skinning_method="lbs").to(dtype=torch.float32)
+        _prune_cache(Path(cache_dir))
+        m = self.model
+        order = m.base_mesh_vertex_indices.cpu().numpy()
+        if len(order) != 19158 or not np.array_equal(np.sort(order), np.arange(19158)):
+            raise RuntimeError("anny-full does not hold the hm08 base mesh vertices one to one")
+        self.inverse = np.argsort(order)
+        self.weights = dense_bone_weights(m.vertex_bone_weights, m.vertex_bone_indices, m.bone_count).cpu().numpy()[
+            self.inverse]
+        self.bone_labels = list(m.bone_labels)
+
+    def base_vertices(self, phenotype: dict, pose) -> tuple[np.ndarray, np.ndarray]:
+        """(posed, rest) base-mesh vertices (19158,3) for a phenotype dict and pose."""
+        import torch
+        P = torch.tensor(pose_parameters(pose, self.bone_labels), dtype=torch.float32)[None]
+        with torch.no_grad():
+            out = self.model(pose_parameters=P, phenotype_kwargs={k: torch.tensor([phenotype[k]])
+                                                                 for k in PHENOTYPE_LABELS})
+        return (out["vertices"][0].double().numpy()[self.inverse], out["rest_vertices"][0].double().numpy()[self.inverse])
 
 
 def _prune_cache(cache: Path) -> None:

@@ -27,9 +27,22 @@ class LayeredScan:
     body_instance: object = None
     spec: dict = field(default_factory=dict)
     checks: dict = field(default_factory=dict)
+    hidden_body_faces: np.ndarray | None = None  # body faces a tight real garment hides (combined scan only)
 
     def meshes(self) -> list:
         return [self.body] + list(self.garments)
+
+    def combined_meshes(self) -> list:
+        """What the full views show: the garments, and the body without the faces they hide."""
+        if self.hidden_body_faces is None or not self.hidden_body_faces.any():
+            return self.meshes()
+        keep = ~self.hidden_body_faces
+        vid, inv = np.unique(self.body.faces[keep], return_inverse=True)
+        b = self.body
+        body = TexturedMesh(b.name, b.vertices[vid], inv.reshape(-1, 3), b.face_labels[keep],
+                            vertex_colors=None if b.vertex_colors is None else b.vertex_colors[vid],
+                            uv=b.uv, face_uv=None if b.face_uv is None else b.face_uv[keep], texture=b.texture)
+        return [body] + list(self.garments)
 
     def layer_meshes(self, layer: str) -> list:
         if layer == "inner":
@@ -46,7 +59,7 @@ class LayeredScan:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         files = {}
-        ms = self.meshes()
+        ms = self.combined_meshes()
         off = np.cumsum([0] + [len(m.vertices) for m in ms])
         v = np.concatenate([m.vertices for m in ms])
         f = np.concatenate([m.faces + o for m, o in zip(ms, off)])
@@ -57,7 +70,7 @@ class LayeredScan:
         np.savez_compressed(out / "scan.labels.npz", face_labels=lab)
         files["scan"] = "scan.ply"
         layers = []
-        for m in ms:
+        for m in self.meshes():
             ext = ".obj" if m.texture is not None else ".ply"
             m.export(out / f"{m.name}{ext}")
             files[m.name] = f"{m.name}{ext}"
@@ -80,8 +93,21 @@ def build_scan(spec: dict, texture_size: int = 1024) -> LayeredScan:
                         weights=b.weights, meta={"layer": "inner", "rest_vertices": b.rest_vertices})
     normals = body.vertex_normals()
     garments, checks = [], {}
+    hidden = np.zeros(len(b.faces), bool)
+    for g in [g for g in spec["garments"] if g["kind"] == "makehuman"]:
+        from .makehuman import load_mhclo_garment
+        base = bm.base_mesh()
+        posed, rest = base.base_vertices(b.phenotype, subj["pose"])
+        layer = g.get("layer", "outer")
+        gm, delete = load_mhclo_garment(g["path"], posed, rest, base.weights,
+                                        label=LABEL_OUTER if layer == "outer" else LABEL_INNER, layer=layer)
+        hide_v = np.isin(bm.base_vertex_index(), delete)
+        hidden |= hide_v[b.faces].any(1)
+        checks[f"{gm.name}_hidden_body_vertices"] = int(hide_v.sum())
+        garments.append(gm)
     # inner garments first, then outer, each a little further out than what it covers
-    order = sorted(spec["garments"], key=lambda g: KINDS[g["kind"]][0] == "outer")
+    order = sorted([g for g in spec["garments"] if g["kind"] != "makehuman"],
+                   key=lambda g: KINDS[g["kind"]][0] == "outer")
     for i, g in enumerate(order):
         extra = 0.0
         if KINDS[g["kind"]][0] == "outer" and any(KINDS[x["kind"]][0] == "inner" for x in order):
@@ -92,7 +118,7 @@ def build_scan(spec: dict, texture_size: int = 1024) -> LayeredScan:
         gm, left = fix_penetration(b, gm, normals)
         checks[f"{gm.name}_body_penetrations"] = int(left)
         garments.append(gm)
-    return LayeredScan(spec["name"], body, garments, b, spec, checks)
+    return LayeredScan(spec["name"], body, garments, b, spec, checks, hidden)
 
 
 def validate_spec(spec: dict) -> dict:
@@ -124,15 +150,22 @@ def validate_spec(spec: dict) -> dict:
     if not isinstance(gs, list):
         raise ValueError("scene spec: 'garments' must be a list")
     for i, g in enumerate(gs):
+        if g.get("kind") == "makehuman":
+            p = Path(str(g.get("path", "")))
+            if not p.is_file() or p.suffix != ".mhclo":
+                raise ValueError(f"garments[{i}].path: MakeHuman garment {str(p)!r} not found (a .mhclo file)")
+            if g.get("layer", "outer") not in ("inner", "outer"):
+                raise ValueError(f"garments[{i}].layer: must be 'inner' or 'outer'")
+            continue
         if "kind" not in g or g["kind"] not in KINDS:
-            raise ValueError(f"garments[{i}].kind: {g.get('kind')!r} is not one of {sorted(KINDS)}")
+            raise ValueError(f"garments[{i}].kind: {g.get('kind')!r} is not one of {sorted(KINDS) + ['makehuman']}")
         t = g.get("texture", {})
         if t.get("pattern", "solid") not in PATTERNS:
             raise ValueError(f"garments[{i}].texture.pattern: {t.get('pattern')!r} is not one of {list(PATTERNS)}")
         for key in ("color", "color2"):
             if key in t:
                 parse_color(t[key])
-    kinds = [KINDS[g["kind"]][0] for g in gs]
+    kinds = [g.get("layer", "outer") if g["kind"] == "makehuman" else KINDS[g["kind"]][0] for g in gs]
     if kinds.count("outer") > 1:
         raise ValueError("scene spec: at most one outer garment")
     out["garments"] = gs
@@ -148,6 +181,12 @@ def load_spec(path) -> dict:
         spec = yaml.safe_load(path.read_text())
     except yaml.YAMLError as e:
         raise ValueError(f"{path}: not valid YAML ({e})") from None
+    if isinstance(spec, dict):
+        repo = Path(__file__).resolve().parents[2]
+        for g in spec.get("garments", []) or []:
+            if isinstance(g, dict) and g.get("kind") == "makehuman" and "path" in g:
+                cands = [path.parent / g["path"], repo / g["path"], Path(g["path"])]
+                g["path"] = str(next((c.resolve() for c in cands if c.is_file()), cands[0]))
     try:
         return validate_spec(spec)
     except ValueError as e:

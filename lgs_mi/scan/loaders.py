@@ -114,3 +114,87 @@ def load_scan(path, *, up: str = "z") -> LayeredScan:
     body = [m for m in meshes if m.face_labels[0] == 1]
     first = body[0] if body else meshes[0]
     return LayeredScan(path.stem, first, [m for m in meshes if m is not first], None, {"name": path.stem})
+
+
+# ---- 4D-DRESS ---------------------------------------------------------------------------------------------------
+# Per-vertex surface labels of 4D-DRESS (its utility code: skin-0, hair-1, shoe-2, upper-3, lower-4, outer-5, shown
+# in its label images with these colours).
+D4DRESS_LABELS = ["skin", "hair", "shoe", "upper", "lower", "outer"]
+D4DRESS_COLOURS = [[128, 128, 128], [255, 128, 0], [128, 0, 255], [180, 50, 50], [50, 180, 50], [0, 128, 255]]
+
+
+def d4dress_label_map(present) -> dict:
+    """4D-DRESS label → lgs-mi label. The outer garment is 'outer' when the outfit has one, else 'upper'
+    (LayerGS's choice for inner outfits); skin, hair and shoes are the body (1); other clothing is inner (3)."""
+    present = set(int(x) for x in present)
+    outer = 5 if 5 in present else 3
+    return {i: (2 if i == outer else 1 if i in (0, 1, 2) else 3) for i in range(6)}
+
+
+def load_4d_dress(mesh_pkl, label_pkl=None, *, up: str = "y") -> LayeredScan:
+    """A 4D-DRESS frame: ``Meshes_pkl/mesh-fNNNNN.pkl`` (vertices, faces, colors, optional uvs + uv_image) and
+    ``Semantic/labels/label-fNNNNN.pkl`` (``scan_labels`` per vertex); found next to each other by default.
+    4D-DRESS is Y-up, metres."""
+    import pickle
+    mesh_pkl = Path(mesh_pkl)
+    if not mesh_pkl.is_file():
+        raise ValueError(f"{mesh_pkl}: no such 4D-DRESS mesh pickle")
+    if label_pkl is None:
+        frame = mesh_pkl.stem.replace("mesh-", "")
+        label_pkl = mesh_pkl.parent.parent / "Semantic" / "labels" / f"label-{frame}.pkl"
+    label_pkl = Path(label_pkl)
+    if not label_pkl.is_file():
+        raise ValueError(f"{label_pkl}: labels pickle not found (give it explicitly)")
+    with open(mesh_pkl, "rb") as fh:
+        m = pickle.load(fh)
+    with open(label_pkl, "rb") as fh:
+        lab = pickle.load(fh)
+    for k in ("vertices", "faces"):
+        if k not in m:
+            raise ValueError(f"{mesh_pkl}: missing key {k!r}")
+    if "scan_labels" not in lab:
+        raise ValueError(f"{label_pkl}: missing key 'scan_labels'")
+    v = np.asarray(m["vertices"], np.float64)
+    f = np.asarray(m["faces"], np.int64)
+    vl = np.asarray(lab["scan_labels"], np.int64).ravel()
+    if len(vl) != len(v):
+        raise ValueError(f"{label_pkl}: {len(vl)} labels for {len(v)} vertices")
+    if vl.min() < 0 or vl.max() > 5:
+        raise ValueError(f"{label_pkl}: labels outside 0..5 ({D4DRESS_LABELS})")
+    if up == "y":
+        v = v @ Y_UP_TO_Z_UP.T
+    lmap = d4dress_label_map(np.unique(vl))
+    face_src = np.array([np.bincount(r, minlength=6).argmax() for r in vl[f]])
+    face_labels = np.vectorize(lmap.get)(face_src)
+    kw = {}
+    if "uvs" in m and "uv_image" in m:
+        tex = srgb_to_linear(np.asarray(m["uv_image"])[..., :3] / 255.0)
+        kw = {"uv": np.asarray(m["uvs"], np.float64), "face_uv": f.copy(), "texture": tex}
+    elif "colors" in m:
+        kw = {"vertex_colors": srgb_to_linear(np.asarray(m["colors"])[:, :3] / 255.0)}
+    else:
+        raise ValueError(f"{mesh_pkl}: neither 'colors' nor 'uvs' + 'uv_image'")
+    meshes = []
+    for lbl in np.unique(face_labels):
+        sub = _submesh({1: "body", 2: "outer", 3: "inner"}[int(lbl)], v, f, face_labels == lbl, int(lbl), kw)
+        sub.meta["layer"] = "outer" if lbl == 2 else "inner"
+        meshes.append(sub)
+    body = [x for x in meshes if x.face_labels[0] == 1]
+    first = body[0] if body else meshes[0]
+    scan = LayeredScan(mesh_pkl.stem, first, [x for x in meshes if x is not first], None,
+                       {"name": mesh_pkl.stem, "source": "4d-dress", "label_map": {D4DRESS_LABELS[k]: v2
+                                                                                   for k, v2 in lmap.items()}})
+    return scan
+
+
+def load_thuman2(folder) -> LayeredScan:
+    """A THuman2.0 subject folder (``NNNN/NNNN.obj`` + material + texture): Y-up, metres, no semantic labels
+    (everything is the body layer, label 1)."""
+    folder = Path(folder)
+    objs = sorted(folder.glob("*.obj"))
+    if not objs:
+        raise ValueError(f"{folder}: no .obj in this THuman2.0 folder")
+    ms = load_mesh_file(objs[0], up="y", name="body")
+    for x in ms:
+        x.meta["layer"] = "inner"
+    return LayeredScan(folder.name, ms[0], ms[1:], None, {"name": folder.name, "source": "thuman2.0"})
