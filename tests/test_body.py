@@ -59,3 +59,21 @@ def test_canonical_pose_separates_the_limbs():
     gap = lambda k: abs(k["left_ankle"][0] - k["right_ankle"][0])
     assert gap(kc) > gap(kr) + 0.1  # legs apart
     assert kc["left_wrist"][2] > kr["left_wrist"][2]  # arms raised a little from the 48 degree A-pose
+
+
+def test_openpose_skeleton_image():
+    from lgs_mi.body.keypoints import COLOURS, openpose18, skeleton_image
+    from lgs_mi.render import Camera
+    b = body_model().instance("male", "t_pose")
+    j = openpose18(b.keypoint_labels, b.keypoints)
+    assert j.shape == (18, 3)
+    np.testing.assert_allclose(j[1], 0.5 * (j[2] + j[5]))
+    c = b.vertices.mean(0)
+    cam = Camera.look_at(c + [0, -3, 0], c, width=128, height=128, fov_y_deg=45)
+    img = skeleton_image(j, cam)
+    assert img.shape == (128, 128, 3) and (img.sum(-1) > 0).mean() > 0.01
+    # seen from the front, the subject's right wrist (OpenPose joint 4) is on the image left
+    uv, _ = cam.project(j[[4, 7]])
+    assert uv[0, 0] < 64 < uv[1, 0]
+    x, y = np.round(uv[0]).astype(int)
+    assert np.abs(img[y, x].astype(int) - COLOURS[4]).max() < 60

@@ -140,3 +140,64 @@ def test_4d_dress_loader_maps_labels_and_axes(tmp_path):
         pickle.dump({"scan_labels": np.array([0, 0, 9, 0, 3, 3, 5, 5])}, fh)
     with pytest.raises(ValueError, match="outside 0..5"):
         load_4d_dress(tmp_path / "Meshes_pkl" / "mesh-f00011.pkl")
+
+
+SHARED = ROOT.parent / "shared" / "assets" / "makehuman_cc0" / "female_sportsuit01"
+
+
+def test_mhclo_parse_and_fit_on_the_cc0_fixture():
+    from lgs_mi.body import body_model
+    from lgs_mi.scan.makehuman import load_mhclo_garment, parse_mhclo
+    if not SHARED.is_dir():
+        pytest.fail(f"the MakeHuman fixture is expected at {SHARED}")
+    clo = parse_mhclo(SHARED / "female_sportsuit01.mhclo")
+    assert clo["refs"].shape == (1797, 3) and len(clo["delete_verts"]) > 1000
+    bm = body_model()
+    base = bm.base_mesh()
+    b = bm.instance("female", "a_pose")
+    posed, rest = base.base_vertices(b.phenotype, "a_pose")
+    # the single-surface body is the base mesh at its base indices
+    assert np.abs(posed[bm.base_vertex_index()] - b.vertices).max() < 1e-5
+    g, hide = load_mhclo_garment(SHARED / "female_sportsuit01.mhclo", posed, rest, base.weights)
+    assert g.texture.shape[2] == 3 and len(g.faces) > 3000
+    # the garment sits on the body: every garment vertex within 4 cm of the body surface, most within 1.5 cm
+    d = np.concatenate([np.sqrt(((g.vertices[i:i + 256, None, :] - b.vertices[None]) ** 2).sum(-1)).min(1)
+                        for i in range(0, len(g.vertices), 256)])
+    assert d.max() < 0.04 and np.median(d) < 0.015, (d.max(), np.median(d))
+    # re-posing the rest garment with its interpolated weights lands within 3 mm of the direct fit
+    assert np.abs(b.skin(g.meta["rest_vertices"], g.weights) - g.vertices).max() < 3e-3
+
+
+def test_mesh_file_loader_reads_labels_and_textures(tiny_scan, tmp_path):
+    from lgs_mi.scan.loaders import load_mesh_file
+    tiny_scan.export(tmp_path)
+    ms = load_mesh_file(tmp_path / "scan.ply")
+    assert sorted(int(m.face_labels[0]) for m in ms) == [1, 2, 3]
+    shirt = load_mesh_file(tmp_path / "tshirt.obj", default_label=2)[0]
+    assert shirt.texture is not None and shirt.texture.shape[:2] == (256, 256)
+    (tmp_path / "tshirt.labels.npz").unlink()
+    np.savez(tmp_path / "tshirt.labels.npz", face_labels=np.zeros(3, int))
+    with pytest.raises(ValueError, match="face labels for"):
+        load_mesh_file(tmp_path / "tshirt.obj")
+    (tmp_path / "bad.stl").write_text("solid x")
+    with pytest.raises(ValueError, match="unsupported"):
+        load_mesh_file(tmp_path / "bad.stl")
+
+
+def test_thuman_folder_and_render_command(tiny_scan, tmp_path):
+    from lgs_mi.cli import main
+    from lgs_mi.scan.loaders import load_thuman2
+    tiny_scan.export(tmp_path / "scan")
+    # a THuman2.0-like folder: one textured OBJ, Y-up
+    import trimesh
+    shirt = trimesh.load(tmp_path / "scan" / "tshirt.obj", process=False)
+    v = np.asarray(shirt.vertices)
+    shirt.vertices = np.stack([v[:, 0], v[:, 2], -v[:, 1]], 1)  # Z-up -> Y-up
+    (tmp_path / "0001").mkdir()
+    shirt.export(tmp_path / "0001" / "0001.obj")
+    th = load_thuman2(tmp_path / "0001")
+    assert th.body.texture is not None and int(th.body.face_labels[0]) == 1
+    np.testing.assert_allclose(th.body.vertices[:, 2].max(), v[:, 2].max(), atol=1e-6)  # back to Z-up
+    out = tmp_path / "ds"
+    assert main(["render", str(tmp_path / "scan"), "-o", str(out), "--res", "48"]) == 0
+    assert check_dataset(out)["ok"]

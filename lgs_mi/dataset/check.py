@@ -3,7 +3,7 @@
 Checks: the files the format lists exist; every image and mask has the size in ``transforms.json``; mask values
 are all declared in ``labels.json``; depth maps match; and the camera convention check — face centres of the GT
 scan mesh, projected with each frame's camera and kept where their depth agrees with the depth map (visible),
-must land on their own label in the mask (≥ 97 % of them; the rest are silhouette and label-edge pixels).
+must land on their own label in the mask (≥ 97 % of them), counted on pixels away from label edges.
 """
 from __future__ import annotations
 
@@ -80,7 +80,14 @@ def _convention_check(root: Path, frames, views: int) -> dict:
         x, y = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
         inside = (z > 0) & (x >= 0) & (x < cam.width) & (y >= 0) & (y < cam.height)
         xi, yi = x[inside], y[inside]
-        vis = np.abs(depth[yi, xi] - z[inside]) < 0.004
+        # visible: the depth map agrees within 4 mm (less than a garment's offset, so a face hidden under a
+        # garment is not taken for visible); counted only on pixels whose four neighbours carry the same label,
+        # so label edges and silhouettes do not decide the check
+        tol = 0.004
+        interior = np.ones(mask.shape, bool)
+        for dy, dx in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            interior &= mask == np.roll(mask, (dy, dx), (0, 1))
+        vis = (np.abs(depth[yi, xi] - z[inside]) < tol) & interior[yi, xi]
         total += int(vis.sum())
         good += int((mask[yi, xi][vis] == flab[inside][vis]).sum())
     return {"views": len(pick), "visible_face_centres": total, "fraction": good / max(total, 1)}

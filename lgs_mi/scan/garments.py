@@ -208,28 +208,43 @@ def _near(points: np.ndarray, targets: np.ndarray, radius: float) -> np.ndarray:
     return out
 
 
-def fix_penetration(body, garment: TexturedMesh, body_normals: np.ndarray, iterations: int = 16, step: float = 0.004):
-    """Push garment vertices out (in rest space, then re-pose) near posed body vertices that poke through.
-    Returns (garment, remaining count)."""
+def fix_penetration(body, garment: TexturedMesh, body_normals: np.ndarray, iterations: int = 10,
+                    posed_iterations: int = 10, step: float = 0.004):
+    """Push the garment out where posed body vertices poke through; returns (garment, remaining count).
+
+    First in the rest frame (garment vertices within 3 cm of a poking vertex move along their rest normals and
+    the garment is re-posed), which keeps the garment a skinned copy of its rest shape; what LBS still folds
+    through (armpits with raised arms, crotch in deep bends) is then pushed in the posed frame along the posed body
+    normals. The rest shape (``meta['rest_vertices']``) is what canonical re-posing uses.
+    """
     vid = garment.meta["body_vertex"]
     nv = len(vid) // 2
     covered = interior_vertices(garment)
     rest = garment.meta["rest_vertices"].copy()
     body_mesh = TexturedMesh("b", body.rest_vertices, body.faces, 0, vertex_colors=np.zeros_like(body.rest_vertices))
     n_rest = body_mesh.vertex_normals()
+
+    def rebuild(vertices, rest_vertices):
+        meta = dict(garment.meta)
+        meta["rest_vertices"] = rest_vertices.copy()
+        return TexturedMesh(garment.name, vertices, garment.faces, garment.face_labels, uv=garment.uv,
+                            face_uv=garment.face_uv, texture=garment.texture, weights=garment.weights, meta=meta)
+
     g = garment
-    for _ in range(iterations):
+    for it in range(iterations + posed_iterations):
         bad = penetrations(body.vertices, body_normals, g, covered)
         if len(bad) == 0:
             return g, 0
         bad_body = covered[bad]
-        # push every garment vertex within 3 cm (rest) of a poking body vertex
-        push = _near(rest[:nv], body.rest_vertices[bad_body], 0.03)
-        for half in (0, nv):
-            idx = np.nonzero(push)[0] + half
+        if it < iterations:
+            push = _near(rest[:nv], body.rest_vertices[bad_body], 0.03)
+            idx = np.concatenate([np.nonzero(push)[0], np.nonzero(push)[0] + nv])
             rest[idx] += n_rest[vid[idx]] * step
-        meta = dict(g.meta)
-        meta["rest_vertices"] = rest.copy()
-        g = TexturedMesh(g.name, body.skin(rest, g.weights), g.faces, g.face_labels, uv=g.uv, face_uv=g.face_uv,
-                         texture=g.texture, weights=g.weights, meta=meta)
+            g = rebuild(body.skin(rest, g.weights), rest)
+        else:
+            posed = g.vertices.copy()
+            push = _near(posed[:nv], body.vertices[bad_body], 0.03)
+            idx = np.concatenate([np.nonzero(push)[0], np.nonzero(push)[0] + nv])
+            posed[idx] += body_normals[vid[idx]] * step
+            g = rebuild(posed, rest)
     return g, len(penetrations(body.vertices, body_normals, g, covered))
