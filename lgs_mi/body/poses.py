@@ -25,9 +25,9 @@ POSES = {
     "walking": {"upperleg01.L": [-25, 0, 0], "upperleg01.R": [15, 0, 0], "lowerleg01.R": [25, 0, 0],
                 "lowerleg01.L": [6, 0, 0], "upperarm01.L": [18, 0, 0], "upperarm01.R": [-18, 0, 0],
                 "lowerarm01.R": [-15, 0, 0]},
-    "seated_bend": {"upperleg01.L": [-70, -6, 0], "upperleg01.R": [-70, 6, 0], "lowerleg01.L": [75, 0, 0],
-                    "lowerleg01.R": [75, 0, 0], "spine03": [12, 0, 0], "upperarm01.L": [-25, 0, 0],
-                    "upperarm01.R": [-25, 0, 0]},
+    "seated_bend": {"upperleg01.L": [-65, -14, 0], "upperleg01.R": [-65, 14, 0], "lowerleg01.L": [70, 0, 0],
+                    "lowerleg01.R": [70, 0, 0], "spine03": [8, 0, 0], "upperarm01.L": [-12, -14, 0],
+                    "upperarm01.R": [-12, 14, 0]},
 }
 
 # ranges (degrees) of the random plausible poses: bone -> (axis, lo, hi)

@@ -133,6 +133,7 @@ def build_garment(body, bm, kind: str, texture: dict, *, looseness: float | None
     g = TexturedMesh(kind, body.skin(verts_rest, weights), all_faces, label, uv=corner_uv, face_uv=all_fuv,
                      texture=tex, weights=weights,
                      meta={"kind": kind, "layer": layer, "rest_vertices": verts_rest, "body_vertex": np.concatenate([vid, vid]),
+                           "body_part": body.vertex_part,
                            "outer_faces": len(faces), "offset": offset, "thickness": thick})
     return g
 
@@ -146,7 +147,7 @@ def _chest_point(body) -> np.ndarray:
 
 
 def penetrations(body_vertices: np.ndarray, body_normals: np.ndarray, garment: TexturedMesh, covered: np.ndarray,
-                 max_dist: float = 0.12) -> np.ndarray:
+                 max_dist: float = 0.12, rest_body: np.ndarray | None = None) -> np.ndarray:
     """Indices (into ``covered``) of posed body vertices that poke through the garment.
 
     A vertex pokes through when the ray from it along its normal first meets the garment's outer surface (the
@@ -169,9 +170,18 @@ def penetrations(body_vertices: np.ndarray, body_normals: np.ndarray, garment: T
     hit = np.asarray(pi.is_valid())
     prim = np.asarray(pi.prim_index)
     F_out = garment.meta["outer_faces"]
-    outer_first = hit & (prim < F_out)
     vid = garment.meta["body_vertex"]
     nv = len(vid) // 2
+    # an outer face hit only counts when it is this vertex's own stretch of garment (made from a body vertex of
+    # the same body part, or within 2 cm in the rest pose); a ray that meets the garment of another body part in
+    # contact (thigh against belly when seated, arm against torso) shows the body touching itself, not the
+    # garment pierced
+    rest_b = rest_body if rest_body is not None else body_vertices
+    src = vid[garment.faces[np.clip(prim, 0, len(garment.faces) - 1), 0] % (2 * nv)]
+    part = garment.meta.get("body_part")
+    same_part = part[src] == part[covered] if part is not None else np.zeros(len(covered), bool)
+    own = same_part | (np.linalg.norm(rest_b[src] - rest_b[covered], axis=1) < 0.02)
+    outer_first = hit & (prim < F_out) & own
     inner_of = -np.ones(len(body_vertices), np.int64)
     inner_of[vid[nv:]] = np.arange(nv, 2 * nv)
     gi = garment.vertices[inner_of[covered]]
@@ -232,7 +242,7 @@ def fix_penetration(body, garment: TexturedMesh, body_normals: np.ndarray, itera
 
     g = garment
     for it in range(iterations + posed_iterations):
-        bad = penetrations(body.vertices, body_normals, g, covered)
+        bad = penetrations(body.vertices, body_normals, g, covered, rest_body=body.rest_vertices)
         if len(bad) == 0:
             return g, 0
         bad_body = covered[bad]
@@ -243,8 +253,9 @@ def fix_penetration(body, garment: TexturedMesh, body_normals: np.ndarray, itera
             g = rebuild(body.skin(rest, g.weights), rest)
         else:
             posed = g.vertices.copy()
-            push = _near(posed[:nv], body.vertices[bad_body], 0.03)
+            # near a poking vertex, or made from it (LBS can slide a garment vertex away from its source)
+            push = _near(posed[:nv], body.vertices[bad_body], 0.03) | np.isin(vid[:nv], bad_body)
             idx = np.concatenate([np.nonzero(push)[0], np.nonzero(push)[0] + nv])
             posed[idx] += body_normals[vid[idx]] * step
             g = rebuild(posed, rest)
-    return g, len(penetrations(body.vertices, body_normals, g, covered))
+    return g, len(penetrations(body.vertices, body_normals, g, covered, rest_body=body.rest_vertices))
