@@ -73,6 +73,8 @@ def test_scan_export_roundtrip(tiny_scan, tmp_path):
     assert [int(m.face_labels[0]) for m in back.meshes()] == [1, 3, 2]
     for a, b in zip(tiny_scan.meshes(), back.meshes()):
         assert len(a.faces) == len(b.faces)
+        if a.texture is not None:  # each layer keeps its own texture (8-bit sRGB round trip)
+            np.testing.assert_allclose(b.texture.mean((0, 1)), a.texture.mean((0, 1)), atol=0.01)
     with pytest.raises(ValueError, match="no scan.json"):
         load_scan(tmp_path)
     with pytest.raises(ValueError, match="no such scan file"):
@@ -201,3 +203,16 @@ def test_thuman_folder_and_render_command(tiny_scan, tmp_path):
     out = tmp_path / "ds"
     assert main(["render", str(tmp_path / "scan"), "-o", str(out), "--res", "48"]) == 0
     assert check_dataset(out)["ok"]
+
+
+def test_loader_refuses_missing_textures_and_unknown_labels(tiny_scan, tmp_path):
+    from lgs_mi.scan.loaders import load_mesh_file
+    tiny_scan.export(tmp_path)
+    for png in tmp_path.glob("*.png"):
+        png.unlink()
+    with pytest.raises(ValueError, match="texture .* is missing"):
+        load_mesh_file(tmp_path / "tshirt.obj")
+    np.savez(tmp_path / "scan.labels.npz", face_labels=np.full(len(np.load(tmp_path / "scan.labels.npz")
+                                                                    ["face_labels"]), 7))
+    with pytest.raises(ValueError, match="unknown labels \\[7\\]"):
+        load_mesh_file(tmp_path / "scan.ply")

@@ -30,6 +30,8 @@ def load_mesh_file(path, *, up: str = "z", default_label: int = 1, name: str | N
         raise ValueError(f"{path}: unsupported scan format {path.suffix!r} (PLY, OBJ, GLB)")
     if up not in ("z", "y"):
         raise ValueError(f"up must be 'z' or 'y', got {up!r}")
+    if path.suffix.lower() == ".obj":
+        _check_obj_textures(path)
     try:
         loaded = trimesh.load(path, process=False, maintain_order=True)
     except Exception as e:  # trimesh raises many types
@@ -72,12 +74,32 @@ def load_mesh_file(path, *, up: str = "z", default_label: int = 1, name: str | N
             labels = np.array([np.bincount(r).argmax() for r in vl[f]])
         else:
             raise ValueError(f"{side}: expected face_labels or vertex_labels")
+    from .layered import LABELS
+    bad = sorted(set(np.unique(labels).tolist()) - (set(LABELS) - {0}))
+    if bad:
+        raise ValueError(f"{side}: unknown labels {bad}; scan labels are {dict((k, v) for k, v in LABELS.items() if k)}")
     base = name or path.stem
     meshes = []
     for lab in np.unique(labels):
         sel = labels == lab
         meshes.append(_submesh(f"{base}_{lab}" if len(np.unique(labels)) > 1 else base, v, f, sel, int(lab), kw))
     return meshes
+
+
+def _check_obj_textures(path: Path) -> None:
+    """An OBJ whose material names a diffuse texture that is not there is an error, not a grey scan."""
+    for line in path.read_text(errors="replace").splitlines():
+        tok = line.split()
+        if len(tok) >= 2 and tok[0] == "mtllib":
+            mtl = path.parent / " ".join(tok[1:])
+            if not mtl.is_file():
+                raise ValueError(f"{path}: material library {mtl.name} is missing")
+            for mline in mtl.read_text(errors="replace").splitlines():
+                mt = mline.split()
+                if len(mt) >= 2 and mt[0] == "map_Kd":
+                    tex = mtl.parent / mt[-1]
+                    if not tex.is_file():
+                        raise ValueError(f"{path}: texture {tex.name} named by {mtl.name} is missing")
 
 
 def _submesh(name, v, f, sel, label, kw):

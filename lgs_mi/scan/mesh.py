@@ -84,9 +84,15 @@ class TexturedMesh:
             from PIL import Image
             pos, uv, faces, _ = self.corner_split()
             tex = Image.fromarray((np.clip(self.texture, 0, 1) ** (1 / 2.2) * 255).astype(np.uint8))
-            mat = trimesh.visual.material.SimpleMaterial(image=tex)
+            # one material and texture file per mesh (trimesh's default names would collide between layers)
+            mat = trimesh.visual.material.SimpleMaterial(image=tex, name=path.stem)
             vis = trimesh.visual.TextureVisuals(uv=uv, material=mat)
-            trimesh.Trimesh(pos, faces, visual=vis, process=False).export(path)
+            mesh = trimesh.Trimesh(pos, faces, visual=vis, process=False)
+            text, files = trimesh.exchange.obj.export_obj(mesh, include_normals=False, return_texture=True,
+                                                          write_texture=False, mtl_name=f"{path.stem}.mtl")
+            path.write_text(text)
+            for name, data in files.items():
+                (path.parent / name).write_bytes(data)
             np.savez_compressed(path.with_suffix(".labels.npz"), face_labels=self.face_labels)
             return
         cols = self.vertex_colors if self.vertex_colors is not None else self.sample_vertex_colors()
