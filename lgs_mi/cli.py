@@ -94,9 +94,11 @@ def _cmd_demo(args) -> int:
     if args.quick:
         cfg = cfg.quick()
     s = run_demo(args.out, cfg)
+    ds = s.get("dataset")
     print(f"report: {Path(args.out) / 'report.html'}  ({s['elapsed_s']:.0f} s; "
           f"fit PSNR {s['fit']['psnr'][0]:.1f} -> {s['fit']['psnr'][-1]:.1f} dB; "
-          f"validation {'PASS' if s['validation']['pass'] else 'FAIL'})")
+          f"validation {'PASS' if s['validation']['pass'] else 'FAIL'}"
+          + (f"; dataset {ds['scene']} {'OK' if ds['check_ok'] else 'FAILED'}" if ds else "") + ")")
     return 0 if s["pass"] else 1
 
 

@@ -6,6 +6,8 @@
 3. a renderer smoke fit: a copy of the subject with perturbed colours, opacities and positions is fitted back to
    target views with Adam through the renderer's gradients (proxies rebuilt as the surfels move), with the loss
    and PSNR curve. (The stage trainer with densification comes with the stage-1 issue.)
+4. a layered scan (Anny body + garments) of a scene spec rendered into a dataset by Mitsuba, checked, with its
+   contact sheet.
 """
 from __future__ import annotations
 
@@ -35,6 +37,7 @@ class DemoConfig:
     fit_views: int = 4
     fit_resolution: int = 128
     fit_iterations: int = 60
+    dataset_scene: str = "tiny"     # a scenes/*.yaml name rendered as a dataset (empty: skip)
 
     @classmethod
     def from_yaml(cls, path) -> "DemoConfig":
@@ -93,7 +96,7 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     # 1. cross-check
     xc_progress = progress
     progress = progress or (lambda *a: None)
-    progress("[1/3] renderer cross-check (Dr.Jit vs torch reference vs finite differences)")
+    progress("[1/4] renderer cross-check (Dr.Jit vs torch reference vs finite differences)")
     xc = crosscheck.run(None, seeds=tuple(range(cfg.validation_seeds)), progress=xc_progress)
     table = crosscheck.format_table(xc)
     progress(table)
@@ -109,7 +112,7 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
                                           for k, v in xc["families"].items()}}
 
     # 2. showcase renders
-    progress(f"[2/3] rendering the built-in humanoid ({cfg.surfels} surfels, {cfg.views} views, {cfg.resolution}²)")
+    progress(f"[2/4] rendering the built-in humanoid ({cfg.surfels} surfels, {cfg.views} views, {cfg.resolution}²)")
     body, garment = humanoid(cfg.surfels, garment_fraction=cfg.garment_fraction)
     body.save_ply(out / "humanoid_body.ply")
     garment.save_ply(out / "humanoid_garment.ply")
@@ -141,7 +144,7 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     summary["views"] = view_stats
 
     # 3. smoke fit
-    progress(f"[3/3] renderer smoke fit ({cfg.fit_surfels} surfels, {cfg.fit_views} views, "
+    progress(f"[3/4] renderer smoke fit ({cfg.fit_surfels} surfels, {cfg.fit_views} views, "
              f"{cfg.fit_iterations} iterations)")
     fit = smoke_fit(cfg, out)
     rep.h2("Renderer smoke fit")
@@ -155,12 +158,42 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
               [[f"{fit['psnr'][0]:.2f}", f"{fit['psnr'][-1]:.2f}", len(fit["psnr"]) - 1,
                 f"{fit['seconds_per_iteration']:.2f}", fit["proxy_builds"]]])
     summary["fit"] = fit
+    ds_ok = True
+    if cfg.dataset_scene:
+        from .dataset.check import check_dataset
+        from .dataset.writer import write_dataset
+        from .scan.layered import build_scan, load_spec
+        spec_path = REPO_SCENE.parent / f"{cfg.dataset_scene}.yaml"
+        progress(f"[4/4] layered scan and Mitsuba dataset of scenes/{cfg.dataset_scene}.yaml "
+                 "(the first run builds the body model's cache, ~1.5 min)")
+        spec = load_spec(spec_path)
+        scan = build_scan(spec)
+        meta = write_dataset(scan, out / "dataset", _dataset_rig(spec), force=True, progress=False)
+        chk = check_dataset(out / "dataset")
+        ds_ok = chk["ok"]
+        rep.h2(f"Dataset of scenes/{cfg.dataset_scene}.yaml")
+        rep.p(f"Anny body, {len(scan.garments)} garments ({', '.join(g.name for g in scan.garments)}), rendered by "
+              f"Mitsuba: {meta['views']['train']} training + {meta['views']['test']} test views; checks "
+              f"{scan.checks}; dataset check {'OK' if ds_ok else 'FAILED: ' + '; '.join(chk['problems'])} "
+              f"(camera convention: {chk['convention_check']['fraction']:.4f} of visible GT face centres on their "
+              "own label). Rows: views, label masks (body, outer garment, inner garment).")
+        rep.images([out / "dataset" / "contact_sheet.png"], out, ["contact sheet"], width=600)
+        summary["dataset"] = {"scene": cfg.dataset_scene, "views": meta["views"], "checks": scan.checks,
+                              "check_ok": ds_ok, "convention_fraction": chk["convention_check"]["fraction"]}
     summary["elapsed_s"] = time.perf_counter() - t_start
-    summary["pass"] = bool(xc["pass"] and fit["psnr"][-1] > fit["psnr"][0] + 3.0)
+    summary["pass"] = bool(xc["pass"] and fit["psnr"][-1] > fit["psnr"][0] + 3.0 and ds_ok)
     rep.p(f"Total {summary['elapsed_s']:.0f} s. Overall: {'PASS' if summary['pass'] else 'FAIL'}.")
     rep.write(out / "report.html")
     write_json(out / "summary.json", summary)
     return summary
+
+
+def _dataset_rig(spec):
+    from .dataset.rig import RigConfig
+    r = dict(spec.get("render") or {})
+    if "elevations_deg" in r:
+        r["elevations_deg"] = tuple(r["elevations_deg"])
+    return RigConfig(**r)
 
 
 def smoke_fit(cfg: DemoConfig, out: Path) -> dict:

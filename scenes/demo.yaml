@@ -12,3 +12,4 @@ fit_surfels: 6000          # renderer smoke fit: perturbed copy fitted back to t
 fit_views: 4
 fit_resolution: 128
 fit_iterations: 60
+dataset_scene: tiny          # scenes/<name>.yaml rendered as a dataset by the demo (empty to skip)

@@ -65,3 +65,13 @@ def test_demo_config_rejects_unknown_keys(tmp_path):
 def test_console_script_help():
     r = subprocess.run(LGS + ["--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "demo" in r.stdout and "validate" in r.stdout
+
+
+def test_scan_command_exports_and_refuses_to_overwrite(tmp_path, capsys):
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "scan"
+    assert main(["scan", str(root / "scenes" / "tiny.yaml"), "-o", str(out)]) == 0
+    info = json.loads((out / "scan.json").read_text())
+    assert [l["label"] for l in info["layers"]] == [1, 3, 2]
+    assert main(["scan", str(root / "scenes" / "tiny.yaml"), "-o", str(out)]) == 2
+    assert "not empty" in capsys.readouterr().err
