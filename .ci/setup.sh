@@ -20,13 +20,15 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 VPY=.venv/bin/python
+# pip warns once per missing local index folder of this machine's pip.conf; keep the log readable
+quiet() { "$@" 2>&1 | { grep -v "^WARNING: Location 'file:" || true; }; }
 if ! $VPY -c "import torch, sys; sys.exit(0 if torch.__version__.startswith('2.13.0') else 1)" 2>/dev/null; then
   echo "[setup] installing torch==2.13.0 (CPU wheel) first"
-  $VPY -m pip install -q "torch==2.13.0"
+  quiet $VPY -m pip install -q "torch==2.13.0"
 fi
 STAMP=.venv/.lgs_mi_installed
 if [ ! -f "$STAMP" ] || [ pyproject.toml -nt "$STAMP" ] || ! [ -x .venv/bin/lgs-mi ]; then
   echo "[setup] installing lgs-mi and its pinned dependencies"
-  $VPY -m pip install -q -e ".[test]"
+  quiet $VPY -m pip install -q -e ".[test]"
   touch "$STAMP"
 fi
