@@ -6,8 +6,14 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 PY="${LGS_MI_PYTHON:-python3}"
 
-have_llvm() { ls /usr/lib/*-linux-gnu/libLLVM-1[7-9]*.so* /usr/lib/*-linux-gnu/libLLVM-2[0-9]*.so* >/dev/null 2>&1 \
-              || ls /usr/lib/*-linux-gnu/libLLVM.so.1[7-9]* /usr/lib/*-linux-gnu/libLLVM.so.2[0-9]* >/dev/null 2>&1; }
+have_llvm() {
+  local f
+  for f in /usr/lib/*-linux-gnu/libLLVM-1[7-9]*.so* /usr/lib/*-linux-gnu/libLLVM-[2-9][0-9]*.so* \
+           /usr/lib/*-linux-gnu/libLLVM.so.1[7-9]* /usr/lib/*-linux-gnu/libLLVM.so.[2-9][0-9]*; do
+    [ -e "$f" ] && return 0
+  done
+  return 1
+}
 if ! have_llvm; then
   echo "[setup] installing libllvm19 (Dr.Jit's llvm backend needs LLVM >= 17)"
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
