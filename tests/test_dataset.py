@@ -216,3 +216,15 @@ def test_loader_refuses_missing_textures_and_unknown_labels(tiny_scan, tmp_path)
                                                                     ["face_labels"]), 7))
     with pytest.raises(ValueError, match="unknown labels \\[7\\]"):
         load_mesh_file(tmp_path / "scan.ply")
+
+
+def test_glb_scan_with_texture(tiny_scan, tmp_path):
+    import trimesh
+    from lgs_mi.scan.loaders import load_mesh_file
+    tiny_scan.export(tmp_path)
+    trimesh.load(tmp_path / "tshirt.obj", process=False).export(tmp_path / "shirt.glb")
+    m = load_mesh_file(tmp_path / "shirt.glb", default_label=2)[0]
+    assert m.texture is not None and int(m.face_labels[0]) == 2
+    ref = load_mesh_file(tmp_path / "tshirt.obj", default_label=2)[0]
+    np.testing.assert_allclose(m.texture.mean((0, 1)), ref.texture.mean((0, 1)), atol=0.02)
+    np.testing.assert_allclose(np.sort(m.vertices[:, 2])[[0, -1]], np.sort(ref.vertices[:, 2])[[0, -1]], atol=1e-5)
