@@ -1,0 +1,118 @@
+"""Losses: Dr.Jit against independent torch references (values, autograd in float64) and finite differences."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import drjit as dr
+import mitsuba as mi
+
+from lgs_mi.losses import dssim, l1, normal_consistency, normals_from_depth, ssim_map
+from lgs_mi.render import Camera
+
+
+def _torch_ssim_map(x, y):
+    """SSIM map the 3DGS way: conv2d with an 11×11 Gaussian (σ 1.5), zero padding, per channel."""
+    g = torch.tensor([math.exp(-((i - 5) ** 2) / (2 * 1.5 ** 2)) for i in range(11)], dtype=x.dtype)
+    g = g / g.sum()
+    win = (g[:, None] * g[None, :])[None, None].repeat(x.shape[0], 1, 1, 1)
+    conv = lambda a: torch.nn.functional.conv2d(a[None], win, padding=5, groups=x.shape[0])[0]
+    mx, my = conv(x), conv(y)
+    sxx, syy, sxy = conv(x * x) - mx ** 2, conv(y * y) - my ** 2, conv(x * y) - mx * my
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    return ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx ** 2 + my ** 2 + c1) * (sxx + syy + c2))
+
+
+def _img(rng, h=24, w=20, c=3):
+    return rng.random((h, w, c))
+
+
+def test_ssim_matches_torch_and_gradients_match():
+    rng = np.random.default_rng(0)
+    a, b = _img(rng), _img(rng)
+    b = 0.6 * a + 0.4 * b  # correlated, like a rendering and its target
+    ta = torch.tensor(a.transpose(2, 0, 1), requires_grad=True)
+    tb = torch.tensor(b.transpose(2, 0, 1))
+    ref = _torch_ssim_map(ta, tb)
+    A, B = mi.TensorXf(a.astype(np.float32)), mi.TensorXf(b.astype(np.float32))
+    dr.enable_grad(A)
+    m = np.asarray(ssim_map(A, B)).reshape(a.shape)
+    np.testing.assert_allclose(m, ref.detach().numpy().transpose(1, 2, 0), atol=2e-5)
+    mask = (rng.random((24, 20, 1)) > 0.3).astype(np.float64)
+    loss = dssim(A, B, mi.TensorXf(mask.astype(np.float32)))
+    dr.backward(loss)
+    tm = torch.tensor(mask.transpose(2, 0, 1)).expand(3, -1, -1)
+    tl = 1 - (ref * tm).sum() / tm.sum()
+    tl.backward()
+    assert abs(float(loss[0]) - float(tl.detach())) < 1e-5
+    g = np.asarray(dr.grad(A).numpy())
+    gt = ta.grad.numpy().transpose(1, 2, 0)
+    assert np.linalg.norm(g - gt) / np.linalg.norm(gt) < 1e-4
+    # the reference against central differences (float64)
+    f = lambda arr: float(1 - (_torch_ssim_map(torch.tensor(arr.transpose(2, 0, 1)), tb) * tm).sum() / tm.sum())
+    for (i, j, c) in [(0, 0, 0), (10, 7, 1), (23, 19, 2), (5, 12, 0)]:
+        e = np.zeros_like(a)
+        e[i, j, c] = 1e-6
+        fd = (f(a + e) - f(a - e)) / 2e-6
+        assert abs(fd - gt[i, j, c]) < 1e-6 + 1e-5 * abs(gt[i, j, c])
+    assert float(dssim(B, B)[0]) < 1e-6
+
+
+def test_l1_masked_and_shape_errors():
+    rng = np.random.default_rng(1)
+    a, b = _img(rng), _img(rng)
+    mask = np.zeros((24, 20, 1))
+    mask[:5] = 1
+    v = float(l1(mi.TensorXf(a.astype(np.float32)), mi.TensorXf(b.astype(np.float32)),
+                 mi.TensorXf(mask.astype(np.float32)))[0])
+    assert abs(v - np.abs(a - b)[:5].mean()) < 1e-6
+    with pytest.raises(ValueError, match="shapes differ"):
+        l1(mi.TensorXf(a.astype(np.float32)), mi.TensorXf(b[:, :10].astype(np.float32)))
+    with pytest.raises(ValueError, match="mask must have shape"):
+        l1(mi.TensorXf(a.astype(np.float32)), mi.TensorXf(b.astype(np.float32)), mi.TensorXf(mask[:, :3].astype(np.float32)))
+
+
+def _plane_depth(cam, n_world, p0):
+    """Camera z of the plane (x − p0)·n = 0 at each pixel centre."""
+    d = cam.ray_directions_numpy()
+    t = ((p0 - cam.center) @ n_world) / (d @ n_world)
+    return (t * (d @ cam.forward)).reshape(cam.height, cam.width, 1)
+
+
+def test_normals_from_depth_of_a_plane():
+    cam = Camera.look_at([0.3, -2.0, 0.4], [0, 0, 0], width=32, height=24, fov_y_deg=40)
+    n = np.array([0.2, -0.9, 0.3])
+    n /= np.linalg.norm(n)
+    z = _plane_depth(cam, n, np.zeros(3))
+    out = normals_from_depth(mi.TensorXf(z.astype(np.float32)), cam).numpy()
+    inner = out[1:-1, 1:-1].reshape(-1, 3)
+    np.testing.assert_allclose(inner, np.broadcast_to(n, inner.shape), atol=2e-3)  # facing the camera
+    assert np.abs(out[0]).max() == 0 and np.abs(out[:, -1]).max() == 0
+
+
+def test_normal_consistency_gradient_matches_finite_differences():
+    cam = Camera.look_at([0.0, -2.0, 0.2], [0, 0, 0], width=12, height=10, fov_y_deg=40)
+    rng = np.random.default_rng(3)
+    z = _plane_depth(cam, np.array([0, -1.0, 0]), np.zeros(3)) + rng.normal(0, 0.01, (10, 12, 1))
+    nrm = rng.normal(size=(10, 12, 3)) * 0.3 + np.array([0, -1.0, 0])
+    alpha = rng.uniform(0.5, 1, (10, 12, 1))
+    Z = mi.TensorXf(z.astype(np.float32))
+    N = mi.TensorXf(nrm.astype(np.float32))
+    dr.enable_grad(Z, N)
+    loss = normal_consistency(N, Z, mi.TensorXf(alpha.astype(np.float32)), cam)
+    dr.backward(loss)
+    gz, gn = np.asarray(dr.grad(Z).numpy(), np.float64), np.asarray(dr.grad(N).numpy(), np.float64)
+
+    def f(zz, nn):
+        return float(normal_consistency(mi.TensorXf(nn.astype(np.float32)), mi.TensorXf(zz.astype(np.float32)),
+                                        mi.TensorXf(alpha.astype(np.float32)), cam)[0])
+    for (i, j) in [(4, 5), (6, 3), (2, 8)]:
+        e = np.zeros_like(z)
+        e[i, j, 0] = 1e-3
+        fd = (f(z + e, nrm) - f(z - e, nrm)) / 2e-3
+        assert abs(fd - gz[i, j, 0]) < 2e-3 * max(1.0, abs(gz[i, j, 0])), (fd, gz[i, j, 0])
+        e = np.zeros_like(nrm)
+        e[i, j, 1] = 1e-3
+        fd = (f(z, nrm + e) - f(z, nrm - e)) / 2e-3
+        assert abs(fd - gn[i, j, 1]) < 1e-3 * max(1.0, abs(gn[i, j, 1]))
