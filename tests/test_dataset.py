@@ -228,3 +228,23 @@ def test_glb_scan_with_texture(tiny_scan, tmp_path):
     ref = load_mesh_file(tmp_path / "tshirt.obj", default_label=2)[0]
     np.testing.assert_allclose(m.texture.mean((0, 1)), ref.texture.mean((0, 1)), atol=0.02)
     np.testing.assert_allclose(np.sort(m.vertices[:, 2])[[0, -1]], np.sort(ref.vertices[:, 2])[[0, -1]], atol=1e-5)
+
+
+def test_penetration_check_finds_a_garment_pushed_into_the_body(tiny_scan):
+    from lgs_mi.scan.garments import interior_vertices, penetrations
+    b = tiny_scan.body_instance
+    normals = tiny_scan.body.vertex_normals()
+    shirt = tiny_scan.garments[-1]
+    cov = interior_vertices(shirt)
+    assert len(penetrations(b.vertices, normals, shirt, cov)) == 0
+    # sink a patch of the shirt 2 cm into the chest: both tests of the check must see it
+    vid = shirt.meta["body_vertex"]
+    nv = len(vid) // 2
+    centre = b.vertices[cov[len(cov) // 2]]
+    patch = np.nonzero(np.linalg.norm(shirt.vertices[:nv] - centre, axis=1) < 0.05)[0]
+    v = shirt.vertices.copy()
+    for idx in (patch, patch + nv):
+        v[idx] -= normals[vid[idx]] * 0.04
+    bad = penetrations(b.vertices, normals, shirt.with_vertices(v), cov)
+    assert len(bad) >= 3
+    assert np.linalg.norm(b.vertices[cov[bad]] - centre, axis=1).max() < 0.08

@@ -133,7 +133,6 @@ def build_garment(body, bm, kind: str, texture: dict, *, looseness: float | None
     g = TexturedMesh(kind, body.skin(verts_rest, weights), all_faces, label, uv=corner_uv, face_uv=all_fuv,
                      texture=tex, weights=weights,
                      meta={"kind": kind, "layer": layer, "rest_vertices": verts_rest, "body_vertex": np.concatenate([vid, vid]),
-                           "body_part": body.vertex_part,
                            "outer_faces": len(faces), "offset": offset, "thickness": thick})
     return g
 
@@ -147,12 +146,12 @@ def _chest_point(body) -> np.ndarray:
 
 
 def penetrations(body_vertices: np.ndarray, body_normals: np.ndarray, garment: TexturedMesh, covered: np.ndarray,
-                 max_dist: float = 0.12, rest_body: np.ndarray | None = None) -> np.ndarray:
+                 max_dist: float = 0.12) -> np.ndarray:
     """Indices (into ``covered``) of posed body vertices that poke through the garment.
 
-    A vertex pokes through when the ray from it along its normal first meets the garment's outer surface (the
-    vertex lies inside the shell or beyond it), or when the garment's inner-surface vertex made from it lies
-    behind the body surface ((g_inner − b)·n < 0), which catches a body vertex outside the garment altogether.
+    A vertex pokes through when the ray from it along its normal first meets the garment's outer surface from
+    the inside (the vertex lies within the garment's thickness), or when the garment's inner-surface vertex made
+    from it lies behind the body surface ((g_inner − b)·n < 0), which catches a body vertex outside the garment.
     """
     import mitsuba as mi
 
@@ -172,16 +171,14 @@ def penetrations(body_vertices: np.ndarray, body_normals: np.ndarray, garment: T
     F_out = garment.meta["outer_faces"]
     vid = garment.meta["body_vertex"]
     nv = len(vid) // 2
-    # an outer face hit only counts when it is this vertex's own stretch of garment (made from a body vertex of
-    # the same body part, or within 2 cm in the rest pose); a ray that meets the garment of another body part in
-    # contact (thigh against belly when seated, arm against torso) shows the body touching itself, not the
-    # garment pierced
-    rest_b = rest_body if rest_body is not None else body_vertices
-    src = vid[garment.faces[np.clip(prim, 0, len(garment.faces) - 1), 0] % (2 * nv)]
-    part = garment.meta.get("body_part")
-    same_part = part[src] == part[covered] if part is not None else np.zeros(len(covered), bool)
-    own = same_part | (np.linalg.norm(rest_b[src] - rest_b[covered], axis=1) < 0.02)
-    outer_first = hit & (prim < F_out) & own
+    # an outer-surface hit counts when the ray meets it from inside the shell (the vertex sits inside the
+    # garment's thickness); meeting an outer surface from outside is another stretch of garment in front — a
+    # fold, or the garment of another body part in contact (thigh against belly, arm against torso) — not a
+    # pierced garment
+    fo = garment.faces[np.clip(prim, 0, len(garment.faces) - 1)]
+    gv = garment.vertices
+    fn = np.cross(gv[fo[:, 1]] - gv[fo[:, 0]], gv[fo[:, 2]] - gv[fo[:, 0]])
+    outer_first = hit & (prim < F_out) & ((fn * d).sum(1) > 0)
     inner_of = -np.ones(len(body_vertices), np.int64)
     inner_of[vid[nv:]] = np.arange(nv, 2 * nv)
     gi = garment.vertices[inner_of[covered]]
@@ -242,7 +239,7 @@ def fix_penetration(body, garment: TexturedMesh, body_normals: np.ndarray, itera
 
     g = garment
     for it in range(iterations + posed_iterations):
-        bad = penetrations(body.vertices, body_normals, g, covered, rest_body=body.rest_vertices)
+        bad = penetrations(body.vertices, body_normals, g, covered)
         if len(bad) == 0:
             return g, 0
         bad_body = covered[bad]
@@ -258,4 +255,4 @@ def fix_penetration(body, garment: TexturedMesh, body_normals: np.ndarray, itera
             idx = np.concatenate([np.nonzero(push)[0], np.nonzero(push)[0] + nv])
             posed[idx] += body_normals[vid[idx]] * step
             g = rebuild(posed, rest)
-    return g, len(penetrations(body.vertices, body_normals, g, covered, rest_body=body.rest_vertices))
+    return g, len(penetrations(body.vertices, body_normals, g, covered))
