@@ -1,0 +1,130 @@
+"""Typed stage configurations, presets, YAML loading and ``key=value`` overrides.
+
+Presets change numbers, never code paths (DESIGN §6): ``quick`` runs in minutes on 2 cores, ``default`` in tens of
+minutes, ``paper`` uses the official counts (LayerGS stage 1: 10,000 iterations, 300k points; recipe §0/§1.7)
+and is meant for a GPU.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass
+class LearningRates:
+    """3DGS/2DGS rates (recipe §3.4); position rate scaled by the subject's extent and decayed log-linearly."""
+    position_init: float = 1.6e-4
+    position_final: float = 1.6e-6
+    sh: float = 0.0025
+    opacity: float = 0.05
+    scaling: float = 0.005
+    rotation: float = 0.001
+
+
+@dataclass
+class DensifyConfig:
+    """2DGS densification (recipe §3.4, scaled to the iteration count)."""
+    start: int = 500
+    stop: int = 15000
+    interval: int = 100
+    grad_threshold: float = 2e-4       # on the mean screen-space gradient, in NDC units (3DGS)
+    percent_dense: float = 0.01        # clone below / split above this fraction of the scene extent
+    min_opacity: float = 0.05
+    opacity_reset_interval: int = 3000
+    max_surfels: int = 300000
+
+
+@dataclass
+class LossConfig:
+    l1: float = 0.8
+    dssim: float = 0.2
+    distortion: float = 1000.0
+    distortion_from: int = 2000
+    normal: float = 0.05
+    normal_from: int = 3000
+
+
+@dataclass
+class Stage1Config:
+    preset: str = "default"
+    iterations: int = 3000
+    surfels: int = 30000
+    views_per_step: int = 1
+    resolution_scale: float = 1.0      # train on images downscaled by this factor (1 = dataset resolution)
+    K: int = 32
+    background: str = "random"         # 'white', 'black' or 'random' (per step)
+    sh_degree: int = 0
+    lr: LearningRates = field(default_factory=LearningRates)
+    densify: DensifyConfig = field(default_factory=DensifyConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    eval_every: int = 1000
+    eval_views: int = 8
+    checkpoint_every: int = 500
+    grid_resolution: int = 96
+    seed: int = 0
+
+
+PRESETS = {
+    "quick": dict(iterations=600, surfels=8000, resolution_scale=0.5, eval_every=300, checkpoint_every=200,
+                  eval_views=6, densify=dict(start=150, stop=450, interval=75, opacity_reset_interval=100000,
+                                             max_surfels=30000),
+                  loss=dict(distortion_from=300, normal_from=400)),
+    "default": {},
+    "paper": dict(iterations=10000, surfels=300000, eval_every=2000, checkpoint_every=1000, eval_views=72,
+                  densify=dict(start=500, stop=8000, interval=100), loss=dict(distortion_from=2000, normal_from=3000)),
+}
+
+
+def _merge(obj, updates: dict, where: str):
+    names = {f.name: f for f in dataclasses.fields(obj)}
+    for k, v in updates.items():
+        if k not in names:
+            raise ValueError(f"config {where}{k}: unknown key; known: {sorted(names)}")
+        cur = getattr(obj, k)
+        if dataclasses.is_dataclass(cur):
+            if not isinstance(v, dict):
+                raise ValueError(f"config {where}{k}: expected a mapping")
+            _merge(cur, v, f"{where}{k}.")
+        else:
+            try:
+                setattr(obj, k, type(cur)(v) if not isinstance(cur, bool) else _bool(v))
+            except (TypeError, ValueError):
+                raise ValueError(f"config {where}{k}: cannot read {v!r} as {type(cur).__name__}") from None
+
+
+def _bool(v):
+    if isinstance(v, bool):
+        return v
+    if str(v).lower() in ("1", "true", "yes"):
+        return True
+    if str(v).lower() in ("0", "false", "no"):
+        return False
+    raise ValueError(v)
+
+
+def stage1_config(preset: str = "default", yaml_path=None, overrides=()) -> Stage1Config:
+    """Preset, then a YAML file, then ``a.b=value`` overrides."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
+    cfg = Stage1Config(preset=preset)
+    _merge(cfg, PRESETS[preset], "")
+    if yaml_path:
+        import yaml
+        data = yaml.safe_load(Path(yaml_path).read_text()) or {}
+        _merge(cfg, data, "")
+    for ov in overrides:
+        if "=" not in ov:
+            raise ValueError(f"override {ov!r}: expected key=value")
+        key, val = ov.split("=", 1)
+        parts = key.split(".")
+        d: dict = {}
+        cur = d
+        for p in parts[:-1]:
+            cur[p] = {}
+            cur = cur[p]
+        cur[parts[-1]] = val
+        _merge(cfg, d, "")
+    if cfg.background not in ("white", "black", "random"):
+        raise ValueError("config background: must be 'white', 'black' or 'random'")
+    return cfg

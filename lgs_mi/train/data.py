@@ -1,0 +1,61 @@
+"""Training data from a dataset folder (DESIGN §5): cameras, images, masks, the body."""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..render.camera import Camera
+
+
+@dataclass
+class View:
+    camera: Camera
+    rgb: np.ndarray      # (H,W,3) sRGB values in [0,1]
+    alpha: np.ndarray    # (H,W,1)
+    labels: np.ndarray   # (H,W) uint8
+    name: str
+
+
+def _scaled(cam: Camera, s: float) -> Camera:
+    if s == 1.0:
+        return cam
+    w, h = int(round(cam.width * s)), int(round(cam.height * s))
+    return Camera(cam.fx * w / cam.width, cam.fy * h / cam.height, cam.cx * w / cam.width, cam.cy * h / cam.height,
+                  w, h, cam.c2w, name=cam.name)
+
+
+def load_views(root: Path, split: str, scale: float = 1.0, limit: int | None = None) -> list:
+    from PIL import Image
+    tf = json.loads((root / "transforms.json").read_text())
+    frames = tf["frames"] if split == "train" else tf["test_frames"]
+    if limit:
+        frames = [frames[i] for i in np.linspace(0, len(frames) - 1, min(limit, len(frames))).astype(int)]
+    views = []
+    for f in frames:
+        cam = _scaled(Camera.from_nerf(f, {"w": tf["w"], "h": tf["h"]}, name=Path(f["file_path"]).stem), scale)
+        im = Image.open(root / f["file_path"]).convert("RGBA")
+        mk = Image.open(root / f["mask_path"])
+        if scale != 1.0:
+            im = im.resize((cam.width, cam.height), Image.BOX)
+            mk = mk.resize((cam.width, cam.height), Image.NEAREST)
+        a = np.asarray(im, dtype=np.float32) / 255.0
+        views.append(View(cam, a[..., :3], a[..., 3:], np.asarray(mk), cam.name))
+    return views
+
+
+def load_dataset(path, scale: float = 1.0, test_limit: int | None = None, check: bool = True):
+    """(train views, test views, body dict, dataset meta); a dataset that fails the check is refused."""
+    root = Path(path)
+    if check:
+        from ..dataset.check import check_dataset
+        r = check_dataset(root, views=4)
+        if not r["ok"]:
+            raise ValueError(f"{root}: fails 'lgs-mi dataset --check': " + "; ".join(r["problems"][:5]))
+    if not (root / "body.json").is_file():
+        raise ValueError(f"{root}: missing body.json (body model parameters); run 'lgs-mi preprocess' or give one")
+    body = json.loads((root / "body.json").read_text())
+    meta = json.loads((root / "dataset.json").read_text()) if (root / "dataset.json").is_file() else {}
+    return load_views(root, "train", scale), load_views(root, "test", scale, test_limit), body, meta

@@ -1,0 +1,94 @@
+"""2DGS densification as a strategy object (the training loop only calls its hooks; cf. gsplat strategy/default.py).
+
+After each backward pass ``step_post_backward`` accumulates, per surfel, the screen-space positional gradient of
+the view (converted from pixels to NDC units, ×W/2, so the 3DGS/2DGS threshold 2e-4 applies) and a visibility
+count. Every ``interval`` iterations in [start, stop): surfels whose mean gradient exceeds ``grad_threshold``
+are cloned when small (max scale ≤ percent_dense·extent) or split in their tangent plane into two samples of
+their Gaussian with scales / 1.6 when large; surfels with opacity < ``min_opacity`` or a scale above
+0.1·extent are pruned. Every ``opacity_reset_interval`` iterations opacities are clamped to 0.01 (3DGS). The
+optimizer moments follow the rows (new rows start at zero).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import DensifyConfig
+
+
+def _logit(p):
+    return np.log(p / (1 - p))
+
+
+@dataclass
+class DensifyStrategy:
+    cfg: DensifyConfig
+    extent: float
+    grad_acc: np.ndarray = None
+    count: np.ndarray = None
+
+    def reset_stats(self, n: int) -> None:
+        self.grad_acc = np.zeros(n)
+        self.count = np.zeros(n)
+
+    def step_post_backward(self, out, width: int) -> None:
+        s = out.surfel_stats()
+        if self.grad_acc is None or len(self.grad_acc) != len(s["grad2d"]):
+            self.reset_stats(len(s["grad2d"]))
+        vis = s["visible"]
+        self.grad_acc[vis] += s["grad2d"][vis] * (width / 2.0)
+        self.count[vis] += 1
+
+    def maybe_densify(self, it: int, params: dict, layers: np.ndarray, optim, rng) -> tuple[dict, np.ndarray, dict]:
+        """Returns (params, layers, info); params are numpy arrays when something changed, else unchanged."""
+        c = self.cfg
+        info = {}
+        if c.start <= it < c.stop and it > 0 and it % c.interval == 0:
+            params, layers, info = self._densify(params, layers, optim, rng)
+        if c.opacity_reset_interval and it > 0 and it % c.opacity_reset_interval == 0 and it < c.stop:
+            import mitsuba as mi
+            o = np.asarray(params["opacity_logits"].numpy())
+            params = dict(params)
+            params["opacity_logits"] = mi.TensorXf(np.minimum(o, _logit(0.01)).astype(np.float32))
+            info["opacity_reset"] = True
+        return params, layers, info
+
+    def _densify(self, params, layers, optim, rng):
+        import mitsuba as mi
+        c = self.cfg
+        P = {k: np.asarray(v.numpy(), np.float64) for k, v in params.items()}
+        n = len(P["means"])
+        grads = np.where(self.count > 0, self.grad_acc / np.maximum(self.count, 1), 0.0)
+        scales = np.exp(P["log_scales"])
+        big = scales.max(1) > c.percent_dense * self.extent
+        hot = grads >= c.grad_threshold
+        room = max(0, c.max_surfels - n)
+        clone = np.nonzero(hot & ~big)[0][:room]
+        split = np.nonzero(hot & big)[0][: max(0, room - len(clone))]
+        opac = 1 / (1 + np.exp(-P["opacity_logits"]))
+        prune = (opac < c.min_opacity) | (scales.max(1) > 0.1 * self.extent)
+        prune[split] = True  # split surfels are replaced by their two samples
+        keep = np.nonzero(~prune)[0]
+        # split samples: two per surfel, in its tangent plane
+        q = P["quats"][split] / np.linalg.norm(P["quats"][split], axis=1, keepdims=True)
+        w, x, y, z = q.T
+        tu = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], 1)
+        tv = np.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], 1)
+        new = {k: [] for k in P}
+        for _ in range(2):
+            xi = rng.normal(size=(len(split), 2)) * scales[split]
+            new["means"].append(P["means"][split] + tu * xi[:, :1] + tv * xi[:, 1:])
+            new["log_scales"].append(P["log_scales"][split] - np.log(1.6))
+            for k in ("quats", "opacity_logits", "sh"):
+                new[k].append(P[k][split])
+        src_rows = np.concatenate([keep, clone])
+        out = {}
+        for k in P:
+            parts = [P[k][keep], P[k][clone]] + new[k]
+            out[k] = mi.TensorXf(np.concatenate(parts).astype(np.float32))
+        new_layers = np.concatenate([layers[keep], layers[clone], layers[split], layers[split]])
+        optim.select_rows(src_rows, new_rows=2 * len(split))
+        self.reset_stats(len(new_layers))
+        return out, new_layers, {"cloned": int(len(clone)), "split": int(len(split)),
+                                 "pruned": int((prune.sum() - len(split))), "surfels": int(len(new_layers))}

@@ -1,0 +1,146 @@
+"""The stage trainer: one loop for every stage; stages differ by their ``Stage`` object (parameters, frozen
+layers, loss terms), never by a copy of the loop.
+
+Per iteration: pick a training view (a seeded permutation per epoch) and a background, pose the canonical surfels
+into the observed pose (``Poser``), render, sum the stage's loss terms, stop on NaN (keeping the last good
+checkpoint), backward, let the densification strategy read the gradients, Adam step, densify. Checkpoints every
+``checkpoint_every`` iterations hold the parameters, optimizer moments, strategy statistics, RNG state and loss
+history, so ``--resume`` continues exactly where the run stopped.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import backend
+from .optim import Adam, exp_schedule
+
+GROUP_LR = {"means": "position", "sh": "sh", "opacity_logits": "opacity", "log_scales": "scaling", "quats": "rotation"}
+
+
+class NaNError(RuntimeError):
+    pass
+
+
+class Trainer:
+    def __init__(self, stage, cfg, run_dir: Path, progress: bool = True):
+        backend.init()
+        self.stage, self.cfg, self.run = stage, cfg, Path(run_dir)
+        self.progress = progress
+        self.run.mkdir(parents=True, exist_ok=True)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.it = 0
+        self.history: list = []
+        lr = cfg.lr
+        self.pos_lr = exp_schedule(lr.position_init * stage.extent, lr.position_final * stage.extent, cfg.iterations)
+        self.optim = Adam({k: getattr(lr, v) if v != "position" else self.pos_lr(0) for k, v in GROUP_LR.items()})
+        self.params, self.layers = stage.init_params(self.rng)
+        self._order: list = []
+
+    # ---- checkpoints ----------------------------------------------------------------------------------
+    def _ckpt_path(self):
+        return self.run / "checkpoint.npz"
+
+    def save(self) -> None:
+        import pickle
+        d = {f"param.{k}": np.asarray(v.numpy()) for k, v in self.params.items()}
+        d["layers"] = self.layers
+        blob = {"it": self.it, "rng": self.rng.bit_generator.state, "history": self.history, "order": self._order,
+                "optim": self.optim.state_dict(), "strategy": (self.stage.strategy.grad_acc, self.stage.strategy.count),
+                "dataset": self.stage.dataset_id}
+        d["state"] = np.frombuffer(pickle.dumps(blob), np.uint8)
+        tmp = self.run / "checkpoint.tmp.npz"
+        np.savez(tmp, **d)
+        tmp.replace(self._ckpt_path())
+
+    def load(self) -> None:
+        import pickle
+
+        import mitsuba as mi
+        p = self._ckpt_path()
+        if not p.is_file():
+            raise ValueError(f"{self.run}: no checkpoint to resume from")
+        d = np.load(p)
+        blob = pickle.loads(d["state"].tobytes())
+        if blob["dataset"] != self.stage.dataset_id:
+            raise ValueError(f"{self.run}: the run was made from another dataset ({blob['dataset']}); "
+                             f"use a new run folder")
+        self.params = {k[6:]: mi.TensorXf(d[k].astype(np.float32)) for k in d.files if k.startswith("param.")}
+        self.layers = d["layers"]
+        self.it, self.history, self._order = blob["it"], blob["history"], blob["order"]
+        self.rng.bit_generator.state = blob["rng"]
+        self.optim.load_state_dict(blob["optim"])
+        self.stage.strategy.grad_acc, self.stage.strategy.count = blob["strategy"]
+
+    # ---- loop ------------------------------------------------------------------------------------------
+    def _next_view(self):
+        if not self._order:
+            self._order = list(self.rng.permutation(len(self.stage.train)))
+        return self.stage.train[self._order.pop()]
+
+    def train(self, until: int | None = None) -> dict:
+        import drjit as dr
+        cfg = self.cfg
+        end = min(cfg.iterations, until) if until is not None else cfg.iterations
+        t0 = time.perf_counter()
+        for k in self.params.values():
+            dr.enable_grad(k)
+        while self.it < end:
+            view = self._next_view()
+            bg = self._background()
+            out, terms = self.stage.step(self.it, self.params, self.layers, view, bg)
+            loss = sum(terms.values())
+            lv = float(loss[0])
+            if not np.isfinite(lv):
+                bad = [k for k, v in terms.items() if not np.isfinite(float(v[0]))]
+                raise NaNError(f"non-finite loss at iteration {self.it} (terms {bad or list(terms)}); the last good "
+                               f"checkpoint is {self._ckpt_path()} (iteration kept there)")
+            dr.backward(loss)
+            self.stage.strategy.step_post_backward(out, view.camera.width)
+            self.optim.lrs["means"] = self.pos_lr(self.it)
+            self.params = self.optim.step(self.params)
+            for k, v in self.params.items():
+                if not bool(dr.all(dr.isfinite(v.array))):
+                    raise NaNError(f"non-finite parameter {k} after iteration {self.it}; last good checkpoint "
+                                   f"{self._ckpt_path()}")
+            self.history.append({"it": self.it, "loss": lv, **{k: float(v[0]) for k, v in terms.items()},
+                                 "surfels": int(len(self.layers)), **out.stats_small})
+            self.it += 1
+            new, layers, info = self.stage.strategy.maybe_densify(self.it, self.params, self.layers, self.optim,
+                                                                   self.rng)
+            if info:
+                self.params, self.layers = new, layers
+                for v in self.params.values():
+                    dr.enable_grad(v)
+                self.history[-1].update(info)
+            if self.it % cfg.checkpoint_every == 0 or self.it == end:
+                self.save()
+            if self.progress:
+                self._bar(lv, t0, end)
+        if self.progress:
+            print(file=sys.stderr)
+        return {"iterations": self.it, "seconds": time.perf_counter() - t0}
+
+    def _background(self):
+        b = self.cfg.background
+        if b == "white":
+            return (1.0, 1.0, 1.0)
+        if b == "black":
+            return (0.0, 0.0, 0.0)
+        return tuple(float(v) for v in self.rng.random(3))
+
+    def _bar(self, loss, t0, end):
+        if not sys.stderr.isatty() and self.it % max(1, end // 20) and self.it != end:
+            return
+        el = time.perf_counter() - t0
+        n = int(30 * self.it / end)
+        sys.stderr.write(f"\r  train [{'#' * n}{'.' * (30 - n)}] {self.it}/{end} loss {loss:.4f} "
+                         f"surfels {len(self.layers)} {el:.0f} s" + ("" if sys.stderr.isatty() else "\n"))
+        sys.stderr.flush()
+
+    def write_history(self) -> None:
+        (self.run / "history.json").write_text(json.dumps(self.history))
