@@ -5,6 +5,7 @@
   lgs-mi view SURFELS.ply [MORE.ply ...] -o OUT.png [--size W H] [--eye X Y Z] [--target X Y Z] [--fov DEG]
   lgs-mi dataset SCENE.yaml -o DIR [--res N] [--shading lit|albedo] [--force]   |   lgs-mi dataset --check DIR
   lgs-mi scan SCENE.yaml -o DIR        lgs-mi render SCAN -o DIR [--res N] [--up z|y]
+  lgs-mi train stage1 --data DIR -o RUN [--preset quick|default|paper] [--set k=v ...] [--resume]
   lgs-mi info
 """
 from __future__ import annotations
@@ -64,6 +65,16 @@ def _parser() -> argparse.ArgumentParser:
     rs.add_argument("--shading", choices=["lit", "albedo"], default="lit")
     rs.add_argument("--force", action="store_true")
 
+    tr = sub.add_parser("train", help="train a decomposition stage")
+    trs = tr.add_subparsers(dest="stage", required=True)
+    t1 = trs.add_parser("stage1", help="stage 1: one surfel layer for the whole subject, in canonical space")
+    t1.add_argument("--data", required=True, help="dataset folder (lgs-mi dataset)")
+    t1.add_argument("-o", "--out", required=True, help="run folder")
+    t1.add_argument("--preset", default="quick", choices=["quick", "default", "paper"])
+    t1.add_argument("--config", help="YAML with Stage1Config fields (applied after the preset)")
+    t1.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides, e.g. iterations=300")
+    t1.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+
     sub.add_parser("info", help="print the backend, LLVM and package versions")
     return p
 
@@ -81,6 +92,11 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"lgs-mi: error: {e}", file=sys.stderr)
         return 2
+    except RuntimeError as e:
+        if type(e).__name__ != "NaNError":
+            raise
+        print(f"lgs-mi: stopped: {e}", file=sys.stderr)
+        return 3
 
 
 def _cmd_demo(args) -> int:
@@ -206,6 +222,17 @@ def _cmd_render_scan(args) -> int:
     return 0
 
 
+def _cmd_train(args) -> int:
+    from .train.config import stage1_config
+    from .train.stage1 import run_stage1
+    cfg = stage1_config(args.preset, args.config, args.set)
+    m = run_stage1(args.data, args.out, cfg, resume=args.resume)
+    f = m["final"]["mean"]
+    print(f"{args.out}: {m['iterations']} iterations, {m['surfels']} surfels, {m['seconds']:.0f} s; held-out PSNR "
+          f"{f['psnr']:.2f} dB (masked {f['psnr_masked']:.2f}), SSIM {f['ssim']:.4f}; report {args.out}/report.html")
+    return 0
+
+
 def _cmd_info(args) -> int:
     import drjit as dr
     import mitsuba as mi
@@ -219,7 +246,7 @@ def _cmd_info(args) -> int:
 
 
 _COMMANDS = {"demo": _cmd_demo, "validate": _cmd_validate, "view": _cmd_view, "dataset": _cmd_dataset,
-             "scan": _cmd_scan, "render": _cmd_render_scan, "info": _cmd_info}
+             "scan": _cmd_scan, "render": _cmd_render_scan, "train": _cmd_train, "info": _cmd_info}
 
 if __name__ == "__main__":
     sys.exit(main())

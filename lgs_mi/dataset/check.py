@@ -23,7 +23,13 @@ def check_dataset(path, views: int = 12, min_agreement: float = 0.97) -> dict:
     for n in need:
         if not (root / n).is_file():
             raise ValueError(f"{root}: missing {n} (not an lgs-mi dataset, or an unfinished one)")
-    tf = json.loads((root / "transforms.json").read_text())
+    try:
+        tf = json.loads((root / "transforms.json").read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{root}/transforms.json: not valid JSON ({e})") from None
+    missing = [k for k in ("w", "h", "frames") if k not in tf]
+    if missing:
+        raise ValueError(f"{root}/transforms.json: missing {missing}")
     labels = {int(k) for k in json.loads((root / "labels.json").read_text())["labels"]}
     W, H = int(tf["w"]), int(tf["h"])
     frames = [("train", f) for f in tf.get("frames", [])] + [("test", f) for f in tf.get("test_frames", [])]

@@ -1,0 +1,115 @@
+"""Stage trainer and stage 1 on the tiny scene: learning, checkpoint/resume, bad input, the optimizer."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import drjit as dr
+import mitsuba as mi
+
+from lgs_mi.train.config import stage1_config
+from lgs_mi.train.optim import Adam, exp_schedule
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    from lgs_mi.dataset.writer import write_dataset
+    from lgs_mi.dataset.rig import RigConfig
+    from lgs_mi.scan.layered import build_scan, load_spec
+    out = tmp_path_factory.mktemp("data") / "tiny"
+    scan = build_scan(load_spec(ROOT / "scenes" / "tiny.yaml"), texture_size=256)
+    write_dataset(scan, out, RigConfig(resolution=48, elevations_deg=(0.0, 20.0), azimuths=6), progress=False)
+    return out
+
+
+def _cfg(**kw):
+    ov = ["iterations=40", "surfels=2500", "eval_every=40", "checkpoint_every=20", "eval_views=3",
+          "densify.start=10", "densify.interval=10", "densify.stop=30", "resolution_scale=1.0",
+          "loss.distortion_from=20", "loss.normal_from=25", "grid_resolution=48", "densify.max_surfels=4000"]
+    ov += [f"{k}={v}" for k, v in kw.items()]
+    return stage1_config("quick", overrides=ov)
+
+
+def test_adam_matches_reference_update():
+    p = mi.TensorXf(np.array([[1.0, -2.0]], np.float32))
+    dr.enable_grad(p)
+    opt = Adam({"x": 0.1})
+    ref = np.array([[1.0, -2.0]])
+    m = v = np.zeros((1, 2))
+    for t in range(1, 4):
+        loss = dr.sum(dr.square(p.array - 3.0))
+        dr.backward(loss)
+        g = 2 * (ref - 3.0)
+        p = opt.step({"x": p})["x"]
+        m = 0.9 * m + 0.1 * g
+        v = 0.999 * v + 0.001 * g * g
+        ref = ref - 0.1 * (m / (1 - 0.9 ** t)) / (np.sqrt(v / (1 - 0.999 ** t)) + 1e-15)
+        np.testing.assert_allclose(p.numpy(), ref, rtol=1e-5)
+    f = exp_schedule(1e-2, 1e-4, 100)
+    assert abs(f(0) - 1e-2) < 1e-12 and abs(f(100) - 1e-4) < 1e-12 and abs(f(50) - 1e-3) < 1e-9
+
+
+def test_stage1_learns(tiny_dataset, tmp_path):
+    from lgs_mi.train.stage1 import Stage1
+    from lgs_mi.train.trainer import Trainer
+    cfg = _cfg(iterations=100, **{"lr.sh": 0.02, "densify.stop": 60})
+    stage = Stage1(tiny_dataset, cfg)
+    tr = Trainer(stage, cfg, tmp_path / "run", progress=False)
+    before = stage.evaluate(tr.params, tr.layers)["mean"]["psnr_masked"]
+    tr.train()
+    after = stage.evaluate(tr.params, tr.layers)["mean"]["psnr_masked"]
+    assert after > before + 3.0, (before, after)  # held-out views, inside the subject
+    assert any("cloned" in h for h in tr.history)  # densification ran
+    assert "distortion" in tr.history[-1] and "normal" in tr.history[-1]
+
+
+def test_stage1_run_writes_its_outputs(tiny_dataset, tmp_path):
+    from lgs_mi.train.stage1 import run_stage1
+    m = run_stage1(tiny_dataset, tmp_path / "run", _cfg(iterations=20, checkpoint_every=10, eval_every=10),
+                   progress=False)
+    assert len(m["evals"]) == 2 and m["iterations"] == 20
+    for f in ("checkpoint.npz", "metrics.json", "loss.png", "report.html", "surfels_canonical.ply",
+              "surfels_posed.ply", "config.json"):
+        assert (tmp_path / "run" / f).is_file(), f
+    with pytest.raises(ValueError, match="holds a run already"):
+        run_stage1(tiny_dataset, tmp_path / "run", _cfg(), progress=False)
+
+
+def test_resume_continues_the_same_run(tiny_dataset, tmp_path):
+    from lgs_mi.train.stage1 import Stage1
+    from lgs_mi.train.trainer import Trainer
+    cfg = _cfg(iterations=30, checkpoint_every=15)
+    a = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "a", progress=False)
+    a.train()
+    b = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "b", progress=False)
+    b.train(until=15)  # "interrupted" after its checkpoint at 15
+    c = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "b", progress=False)
+    c.load()
+    assert c.it == 15
+    c.train()
+    la = [h["loss"] for h in a.history]
+    lc = [h["loss"] for h in c.history]
+    assert len(la) == len(lc) == 30
+    # same views, backgrounds and densification; float atomics in the backward allow tiny differences
+    np.testing.assert_allclose(lc, la, rtol=2e-3)
+    assert len(c.layers) == len(a.layers)
+
+
+def test_bad_inputs(tiny_dataset, tmp_path):
+    from lgs_mi.train.stage1 import Stage1
+    with pytest.raises(ValueError, match="unknown key"):
+        stage1_config("quick", overrides=["iterationz=3"])
+    with pytest.raises(ValueError, match="unknown preset"):
+        stage1_config("fast")
+    bad = tmp_path / "nobody"
+    import shutil
+    shutil.copytree(tiny_dataset, bad)
+    (bad / "body.json").unlink()
+    with pytest.raises(ValueError, match="body.json"):
+        Stage1(bad, _cfg())
+    (bad / "transforms.json").write_text("{}")
+    with pytest.raises(ValueError, match="transforms.json: missing"):
+        Stage1(bad, _cfg())
