@@ -6,6 +6,7 @@
   lgs-mi dataset SCENE.yaml -o DIR [--res N] [--shading lit|albedo] [--force]   |   lgs-mi dataset --check DIR
   lgs-mi scan SCENE.yaml -o DIR        lgs-mi render SCAN -o DIR [--res N] [--up z|y]
   lgs-mi train stage1 --data DIR -o RUN [--preset quick|default|paper] [--set k=v ...] [--resume]
+  lgs-mi mesh RUN [--resolution N] [--threshold M]
   lgs-mi info
 """
 from __future__ import annotations
@@ -74,6 +75,11 @@ def _parser() -> argparse.ArgumentParser:
     t1.add_argument("--config", help="YAML with Stage1Config fields (applied after the preset)")
     t1.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides, e.g. iterations=300")
     t1.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+
+    me = sub.add_parser("mesh", help="mesh a stage-1 run: TSDF, garment vote, coarse garment layer, evaluation")
+    me.add_argument("run", help="stage-1 run folder")
+    me.add_argument("--resolution", type=int, default=256, help="voxels along the subject's diagonal")
+    me.add_argument("--threshold", type=float, default=0.015, help="garment surfel distance to the garment mesh (m)")
 
     sub.add_parser("info", help="print the backend, LLVM and package versions")
     return p
@@ -233,6 +239,16 @@ def _cmd_train(args) -> int:
     return 0
 
 
+def _cmd_mesh(args) -> int:
+    from .mesh.run import run_mesh
+    m = run_mesh(args.run, args.resolution, args.threshold)
+    extra = (f"; Chamfer {m['chamfer_mm']:.1f} mm, F@5mm {m['fscore_5mm']:.3f}, F@10mm {m['fscore_10mm']:.3f}, "
+             f"garment IoU {m['garment_iou']:.3f}") if "chamfer_mm" in m else ""
+    print(f"{args.run}/mesh: {m['faces']} faces, {m['garment_faces']} garment faces, {m['garment_surfels']} garment "
+          f"surfels{extra}")
+    return 0
+
+
 def _cmd_info(args) -> int:
     import drjit as dr
     import mitsuba as mi
@@ -246,7 +262,7 @@ def _cmd_info(args) -> int:
 
 
 _COMMANDS = {"demo": _cmd_demo, "validate": _cmd_validate, "view": _cmd_view, "dataset": _cmd_dataset,
-             "scan": _cmd_scan, "render": _cmd_render_scan, "train": _cmd_train, "info": _cmd_info}
+             "scan": _cmd_scan, "render": _cmd_render_scan, "train": _cmd_train, "mesh": _cmd_mesh, "info": _cmd_info}
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -113,3 +113,23 @@ def test_bad_inputs(tiny_dataset, tmp_path):
     (bad / "transforms.json").write_text("{}")
     with pytest.raises(ValueError, match="transforms.json: missing"):
         Stage1(bad, _cfg())
+
+
+def test_mesh_of_a_run_and_its_evaluation(tiny_dataset, tmp_path):
+    import trimesh
+    from lgs_mi.mesh.evaluate import geometry_metrics
+    from lgs_mi.mesh.run import run_mesh
+    from lgs_mi.train.stage1 import run_stage1
+    run_stage1(tiny_dataset, tmp_path / "run", _cfg(iterations=30, eval_every=30, **{"lr.sh": 0.02}), progress=False)
+    m = run_mesh(tmp_path / "run", resolution=96, progress=lambda *a: None)
+    canon = trimesh.load(tmp_path / "run" / "mesh" / "canonical.ply", process=False)
+    assert canon.volume > 0.03  # outward faces, a body-sized closed surface (m³)
+    for f in ("posed.ply", "garment_posed.ply", "garment_surfels.ply", "inner_surfels.ply", "mesh_metrics.json"):
+        assert (tmp_path / "run" / "mesh" / f).is_file(), f
+    assert m["garment_faces"] > 0 and m["garment_surfels"] > 0 and m["inner_surfels"] > 0
+    assert m["chamfer_mm"] < 40 and 0 < m["garment_iou"] <= 1
+    # the metric itself: a mesh against itself is perfect, against a 1 cm offset copy Chamfer ≈ 10 mm
+    v, f = np.asarray(canon.vertices), np.asarray(canon.faces)
+    assert geometry_metrics(v, f, v, f, n=20000, dense=400000)["chamfer_mm"] < 1.5
+    off = geometry_metrics(v + 0.01 * canon.vertex_normals, f, v, f, n=20000, dense=400000)["chamfer_mm"]
+    assert 8.5 < off < 11.5, off

@@ -1,0 +1,69 @@
+"""Garment faces by a 3D vote (recipe §1.8): pose the mesh, find which face each training pixel sees with
+Mitsuba, read the training label masks, and mark a face garment when at least half of the views that see it say
+garment; connected components under ``min_faces`` faces are dropped. The coarse garment layer is then the
+stage-1 surfels within ``threshold`` (0.015, LayerGS) of the garment mesh."""
+from __future__ import annotations
+
+import numpy as np
+
+
+def face_ids(vertices, faces, camera):
+    """(H,W) index of the face seen at each pixel centre, −1 for background."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from ..dataset.mitsuba_gt import GTScene
+    from ..scan.mesh import TexturedMesh
+    sc = GTScene([TexturedMesh("m", vertices, faces, 1, vertex_colors=np.zeros_like(vertices))])
+    o, d, _ = camera.rays()
+    pi = sc.scene.ray_intersect_preliminary(mi.Ray3f(o, d))
+    dr.eval(pi.prim_index)
+    ids = np.where(np.asarray(pi.is_valid()), np.asarray(pi.prim_index).astype(np.int64), -1)
+    return ids.reshape(camera.height, camera.width)
+
+
+def vote_garment(vertices, faces, views, garment_label: int = 2, min_faces: int = 25, vote_res: int = 1024):
+    """Boolean garment mask over faces from the training views (``View`` objects with labels).
+
+    Face ids are rendered at ``vote_res`` pixels (LayerGS votes at 2048²) so that small faces are seen; the
+    label masks are read at the matching pixel (nearest). A face votes once per view."""
+    import trimesh
+
+    from ..render.camera import Camera
+    seen = np.zeros(len(faces))
+    yes = np.zeros(len(faces))
+    for v in views:
+        c = v.camera
+        s = max(1.0, vote_res / max(c.width, c.height))
+        hi = Camera(c.fx * s, c.fy * s, c.cx * s, c.cy * s, int(round(c.width * s)), int(round(c.height * s)), c.c2w)
+        ids = face_ids(vertices, faces, hi)
+        yy, xx = np.nonzero(ids >= 0)
+        lab = v.labels[np.minimum((yy / s).astype(int), c.height - 1), np.minimum((xx / s).astype(int), c.width - 1)]
+        f_ids = ids[yy, xx]
+        # one vote per face and view: the majority of that face's pixels in this view
+        cnt = np.bincount(f_ids, minlength=len(faces))
+        g = np.bincount(f_ids, weights=(lab == garment_label).astype(float), minlength=len(faces))
+        hit = cnt > 0
+        seen[hit] += 1
+        yes[hit] += (g[hit] >= 0.5 * cnt[hit])
+    garment = (seen > 0) & (yes >= 0.5 * seen)
+    idx = np.nonzero(garment)[0]
+    if len(idx):
+        comps = trimesh.graph.connected_components(trimesh.graph.face_adjacency(faces[idx]), nodes=np.arange(len(idx)))
+        keep = np.zeros(len(faces), bool)
+        for c in comps:
+            if len(c) >= min_faces:
+                keep[idx[c]] = True
+        garment = keep
+    return garment, seen
+
+
+def surfels_near(points: np.ndarray, vertices, faces, threshold: float = 0.015, samples: int = 500000):
+    """Which points lie within ``threshold`` of the mesh (nearest of ``samples`` area samples, as LayerGS)."""
+    import trimesh
+    from scipy.spatial import cKDTree
+    if len(faces) == 0:
+        return np.zeros(len(points), bool)
+    s, _ = trimesh.sample.sample_surface(trimesh.Trimesh(vertices, faces, process=False), samples, seed=0)
+    d, _ = cKDTree(s).query(points)
+    return d < threshold
