@@ -7,12 +7,14 @@
    target views with Adam through the renderer's gradients (proxies rebuilt as the surfels move), with the loss
    and PSNR curve. (The stage trainer with densification comes with the stage-1 issue.)
 4. a layered scan (Anny body + garments) of a scene spec rendered into a dataset by Mitsuba, checked, with its
-   contact sheet.
+   contact sheet;
+5. stage 1 on that dataset (quick preset), evaluated on the held-out test views;
+6. the mesh of stage 1 (TSDF), the garment vote and the coarse garment layer, evaluated against the GT scan.
 """
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +39,11 @@ class DemoConfig:
     fit_views: int = 4
     fit_resolution: int = 128
     fit_iterations: int = 60
-    dataset_scene: str = "tiny"     # a scenes/*.yaml name rendered as a dataset (empty: skip)
+    dataset_scene: str = "male_tshirt_trousers"  # a scenes/*.yaml name rendered as a dataset (empty: skip)
+    dataset_resolution: int = 128
+    stage1_preset: str = "quick"    # stage 1 on that dataset ('' skips stage 1 and the mesh)
+    stage1_set: list = field(default_factory=lambda: ["resolution_scale=1.0"])
+    mesh_resolution: int = 192
 
     @classmethod
     def from_yaml(cls, path) -> "DemoConfig":
@@ -60,7 +66,10 @@ class DemoConfig:
     def quick(self) -> "DemoConfig":
         return DemoConfig(**{**asdict(self), "surfels": min(self.surfels, 10000), "resolution": 128,
                              "validation_seeds": 1, "fit_surfels": 3000, "fit_resolution": 96,
-                             "fit_iterations": 25})
+                             "fit_iterations": 25, "dataset_scene": "tiny", "dataset_resolution": 64,
+                             "stage1_set": ["iterations=150", "eval_every=150", "checkpoint_every=150",
+                                            "densify.max_surfels=6000", "resolution_scale=1.0", "lr.sh=0.02"],
+                             "mesh_resolution": 128})
 
 
 def ring_cameras(count, distance, resolution, fov, height=1.0, look_z=0.95, phase=0.0):
@@ -96,7 +105,7 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     # 1. cross-check
     xc_progress = progress
     progress = progress or (lambda *a: None)
-    progress("[1/4] renderer cross-check (Dr.Jit vs torch reference vs finite differences)")
+    progress("[1/6] renderer cross-check (Dr.Jit vs torch reference vs finite differences)")
     xc = crosscheck.run(None, seeds=tuple(range(cfg.validation_seeds)), progress=xc_progress)
     table = crosscheck.format_table(xc)
     progress(table)
@@ -112,7 +121,7 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
                                           for k, v in xc["families"].items()}}
 
     # 2. showcase renders
-    progress(f"[2/4] rendering the built-in humanoid ({cfg.surfels} surfels, {cfg.views} views, {cfg.resolution}²)")
+    progress(f"[2/6] rendering the built-in humanoid ({cfg.surfels} surfels, {cfg.views} views, {cfg.resolution}²)")
     body, garment = humanoid(cfg.surfels, garment_fraction=cfg.garment_fraction)
     body.save_ply(out / "humanoid_body.ply")
     garment.save_ply(out / "humanoid_garment.ply")
@@ -144,7 +153,7 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     summary["views"] = view_stats
 
     # 3. smoke fit
-    progress(f"[3/4] renderer smoke fit ({cfg.fit_surfels} surfels, {cfg.fit_views} views, "
+    progress(f"[3/6] renderer smoke fit ({cfg.fit_surfels} surfels, {cfg.fit_views} views, "
              f"{cfg.fit_iterations} iterations)")
     fit = smoke_fit(cfg, out)
     rep.h2("Renderer smoke fit")
@@ -164,11 +173,14 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
         from .dataset.writer import write_dataset
         from .scan.layered import build_scan, load_spec
         spec_path = REPO_SCENE.parent / f"{cfg.dataset_scene}.yaml"
-        progress(f"[4/4] layered scan and Mitsuba dataset of scenes/{cfg.dataset_scene}.yaml "
+        progress(f"[4/6] layered scan and Mitsuba dataset of scenes/{cfg.dataset_scene}.yaml "
                  "(the first run builds the body model's cache, ~1.5 min)")
         spec = load_spec(spec_path)
         scan = build_scan(spec)
-        meta = write_dataset(scan, out / "dataset", _dataset_rig(spec), force=True, progress=False)
+        rig = _dataset_rig(spec)
+        if cfg.dataset_resolution:
+            rig.resolution = cfg.dataset_resolution
+        meta = write_dataset(scan, out / "dataset", rig, force=True, progress=False)
         chk = check_dataset(out / "dataset")
         ds_ok = chk["ok"]
         rep.h2(f"Dataset of scenes/{cfg.dataset_scene}.yaml")
@@ -180,12 +192,71 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
         rep.images([out / "dataset" / "contact_sheet.png"], out, ["contact sheet"], width=600)
         summary["dataset"] = {"scene": cfg.dataset_scene, "views": meta["views"], "checks": scan.checks,
                               "check_ok": ds_ok, "convention_fraction": chk["convention_check"]["fraction"]}
+        if cfg.stage1_preset and ds_ok:
+            summary["stage1"], summary["mesh"] = _demo_stage1(cfg, out, rep, progress)
     summary["elapsed_s"] = time.perf_counter() - t_start
     summary["pass"] = bool(xc["pass"] and fit["psnr"][-1] > fit["psnr"][0] + 3.0 and ds_ok)
     rep.p(f"Total {summary['elapsed_s']:.0f} s. Overall: {'PASS' if summary['pass'] else 'FAIL'}.")
     rep.write(out / "report.html")
     write_json(out / "summary.json", summary)
     return summary
+
+
+def _demo_stage1(cfg, out: Path, rep, progress):
+    import shutil
+
+    from .mesh.run import run_mesh
+    from .train.config import stage1_config
+    from .train.stage1 import run_stage1
+    run = out / "stage1"
+    if run.exists():
+        shutil.rmtree(run)
+    s1 = stage1_config(cfg.stage1_preset, overrides=cfg.stage1_set)
+    progress(f"[5/6] stage 1 ({cfg.stage1_preset} preset: {s1.iterations} iterations, {s1.surfels} initial surfels)")
+    m = run_stage1(out / "dataset", run, s1, progress=False)
+    f = m["final"]["mean"]
+    rep.h2("Stage 1: one surfel layer in canonical space")
+    rep.p(f"{cfg.stage1_preset} preset, {m['iterations']} iterations in {m['seconds']:.0f} s, {m['surfels']} surfels. "
+          f"Held-out test views: PSNR {f['psnr']:.2f} dB (inside the subject mask {f['psnr_masked']:.2f} dB), SSIM "
+          f"{f['ssim']:.4f} (masked {f['ssim_masked']:.4f}). Panels: ground truth | render | 4×|error|.")
+    rep.images([run / "loss.png"], out, ["loss and held-out masked PSNR"], width=420)
+    evs = sorted((run / "eval").glob("*.png"))[:4]
+    rep.images(evs, out, [p.stem for p in evs], width=400)
+    progress(f"[6/6] mesh: TSDF, garment vote, coarse garment layer, evaluation against the GT scan")
+    mm = run_mesh(run, cfg.mesh_resolution, progress=lambda *a: None)
+    pics = _mesh_pictures(run / "mesh")
+    rep.h2("Mesh and garment extraction")
+    rep.table(["Chamfer (mm)", "F@5mm", "F@10mm", "normal error (°)", "garment IoU", "garment surfels",
+               "inner surfels"], [[mm.get("chamfer_mm", float("nan")), mm.get("fscore_5mm", float("nan")),
+                                   mm.get("fscore_10mm", float("nan")), mm.get("normal_error_deg", float("nan")),
+                                   mm.get("garment_iou", float("nan")), mm["garment_surfels"], mm["inner_surfels"]]])
+    rep.images(pics, out, ["posed mesh (grey) with voted garment faces (green)"] * len(pics), width=240)
+    return {"final": f, "iterations": m["iterations"], "seconds": m["seconds"], "surfels": m["surfels"]}, mm
+
+
+def _mesh_pictures(mesh_dir: Path) -> list:
+    import trimesh
+
+    from .dataset.mitsuba_gt import GTScene
+    from .render import Camera
+    from .report import save_png
+    from .scan.mesh import TexturedMesh
+    m = trimesh.load(mesh_dir / "posed.ply", process=False)
+    g = trimesh.load(mesh_dir / "garment_posed.ply", process=False)
+    v = np.asarray(m.vertices)
+    meshes = [TexturedMesh("m", v, np.asarray(m.faces), 1, vertex_colors=np.full(v.shape, 0.6))]
+    if len(g.faces):
+        gv = np.asarray(g.vertices) + 0.002 * np.asarray(g.vertex_normals)
+        meshes.append(TexturedMesh("g", gv, np.asarray(g.faces), 2, vertex_colors=np.tile([0.1, 0.6, 0.15], (len(gv), 1))))
+    sc = GTScene(meshes)
+    c = v.mean(0)
+    paths = []
+    for i, e in enumerate(([0, -3.2, 0.4], [3.2, -0.6, 0.4], [0, 3.2, 0.4])):
+        cam = Camera.look_at(c + np.array(e), c, width=240, height=300, fov_y_deg=40)
+        p = mesh_dir / f"view_{i}.png"
+        save_png(p, np.clip(sc.render(cam).rgb, 0, 1) ** (1 / 2.2))
+        paths.append(p)
+    return paths
 
 
 def _dataset_rig(spec):

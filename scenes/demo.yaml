@@ -12,4 +12,8 @@ fit_surfels: 6000          # renderer smoke fit: perturbed copy fitted back to t
 fit_views: 4
 fit_resolution: 128
 fit_iterations: 60
-dataset_scene: tiny          # scenes/<name>.yaml rendered as a dataset by the demo (empty to skip)
+dataset_scene: male_tshirt_trousers   # scenes/<name>.yaml rendered as a dataset by the demo (empty to skip)
+dataset_resolution: 128
+stage1_preset: quick       # stage 1 on that dataset, then the mesh ('' skips both)
+stage1_set: [resolution_scale=1.0]
+mesh_resolution: 192
