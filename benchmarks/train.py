@@ -1,0 +1,104 @@
+"""Stage-1 training benchmark: seconds per iteration and the share of each phase — surfel posing, proxy
+rebuild (the BVH is rebuilt every step because the surfels move), ray tracing (K-buffer record), compositing,
+losses, backward and optimizer — measured with a sync after each phase (medians over iterations). Not a test.
+
+  .venv/bin/python benchmarks/train.py --data DATASET [--preset quick] [--iters 20] [--json FILE]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--preset", default="quick")
+    ap.add_argument("--set", nargs="*", default=[])
+    ap.add_argument("--iters", type=int, default=20)
+    ap.add_argument("--json")
+    a = ap.parse_args(argv)
+    sys.path.insert(0, str(ROOT))
+    import drjit as dr
+    import mitsuba as mi
+    import numpy as np
+
+    from lgs_mi import backend
+    backend.init()
+    from lgs_mi.losses import dssim, l1
+    from lgs_mi.render import RenderOptions
+    from lgs_mi.render.composite import composite
+    from lgs_mi.render.proxies import CACHE
+    from lgs_mi.render.surfel_math import surfel_frame
+    from lgs_mi.render.tracer import record
+    from lgs_mi.train.config import stage1_config
+    from lgs_mi.train.stage1 import Stage1
+    from lgs_mi.train.trainer import Trainer
+
+    cfg = stage1_config(a.preset, overrides=a.set)
+    stage = Stage1(a.data, cfg)
+    tr = Trainer(stage, cfg, Path("/tmp/lgs_mi_bench_train"), progress=False)
+
+    def T():
+        dr.sync_thread()
+        return time.perf_counter()
+
+    phases = {k: [] for k in ("pose", "proxy_rebuild", "trace", "composite", "losses", "backward", "optimizer")}
+    for k in tr.params.values():
+        dr.enable_grad(k)
+    for it in range(a.iters + 2):
+        v = stage.train[it % len(stage.train)]
+        opts = RenderOptions(K=cfg.K, background=(1.0, 1.0, 1.0), lowpass_extent=stage.lowpass_extent)
+        t0 = T()
+        posed = stage.poser.pose_cloud(stage.cloud(tr.params, tr.layers))
+        dr.eval(posed.means.array, posed.quats.array)
+        t1 = T()
+        S = surfel_frame(posed, v.camera, stage.lowpass_extent, opts.support_sigmas, None)
+        CACHE.clear()
+        px, _ = CACHE.get(S)
+        t2 = T()
+        o, d, pix = v.camera.rays()
+        fwd = tuple(dr.opaque(mi.Float, float(x)) for x in v.camera.forward)
+        kb = record(px.scene, S, o, d, pix, fwd, opts)
+        t3 = T()
+        c = composite(S, kb, o, d, pix, fwd, mi.Color3f(1, 1, 1), 1, opts)
+        dr.eval(c["rgb"])
+        t4 = T()
+        inv = dr.zeros(mi.UInt32, v.camera.width * v.camera.height)
+        dr.scatter(inv, dr.arange(mi.UInt32, dr.width(kb.rays)), kb.rays)
+        rgb = dr.select(kb.hits > 0, dr.gather(mi.Color3f, c["rgb"], inv, kb.hits > 0), mi.Color3f(1, 1, 1))
+        img = mi.TensorXf(dr.ravel(rgb), shape=(v.camera.height, v.camera.width, 3))
+        rgb_t, a_t = stage._target(v)
+        target = rgb_t * a_t + (1.0 - a_t)
+        loss = 0.8 * l1(img, target) + 0.2 * dssim(img, target)
+        dr.eval(loss)
+        t5 = T()
+        dr.backward(loss)
+        dr.eval(*[dr.grad(p) for p in tr.params.values()])
+        t6 = T()
+        tr.params = tr.optim.step(tr.params)
+        t7 = T()
+        if it >= 2:
+            for k, (x, y) in zip(phases, ((t0, t1), (t1, t2), (t2, t3), (t3, t4), (t4, t5), (t5, t6), (t6, t7))):
+                phases[k].append(1e3 * (y - x))
+    med = {k: statistics.median(v) for k, v in phases.items()}
+    total = sum(med.values())
+    res = {"data": a.data, "preset": a.preset, "surfels": len(tr.layers), "resolution": [stage.train[0].camera.width,
+                                                                                         stage.train[0].camera.height],
+           "ms_per_iteration": total, "phases_ms": med, "shares": {k: v / total for k, v in med.items()}}
+    print(f"{len(tr.layers)} surfels at {res['resolution'][0]}x{res['resolution'][1]}: {total:.0f} ms per iteration")
+    for k, v in med.items():
+        print(f"  {k:14s} {v:7.1f} ms  {100 * v / total:5.1f} %")
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
