@@ -175,12 +175,11 @@ def _cmd_dataset(args) -> int:
         return 0 if r["ok"] else 1
     if not args.scene or not args.out:
         raise ValueError("dataset: give SCENE.yaml and -o DIR (or --check DIR)")
-    from .dataset.rig import RigConfig
+    from .dataset.rig import rig_from_spec
     from .dataset.writer import write_dataset
     from .scan.layered import build_scan, load_spec
     spec = load_spec(args.scene)
-    rig = _rig(spec, args.res)
-    rig.validate()
+    rig = rig_from_spec(spec, args.res)
     from .dataset.writer import prepare_output, spec_hash
     prepare_output(Path(args.out), spec_hash(spec, rig, args.shading), args.force)
     print(f"building scan {spec['name']} ...")
@@ -190,19 +189,6 @@ def _cmd_dataset(args) -> int:
     r = check_dataset(args.out)
     print("dataset check:", "OK" if r["ok"] else "FAILED " + "; ".join(r["problems"]))
     return 0 if r["ok"] else 1
-
-
-def _rig(spec, res):
-    from .dataset.rig import RigConfig
-    rcfg = dict(spec.get("render", {}) or {})
-    unknown = sorted(set(rcfg) - {"resolution", "fov_y_deg", "elevations_deg", "azimuths", "distance"})
-    if unknown:
-        raise ValueError(f"scene render: unknown keys {unknown}")
-    if res:
-        rcfg["resolution"] = res
-    if "elevations_deg" in rcfg:
-        rcfg["elevations_deg"] = tuple(rcfg["elevations_deg"])
-    return RigConfig(**rcfg)
 
 
 def _cmd_scan(args) -> int:

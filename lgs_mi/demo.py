@@ -177,9 +177,8 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
                  "(the first run builds the body model's cache, ~1.5 min)")
         spec = load_spec(spec_path)
         scan = build_scan(spec)
-        rig = _dataset_rig(spec)
-        if cfg.dataset_resolution:
-            rig.resolution = cfg.dataset_resolution
+        from .dataset.rig import rig_from_spec
+        rig = rig_from_spec(spec, cfg.dataset_resolution or None)
         meta = write_dataset(scan, out / "dataset", rig, force=True, progress=False)
         chk = check_dataset(out / "dataset")
         ds_ok = chk["ok"]
@@ -257,14 +256,6 @@ def _mesh_pictures(mesh_dir: Path) -> list:
         save_png(p, np.clip(sc.render(cam).rgb, 0, 1) ** (1 / 2.2))
         paths.append(p)
     return paths
-
-
-def _dataset_rig(spec):
-    from .dataset.rig import RigConfig
-    r = dict(spec.get("render") or {})
-    if "elevations_deg" in r:
-        r["elevations_deg"] = tuple(r["elevations_deg"])
-    return RigConfig(**r)
 
 
 def smoke_fit(cfg: DemoConfig, out: Path) -> dict:

@@ -28,6 +28,21 @@ class RigConfig:
             raise ValueError("rig.fov_y_deg: must be in [5, 120]")
 
 
+def rig_from_spec(spec: dict, resolution: int | None = None) -> RigConfig:
+    """The camera rig of a scene spec's optional ``render`` block (unknown keys refused), resolution override."""
+    r = dict(spec.get("render") or {})
+    unknown = sorted(set(r) - {"resolution", "fov_y_deg", "elevations_deg", "azimuths", "distance"})
+    if unknown:
+        raise ValueError(f"scene render: unknown keys {unknown}")
+    if resolution:
+        r["resolution"] = resolution
+    if "elevations_deg" in r:
+        r["elevations_deg"] = tuple(r["elevations_deg"])
+    rig = RigConfig(**r)
+    rig.validate()
+    return rig
+
+
 def sphere_views(center, radius, cfg: RigConfig, split: str) -> list:
     cfg.validate()
     els = np.array(cfg.elevations_deg, dtype=np.float64)
