@@ -59,6 +59,11 @@ class RenderOutput:
     _probe: object = field(default=None, repr=False)
     _max_weight: object = field(default=None, repr=False)
 
+    @property
+    def num_surfels(self) -> int:
+        import drjit as dr
+        return dr.width(self._max_weight)
+
     def surfel_stats(self) -> dict:
         """Per-surfel statistics for densification, valid after the backward pass (numpy arrays, length N).
 
@@ -76,16 +81,18 @@ class RenderOutput:
 
 
 class SurfelStatistics:
-    """Accumulates :meth:`RenderOutput.surfel_stats` over views (what 2DGS/3DGS densification reads)."""
+    """Accumulates :meth:`RenderOutput.surfel_stats` over views (what 2DGS/3DGS densification reads).
+
+    ``scale`` multiplies each view's screen-space gradient (densification passes W/2 to work in NDC units)."""
 
     def __init__(self, n: int):
         self.grad2d_sum = np.zeros(n)
         self.max_weight = np.zeros(n)
         self.views_seen = np.zeros(n, dtype=np.int64)
 
-    def add(self, out: RenderOutput) -> None:
+    def add(self, out: RenderOutput, scale: float = 1.0) -> None:
         s = out.surfel_stats()
-        self.grad2d_sum += np.where(s["visible"], s["grad2d"], 0.0)
+        self.grad2d_sum += np.where(s["visible"], s["grad2d"] * scale, 0.0)
         self.max_weight = np.maximum(self.max_weight, s["max_weight"])
         self.views_seen += s["visible"]
 

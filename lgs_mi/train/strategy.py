@@ -25,20 +25,17 @@ def _logit(p):
 class DensifyStrategy:
     cfg: DensifyConfig
     extent: float
-    grad_acc: np.ndarray = None
-    count: np.ndarray = None
+    stats: object = None   # lgs_mi.render.SurfelStatistics of the current surfels
 
     def reset_stats(self, n: int) -> None:
-        self.grad_acc = np.zeros(n)
-        self.count = np.zeros(n)
+        from ..render import SurfelStatistics
+        self.stats = SurfelStatistics(n)
 
     def step_post_backward(self, out, width: int) -> None:
-        s = out.surfel_stats()
-        if self.grad_acc is None or len(self.grad_acc) != len(s["grad2d"]):
-            self.reset_stats(len(s["grad2d"]))
-        vis = s["visible"]
-        self.grad_acc[vis] += s["grad2d"][vis] * (width / 2.0)
-        self.count[vis] += 1
+        n = out.num_surfels
+        if self.stats is None or len(self.stats.views_seen) != n:
+            self.reset_stats(n)
+        self.stats.add(out, scale=width / 2.0)
 
     def maybe_densify(self, it: int, params: dict, layers: np.ndarray, optim, rng) -> tuple[dict, np.ndarray, dict]:
         """Returns (params, layers, info); params are numpy arrays when something changed, else unchanged."""
@@ -59,7 +56,7 @@ class DensifyStrategy:
         c = self.cfg
         P = {k: np.asarray(v.numpy(), np.float64) for k, v in params.items()}
         n = len(P["means"])
-        grads = np.where(self.count > 0, self.grad_acc / np.maximum(self.count, 1), 0.0)
+        grads = self.stats.mean_grad2d()
         scales = np.exp(P["log_scales"])
         big = scales.max(1) > c.percent_dense * self.extent
         hot = grads >= c.grad_threshold

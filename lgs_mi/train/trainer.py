@@ -50,7 +50,7 @@ class Trainer:
         d = {f"param.{k}": np.asarray(v.numpy()) for k, v in self.params.items()}
         d["layers"] = self.layers
         blob = {"it": self.it, "rng": self.rng.bit_generator.state, "history": self.history, "order": self._order,
-                "optim": self.optim.state_dict(), "strategy": (self.stage.strategy.grad_acc, self.stage.strategy.count),
+                "optim": self.optim.state_dict(), "strategy": self.stage.strategy.stats,
                 "dataset": self.stage.dataset_id}
         d["state"] = np.frombuffer(pickle.dumps(blob), np.uint8)
         tmp = self.run / "checkpoint.tmp.npz"
@@ -74,7 +74,7 @@ class Trainer:
         self.it, self.history, self._order = blob["it"], blob["history"], blob["order"]
         self.rng.bit_generator.state = blob["rng"]
         self.optim.load_state_dict(blob["optim"])
-        self.stage.strategy.grad_acc, self.stage.strategy.count = blob["strategy"]
+        self.stage.strategy.stats = blob["strategy"]
 
     # ---- loop ------------------------------------------------------------------------------------------
     def _next_view(self):
