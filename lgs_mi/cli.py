@@ -23,9 +23,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, help="Dr.Jit CPU threads (default: all cores)")
     sub = p.add_subparsers(dest="command", required=True)
 
-    d = sub.add_parser("demo", help="cross-check the renderer, render the built-in scene, fit it; write a report")
+    d = sub.add_parser("demo", help="run everything that exists on the built-in scene (renderer cross-check, "
+                                    "surfel renders, smoke fit, dataset, stage 1, mesh) and write a report")
     d.add_argument("-o", "--out", default="runs/demo", help="output folder (default: runs/demo)")
-    d.add_argument("--quick", action="store_true", help="smaller scene and one validation seed (about a minute)")
+    d.add_argument("--quick", action="store_true", help="smaller scenes, one validation seed, the tiny dataset")
     d.add_argument("--config", help="demo scene YAML (default: scenes/demo.yaml when present)")
 
     v = sub.add_parser("validate", help="cross-checks")
