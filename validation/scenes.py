@@ -27,10 +27,6 @@ def _camera(rng, size=(32, 28), dist=2.5):
     return Camera.look_at(eye, rng.normal(0, 0.02, 3), width=size[0], height=size[1], fov_y_deg=40)
 
 
-def _quat_from_normal(normals, rng):
-    return quats_from_normals(np.asarray(normals, dtype=np.float64), rng)
-
-
 def _part(rng, means, quats, scales, opac, sh_deg=0, layer=0):
     n = len(means)
     sh = np.zeros((n, (sh_deg + 1) ** 2, 3))
@@ -60,7 +56,7 @@ def tilted_grazing(seed):
     ortho = np.cross(view, rng.normal(size=(n, 3)))
     ortho /= np.linalg.norm(ortho, axis=1, keepdims=True)
     normals = np.cos(theta)[:, None] * (-view) + np.sin(theta)[:, None] * ortho
-    p = _part(rng, means, _quat_from_normal(normals, rng), rng.uniform(0.04, 0.14, (n, 2)),
+    p = _part(rng, means, quats_from_normals(normals, rng), rng.uniform(0.04, 0.14, (n, 2)),
               rng.uniform(0.3, 0.95, n))
     return Scene("tilted_grazing", [p], cam, {}, "normals 55-89.5 degrees from the view ray")
 
@@ -73,7 +69,7 @@ def dense_overlap(seed):
     depth = np.linspace(-0.3, 0.3, n) + rng.normal(0, 0.004, n)
     means = depth[:, None] * fwd[None] + rng.normal(0, 0.02, (n, 3))
     normals = -fwd[None] + rng.normal(0, 0.25, (n, 3))
-    p = _part(rng, means, _quat_from_normal(normals, rng), rng.uniform(0.12, 0.25, (n, 2)),
+    p = _part(rng, means, quats_from_normals(normals, rng), rng.uniform(0.12, 0.25, (n, 2)),
               rng.uniform(0.08, 0.25, n))
     return Scene("dense_overlap", [p], cam, {"K": 8, "max_steps": 64}, "48 stacked translucent surfels, K = 8 (saturates)")
 
@@ -107,7 +103,7 @@ def facing_away(seed):
     means[0] = 0.3 * cam.forward  # in front of the rest, on the optical axis
     normals = rng.normal(size=(n, 3))
     normals[0] = means[0] - cam.center  # normal points exactly away from the camera
-    p = _part(rng, means, _quat_from_normal(normals, rng), rng.uniform(0.05, 0.12, (n, 2)),
+    p = _part(rng, means, quats_from_normals(normals, rng), rng.uniform(0.05, 0.12, (n, 2)),
               rng.uniform(0.3, 0.9, n))
     p["log_scales"][0] = np.log([0.15, 0.1])
     return Scene("facing_away", [p], cam, {}, "surfel 0 faces exactly away (dual-sided)")

@@ -64,6 +64,7 @@ def prepare_output(out: Path, digest: str, force: bool) -> None:
 
 def write_dataset(scan: LayeredScan, out_dir, rig: RigConfig, *, shading: str = "lit", force: bool = False,
                   spp_side: int = 3, progress=True) -> dict:
+    from PIL import Image
     out = Path(out_dir)
     digest = spec_hash(scan.spec, rig, shading)
     prepare_output(out, digest, force)
@@ -92,7 +93,6 @@ def write_dataset(scan: LayeredScan, out_dir, rig: RigConfig, *, shading: str = 
             v = full.render(cam, spp_side, shading, background=(0.0, 0.0, 0.0))
             name = cam.name
             save_png(tmp / "images" / f"{name}.png", _rgba(v))
-            from PIL import Image
             Image.fromarray(v.labels).save(tmp / "masks" / f"{name}.png")
             np.savez_compressed(tmp / "gt" / "depth" / f"{name}.npz", depth=v.depth)
             np.savez_compressed(tmp / "gt" / "normal" / f"{name}.npz", normal=v.normal)

@@ -81,7 +81,6 @@ class Stage1:
         return render(posed, camera, RenderOptions(K=self.cfg.K, background=bg, lowpass_extent=self.lowpass_extent))
 
     def step(self, it, params, layers, view, bg):
-        import drjit as dr
         import mitsuba as mi
 
         from ..losses import depth_distortion, dssim, l1, normal_consistency
@@ -100,7 +99,6 @@ class Stage1:
         out.stats_small = {"hits": out.stats["hits_per_hit_ray"],
                            "saturated": out.stats["saturated_fraction_of_hit_rays"],
                            "proxy_ms": out.stats["proxy_build_ms"]}
-        del dr
         return out, terms
 
     # ---- evaluation -----------------------------------------------------------------------------------
