@@ -2,9 +2,13 @@
 
 Voxel size = (subject bounding-box diagonal) / ``resolution`` (default 256: ~7 mm for a 1.9 m subject);
 truncation = 5 voxels (the 2DGS default ``sdf_trunc = 5·voxel``, recipe §3.5); expected depth (LayerGS's
-``depth_ratio = 0``), fused where the rendered alpha > 0.5 (2DGS zeroes depth outside the mask). Cameras: a
-sphere of ``views`` cameras around the canonical subject (3 elevations). Marching cubes (scikit-image) at level
-0 over voxels seen at least once; pymeshlab then drops components under 5 % of the largest and applies two
+``depth_ratio = 0``), fused where the rendered alpha > 0.5 (2DGS zeroes depth outside the mask). Pixels with
+alpha ≤ 0.5 count as free space (+1 for every voxel on their ray): without that, voxels seen only through
+background pixels stay unobserved. Voxels more than one truncation behind every surface are never observed
+and are left out of marching cubes (its ``mask``), as Open3D skips zero-weight voxels; filling them with +1
+instead makes a second, inner wall at the back of the truncation band (measured: 24 % of the vertices of a
+stage-1 mesh lay > 2 cm from the scan before this). Cameras: a sphere of ``views`` cameras around the
+canonical subject (3 elevations). pymeshlab then drops components under 5 % of the largest and applies two
 Taubin smoothing steps (λ 0.5, μ −0.53).
 """
 from __future__ import annotations
@@ -26,7 +30,7 @@ def fuse(depths, cameras, lo, hi, voxel: float, trunc: float):
         ok = (z > 0) & (x >= 0) & (x < cam.width) & (y >= 0) & (y < cam.height)
         d = np.zeros(len(pts), np.float32)
         d[ok] = depth[y[ok], x[ok]]
-        ok &= d > 0
+        d[ok & (d <= 0)] = np.inf          # background pixel: free space along the whole ray
         sdf = d - z
         ok &= sdf > -trunc
         s = np.clip(sdf / trunc, -1, 1)
@@ -37,8 +41,9 @@ def fuse(depths, cameras, lo, hi, voxel: float, trunc: float):
 
 def marching_cubes(tsdf, weights, origin, voxel):
     from skimage import measure
-    vol = np.where(weights > 0, tsdf, 1.0)
-    v, f, _, _ = measure.marching_cubes(vol, level=0.0, spacing=(voxel, voxel, voxel))
+    seen = weights > 0
+    vol = np.where(seen, tsdf, -1.0)   # unseen = behind every surface
+    v, f, _, _ = measure.marching_cubes(vol, level=0.0, spacing=(voxel, voxel, voxel), mask=seen)
     # with the TSDF positive outside, scikit-image's winding already gives outward normals (checked by the
     # sign of the enclosed volume in the tests)
     return v + origin, f
