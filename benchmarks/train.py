@@ -1,6 +1,8 @@
 """Stage-1 training benchmark: seconds per iteration and the share of each phase — surfel posing, proxy
-rebuild (the BVH is rebuilt every step because the surfels move), ray tracing (K-buffer record), compositing,
-losses, backward and optimizer — measured with a sync after each phase (medians over iterations). Not a test.
+rebuild (margin proxies, rebuilt when a surfel leaves its proxy or every ``proxy_max_age`` steps; pass
+``--set proxy_margin=0`` to rebuild every step), ray tracing (K-buffer record + depth re-sort), compositing,
+losses, backward and optimizer — measured with a sync after each phase (means over iterations, so the
+occasional rebuild is amortised). Not a test.
 
   .venv/bin/python benchmarks/train.py --data DATASET [--preset quick] [--iters 20] [--json FILE]
 """
@@ -36,7 +38,7 @@ def main(argv=None) -> int:
     from lgs_mi.render.composite import composite
     from lgs_mi.render.proxies import CACHE
     from lgs_mi.render.surfel_math import surfel_frame
-    from lgs_mi.render.tracer import record
+    from lgs_mi.render.tracer import record, resort
     from lgs_mi.train.config import stage1_config
     from lgs_mi.train.stage1 import Stage1
     from lgs_mi.train.trainer import Trainer
@@ -49,23 +51,29 @@ def main(argv=None) -> int:
         dr.sync_thread()
         return time.perf_counter()
 
-    phases = {k: [] for k in ("pose", "proxy_rebuild", "trace", "composite", "losses", "backward", "optimizer")}
+    phases = {k: [] for k in ("pose", "proxy_rebuild", "trace", "resort", "composite", "losses", "backward", "optimizer")}
     for k in tr.params.values():
         dr.enable_grad(k)
+    CACHE.clear()
+    builds = 0
     for it in range(a.iters + 2):
         v = stage.train[it % len(stage.train)]
-        opts = RenderOptions(K=cfg.K, background=(1.0, 1.0, 1.0), lowpass_extent=stage.lowpass_extent)
+        opts = RenderOptions(K=cfg.K, background=(1.0, 1.0, 1.0), lowpass_extent=stage.lowpass_extent,
+                             proxy_margin=cfg.proxy_margin, proxy_max_age=cfg.proxy_max_age)
         t0 = T()
         posed = stage.poser.pose_cloud(stage.cloud(tr.params, tr.layers))
         dr.eval(posed.means.array, posed.quats.array)
         t1 = T()
         S = surfel_frame(posed, v.camera, stage.lowpass_extent, opts.support_sigmas, None)
-        CACHE.clear()
-        px, _ = CACHE.get(S)
+        px, built = CACHE.get(S, opts.proxy_margin, opts.proxy_max_age)
+        builds += built
         t2 = T()
         o, d, pix = v.camera.rays()
         fwd = tuple(dr.opaque(mi.Float, float(x)) for x in v.camera.forward)
         kb = record(px.scene, S, o, d, pix, fwd, opts)
+        t2b = T()
+        if px.margin > 0 and not built:
+            kb, _ = resort(kb, S, o, d, pix, fwd, opts)
         t3 = T()
         c = composite(S, kb, o, d, pix, fwd, mi.Color3f(1, 1, 1), 1, opts)
         dr.eval(c["rgb"])
@@ -85,14 +93,16 @@ def main(argv=None) -> int:
         tr.params = tr.optim.step(tr.params)
         t7 = T()
         if it >= 2:
-            for k, (x, y) in zip(phases, ((t0, t1), (t1, t2), (t2, t3), (t3, t4), (t4, t5), (t5, t6), (t6, t7))):
+            for k, (x, y) in zip(phases, ((t0, t1), (t1, t2), (t2, t2b), (t2b, t3), (t3, t4), (t4, t5), (t5, t6), (t6, t7))):
                 phases[k].append(1e3 * (y - x))
-    med = {k: statistics.median(v) for k, v in phases.items()}
+    med = {k: statistics.mean(v) for k, v in phases.items()}
     total = sum(med.values())
     res = {"data": a.data, "preset": a.preset, "surfels": len(tr.layers), "resolution": [stage.train[0].camera.width,
                                                                                          stage.train[0].camera.height],
-           "ms_per_iteration": total, "phases_ms": med, "shares": {k: v / total for k, v in med.items()}}
-    print(f"{len(tr.layers)} surfels at {res['resolution'][0]}x{res['resolution'][1]}: {total:.0f} ms per iteration")
+           "ms_per_iteration": total, "phases_ms": med, "proxy_builds": builds, "iterations": a.iters + 2,
+           "proxy_margin": cfg.proxy_margin, "shares": {k: v / total for k, v in med.items()}}
+    print(f"{len(tr.layers)} surfels at {res['resolution'][0]}x{res['resolution'][1]}: {total:.0f} ms per iteration "
+          f"(proxy margin {cfg.proxy_margin}: {builds} builds in {a.iters + 2} iterations)")
     for k, v in med.items():
         print(f"  {k:14s} {v:7.1f} ms  {100 * v / total:5.1f} %")
     if a.json:

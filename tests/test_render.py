@@ -121,3 +121,67 @@ def test_bad_cloud_values_are_caught_before_tracing():
         render(c, CAM)
     with pytest.raises(ValueError, match="camera"):
         render(_cloud(), "not a camera")
+
+
+def _grads(cloud, opts):
+    means = mi.TensorXf(cloud.means)
+    dr.enable_grad(means)
+    c = SurfelCloud(means, cloud.quats, cloud.log_scales, cloud.opacity_logits, cloud.sh, cloud.layers)
+    out = render(c, CAM64, opts)
+    w = mi.TensorXf(np.random.default_rng(5).random(out.rgb.shape).astype(np.float32))
+    dr.backward(dr.sum(out.rgb * w, axis=None) + dr.sum(out.depth, axis=None))
+    return out, np.asarray(dr.grad(means).numpy())
+
+
+CAM64 = Camera.look_at([0, -2.5, 0.3], [0, 0, 0], width=64, height=48, fov_y_deg=40)
+
+
+def test_margin_proxies_are_reused_while_surfels_stay_inside_and_render_exactly():
+    """Training's margin reuse (stale proxies + exact re-evaluation + depth re-sort) equals a fresh exact build
+    for a cloud that moved by less than the margin, values and gradients; a larger move forces a rebuild.
+    (Rays that fill K are the exception: stale order picks which K hits are kept before the re-sort.)"""
+    base = _cloud(n=200, seed=7)
+    rng = np.random.default_rng(8)
+    moved = SurfelCloud.from_numpy(base.means.numpy() + rng.normal(0, 1e-3, (200, 3)),
+                                   base.quats.numpy() + rng.normal(0, 3e-3, (200, 4)),
+                                   base.log_scales.numpy() + 0.01, base.opacity_logits.numpy(),
+                                   rgb=None, sh=base.sh.numpy(), layer=0)
+    m = RenderOptions(K=128, proxy_margin=0.2, proxy_max_age=5)   # K large: no ray saturates (see below)
+    CACHE.clear()
+    assert render(base, CAM64, m).stats["proxy_built"]
+    fast, g_fast = _grads(moved, m)
+    assert fast.stats["proxy_reused"] and not fast.stats["proxy_built"] and fast.stats["saturated_rays"] == 0
+    CACHE.clear()
+    exact, g_exact = _grads(moved, RenderOptions(K=128))
+    assert exact.stats["proxy_built"]
+    # the one remaining difference: a ray stops once T < T_min (1e-4) in the order it traced, so the last few
+    # recorded hits of an opaque ray can differ; that changes pixels by O(T_min)
+    for k in ("rgb", "alpha", "depth", "normal", "distortion"):
+        d = np.abs(fast.numpy(k) - exact.numpy(k))
+        assert d.max() < 1e-3 and (d > 2e-6).mean() < 0.005, (k, d.max(), (d > 2e-6).mean())
+    rel = np.linalg.norm(g_fast - g_exact) / np.linalg.norm(g_exact)
+    assert rel < 1e-3, rel
+    # a move beyond the margin is not reused
+    far = SurfelCloud.from_numpy(base.means.numpy() + 0.05, base.quats.numpy(), base.log_scales.numpy(),
+                                 base.opacity_logits.numpy(), rgb=None, sh=base.sh.numpy(), layer=0)
+    CACHE.clear()
+    render(base, CAM64, m)
+    assert render(far, CAM64, m).stats["proxy_built"]
+
+
+def test_margin_reuse_resorts_hits_into_depth_order():
+    """Two coplanar-ish stacks swap depth order after a move smaller than the margin: the re-sort must give the
+    same image as an exact build (without it the stale order composites the wrong surfel in front)."""
+    q = np.array([[np.cos(0.7), np.sin(0.7), 0, 0]] * 2)   # planes facing the camera roughly
+    base = SurfelCloud.from_numpy(np.array([[0, 0, 0.0], [0, 0.002, 0.0]]), q, np.log(np.full((2, 2), 0.2)),
+                                  np.array([3.0, 3.0]), rgb=np.array([[1, 0, 0], [0, 0, 1.0]]), layer=0)
+    moved = SurfelCloud.from_numpy(np.array([[0, 0.004, 0.0], [0, 0.002, 0.0]]), q, np.log(np.full((2, 2), 0.2)),
+                                   np.array([3.0, 3.0]), rgb=np.array([[1, 0, 0], [0, 0, 1.0]]), layer=0)
+    m = RenderOptions(proxy_margin=0.2, proxy_max_age=5)
+    CACHE.clear()
+    render(base, CAM64, m)
+    fast = render(moved, CAM64, m)
+    assert fast.stats["proxy_reused"] and fast.stats["resorted_rays"] > 0
+    CACHE.clear()
+    exact = render(moved, CAM64, RenderOptions())
+    np.testing.assert_allclose(fast.numpy("rgb"), exact.numpy("rgb"), atol=2e-6)

@@ -146,7 +146,7 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None) -> Rend
     from .composite import composite
     from .proxies import CACHE
     from .surfel_math import surfel_frame
-    from .tracer import record
+    from .tracer import record, resort
 
     opts = options or RenderOptions()
     opts.validate()
@@ -173,11 +173,14 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None) -> Rend
     dr.enable_grad(probe)
     floor = _lowpass_floor(cloud, camera, opts)
     S = surfel_frame(cloud, camera, floor, opts.support_sigmas, probe)
-    proxy, built = CACHE.get(S)
+    proxy, built = CACHE.get(S, opts.proxy_margin, opts.proxy_max_age)
 
     o, d, pix = camera.rays()
     fwd = tuple(dr.opaque(mi.Float, float(v)) for v in camera.forward)
     kb = record(proxy.scene, S, o, d, pix, fwd, opts)
+    resorted = 0
+    if proxy.margin > 0 and not built:
+        kb, resorted = resort(kb, S, o, d, pix, fwd, opts)
     R = camera.width * camera.height
     has_hits = dr.width(kb.rays) > 0
 
@@ -227,6 +230,8 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None) -> Rend
         "K": int(opts.K),
         "proxy_built": bool(built),
         "proxy_build_ms": proxy.build_ms if built else 0.0,
+        "proxy_reused": bool(proxy.margin > 0 and not built),
+        "resorted_rays": resorted,
         "lowpass_extent": floor,
     }
     return RenderOutput(tensor(rgb, 3), tensor(fields["alpha"], 1), tensor(fields["depth"], 1),

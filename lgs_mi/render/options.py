@@ -26,6 +26,9 @@ class RenderOptions:
     dist_near / dist_far: the NDC-like depth mapping of the 2DGS distortion, m = f/(f−n)·(1 − n/z).
     num_labels: channels of the label image (default: max layer label + 1).
     check_finite: reject NaN/inf parameters before tracing (one reduction per parameter).
+    proxy_margin / proxy_max_age: training speed-up; with margin m > 0 the proxies are built (1 + m) times larger
+        and reused for up to ``proxy_max_age`` renders while the moved surfels stay inside them (``proxies``
+        docstring); hits are still evaluated exactly and re-sorted by depth. 0 (default) = exact proxies.
     seed: seed for ``background="random"``.
     """
 
@@ -46,6 +49,8 @@ class RenderOptions:
     num_labels: Optional[int] = None
     check_finite: bool = True
     seed: int = 0
+    proxy_margin: float = 0.0
+    proxy_max_age: int = 20
 
     def validate(self) -> None:
         if int(self.K) != self.K or self.K < 1:
@@ -75,5 +80,7 @@ class RenderOptions:
             bg = list(self.background)
             if len(bg) != 3 or not all(math.isfinite(float(v)) for v in bg):
                 raise ValueError(f"RenderOptions.background: expected 3 finite values, got {self.background!r}")
+        if not (0 <= self.proxy_margin <= 1) or int(self.proxy_max_age) != self.proxy_max_age or self.proxy_max_age < 0:
+            raise ValueError("RenderOptions.proxy_margin/proxy_max_age: need 0 <= margin <= 1 and an integer age >= 0")
         if self.num_labels is not None and (int(self.num_labels) != self.num_labels or self.num_labels < 1):
             raise ValueError("RenderOptions.num_labels: must be None or a positive integer")

@@ -9,6 +9,16 @@ Embree (llvm) / OptiX (cuda) rebuild the whole BVH on every update (no refit in 
 than a render at 100k surfels on 2 cores. ``ProxyCache`` therefore keeps the last few proxy scenes and reuses one
 whenever the proxy vertices it would build are bit-identical (parameters unchanged), so repeated views of an
 unchanged cloud — evaluation, validation, several cameras per step — pay for one build only.
+
+**Margin reuse** (training; ``RenderOptions.proxy_margin`` m > 0, DESIGN cost model). Proxies are then built with
+half-extents (1 + m)·E and reused while the cloud moves, as long as (i) the surfel count is unchanged, (ii) the
+entry is younger than ``proxy_max_age`` renders and (iii) every corner c of every surfel's *current* quad stays
+inside its stale quad's slab: |⟨c − p₀, t_u0⟩| + 2|⟨c − p₀, n₀⟩| ≤ (1 + m)·E_u0 (same for v). The factor 2 keeps
+the current support reachable for rays up to 63° from the stale normal; beyond that a surfel near its support edge
+can be missed until the next rebuild (its α there is small). The proxies only nominate candidates: every hit is
+evaluated exactly from the current parameters, and the recorded hits are re-sorted by their exact depth per ray
+(``tracer.resort``) because stale planes may order two nearby surfels differently. Exact rendering (margin 0)
+never reuses a moved cloud.
 """
 from __future__ import annotations
 
@@ -20,8 +30,8 @@ import mitsuba as mi
 from .surfel_math import SurfelFrame
 
 
-def proxy_vertices(S: SurfelFrame) -> mi.Float:
-    """Flat (4N·3) vertex positions of the proxy quads, detached."""
+def proxy_vertices(S: SurfelFrame, scale: float = 1.0) -> mi.Float:
+    """Flat (4N·3) vertex positions of the proxy quads (half-extents ``scale``·E), detached."""
     n = dr.width(S.p)
     j = dr.arange(mi.UInt32, 4 * n)
     k = j // 4
@@ -29,7 +39,7 @@ def proxy_vertices(S: SurfelFrame) -> mi.Float:
     su = dr.select((c == 1) | (c == 2), 1.0, -1.0)
     sv = dr.select(c >= 2, 1.0, -1.0)
     g = lambda a: dr.gather(type(a), dr.detach(a), k)
-    p, tu, tv, e = g(S.p), g(S.tu), g(S.tv), g(S.extent)
+    p, tu, tv, e = g(S.p), g(S.tu), g(S.tv), g(S.extent) * scale
     v = p + tu * (su * e.x) + tv * (sv * e.y)
     return dr.ravel(v)
 
@@ -46,7 +56,7 @@ def proxy_faces(n: int) -> mi.UInt32:
 class ProxyScene:
     """A Mitsuba scene holding the proxy mesh of one set of surfels."""
 
-    def __init__(self, vertices: mi.Float, n: int):
+    def __init__(self, vertices: mi.Float, n: int, frame: SurfelFrame | None = None, margin: float = 0.0):
         t0 = time.perf_counter()
         mesh = mi.Mesh("surfels", 4 * n, 2 * n, has_vertex_normals=False, has_vertex_texcoords=False)
         params = mi.traverse(mesh)
@@ -56,6 +66,10 @@ class ProxyScene:
         self.scene = mi.load_dict({"type": "scene", "surfels": mesh})
         self.vertices = vertices
         self.n = n
+        self.margin = margin
+        self.age = 0
+        # the frame the quads were built from (margin entries only): p, t_u, t_v, n, (1 + m)·E
+        self.frame = None if frame is None else (frame.p, frame.tu, frame.tv, frame.n, frame.extent * (1 + margin))
         dr.sync_thread()
         self.build_ms = 1e3 * (time.perf_counter() - t0)
 
@@ -68,16 +82,32 @@ class ProxyCache:
         self.entries: list[ProxyScene] = []
         self.builds = 0
         self.hits = 0
+        self.reuses = 0
 
-    def get(self, S: SurfelFrame) -> tuple[ProxyScene, bool]:
+    def get(self, S: SurfelFrame, margin: float = 0.0, max_age: int = 0) -> tuple[ProxyScene, bool]:
+        """(proxy scene, built now). Exact match first; with ``margin`` > 0 a moved cloud may reuse the newest
+        margin entry that still contains it (module docstring)."""
         n = dr.width(S.p)
         verts = proxy_vertices(S)
         dr.eval(verts)
         for i, e in enumerate(self.entries):
-            if e.n == n and bool(dr.all(e.vertices == verts)):
+            if e.n == n and e.margin == 0 and bool(dr.all(e.vertices == verts)):
                 self.entries.insert(0, self.entries.pop(i))
                 self.hits += 1
                 return e, False
+        if margin > 0:
+            for i, e in enumerate(self.entries):
+                if e.margin == margin and e.n == n and e.age < max_age and contains(e.frame, verts, n):
+                    e.age += 1
+                    self.entries.insert(0, self.entries.pop(i))
+                    self.reuses += 1
+                    return e, False
+            e = ProxyScene(proxy_vertices(S, 1 + margin), n, S.detached(), margin)
+            self.builds += 1
+            self.entries = [x for x in self.entries if x.margin != margin]   # one margin entry at a time
+            self.entries.insert(0, e)
+            del self.entries[self.capacity:]
+            return e, True
         e = ProxyScene(verts, n)
         self.builds += 1
         self.entries.insert(0, e)
@@ -86,6 +116,19 @@ class ProxyCache:
 
     def clear(self) -> None:
         self.entries.clear()
+
+
+def contains(frame, verts: mi.Float, n: int) -> bool:
+    """Every corner of the current quads (flat ``verts``) lies in the slab of its stale margin quad."""
+    p0, tu0, tv0, n0, e0 = frame
+    k = dr.arange(mi.UInt32, 4 * n) // 4
+    g = lambda a: dr.gather(type(a), a, k)
+    c = dr.unravel(mi.Point3f, verts)
+    r = c - g(p0)
+    off = 2.0 * dr.abs(dr.dot(r, g(n0)))
+    e = g(e0)
+    ok = (dr.abs(dr.dot(r, g(tu0))) + off <= e.x) & (dr.abs(dr.dot(r, g(tv0))) + off <= e.y)
+    return bool(dr.all(ok))
 
 
 CACHE = ProxyCache()

@@ -84,3 +84,33 @@ def record(scene: mi.Scene, S: SurfelFrame, o: mi.Point3f, d: mi.Vector3f, pix: 
         dr.eval(ids)
         casts = int(dr.sum(it)[0])
     return KBuffer(ids, rays, block, count, saturated, cut, casts)
+
+
+def resort(kb: KBuffer, S: SurfelFrame, o: mi.Point3f, d: mi.Vector3f, pix: mi.Point2f, fwd: tuple,
+           opts) -> tuple[KBuffer, int]:
+    """Put each ray's recorded hits in exact depth order (needed after tracing stale margin proxies, see
+    ``proxies``); returns the K-buffer and the number of rays that were out of order. Rows already in order
+    are left as they are; the others are sorted on the host (stable, empty slots last)."""
+    import numpy as np
+    if dr.width(kb.rays) == 0 or kb.block < 2:
+        return kb, 0
+    with dr.suspend_grad():
+        Sd = S.detached()
+        B = kb.block
+        slot = dr.arange(mi.UInt32, dr.width(kb.ids))
+        ray = dr.gather(mi.UInt32, kb.rays, slot // B)
+        valid = kb.ids != INVALID
+        ids = dr.select(valid, kb.ids, 0)
+        he = eval_hits(Sd, ids, valid, dr.gather(mi.Point3f, o, ray), dr.gather(mi.Vector3f, d, ray),
+                       dr.gather(mi.Point2f, pix, ray), fwd, opts)
+        z = dr.select(valid, he.z, 1e30)
+        dr.eval(z)
+    zn = np.asarray(z.numpy()).reshape(-1, B)
+    bad = np.nonzero((np.diff(zn, axis=1) < 0).any(1))[0]
+    if len(bad) == 0:
+        return kb, 0
+    idn = np.asarray(kb.ids.numpy()).reshape(-1, B).copy()
+    order = np.argsort(zn[bad], axis=1, kind="stable")
+    idn[bad] = np.take_along_axis(idn[bad], order, 1)
+    return KBuffer(mi.UInt32(idn.ravel()), kb.rays, kb.block, kb.hits, kb.saturated, kb.out_of_steps,
+                   kb.casts), int(len(bad))
