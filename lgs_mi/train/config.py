@@ -50,9 +50,13 @@ class Stage1Config:
     preset: str = "default"
     iterations: int = 3000
     surfels: int = 30000
+    init_sigma: float = 0.7            # initial σ in units of the mean spacing sqrt(area / surfels)
+    init_opacity: float = 0.5
     views_per_step: int = 1
     resolution_scale: float = 1.0      # train on images downscaled by this factor (1 = dataset resolution)
     K: int = 32
+    proxy_margin: float = 0.1          # training renders reuse (1 + margin)-sized proxies (lgs_mi.render.proxies)
+    proxy_max_age: int = 20            # ... for at most this many iterations before a rebuild
     background: str = "random"         # 'white', 'black' or 'random' (per step)
     sh_degree: int = 0
     lr: LearningRates = field(default_factory=LearningRates)

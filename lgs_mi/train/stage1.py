@@ -4,7 +4,8 @@ Surfels are sampled by area on the canonical Anny body (recipe §1.7: LayerGS sa
 oriented along the surface normal, σ = 0.7·sqrt(area / N), opacity 0.5, grey. Each iteration poses them into the
 observed pose with the skinning grid and renders one training view. Loss (recipe §3.4, 2DGS):
 0.8·L1 + 0.2·(1 − SSIM) on the image composited over the step's background, plus λ_dist·distortion after
-``distortion_from`` and λ_normal·normal consistency after ``normal_from``, both inside the subject's mask.
+``distortion_from`` and λ_normal·normal consistency after ``normal_from``, both summed inside the subject's mask
+and divided by the pixel count (2DGS's image mean).
 Guidance (SDS) comes with the diffusion issue: the hook is ``Stage1.extra_terms``, empty here.
 """
 from __future__ import annotations
@@ -53,11 +54,12 @@ class Stage1:
         n = int(self.cfg.surfels)
         pts, fid = trimesh.sample.sample_surface(m, n, seed=int(rng.integers(1 << 31)))
         nrm = m.face_normals[fid]
-        sigma = 0.7 * np.sqrt(m.area / n)
+        sigma = self.cfg.init_sigma * np.sqrt(m.area / n)
+        logit = np.log(self.cfg.init_opacity / (1 - self.cfg.init_opacity))
         f32 = lambda a: mi.TensorXf(np.ascontiguousarray(a, np.float32))
         sh = np.zeros((n, (self.cfg.sh_degree + 1) ** 2, 3))
         params = {"means": f32(pts), "quats": f32(quats_from_normals(nrm, rng)),
-                  "log_scales": f32(np.full((n, 2), np.log(sigma))), "opacity_logits": f32(np.zeros(n)),
+                  "log_scales": f32(np.full((n, 2), np.log(sigma))), "opacity_logits": f32(np.full(n, logit)),
                   "sh": f32(sh)}
         self.strategy.reset_stats(n)
         return params, np.zeros(n, np.int64)
@@ -75,10 +77,14 @@ class Stage1:
             self._targets[view.name] = (mi.TensorXf(view.rgb), mi.TensorXf(view.alpha))
         return self._targets[view.name]
 
-    def render(self, params, layers, camera, bg):
+    def render(self, params, layers, camera, bg, exact: bool = False):
+        """Pose and render; training renders reuse margin proxies, ``exact`` ones (evaluation) never do."""
         from ..render import RenderOptions, render
         posed = self.poser.pose_cloud(self.cloud(params, layers))
-        return render(posed, camera, RenderOptions(K=self.cfg.K, background=bg, lowpass_extent=self.lowpass_extent))
+        c = self.cfg
+        return render(posed, camera, RenderOptions(K=c.K, background=bg, lowpass_extent=self.lowpass_extent,
+                                                   proxy_margin=0.0 if exact else c.proxy_margin,
+                                                   proxy_max_age=c.proxy_max_age))
 
     def step(self, it, params, layers, view, bg):
         import mitsuba as mi
@@ -90,15 +96,19 @@ class Stage1:
         target = rgb_t * a_t + bgt * (1.0 - a_t)
         L = self.cfg.loss
         terms = {"l1": L.l1 * l1(out.rgb, target), "dssim": L.dssim * dssim(out.rgb, target)}
+        # geometric terms: summed inside the mask, divided by all pixels (2DGS takes the mean over the image of
+        # terms that vanish off the subject), so their weights mean what they mean in 2DGS
+        cover = float(view.alpha.mean())
         if L.distortion and it >= L.distortion_from:
-            terms["distortion"] = L.distortion * depth_distortion(out.distortion, a_t)
+            terms["distortion"] = (L.distortion * cover) * depth_distortion(out.distortion, a_t)
         if L.normal and it >= L.normal_from:
-            terms["normal"] = L.normal * normal_consistency(out.normal, out.depth, out.alpha, view.camera, a_t)
+            terms["normal"] = (L.normal * cover) * normal_consistency(out.normal, out.depth, out.alpha, view.camera,
+                                                                      a_t)
         for hook in self.extra_terms:
             terms.update(hook(it, out, view))
         out.stats_small = {"hits": out.stats["hits_per_hit_ray"],
                            "saturated": out.stats["saturated_fraction_of_hit_rays"],
-                           "proxy_ms": out.stats["proxy_build_ms"]}
+                           "residual_T": out.stats["residual_T_mean"], "proxy_ms": out.stats["proxy_build_ms"]}
         return out, terms
 
     # ---- evaluation -----------------------------------------------------------------------------------
@@ -110,7 +120,7 @@ class Stage1:
         rows = []
         with dr.suspend_grad():
             for v in self.test:
-                o = self.render(params, layers, v.camera, (1.0, 1.0, 1.0))
+                o = self.render(params, layers, v.camera, (1.0, 1.0, 1.0), exact=True)
                 pred = np.clip(o.numpy("rgb"), 0, 1)
                 gt = v.rgb * v.alpha + (1 - v.alpha)
                 mask = (v.alpha > 0.5).astype(np.float64)
@@ -150,14 +160,21 @@ def run_stage1(data_dir, run_dir, cfg: Stage1Config, resume: bool = False, progr
     cloud.save_ply(run / "surfels_canonical.ply")
     stage.poser.pose_cloud(cloud).save_ply(run / "surfels_posed.ply")
     _plot(run / "loss.png", tr.history, evals)
+    from ..body.figures import canonical_figure, grid_posing_error
+    grid_err = grid_posing_error(stage.can, stage.obs, stage.poser)
+    canonical_figure(stage.can, stage.obs, run / "canonical.png")
     metrics = {"final": final, "evals": evals, "surfels": int(len(tr.layers)), "seconds": time.perf_counter() - t0,
-               "iterations": tr.it, "preset": cfg.preset}
+               "iterations": tr.it, "preset": cfg.preset, "grid_posing_error": grid_err}
     write_json(run / "metrics.json", metrics)
     rep = HtmlReport(f"lgs-mi stage 1: {Path(data_dir).name}")
     m = final["mean"]
     rep.p(f"preset {cfg.preset}, {tr.it} iterations, {len(tr.layers)} surfels; held-out PSNR {m['psnr']:.2f} dB "
           f"(masked {m['psnr_masked']:.2f} dB), SSIM {m['ssim']:.4f} (masked {m['ssim_masked']:.4f})")
     rep.images([run / "loss.png"], run, ["loss and held-out PSNR"], width=480)
+    rep.p(f"Canonical pose (blue, front and side) and the observed pose (grey). Canonical body vertices posed "
+          f"through the {cfg.grid_resolution}-voxel skinning grid land {grid_err['mean_mm']:.2f} mm (mean), "
+          f"{grid_err['max_mm']:.2f} mm (max) from the observed body mesh.")
+    rep.images([run / "canonical.png"], run, ["canonical | observed"], width=880)
     rep.table(["view", "PSNR", "SSIM", "PSNR masked", "SSIM masked"],
               [[r["view"], r["psnr"], r["ssim"], r["psnr_masked"], r["ssim_masked"]] for r in final["views"]])
     rep.images(sorted((run / "eval").glob("*.png")), run, [p.stem + ": GT | render | 4×|error|"
