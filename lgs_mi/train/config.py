@@ -13,7 +13,10 @@ from pathlib import Path
 
 @dataclass
 class LearningRates:
-    """3DGS/2DGS rates (recipe §3.4); position rate scaled by the subject's extent and decayed log-linearly."""
+    """3DGS/2DGS rates (recipe §3.4); the position rate is scaled as in 3DGS by ``spatial_lr_scale`` (1.1 × the
+    camera rig's radius; it was the subject's half-diagonal, ~4× smaller, which left silhouettes a pixel off after
+    the quick preset's iterations: +1.0 dB held-out masked PSNR with the 3DGS scale, one run) and decayed
+    log-linearly."""
     position_init: float = 1.6e-4
     position_final: float = 1.6e-6
     sh: float = 0.0025
@@ -70,11 +73,16 @@ class Stage1Config:
 
 
 PRESETS = {
-    "quick": dict(iterations=600, surfels=8000, resolution_scale=0.5, eval_every=300, checkpoint_every=200,
-                  eval_views=6, densify=dict(start=150, stop=450, interval=75, opacity_reset_interval=100000,
-                                             max_surfels=30000),
-                  loss=dict(distortion_from=300, normal_from=400)),
-    "default": {},
+    # quick (measured on male_tshirt_trousers at 256², one run each): no densification — at 600-1,200
+    # iterations it added surfels faster than they settled (held-out masked PSNR fell from 26.4 to 10.9 dB at
+    # 128²); SH rate 4× 3DGS's for the short schedule; geometric terms late (each costs ~0.5 dB of PSNR)
+    "quick": dict(iterations=900, surfels=8000, resolution_scale=1.0, eval_every=300, checkpoint_every=300,
+                  eval_views=6, lr=dict(sh=0.01), densify=dict(start=0, stop=0),
+                  loss=dict(distortion_from=450, normal_from=600)),
+    # default: the same, longer, with 2DGS densification while the cloud is young and no opacity reset
+    "default": dict(iterations=3000, surfels=16000, lr=dict(sh=0.005), eval_every=1000,
+                    densify=dict(start=500, stop=1500, interval=100, opacity_reset_interval=0, max_surfels=60000),
+                    loss=dict(distortion_from=1500, normal_from=2000)),
     "paper": dict(iterations=10000, surfels=300000, eval_every=2000, checkpoint_every=1000, eval_views=72,
                   densify=dict(start=500, stop=8000, interval=100), loss=dict(distortion_from=2000, normal_from=3000)),
 }

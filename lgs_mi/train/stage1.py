@@ -38,6 +38,9 @@ class Stage1:
         self.can, self.obs, self.grid, self.poser = canonical_setup(bm, ph, body["pose"], cfg.grid_resolution)
         ext = np.ptp(self.obs.vertices, 0)
         self.extent = float(np.linalg.norm(ext)) / 2
+        # 3DGS's spatial_lr_scale: 1.1 × the largest distance of a training camera from the cameras' centroid
+        cc = np.array([v.camera.center for v in self.train])
+        self.spatial_lr_scale = 1.1 * float(np.linalg.norm(cc - cc.mean(0), axis=1).max())
         cam0 = self.train[0].camera
         dist = float(np.linalg.norm(cam0.center - self.obs.vertices.mean(0)))
         self.lowpass_extent = (1 / np.sqrt(2)) * dist / cam0.fx

@@ -36,7 +36,8 @@ class Trainer:
         self.it = 0
         self.history: list = []
         lr = cfg.lr
-        self.pos_lr = exp_schedule(lr.position_init * stage.extent, lr.position_final * stage.extent, cfg.iterations)
+        sc = stage.spatial_lr_scale
+        self.pos_lr = exp_schedule(lr.position_init * sc, lr.position_final * sc, cfg.iterations)
         self.optim = Adam({k: getattr(lr, v) if v != "position" else self.pos_lr(0) for k, v in GROUP_LR.items()})
         self.params, self.layers = stage.init_params(self.rng)
         self._order: list = []
