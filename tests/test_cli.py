@@ -75,3 +75,24 @@ def test_scan_command_exports_and_refuses_to_overwrite(tmp_path, capsys):
     assert [l["label"] for l in info["layers"]] == [1, 3, 2]
     assert main(["scan", str(root / "scenes" / "tiny.yaml"), "-o", str(out)]) == 2
     assert "not empty" in capsys.readouterr().err
+
+
+def test_colmap_export_import_round_trip(tmp_path, capsys):
+    import json
+
+    import numpy as np
+
+    from lgs_mi.render import Camera
+    cams = [Camera.look_at([3 * np.sin(a), -3 * np.cos(a), 1.2], [0, 0, 1], width=80, height=60, fov_y_deg=40)
+            for a in np.linspace(0, 6, 8)]
+    tf = {"w": 80, "h": 60, "frames": [{**c.to_nerf(), "file_path": f"images/v{i}.png"} for i, c in enumerate(cams)]}
+    (tmp_path / "t.json").write_text(json.dumps(tf))
+    assert main(["colmap", "export", str(tmp_path / "t.json"), "-o", str(tmp_path / "m"), "--text"]) == 0
+    assert (tmp_path / "m" / "images.txt").is_file()
+    assert main(["colmap", "import", str(tmp_path / "m"), "-o", str(tmp_path / "back.json")]) == 0
+    back = json.loads((tmp_path / "back.json").read_text())
+    got = {f["file_path"]: np.array(f["transform_matrix"]) for f in back["frames"]}
+    for f in tf["frames"]:
+        assert np.allclose(got[f["file_path"]], f["transform_matrix"], atol=1e-9)
+    assert main(["colmap", "import", str(tmp_path), "-o", str(tmp_path / "x.json")]) == 2
+    assert "not a COLMAP model" in capsys.readouterr().err
