@@ -7,7 +7,9 @@ left foot inwards; about +X a negative angle swings a thigh forward, a positive 
 tilts the spine forward.
 
 A pose is given as a name from ``POSES``, ``random-<seed>`` (a plausible random pose), or a dict
-``{bone_label: [rx, ry, rz]}`` of rotation vectors in degrees (optionally with ``"base": <name>``).
+``{bone_label: [rx, ry, rz]}`` of rotation vectors in degrees (optionally with ``"base": <name>``, and
+``"translation": [x, y, z]`` in metres: the root bone's delta translation, i.e. the body's global offset — the
+body fit writes it).
 """
 from __future__ import annotations
 
@@ -73,6 +75,12 @@ def pose_rotations(pose) -> dict:
         for k, v in pose.items():
             if k == "base":
                 continue
+            if k == "translation":
+                t = np.asarray(v, dtype=np.float64)
+                if t.shape != (3,) or not np.all(np.isfinite(t)):
+                    raise ValueError(f"pose translation: expected [x, y, z] in metres, got {v!r}")
+                out[k] = t.tolist()
+                continue
             v = np.asarray(v, dtype=np.float64)
             if v.shape != (3,) or not np.all(np.isfinite(v)):
                 raise ValueError(f"pose bone {k!r}: expected a rotation vector [rx, ry, rz] in degrees, got {v.tolist()}")
@@ -84,6 +92,7 @@ def pose_rotations(pose) -> dict:
 def pose_parameters(pose, bone_labels) -> np.ndarray:
     """(B,4,4) local-ref pose deltas for Anny's bones; unknown bone names raise ValueError."""
     rots = pose_rotations(pose)
+    trans = rots.pop("translation", None)
     index = {b: i for i, b in enumerate(bone_labels)}
     unknown = sorted(set(rots) - set(index))
     if unknown:
@@ -91,4 +100,6 @@ def pose_parameters(pose, bone_labels) -> np.ndarray:
     P = np.tile(np.eye(4), (len(bone_labels), 1, 1))
     for b, rv in rots.items():
         P[index[b], :3, :3] = rotvec_matrix(rv)
+    if trans is not None:
+        P[index[bone_labels[0]], :3, 3] = trans      # bone 0 is Anny's root
     return P
