@@ -7,6 +7,9 @@
   lgs-mi scan SCENE.yaml -o DIR        lgs-mi render SCAN -o DIR [--res N] [--up z|y]
   lgs-mi train stage1 --data DIR -o RUN [--preset quick|default|paper] [--set k=v ...] [--resume]
   lgs-mi mesh RUN [--resolution N] [--threshold M]
+  lgs-mi photos DATASET -o DIR [--background room|white]
+  lgs-mi colmap sfm IMAGES -o DIR [--masks DIR] [--intrinsics FX FY CX CY] [--peak-threshold P] [--gt transforms.json]
+  lgs-mi colmap import MODEL -o transforms.json      lgs-mi colmap export transforms.json -o MODEL [--text]
   lgs-mi info
 """
 from __future__ import annotations
@@ -82,6 +85,33 @@ def _parser() -> argparse.ArgumentParser:
     me.add_argument("--resolution", type=int, default=256, help="voxels along the subject's diagonal")
     me.add_argument("--threshold", type=float, default=0.015, help="garment surfel distance to the garment mesh (m)")
 
+    ph = sub.add_parser("photos", help="a dataset's training views as a capture: RGB photos + masks, cameras "
+                                       "withheld (gt_transforms.json is kept for evaluation only)")
+    ph.add_argument("dataset", help="dataset folder (lgs-mi dataset)")
+    ph.add_argument("-o", "--out", required=True)
+    ph.add_argument("--background", choices=["room", "white"], default="room",
+                    help="static textured room behind the subject (default) or white")
+
+    co = sub.add_parser("colmap", help="cameras from photos with COLMAP; COLMAP model import/export")
+    cos = co.add_subparsers(dest="what", required=True)
+    cs = cos.add_parser("sfm", help="structure from motion over a folder of RGB images")
+    cs.add_argument("images", help="folder of PNG/JPEG images (one subject, static, many views)")
+    cs.add_argument("-o", "--out", required=True, help="output folder: transforms.json, sparse/, sfm.json")
+    cs.add_argument("--masks", help="label maps (same names); used only with --use-masks")
+    cs.add_argument("--use-masks", action="store_true", help="restrict features to the subject (usually worse)")
+    cs.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"),
+                    help="known pinhole intrinsics, kept fixed (recommended when known)")
+    cs.add_argument("--peak-threshold", type=float, default=0.002, help="SIFT peak threshold (default 0.002)")
+    cs.add_argument("--mapper", choices=["incremental", "global"], default="incremental")
+    cs.add_argument("--gt", help="GT transforms.json (e.g. photos/gt_transforms.json): report camera errors")
+    ci = cos.add_parser("import", help="COLMAP model (binary or text) -> transforms.json")
+    ci.add_argument("model", help="COLMAP sparse model folder")
+    ci.add_argument("-o", "--out", required=True, help="transforms.json to write")
+    ce = cos.add_parser("export", help="transforms.json -> COLMAP model")
+    ce.add_argument("transforms", help="transforms.json")
+    ce.add_argument("-o", "--out", required=True, help="model folder to write")
+    ce.add_argument("--text", action="store_true", help="text model instead of binary")
+
     sub.add_parser("info", help="print the backend, LLVM and package versions")
     return p
 
@@ -104,6 +134,61 @@ def main(argv=None) -> int:
             raise
         print(f"lgs-mi: stopped: {e}", file=sys.stderr)
         return 3
+
+
+def _cmd_photos(args) -> int:
+    from .dataset.photos import export_photos
+    s = export_photos(args.dataset, args.out, args.background)
+    print(f"wrote {s['images']} photos ({s['background']} background) to {args.out}")
+    return 0
+
+
+def _cmd_colmap(args) -> int:
+    import json
+
+    from .dataset import colmap as C
+    if args.what == "import":
+        tf = C.import_colmap_to_transforms(args.model, args.out)
+        print(f"wrote {args.out}: {len(tf['frames'])} cameras")
+        return 0
+    if args.what == "export":
+        C.export_transforms_to_colmap(args.transforms, args.out, binary=not args.text)
+        print(f"wrote COLMAP model {args.out}")
+        return 0
+    out = Path(args.out)
+    opts = C.SfMOptions(peak_threshold=args.peak_threshold, intrinsics=tuple(args.intrinsics) if args.intrinsics
+                        else None, use_masks=args.use_masks, mapper=args.mapper, threads=args.threads or 2)
+    try:
+        r = C.run_sfm(args.images, out / "work", opts, mask_dir=args.masks)
+    except C.SfMError as e:
+        print(f"lgs-mi: colmap: {e}", file=sys.stderr)
+        return 4
+    rep = r.summary()
+    rep["rig_problems"] = C.check_rig(r.cameras)
+    if args.gt:
+        gt = C.transforms_cameras(json.loads(Path(args.gt).read_text()))
+        e = C.camera_errors(r.cameras, gt)
+        rep["gt_errors"] = {k: v for k, v in e.items() if k != "per_image"}
+        rep["gt_per_image"] = e["per_image"]
+    C.write_colmap_model(r.cameras, out / "sparse")
+    (out / "transforms.json").write_text(json.dumps(C.cameras_to_transforms(r.cameras,
+                                                                            str(Path(args.images).resolve()) + "/"),
+                                                    indent=1))
+    (out / "sfm.json").write_text(json.dumps(rep, indent=1))
+    print(f"registered {rep['registered']}/{rep['images']} images, {rep['points3D']} points, mean reprojection "
+          f"error {rep['mean_reprojection_error_px']:.2f} px")
+    if r.failed:
+        print(f"  not registered: {', '.join(r.failed[:12])}{' ...' if len(r.failed) > 12 else ''}")
+    for p in rep["rig_problems"]:
+        print(f"  rig check: {p}")
+    if args.gt:
+        g = rep["gt_errors"]
+        print(f"  against GT: rotation {g['rotation_deg_median']:.3f}° median / {g['rotation_deg_max']:.3f}° max, "
+              f"centre {100 * g['centre_rel_median']:.2f} % / {100 * g['centre_rel_max']:.2f} % of the camera "
+              f"distance; wrong (>5° or >5 %): {len(g['wrong'])}")
+    print(f"wrote {out / 'transforms.json'} (COLMAP frame), {out / 'sparse'}, {out / 'sfm.json'}")
+    ok = not r.failed and not rep["rig_problems"]
+    return 0 if ok else 5
 
 
 def _cmd_demo(args) -> int:
@@ -249,7 +334,8 @@ def _cmd_info(args) -> int:
 
 
 _COMMANDS = {"demo": _cmd_demo, "validate": _cmd_validate, "view": _cmd_view, "dataset": _cmd_dataset,
-             "scan": _cmd_scan, "render": _cmd_render_scan, "train": _cmd_train, "mesh": _cmd_mesh, "info": _cmd_info}
+             "scan": _cmd_scan, "render": _cmd_render_scan, "train": _cmd_train, "mesh": _cmd_mesh,
+             "photos": _cmd_photos, "colmap": _cmd_colmap, "info": _cmd_info}
 
 if __name__ == "__main__":
     sys.exit(main())
