@@ -7,6 +7,7 @@
   lgs-mi scan SCENE.yaml -o DIR        lgs-mi render SCAN -o DIR [--res N] [--up z|y]
   lgs-mi train stage1 --data DIR -o RUN [--preset quick|default|paper] [--set k=v ...] [--resume]
   lgs-mi mesh RUN [--resolution N] [--threshold M]
+  lgs-mi preprocess IMAGES -o DATASET --masks DIR [--cameras transforms.json | --camera-distance M]
   lgs-mi photos DATASET -o DIR [--background room|white]
   lgs-mi colmap sfm IMAGES -o DIR [--masks DIR] [--intrinsics FX FY CX CY] [--peak-threshold P] [--gt transforms.json]
   lgs-mi colmap import MODEL -o transforms.json      lgs-mi colmap export transforms.json -o MODEL [--text]
@@ -85,6 +86,20 @@ def _parser() -> argparse.ArgumentParser:
     me.add_argument("--resolution", type=int, default=256, help="voxels along the subject's diagonal")
     me.add_argument("--threshold", type=float, default=0.015, help="garment surfel distance to the garment mesh (m)")
 
+    pp = sub.add_parser("preprocess", help="photos + label masks -> a dataset: COLMAP cameras (or given ones), "
+                                           "body fit, body.json")
+    pp.add_argument("images", help="folder of RGB photos of one static person (PNG/JPEG)")
+    pp.add_argument("-o", "--out", required=True, help="dataset folder to write")
+    pp.add_argument("--masks", help="label maps with the images' names (.png): 0 background, 1 skin, 2 outer "
+                                    "garment, 3 inner garment")
+    pp.add_argument("--cameras", help="transforms.json with the cameras (skips COLMAP)")
+    pp.add_argument("--camera-distance", type=float,
+                    help="median camera-to-subject distance in metres (COLMAP's metric scale)")
+    pp.add_argument("--intrinsics", nargs=4, type=float, metavar=("FX", "FY", "CX", "CY"),
+                    help="known intrinsics for COLMAP, kept fixed")
+    pp.add_argument("--test-every", type=int, default=9, help="hold out every n-th image as a test view")
+    pp.add_argument("--gt", help="GT dataset or photos folder (evaluation only: camera and body-fit errors)")
+
     ph = sub.add_parser("photos", help="a dataset's training views as a capture: RGB photos + masks, cameras "
                                        "withheld (gt_transforms.json is kept for evaluation only)")
     ph.add_argument("dataset", help="dataset folder (lgs-mi dataset)")
@@ -134,6 +149,37 @@ def main(argv=None) -> int:
             raise
         print(f"lgs-mi: stopped: {e}", file=sys.stderr)
         return 3
+
+
+def _cmd_preprocess(args) -> int:
+    import json
+
+    from .dataset.colmap import SfMError, SfMOptions
+    from .dataset.preprocess import preprocess
+    sfm = SfMOptions(intrinsics=tuple(args.intrinsics) if args.intrinsics else None, threads=args.threads or 2)
+    try:
+        rep = preprocess(args.images, args.out, args.masks, args.cameras, args.camera_distance, args.test_every,
+                         sfm)
+    except SfMError as e:
+        print(f"lgs-mi: preprocess: {e}", file=sys.stderr)
+        return 4
+    out = Path(args.out)
+    c = rep["cameras"]
+    if c["source"] == "colmap":
+        print(f"cameras: COLMAP registered {c['registered']}/{c['images']} images, mean reprojection error "
+              f"{c['mean_reprojection_error_px']:.2f} px")
+    r = rep["fit"]["residuals"]
+    print(f"body fit: {rep['seconds']['body_fit']:.0f} s; mean distance outside the silhouette "
+          f"{r['inside_px_mean']:.2f} px, skin pixels to the body {r['skin_px_mean']:.2f} px")
+    if args.gt:
+        from .dataset.preprocess import evaluate_against_gt
+        ev = evaluate_against_gt(out, args.gt)
+        rep["gt_evaluation"] = ev
+        (out / "preprocess.json").write_text(json.dumps(rep, indent=1, default=float))
+        for line in ev["lines"]:
+            print("  " + line)
+    print(f"wrote {out} (check: lgs-mi dataset --check {out}; train: lgs-mi train stage1 --data {out} -o RUN)")
+    return 0
 
 
 def _cmd_photos(args) -> int:
@@ -251,10 +297,11 @@ def _cmd_dataset(args) -> int:
     from .dataset.check import check_dataset
     if args.check:
         r = check_dataset(args.check)
-        cc = r["convention_check"]
+        cc, bc = r.get("convention_check"), r.get("body_check")
         print(f"{args.check}: {r['frames']} frames {r['size'][0]}x{r['size'][1]}, labels {r['labels_seen']}"
               + (f"; convention check {cc['fraction']:.4f} of {cc['visible_face_centres']} visible face centres "
-                 f"on their own label" if cc else ""))
+                 f"on their own label" if cc else "")
+              + (f"; capture: {bc['fraction']:.4f} of the fitted body's vertices on the subject" if bc else ""))
         for p in r["problems"]:
             print(f"  problem: {p}")
         print("OK" if r["ok"] else "FAILED")
@@ -335,7 +382,7 @@ def _cmd_info(args) -> int:
 
 _COMMANDS = {"demo": _cmd_demo, "validate": _cmd_validate, "view": _cmd_view, "dataset": _cmd_dataset,
              "scan": _cmd_scan, "render": _cmd_render_scan, "train": _cmd_train, "mesh": _cmd_mesh,
-             "photos": _cmd_photos, "colmap": _cmd_colmap, "info": _cmd_info}
+             "preprocess": _cmd_preprocess, "photos": _cmd_photos, "colmap": _cmd_colmap, "info": _cmd_info}
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -44,3 +44,14 @@ def frames_from_normals(normals: np.ndarray, rng=None) -> np.ndarray:
 
 def quats_from_normals(normals: np.ndarray, rng=None) -> np.ndarray:
     return rotmat_to_quat(frames_from_normals(normals, rng))
+
+
+def nearest_point_to_lines(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Least-squares point closest to every line o + t·d (d unit): where a ring of cameras looks."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for o, d in zip(np.asarray(origins, np.float64), np.asarray(directions, np.float64)):
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ o
+    return np.linalg.lstsq(A, b, rcond=None)[0]

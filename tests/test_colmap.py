@@ -110,9 +110,69 @@ def test_sfm_registers_a_capture_in_front_of_a_room(room_capture, tmp_path):
     from lgs_mi.dataset.photos import gt_cameras
     gt = gt_cameras(room_capture)
     c = next(iter(gt.values()))
-    r = run_sfm(room_capture / "images", tmp_path / "sfm", SfMOptions(intrinsics=(c.fx, c.fy, c.cx, c.cy)))
+    r = run_sfm(room_capture / "images", tmp_path / "sfm", SfMOptions(intrinsics=(c.fx, c.fy, c.cx, c.cy), threads=1))
     assert len(r.registered) == 24 and r.failed == []
     assert check_rig(r.cameras) == []
     e = camera_errors(r.cameras, gt)
     # measured 0.28° / 0.64 % (24 views at 256²; the 0.5° / 1 % targets are for 72 views at 512²)
     assert e["wrong"] == [] and e["rotation_deg_median"] < 0.6 and e["centre_rel_median"] < 0.015, e
+
+
+def _masks_like(tmp_path, photos):
+    import shutil
+    img = tmp_path / "img"
+    msk = tmp_path / "msk"
+    shutil.copytree(photos / "images", img)
+    shutil.copytree(photos / "masks", msk)
+    return img, msk
+
+
+def test_preprocess_refuses_bad_masks_before_any_work(room_capture, tmp_path):
+    from PIL import Image
+
+    from lgs_mi.dataset.preprocess import preprocess
+    img, msk = _masks_like(tmp_path, room_capture)
+    with pytest.raises(ValueError, match="--masks is required"):
+        preprocess(img, tmp_path / "o", None, camera_distance=3.0)
+    first = sorted(msk.iterdir())[0]
+    Image.fromarray(np.zeros((10, 10), np.uint8)).save(first)
+    with pytest.raises(ValueError, match="masks do not match"):
+        preprocess(img, tmp_path / "o", msk, camera_distance=3.0)
+    first.unlink()
+    with pytest.raises(ValueError, match="no mask"):
+        preprocess(img, tmp_path / "o", msk, camera_distance=3.0)
+    assert not (tmp_path / "o").exists() and not (tmp_path / "o.partial").exists()
+
+
+def test_preprocess_colmap_and_body_fit_make_a_dataset_stage1_accepts(room_capture, tmp_path):
+    import json
+
+    from lgs_mi.body.fit import FitConfig
+    from lgs_mi.dataset.check import check_dataset
+    from lgs_mi.dataset.photos import gt_cameras
+    from lgs_mi.dataset.preprocess import evaluate_against_gt, preprocess
+    from lgs_mi.train.data import load_dataset
+    gt = gt_cameras(room_capture)
+    c = next(iter(gt.values()))
+    tf = json.loads((room_capture / "gt_transforms.json").read_text())
+    dist = float(np.median([np.linalg.norm(g.center - np.array(tf["scene_center"])) for g in gt.values()]))
+    rep = preprocess(room_capture / "images", tmp_path / "ds", room_capture / "masks", camera_distance=dist,
+                     sfm=SfMOptions(intrinsics=(c.fx, c.fy, c.cx, c.cy), threads=1),   # 1 thread: deterministic
+                     fit_cfg=FitConfig(stages=(60, 140, 60)),
+                     progress=lambda *a: None)
+    assert rep["cameras"]["registered"] == 24
+    r = check_dataset(tmp_path / "ds")
+    assert r["ok"], (r["problems"], r.get("body_check"))
+    train, test, body, _ = load_dataset(tmp_path / "ds")
+    assert len(train) + len(test) == 24 and body["model"] == "anny"
+    ev = evaluate_against_gt(tmp_path / "ds", room_capture)
+    # the body frame comes from the rig alone (up, look-at point, first camera at -Y, given distance)
+    assert ev["frame_centre_rel_median"] < 0.05 and ev["cameras"]["rotation_deg_median"] < 0.6
+    assert ev["body"]["vertex_error_mm"] < 60       # a short fit (260 iterations) on 24 views at 256²
+    # a body that disagrees with the cameras (moved 15 cm) fails the capture check
+    b = json.loads((tmp_path / "ds" / "body.json").read_text())
+    b["pose"]["translation"] = (np.array(b["pose"]["translation"]) + [0.15, 0, 0]).tolist()
+    (tmp_path / "ds" / "body.json").write_text(json.dumps(b))
+    bad = check_dataset(tmp_path / "ds")
+    assert not bad["ok"] and "body check" in bad["problems"][0]
+

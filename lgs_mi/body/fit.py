@@ -55,6 +55,7 @@ class FitConfig:
     start_phenotype: dict = field(default_factory=lambda: {"gender": 0.5, "age": 0.8, "muscle": 0.5,
                                                            "weight": 0.5, "height": 0.37, "proportions": 0.5})
     seed: int = 0
+    torch_threads: int = 1               # 2 threads ran 7.6× slower than 1 beside a Dr.Jit job (0.27 vs 2.0 s/it)
 
 
 @dataclass
@@ -132,9 +133,20 @@ class _Prepared:
 
 def fit_body(observations: list, cfg: FitConfig | None = None, progress=None) -> FitResult:
     import torch
-
-    from . import body_model
     cfg = cfg or FitConfig()
+    prev = torch.get_num_threads()
+    torch.set_num_threads(cfg.torch_threads)
+    try:
+        return _fit(observations, cfg, progress)
+    finally:
+        torch.set_num_threads(prev)
+
+
+def _fit(observations: list, cfg: FitConfig, progress) -> FitResult:
+    import torch
+
+    from ..dataset.colmap import look_at_point
+    from . import body_model
     if len(observations) < 4:
         raise ValueError(f"body fit: {len(observations)} views; need at least 4 (72 around the subject is typical)")
     bm = body_model()
@@ -153,7 +165,7 @@ def fit_body(observations: list, cfg: FitConfig | None = None, progress=None) ->
     root_rv = torch.zeros(3, requires_grad=True)
     trans = torch.zeros(3, requires_grad=True)
     # start the offset at the centre of the cameras' common look-at point (the subject)
-    trans.data[:] = torch.tensor(_look_at_centre([o.camera for o in observations]) - _rest_centre(bm), dtype=torch.float32)
+    trans.data[:] = torch.tensor(look_at_point([o.camera for o in observations]) - _rest_centre(bm), dtype=torch.float32)
     h_idx = PHENOTYPE_LABELS.index("height")
 
     def forward(full_pheno: bool):
@@ -188,7 +200,7 @@ def fit_body(observations: list, cfg: FitConfig | None = None, progress=None) ->
             loss.backward()
             opt.step()
             history.append({"it": it, "loss": float(loss.detach()), **{k: float(x.detach()) for k, x in terms.items()},
-                            "pose_prior": float(pose_pen), "phenotype_prior": float(ph_pen)})
+                            "pose_prior": float(pose_pen.detach()), "phenotype_prior": float(ph_pen.detach())})
             it += 1
             if progress and (it % 25 == 0 or it == it_total):
                 progress(it, it_total, float(loss))
@@ -223,17 +235,6 @@ def _terms(v, views, prep, cfg, rng, reduce: bool = True):
     return {"inside": torch.stack(inside).mean(), "skin": torch.stack(skin).mean(), "cover": torch.stack(cover).mean()}
 
 
-def _look_at_centre(cams) -> np.ndarray:
-    A = np.zeros((3, 3))
-    b = np.zeros(3)
-    for c in cams:
-        f = c.forward
-        P = np.eye(3) - np.outer(f, f)
-        A += P
-        b += P @ c.center
-    return np.linalg.lstsq(A, b, rcond=None)[0]
-
-
 def _rest_centre(bm) -> np.ndarray:
     inst = bm.instance({"gender": 0.5, "age": 0.8, "muscle": 0.5, "weight": 0.5, "height": 0.37,
                         "proportions": 0.5}, "reference")
@@ -250,7 +251,7 @@ def evaluate_fit(result: FitResult, gt_body: dict, observations: list, depth_dir
     gt = bm.instance(gt_body["phenotype"], gt_body["pose"])
     fit = bm.instance(result.phenotype, result.pose)
     err = np.linalg.norm(fit.vertices - gt.vertices, axis=1)
-    vis = _skin_visible(gt, observations)
+    vis = skin_visible(gt, observations)
     kp = np.linalg.norm(fit.coco17() - gt.coco17(), axis=1)
     h_fit = float(np.ptp(bm.instance(result.phenotype, "reference").vertices[:, 2]))
     h_gt = float(np.ptp(bm.instance(gt_body["phenotype"], "reference").vertices[:, 2]))
@@ -260,7 +261,7 @@ def evaluate_fit(result: FitResult, gt_body: dict, observations: list, depth_dir
             "phenotype_fit": result.phenotype, "phenotype_gt": gt.phenotype}
 
 
-def _skin_visible(gt, observations) -> np.ndarray:
+def skin_visible(gt, observations) -> np.ndarray:
     """GT vertices that project onto a skin pixel, unoccluded (a ray test against the GT body), in some view."""
     import mitsuba as mi
     import drjit as dr

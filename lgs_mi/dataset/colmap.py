@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..geometry import nearest_point_to_lines
 from ..render.camera import Camera
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -302,6 +303,12 @@ def _orthonormal(R):
     return U @ Vt
 
 
+def look_at_point(cameras) -> np.ndarray:
+    """The point nearest to every camera's optical axis."""
+    cams = list(cameras)
+    return nearest_point_to_lines([c.center for c in cams], [c.forward for c in cams])
+
+
 def check_rig(cameras: dict, points: np.ndarray | None = None) -> list:
     """Plausibility of an object-centred capture without GT: every camera looks at the common centre (the
     point nearest to all optical axes) within 25°, and camera distances to it agree within a factor 2.
@@ -309,14 +316,7 @@ def check_rig(cameras: dict, points: np.ndarray | None = None) -> list:
     names = sorted(cameras)
     C = np.array([cameras[n].center for n in names])
     F = np.array([cameras[n].forward for n in names])
-    # least-squares point nearest to every optical axis
-    A = np.zeros((3, 3))
-    b = np.zeros(3)
-    for c, f in zip(C, F):
-        P = np.eye(3) - np.outer(f, f)
-        A += P
-        b += P @ c
-    x = np.linalg.lstsq(A, b, rcond=None)[0]
+    x = nearest_point_to_lines(C, F)
     v = x - C
     d = np.linalg.norm(v, axis=1)
     ang = np.degrees(np.arccos(np.clip((v / d[:, None] * F).sum(1), -1, 1)))

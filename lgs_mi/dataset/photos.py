@@ -79,8 +79,8 @@ def room_mesh(center, radius: float = 4.5, half_height: float = 4.5, seed: int =
 
 def export_photos(dataset, out_dir, background: str = "room", split: str = "train", seed: int = 0,
                   progress=None) -> dict:
-    """Write ``images/`` (RGB PNG), ``masks/`` (the dataset's label maps) and ``gt_transforms.json`` (the withheld
-    GT cameras, for evaluation only) into ``out_dir``; returns a summary."""
+    """Write ``images/`` (RGB PNG), ``masks/`` (the dataset's label maps), ``gt_transforms.json`` and
+    ``gt_body.json`` (the withheld GT cameras and body, for evaluation only) into ``out_dir``; returns a summary."""
     from PIL import Image
 
     from ..report import save_png
@@ -114,6 +114,8 @@ def export_photos(dataset, out_dir, background: str = "room", split: str = "trai
                      "mask_path": f"masks/{Path(f['file_path']).name}"} for f in frames]
     (tmp / "gt_transforms.json").write_text(json.dumps(gt, indent=1))
     (tmp / "labels.json").write_text((root / "labels.json").read_text())
+    if (root / "body.json").is_file():
+        shutil.copy(root / "body.json", tmp / "gt_body.json")     # withheld from preprocess; evaluation only
     if out.exists():
         shutil.rmtree(out)
     tmp.rename(out)
