@@ -219,6 +219,11 @@ def _demo_stage1(cfg, out: Path, rep, progress):
           f"Held-out test views: PSNR {f['psnr']:.2f} dB (inside the subject mask {f['psnr_masked']:.2f} dB), SSIM "
           f"{f['ssim']:.4f} (masked {f['ssim_masked']:.4f}). Panels: ground truth | render | 4×|error|.")
     rep.images([run / "loss.png"], out, ["loss and held-out masked PSNR"], width=420)
+    g = m["grid_posing_error"]
+    rep.p(f"Canonical pose (blue; front and side) beside the observed pose (grey). The canonical body's vertices "
+          f"posed through the skinning grid land {g['mean_mm']:.2f} mm (mean) / {g['max_mm']:.2f} mm (max) from the "
+          f"observed body mesh.")
+    rep.images([run / "canonical.png"], out, ["canonical | observed"], width=800)
     evs = sorted((run / "eval").glob("*.png"))[:4]
     rep.images(evs, out, [p.stem for p in evs], width=400)
     progress(f"[6/6] mesh: TSDF, garment vote, coarse garment layer, evaluation against the GT scan")

@@ -19,7 +19,7 @@ def test_demo_runs_end_to_end_and_reports(tmp_path):
                                                                 "tshirt_body_penetrations": 0}
     assert json.loads((tmp_path / "summary.json").read_text())["pass"] is True
     assert s["stage1"]["iterations"] == 30 and "chamfer_mm" in s["mesh"] and s["mesh"]["garment_faces"] > 0
-    assert "Mesh and garment extraction" in html
+    assert "Mesh and garment extraction" in html and "stage1/canonical.png" in html
     for f in ("views/view_01_labels.png", "fit/curve.png", "humanoid_body.ply", "validation_renderer.json",
               "stage1/report.html", "stage1/mesh/posed.ply", "stage1/mesh/view_0.png"):
         assert (tmp_path / f).is_file(), f
