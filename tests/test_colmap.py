@@ -8,7 +8,6 @@ import pytest
 from lgs_mi.dataset.colmap import (SfMError, SfMOptions, camera_errors, check_rig, read_colmap_model,
                                    robust_similarity, rotation_error_deg, run_sfm, transform_camera, umeyama,
                                    write_colmap_model)
-from lgs_mi.geometry import rotmat_to_quat  # noqa: F401  (used through the model writer)
 from lgs_mi.render import Camera
 
 ROOT = Path(__file__).resolve().parents[1]

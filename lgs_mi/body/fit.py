@@ -243,22 +243,29 @@ def _rest_centre(bm) -> np.ndarray:
 
 
 # ---- evaluation against a GT body ---------------------------------------------------------------------------
-def evaluate_fit(result: FitResult, gt_body: dict, observations: list, depth_dir=None) -> dict:
+def body_errors(fit_body: dict, gt_body: dict, observations: list, similarity=(1.0, np.eye(3), np.zeros(3))) -> dict:
     """Vertex error (all, and skin-visible: vertices seen on a skin pixel in some view), keypoint (joint) error and
-    height error against the GT body of the same topology."""
+    height error of a fitted body.json against the GT one (same topology). ``similarity`` (s, R, t) maps the fit's
+    frame into the GT frame first (identity when both share it); ``observations`` carry GT-frame cameras."""
     from . import body_model
     bm = body_model()
+    s, R, t = similarity
     gt = bm.instance(gt_body["phenotype"], gt_body["pose"])
-    fit = bm.instance(result.phenotype, result.pose)
-    err = np.linalg.norm(fit.vertices - gt.vertices, axis=1)
+    fit = bm.instance(fit_body["phenotype"], fit_body["pose"])
+    err = np.linalg.norm(s * fit.vertices @ np.asarray(R).T + t - gt.vertices, axis=1)
     vis = skin_visible(gt, observations)
-    kp = np.linalg.norm(fit.coco17() - gt.coco17(), axis=1)
-    h_fit = float(np.ptp(bm.instance(result.phenotype, "reference").vertices[:, 2]))
-    h_gt = float(np.ptp(bm.instance(gt_body["phenotype"], "reference").vertices[:, 2]))
+    kp = np.linalg.norm(s * fit.coco17() @ np.asarray(R).T + t - gt.coco17(), axis=1)
+    height = lambda ph: float(np.ptp(bm.instance(ph, "reference").vertices[:, 2]))
+    h_fit, h_gt = s * height(fit_body["phenotype"]), height(gt_body["phenotype"])
     return {"vertex_error_mm": float(1e3 * err.mean()), "vertex_error_skin_visible_mm": float(1e3 * err[vis].mean()),
             "skin_visible_vertices": int(vis.sum()), "joint_error_mm": float(1e3 * kp.mean()),
             "height_error_mm": float(1e3 * (h_fit - h_gt)), "height_fit_m": h_fit, "height_gt_m": h_gt,
-            "phenotype_fit": result.phenotype, "phenotype_gt": gt.phenotype}
+            "phenotype_fit": fit_body["phenotype"], "phenotype_gt": gt.phenotype}
+
+
+def evaluate_fit(result: FitResult, gt_body: dict, observations: list) -> dict:
+    """:func:`body_errors` of a fit made with the GT cameras."""
+    return body_errors({"phenotype": result.phenotype, "pose": result.pose}, gt_body, observations)
 
 
 def skin_visible(gt, observations) -> np.ndarray:

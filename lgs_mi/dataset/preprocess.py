@@ -90,7 +90,7 @@ def preprocess(images, out, masks=None, cameras_json=None, camera_distance: floa
     from PIL import Image
 
     from ..body import body_model
-    from ..body.fit import FitConfig, Observation, evaluate_fit, fit_body, fit_figure  # noqa: F401
+    from ..body.fit import FitConfig, Observation, fit_body, fit_figure
     from ..report import write_json
     images, out = Path(images), Path(out)
     names = check_inputs(images, Path(masks) if masks else None)
@@ -185,8 +185,6 @@ def evaluate_against_gt(dataset, gt) -> dict:
     """Camera and body-fit errors of a preprocessed capture against its GT (a synthetic dataset folder, or an
     'lgs-mi photos' folder: gt_transforms.json + gt_body.json). The fitted body is compared in the GT frame,
     mapped by the similarity that aligns the cameras (so the numbers are the fit's, not the frame's)."""
-    from ..body import body_model
-    from ..body.fit import skin_visible
     from .colmap import camera_errors
     root, g = Path(dataset), Path(gt)
     tf = json.loads((root / "transforms.json").read_text())
@@ -209,26 +207,14 @@ def evaluate_against_gt(dataset, gt) -> dict:
              f"{100 * abs_ctr:.2f} % of the camera distance"]
     gb = g / ("gt_body.json" if (g / "gt_body.json").is_file() else "body.json")
     if gb.is_file():
-        bm = body_model()
-        gtb = json.loads(gb.read_text())
-        fb = json.loads((root / "body.json").read_text())
-        G = bm.instance(gtb["phenotype"], gtb["pose"])
-        F = bm.instance(fb["phenotype"], fb["pose"])
-        S = cam["similarity"]
-        s, R, t = S["scale"], np.array(S["R"]), np.array(S["t"])
-        fv = s * F.vertices @ R.T + t
-        fk = s * F.coco17() @ R.T + t
-        err = np.linalg.norm(fv - G.vertices, axis=1)
         from PIL import Image
 
-        from ..body.fit import Observation
+        from ..body.fit import Observation, body_errors
+        S = cam["similarity"]
         obs = [Observation(gcams[n], np.asarray(Image.open(root / "masks" / (Path(n).stem + ".png"))))
                for n in names[::2]]
-        vis = skin_visible(G, obs)
-        h = lambda ph: float(np.ptp(bm.instance(ph, "reference").vertices[:, 2]))
-        body = {"vertex_error_mm": float(1e3 * err.mean()), "vertex_error_skin_visible_mm": float(1e3 * err[vis].mean()),
-                "joint_error_mm": float(1e3 * np.linalg.norm(fk - G.coco17(), axis=1).mean()),
-                "height_error_mm": float(1e3 * (s * h(fb["phenotype"]) - h(gtb["phenotype"])))}
+        body = body_errors(json.loads((root / "body.json").read_text()), json.loads(gb.read_text()), obs,
+                           (S["scale"], np.array(S["R"]), np.array(S["t"])))
         out["body"] = body
         lines.append(f"body fit vs GT: mean vertex error {body['vertex_error_mm']:.1f} mm (skin-visible "
                      f"{body['vertex_error_skin_visible_mm']:.1f} mm), joints {body['joint_error_mm']:.1f} mm, "

@@ -12,7 +12,7 @@ def run_mesh(run_dir, resolution: int = 256, threshold: float = 0.015, progress=
     import trimesh
 
     from ..report import write_json
-    from ..train.config import Stage1Config, stage1_config
+    from ..train.config import stage1_config
     from ..train.stage1 import Stage1
     from ..train.trainer import Trainer
     from .evaluate import garment_iou, geometry_metrics, load_gt_scan

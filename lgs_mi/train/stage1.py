@@ -11,7 +11,6 @@ Guidance (SDS) comes with the diffusion issue: the hook is ``Stage1.extra_terms`
 from __future__ import annotations
 
 import hashlib
-import json
 import time
 from pathlib import Path
 
