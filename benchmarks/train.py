@@ -29,7 +29,6 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(ROOT))
     import drjit as dr
     import mitsuba as mi
-    import numpy as np
 
     from lgs_mi import backend
     backend.init()

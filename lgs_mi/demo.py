@@ -226,7 +226,7 @@ def _demo_stage1(cfg, out: Path, rep, progress):
     rep.images([run / "canonical.png"], out, ["canonical | observed"], width=800)
     evs = sorted((run / "eval").glob("*.png"))[:4]
     rep.images(evs, out, [p.stem for p in evs], width=400)
-    progress(f"[6/6] mesh: TSDF, garment vote, coarse garment layer, evaluation against the GT scan")
+    progress("[6/6] mesh: TSDF, garment vote, coarse garment layer, evaluation against the GT scan")
     mm = run_mesh(run, cfg.mesh_resolution, progress=lambda *a: None)
     pics = _mesh_pictures(run / "mesh")
     rep.h2("Mesh and garment extraction")

@@ -11,7 +11,6 @@ them directly. Layers are clouds that render together: ``SurfelCloud.concat([inn
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 

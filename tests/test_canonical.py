@@ -6,7 +6,7 @@ import drjit as dr
 import mitsuba as mi
 
 from lgs_mi.body import body_model
-from lgs_mi.body.canonical import Poser, SkinningGrid, canonical_setup
+from lgs_mi.body.canonical import Poser, canonical_setup
 from lgs_mi.surfels import SurfelCloud
 
 

@@ -21,7 +21,6 @@ def test_family_agrees_with_reference_and_finite_differences(family):
 
 def test_forward_tolerance_catches_a_small_colour_error():
     """The check can fail: a 0.1 % colour error is far above the 1e-4 forward tolerance."""
-    import numpy as np
     import torch
 
     from lgs_mi_validation.reference import render_reference

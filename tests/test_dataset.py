@@ -1,6 +1,5 @@
 """Layered scans, the Mitsuba ground-truth renderer and the dataset format, on the tiny scene."""
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np

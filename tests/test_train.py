@@ -1,5 +1,4 @@
 """Stage trainer and stage 1 on the tiny scene: learning, checkpoint/resume, bad input, the optimizer."""
-import json
 from pathlib import Path
 
 import numpy as np

@@ -106,8 +106,7 @@ def _submesh(name, v, f, sel, label, kw):
     vid, inv = np.unique(f[sel], return_inverse=True)
     faces = inv.reshape(-1, 3)
     if "texture" in kw:
-        fuv = kw["face_uv"][sel]
-        del fuv  # trimesh gives one uv per vertex (seams are split vertices), so corners share vertex indices
+        # trimesh gives one uv per vertex (seams are split vertices), so corners share vertex indices
         return TexturedMesh(name, v[vid], faces, label, uv=kw["uv"][vid], face_uv=faces.copy(), texture=kw["texture"])
     return TexturedMesh(name, v[vid], faces, label, vertex_colors=kw["vertex_colors"][vid])
 
