@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry import nearest_point_to_lines
+from ..geometry import nearest_point_to_lines, rotmat_to_quat
 from ..render.camera import Camera
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -201,7 +201,7 @@ def write_colmap_model(cameras: dict, path, binary: bool = True) -> Path:
         f.write("# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n# POINTS2D[] as (X, Y, POINT3D_ID)\n")
         for k, (name, c) in enumerate(sorted(cameras.items()), start=1):
             w2c = c.w2c
-            q = _rot_to_quat(w2c[:3, :3])
+            q = rotmat_to_quat(w2c[:3, :3])   # (w, x, y, z), w ≥ 0: COLMAP's order
             t = w2c[:3, 3]
             f.write(f"{k} " + " ".join(_num(v) for v in (*q, *t)) + f" {cam_ids[name]} {name}\n\n")
     (txt / "points3D.txt").write_text("# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[]\n")
@@ -215,13 +215,6 @@ def write_colmap_model(cameras: dict, path, binary: bool = True) -> Path:
 
 def _num(v) -> str:
     return f"{float(v):.17g}"
-
-
-def _rot_to_quat(R: np.ndarray) -> np.ndarray:
-    """(w, x, y, z) of a rotation matrix (COLMAP's order)."""
-    from ..geometry import rotmat_to_quat
-    q = np.asarray(rotmat_to_quat(np.asarray(R, np.float64)[None]))[0]
-    return q if q[0] >= 0 else -q
 
 
 # ---- alignment and errors ---------------------------------------------------------------------------------

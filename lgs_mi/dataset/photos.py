@@ -16,11 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..render.camera import Camera
-
-
-def srgb_to_linear(x):
-    x = np.asarray(x, np.float64)
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+from ..scan.textures import srgb_to_linear
 
 
 def _noise_texture(h: int, w: int, seed: int) -> np.ndarray:
