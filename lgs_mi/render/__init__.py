@@ -173,7 +173,7 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None) -> Rend
     dr.enable_grad(probe)
     floor = _lowpass_floor(cloud, camera, opts)
     S = surfel_frame(cloud, camera, floor, opts.support_sigmas, probe)
-    proxy, built = CACHE.get(S, opts.proxy_margin, opts.proxy_max_age)
+    proxy, built = CACHE.get(S, opts.proxy_margin, opts.proxy_max_age, key=opts.lowpass_extent)
 
     o, d, pix = camera.rays()
     fwd = tuple(dr.opaque(mi.Float, float(v)) for v in camera.forward)

@@ -67,6 +67,7 @@ class ProxyScene:
         self.vertices = vertices
         self.n = n
         self.margin = margin
+        self.key = None
         self.age = 0
         # the frame the quads were built from (margin entries only): p, t_u, t_v, n, (1 + m)·E
         self.frame = None if frame is None else (frame.p, frame.tu, frame.tv, frame.n, frame.extent * (1 + margin))
@@ -84,27 +85,35 @@ class ProxyCache:
         self.hits = 0
         self.reuses = 0
 
-    def get(self, S: SurfelFrame, margin: float = 0.0, max_age: int = 0) -> tuple[ProxyScene, bool]:
+    def get(self, S: SurfelFrame, margin: float = 0.0, max_age: int = 0, key=None) -> tuple[ProxyScene, bool]:
         """(proxy scene, built now). Exact match first; with ``margin`` > 0 a moved cloud may reuse the newest
-        margin entry that still contains it (module docstring)."""
+        margin entry with the same ``key`` that still contains it (module docstring). The renderer passes its
+        low-pass extent as the key: proxies sized for a coarser camera contain the current ones too, but would
+        cost far more casts per ray (and run rays out of steps)."""
         n = dr.width(S.p)
         verts = proxy_vertices(S)
         dr.eval(verts)
-        for i, e in enumerate(self.entries):
+        # a margin request never takes an exact entry (nor the reverse): which proxies a render used is then a
+        # function of the margin builds alone, so a resumed run (empty cache after a checkpoint) repeats the
+        # uninterrupted one
+        for i, e in enumerate(self.entries if margin == 0 else ()):
             if e.n == n and e.margin == 0 and bool(dr.all(e.vertices == verts)):
                 self.entries.insert(0, self.entries.pop(i))
                 self.hits += 1
                 return e, False
         if margin > 0:
             for i, e in enumerate(self.entries):
-                if e.margin == margin and e.n == n and e.age < max_age and contains(e.frame, verts, n):
+                if (e.margin == margin and e.key == key and e.n == n and e.age < max_age
+                        and contains(e.frame, verts, n)):
                     e.age += 1
                     self.entries.insert(0, self.entries.pop(i))
                     self.reuses += 1
                     return e, False
             e = ProxyScene(proxy_vertices(S, 1 + margin), n, S.detached(), margin)
+            e.key = key
             self.builds += 1
-            self.entries = [x for x in self.entries if x.margin != margin]   # one margin entry at a time
+            # margin entries share the LRU with exact ones: a stage that renders several poses (SDS renders the
+            # canonical and the SDS pose) keeps one live entry per pose
             self.entries.insert(0, e)
             del self.entries[self.capacity:]
             return e, True
