@@ -132,3 +132,46 @@ def test_mesh_of_a_run_and_its_evaluation(tiny_dataset, tmp_path):
     assert geometry_metrics(v, f, v, f, n=20000, dense=400000)["chamfer_mm"] < 1.5
     off = geometry_metrics(v + 0.01 * canon.vertex_normals, f, v, f, n=20000, dense=400000)["chamfer_mm"]
     assert 8.5 < off < 11.5, off
+
+
+@pytest.fixture(scope="module")
+def tiny_sd_paths(tmp_path_factory):
+    import sys
+    sys.path.insert(0, str(Path(__file__).parent))
+    from tiny_sd import make_tiny_sd
+    return make_tiny_sd(tmp_path_factory.mktemp("sd"))
+
+
+def _sds_cfg(paths, **kw):
+    g = {"guidance.prior": "sd", "guidance.sd_path": paths["sd_path"], "guidance.sd_resolution": 64,
+         "guidance.controlnet_path": paths["controlnet_path"], "guidance.taesd_path": paths["taesd_path"],
+         "guidance.start": -1, "guidance.weight": 0.01, "guidance.batch": 2, "guidance.cameras.resolution": 32}
+    return _cfg(**{**g, **kw})
+
+
+def test_stage1_with_sds_guidance_moves_surfels_and_resumes(tiny_dataset, tiny_sd_paths, tmp_path):
+    """SDS alone (image losses off) moves the surfels; the run resumes to the same SDS draws and losses."""
+    from lgs_mi.train.stage1 import Stage1
+    from lgs_mi.train.trainer import Trainer
+    cfg = _sds_cfg(tiny_sd_paths, iterations=2, **{"loss.l1": 0.0, "loss.dssim": 0.0, "densify.start": 0,
+                                                   "densify.stop": 0})
+    st = Stage1(tiny_dataset, cfg)
+    assert st.guidance.startswith("stable-diffusion")
+    tr = Trainer(st, cfg, tmp_path / "sds_only", progress=False)
+    before = tr.params["means"].numpy().copy()
+    tr.train()
+    assert all("sds" in h for h in tr.history)
+    assert np.abs(tr.params["means"].numpy() - before).max() > 0
+    last = st.extra_terms[0].last
+    assert last["pose"] in ("canonical", "sds") and len(last["t"]) == 2
+    # resume: same SDS timesteps and losses as an uninterrupted run
+    cfg = _sds_cfg(tiny_sd_paths, iterations=4, checkpoint_every=2, **{"densify.start": 0, "densify.stop": 0})
+    a = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "a", progress=False)
+    a.train()
+    b = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "b", progress=False)
+    b.train(until=2)
+    c = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "b", progress=False)
+    c.load()
+    c.train()
+    np.testing.assert_allclose([h["loss"] for h in c.history], [h["loss"] for h in a.history], rtol=2e-3)
+    np.testing.assert_allclose([h["sds"] for h in c.history], [h["sds"] for h in a.history], rtol=2e-3)

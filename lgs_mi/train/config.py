@@ -10,6 +10,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..guidance.config import GuidanceConfig
+
 
 @dataclass
 class LearningRates:
@@ -70,6 +72,7 @@ class Stage1Config:
     checkpoint_every: int = 500
     grid_resolution: int = 96
     seed: int = 0
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
 
 
 PRESETS = {
@@ -98,6 +101,12 @@ def _merge(obj, updates: dict, where: str):
             if not isinstance(v, dict):
                 raise ValueError(f"config {where}{k}: expected a mapping")
             _merge(cur, v, f"{where}{k}.")
+        elif isinstance(cur, tuple):
+            try:
+                items = v.split(",") if isinstance(v, str) else list(v)
+                setattr(obj, k, tuple(type(cur[0])(x) if cur else float(x) for x in items))
+            except (TypeError, ValueError):
+                raise ValueError(f"config {where}{k}: cannot read {v!r} as a tuple like {cur}") from None
         else:
             try:
                 setattr(obj, k, type(cur)(v) if not isinstance(cur, bool) else _bool(v))

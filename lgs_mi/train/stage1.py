@@ -6,7 +6,8 @@ observed pose with the skinning grid and renders one training view. Loss (recipe
 0.8·L1 + 0.2·(1 − SSIM) on the image composited over the step's background, plus λ_dist·distortion after
 ``distortion_from`` and λ_normal·normal consistency after ``normal_from``, both summed inside the subject's mask
 and divided by the pixel count (2DGS's image mean).
-Guidance (SDS) comes with the diffusion issue: the hook is ``Stage1.extra_terms``, empty here.
+With ``guidance.prior`` set, an :class:`~lgs_mi.guidance.hook.SDSHook` adds the SDS term (recipe §1.6-1.7: renders
+of the canonical layer in the canonical or the SDS pose from random SDS cameras, the outer prompt).
 """
 from __future__ import annotations
 
@@ -45,7 +46,21 @@ class Stage1:
         self.lowpass_extent = (1 / np.sqrt(2)) * dist / cam0.fx
         self.strategy = DensifyStrategy(cfg.densify, self.extent)
         self._targets: dict = {}
-        self.extra_terms = []  # guidance hooks (SDS) for later stages
+        self.extra_terms = []  # guidance hooks: hook(it, render) -> {name: term}
+        self.guidance = "none"
+        g = cfg.guidance.validate()
+        if g.prior != "none":
+            from ..body.canonical import Poser
+            from ..guidance.hook import SDSHook, make_prior
+            from ..guidance.prior_data import SDS_POSE
+            prior = make_prior(g)
+            sds_body = bm.instance(ph, SDS_POSE)
+            self.sds_poser = Poser(self.grid, self.can.bone_transforms, sds_body.bone_transforms)
+            c = g.cameras
+            f_min = 0.5 * c.resolution / np.tan(np.radians(max(c.fovy)) / 2)
+            self.sds_lowpass_extent = (1 / np.sqrt(2)) * max(c.distance) / f_min
+            self.extra_terms.append(SDSHook(g, prior, self.can, sds_body, stage="outer", seed=cfg.seed))
+            self.guidance = prior.describe()
 
     def init_params(self, rng):
         import mitsuba as mi
@@ -88,6 +103,24 @@ class Stage1:
                                                    proxy_margin=0.0 if exact else c.proxy_margin,
                                                    proxy_max_age=c.proxy_max_age))
 
+    def render_pose(self, params, layers, camera, bg, pose: str):
+        """Render in the canonical pose (``'canonical'``) or the SDS pose (``'sds'``) — the SDS hook's views."""
+        from ..render import RenderOptions, render
+        cloud = self.cloud(params, layers)
+        if pose == "sds":
+            cloud = self.sds_poser.pose_cloud(cloud)
+        c = self.cfg
+        return render(cloud, camera, RenderOptions(K=c.K, background=bg, lowpass_extent=self.sds_lowpass_extent,
+                                                   proxy_margin=c.proxy_margin, proxy_max_age=c.proxy_max_age))
+
+    def extra_state(self) -> dict:
+        return {f"hook{i}": h.state_dict() for i, h in enumerate(self.extra_terms) if hasattr(h, "state_dict")}
+
+    def load_extra_state(self, state: dict) -> None:
+        for i, h in enumerate(self.extra_terms):
+            if f"hook{i}" in state:
+                h.load_state_dict(state[f"hook{i}"])
+
     def step(self, it, params, layers, view, bg):
         import mitsuba as mi
 
@@ -107,7 +140,7 @@ class Stage1:
             terms["normal"] = (L.normal * cover) * normal_consistency(out.normal, out.depth, out.alpha, view.camera,
                                                                       a_t)
         for hook in self.extra_terms:
-            terms.update(hook(it, out, view))
+            terms.update(hook(it, lambda cam, bg, pose: self.render_pose(params, layers, cam, bg, pose)))
         out.stats_small = {"hits": out.stats["hits_per_hit_ray"],
                            "saturated": out.stats["saturated_fraction_of_hit_rays"],
                            "residual_T": out.stats["residual_T_mean"], "proxy_ms": out.stats["proxy_build_ms"]}
@@ -166,12 +199,14 @@ def run_stage1(data_dir, run_dir, cfg: Stage1Config, resume: bool = False, progr
     grid_err = grid_posing_error(stage.can, stage.obs, stage.poser)
     canonical_figure(stage.can, stage.obs, run / "canonical.png")
     metrics = {"final": final, "evals": evals, "surfels": int(len(tr.layers)), "seconds": time.perf_counter() - t0,
-               "iterations": tr.it, "preset": cfg.preset, "grid_posing_error": grid_err}
+               "iterations": tr.it, "preset": cfg.preset, "grid_posing_error": grid_err, "guidance": stage.guidance}
     write_json(run / "metrics.json", metrics)
     rep = HtmlReport(f"lgs-mi stage 1: {Path(data_dir).name}")
     m = final["mean"]
     rep.p(f"preset {cfg.preset}, {tr.it} iterations, {len(tr.layers)} surfels; held-out PSNR {m['psnr']:.2f} dB "
           f"(masked {m['psnr_masked']:.2f} dB), SSIM {m['ssim']:.4f} (masked {m['ssim_masked']:.4f})")
+    rep.p(f"Guidance (SDS prior): {stage.guidance}" + ("" if stage.guidance != "none" else
+                                                       " — no diffusion prior guided this run"))
     rep.images([run / "loss.png"], run, ["loss and held-out PSNR"], width=480)
     rep.p(f"Canonical pose (blue, front and side) and the observed pose (grey). Canonical body vertices posed "
           f"through the {cfg.grid_resolution}-voxel skinning grid land {grid_err['mean_mm']:.2f} mm (mean), "

@@ -19,6 +19,7 @@ import numpy as np
 from .. import backend
 from .optim import Adam, exp_schedule
 
+SURROGATE_TERMS = ("sds",)
 GROUP_LR = {"means": "position", "sh": "sh", "opacity_logits": "opacity", "log_scales": "scaling", "quats": "rotation"}
 
 
@@ -52,11 +53,16 @@ class Trainer:
         d["layers"] = self.layers
         blob = {"it": self.it, "rng": self.rng.bit_generator.state, "history": self.history, "order": self._order,
                 "optim": self.optim.state_dict(), "strategy": self.stage.strategy.stats,
-                "dataset": self.stage.dataset_id}
+                "dataset": self.stage.dataset_id,
+                "extra": self.stage.extra_state() if hasattr(self.stage, "extra_state") else {}}
         d["state"] = np.frombuffer(pickle.dumps(blob), np.uint8)
         tmp = self.run / "checkpoint.tmp.npz"
         np.savez(tmp, **d)
         tmp.replace(self._ckpt_path())
+        # proxies are rebuilt after every checkpoint, as they are in a run resumed from it: margin reuse would
+        # otherwise make the two differ where rays saturate K (which hits are kept depends on the proxies)
+        from ..render.proxies import CACHE
+        CACHE.clear()
 
     def load(self) -> None:
         import pickle
@@ -76,6 +82,8 @@ class Trainer:
         self.rng.bit_generator.state = blob["rng"]
         self.optim.load_state_dict(blob["optim"])
         self.stage.strategy.stats = blob["strategy"]
+        if hasattr(self.stage, "load_extra_state"):
+            self.stage.load_extra_state(blob.get("extra", {}))
 
     # ---- loop ------------------------------------------------------------------------------------------
     def _next_view(self):
@@ -95,9 +103,11 @@ class Trainer:
             bg = self._background()
             out, terms = self.stage.step(self.it, self.params, self.layers, view, bg)
             loss = sum(terms.values())
-            lv = float(loss[0])
-            if not np.isfinite(lv):
-                bad = [k for k, v in terms.items() if not np.isfinite(float(v[0]))]
+            values = {k: float(v[0]) for k, v in terms.items()}
+            # surrogate terms (SDS: Σ g·x₀) carry a gradient, not a meaningful value: left out of the logged loss
+            lv = sum(v for k, v in values.items() if k not in SURROGATE_TERMS)
+            if not all(np.isfinite(v) for v in values.values()):
+                bad = [k for k, v in values.items() if not np.isfinite(v)]
                 raise NaNError(f"non-finite loss at iteration {self.it} (terms {bad or list(terms)}); the last good "
                                f"checkpoint is {self._ckpt_path()} (iteration kept there)")
             dr.backward(loss)
@@ -108,7 +118,7 @@ class Trainer:
                 if not bool(dr.all(dr.isfinite(v.array))):
                     raise NaNError(f"non-finite parameter {k} after iteration {self.it}; last good checkpoint "
                                    f"{self._ckpt_path()}")
-            self.history.append({"it": self.it, "loss": lv, **{k: float(v[0]) for k, v in terms.items()},
+            self.history.append({"it": self.it, "loss": lv, **values,
                                  "surfels": int(len(self.layers)), **out.stats_small})
             self.it += 1
             new, layers, info = self.stage.strategy.maybe_densify(self.it, self.params, self.layers, self.optim,

@@ -1,0 +1,86 @@
+"""Typed configuration of the diffusion guidance (SDS): the prior, the SDS maths, the SDS cameras, the schedule.
+
+Defaults follow the official LayerGS / GALA code (``reference/official_code_recipe.md`` §1.6): classifier-free
+guidance 12, t ~ U[0.02, 0.98] with no annealing, w(t) = √ᾱ_t (1 − ᾱ_t), SD input 512², camera distance
+[1.5, 2.0], elevation [−30°, 30°], stratified azimuth, fovy [40°, 70°], the back zoom-in (p 0.2, distance
+[0.6, 0.8]) and the legs zoom-in (p 0.1), canonical pose with probability 0.5. The stage presets change the
+numbers (weight, batch, every, resolution), never the code path.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class ZoomConfig:
+    """A close-up SDS camera: used with probability ``prob`` while ``start <= it < stop``. ``height`` is the
+    look-at height above the canonical pelvis, in units of the body's height (0.15 ≈ the chest / upper back,
+    −0.25 ≈ the thighs); ``azimuth`` the range it is drawn from (degrees, 0 = front)."""
+    prob: float = 0.0
+    distance: tuple = (0.6, 0.8)
+    height: float = 0.0
+    azimuth: tuple = (-180.0, 180.0)
+    start: int = 0
+    stop: int = 1 << 30
+
+
+@dataclass
+class SDSCameraConfig:
+    distance: tuple = (1.5, 2.0)          # metres from the look-at point (recipe: SMPL-X units, ≈ metres)
+    elevation: tuple = (-30.0, 30.0)      # degrees
+    fovy: tuple = (40.0, 70.0)            # degrees
+    resolution: int = 128                 # render size of SDS views; the prior resizes (antialiased) to its input.
+                                          # 2× the embedded prior's 64², as the recipe renders 1024² for SD's 512²:
+                                          # surfels stay near pixel size, so the low-pass proxies stay small
+    uniform_sphere_prob: float = 0.5      # share of batches whose elevation is uniform on the sphere (arcsin)
+    canonical_prob: float = 0.5           # SDS renders in the canonical pose, else in the SDS pose (arms down)
+    back: ZoomConfig = field(default_factory=lambda: ZoomConfig(prob=0.2, height=0.15, azimuth=(90.0, 270.0),
+                                                                start=1200))
+    legs: ZoomConfig = field(default_factory=lambda: ZoomConfig(prob=0.1, height=-0.25))
+
+
+@dataclass
+class GuidanceConfig:
+    prior: str = "none"                   # 'none', 'embedded' (ships with the package) or 'sd' (local weights)
+    weight: float = 1e-5                  # w_sds: dL/dx0 = weight · w(t) · (ε̂ − ε)
+    batch: int = 1
+    start: int = 300                      # SDS active for start < it < stop (recipe: 300 < it < 30000)
+    stop: int = 1 << 30
+    every: int = 1                        # one SDS step every ``every`` iterations (CPU budgets)
+    guidance_scale: float = 12.0
+    t_range: tuple = (0.02, 0.98)
+    weighting: str = "sds"                # 'sds': √ᾱ(1 − ᾱ) (recipe); 'uniform': 1
+    prompt: str = ""                      # empty: the stage's default prompt for the subject's gender
+    negative_prompt: str = ""
+    direction_suffix: bool = True         # append ", front view" / ", side view" / ", back view"
+    seed: int = 99                        # the recipe's fixed-seed generator for t and ε
+    sd_path: str = ""                     # Stable Diffusion 1.5 folder (diffusers layout); or $LGS_MI_SD_PATH
+    controlnet_path: str = ""             # ControlNet-OpenPose folder; or $LGS_MI_CONTROLNET_PATH
+    taesd_path: str = ""                  # optional TAESD encoder folder; or $LGS_MI_TAESD_PATH
+    sd_resolution: int = 512              # SD input size (recipe: renders resized to 512²)
+    embedded_path: str = ""               # embedded prior weights; empty: the package's own
+    cameras: SDSCameraConfig = field(default_factory=SDSCameraConfig)
+
+    def active(self, it: int) -> bool:
+        return self.prior != "none" and self.weight > 0 and self.start < it < self.stop and it % self.every == 0
+
+    def validate(self) -> "GuidanceConfig":
+        if self.prior not in ("none", "embedded", "sd"):
+            raise ValueError(f"guidance.prior: {self.prior!r} is not one of 'none', 'embedded', 'sd'")
+        if self.weighting not in ("sds", "uniform"):
+            raise ValueError(f"guidance.weighting: {self.weighting!r} is not 'sds' or 'uniform'")
+        lo, hi = self.t_range
+        if not 0 < lo < hi < 1:
+            raise ValueError(f"guidance.t_range: need 0 < lo < hi < 1, got {self.t_range}")
+        if self.batch < 1 or self.every < 1:
+            raise ValueError("guidance.batch and guidance.every must be >= 1")
+        return self
+
+
+def default_prompt(stage: str, gender: str) -> tuple:
+    """The recipe's prompts (positive, negative) per stage; ``gender`` is 'man' or 'woman'."""
+    if stage == "inner":
+        return (f"a photo of a {gender} wearing pants and a white tank top",
+                "shirt, jacket, belt, hoodie, muscular, close up, cropped, worst quality, low quality, jpeg artifacts, "
+                "duplicate, morbid, mutilated, mutation, deformed, blurry, bad anatomy, bad proportions, long neck")
+    return f"a photo of a {gender} wearing a shirt", ""

@@ -1,0 +1,222 @@
+"""The embedded prior: a compact pixel-space conditional diffusion model that ships with the package.
+
+Model: diffusers' ``UNet2DConditionModel`` on the 64² image folded 2×2 into 12 channels at 32² (pixel-unshuffle,
+so the UNet works at 32² and stays cheap on a CPU), with the OpenPose skeleton image folded the same way and
+concatenated as 12 more input channels, and cross-attention on the caption. The caption encoder is a learned
+word embedding over the caption grammar's closed vocabulary (:data:`VOCAB`: genders, garments, colours, view
+directions) plus learned positions — the captions the project writes are all it must read; unknown words map to
+``<unk>`` and are reported. ε-prediction, cosine noise schedule (1000 steps), x₀ = 2·image − 1.
+
+Classifier-free guidance as SD + ControlNet in guess mode: the unconditional branch has an empty caption *and* no
+skeleton (a black image); training drops each with probability 0.1.
+"""
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .sds import Prior
+
+WEIGHTS = Path(__file__).parent / "weights" / "embedded_prior.safetensors"
+
+VOCAB = ["<pad>", "<bos>", "<unk>", "a", "an", "photo", "of", "man", "woman", "men", "women", "person", "wearing",
+         "and", "with", "the", "view", "front", "side", "back", "pants", "trousers", "shorts", "shirt", "t-shirt",
+         "long-sleeve", "sweater", "tank", "top", "striped", "checked", "white", "black", "grey", "gray", "blue",
+         "navy", "red", "green", "yellow", "brown", "beige", "pink", "purple", "orange", "naked", "body"]
+WORD = {w: i for i, w in enumerate(VOCAB)}
+
+
+@dataclass
+class EmbeddedPriorConfig:
+    resolution: int = 64
+    channels: tuple = (32, 64, 128)
+    text_dim: int = 64
+    max_tokens: int = 20
+    attention_head_dim: int = 8
+    timesteps: int = 1000
+
+
+def tokenize(texts: list, max_tokens: int = 20) -> tuple:
+    """(ids (B, max_tokens) int64, unknown words) — lower-case words, commas dropped, <bos> first."""
+    import torch
+    ids, unknown = [], set()
+    for t in texts:
+        words = [w for w in re.split(r"[\s,]+", t.lower().strip()) if w]
+        row = [WORD["<bos>"]]
+        for w in words:
+            if w not in WORD:
+                unknown.add(w)
+            row.append(WORD.get(w, WORD["<unk>"]))
+        row = (row + [WORD["<pad>"]] * max_tokens)[:max_tokens]
+        ids.append(row)
+    return torch.tensor(ids, dtype=torch.int64), sorted(unknown)
+
+
+def build_net(cfg: EmbeddedPriorConfig):
+    import torch
+    from diffusers import UNet2DConditionModel
+
+    class Net(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            n = len(cfg.channels)
+            self.words = torch.nn.Embedding(len(VOCAB), cfg.text_dim)
+            self.pos = torch.nn.Parameter(torch.zeros(cfg.max_tokens, cfg.text_dim))
+            self.unet = UNet2DConditionModel(
+                sample_size=cfg.resolution // 2, in_channels=24, out_channels=12,
+                block_out_channels=tuple(cfg.channels), layers_per_block=1,
+                down_block_types=("DownBlock2D",) + ("CrossAttnDownBlock2D",) * (n - 1),
+                up_block_types=("CrossAttnUpBlock2D",) * (n - 1) + ("UpBlock2D",),
+                cross_attention_dim=cfg.text_dim, attention_head_dim=cfg.attention_head_dim,
+                norm_num_groups=min(16, cfg.channels[0]))
+
+        def context(self, ids):
+            return self.words(ids) + self.pos[: ids.shape[1]]
+
+        def forward(self, x_t, t, ctx, skeleton):
+            F = torch.nn.functional
+            h = torch.cat([F.pixel_unshuffle(x_t, 2), F.pixel_unshuffle(skeleton, 2)], 1)
+            return F.pixel_shuffle(self.unet(h, t, encoder_hidden_states=ctx).sample, 2)
+
+    return Net()
+
+
+def noise_schedule(T: int = 1000):
+    """ᾱ_t of the cosine schedule (Nichol & Dhariwal 2021; diffusers 'squaredcos_cap_v2')."""
+    from diffusers import DDPMScheduler
+    return DDPMScheduler(num_train_timesteps=T, beta_schedule="squaredcos_cap_v2").alphas_cumprod.float()
+
+
+def save_prior(net, cfg: EmbeddedPriorConfig, path, record: dict) -> Path:
+    """fp16 safetensors with the config and the training record in the metadata."""
+    from safetensors.torch import save_file
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sd = {k: v.detach().to("cpu").half().contiguous() for k, v in net.state_dict().items()}
+    tmp = path.with_suffix(".tmp")
+    save_file(sd, str(tmp), metadata={"config": json.dumps(asdict(cfg)), "record": json.dumps(record)})
+    tmp.replace(path)
+    return path
+
+
+def load_prior_net(path=None):
+    """(net fp32 eval, config, training record) from a weights file (default: the package's own)."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+    path = Path(path) if path else WEIGHTS
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path}: no embedded prior weights. Train them with `lgs-mi prior render-data -o DATA` and "
+            f"`lgs-mi prior train DATA -o {path}` (about 2 hours on 2 cores), or use guidance.prior=sd with "
+            f"local Stable Diffusion weights")
+    with safe_open(str(path), "pt") as f:
+        meta = f.metadata() or {}
+    d = json.loads(meta.get("config", "{}"))
+    if "channels" in d:
+        d["channels"] = tuple(d["channels"])
+    cfg = EmbeddedPriorConfig(**d)
+    net = build_net(cfg)
+    net.load_state_dict({k: v.float() for k, v in load_file(str(path)).items()})
+    net.eval().requires_grad_(False)
+    return net, cfg, json.loads(meta.get("record", "{}"))
+
+
+class EmbeddedPrior(Prior):
+    """The shipped prior behind the :class:`Prior` interface (pixel space: ``encode`` is 2·x − 1)."""
+    name = "embedded"
+
+    def __init__(self, path=None, net=None, cfg: EmbeddedPriorConfig | None = None):
+        if net is None:
+            net, cfg, self.record = load_prior_net(path)
+        else:
+            self.record = {}
+        self.net, self.cfg = net, cfg
+        self.resolution = cfg.resolution
+        self.alphas_cumprod = noise_schedule(cfg.timesteps)
+        self.path = str(path or WEIGHTS)
+        self.unknown_words: set = set()
+
+    def describe(self) -> str:
+        r = self.record
+        steps = f", {r['steps']} training steps" if "steps" in r else ""
+        return f"embedded pixel prior ({Path(self.path).name}, {self.resolution}²{steps})"
+
+    def encode(self, images):
+        return images * 2 - 1
+
+    def text(self, prompts: list, negative: str):
+        import torch
+        ids, unk = tokenize(prompts, self.cfg.max_tokens)
+        self.unknown_words |= set(unk)
+        neg, unk2 = tokenize([negative] * len(prompts), self.cfg.max_tokens)
+        self.unknown_words |= set(unk2)
+        with torch.no_grad():
+            return {"cond": self.net.context(ids), "uncond": self.net.context(neg)}
+
+    def eps(self, x_t, t, text, control, x0=None):
+        import torch
+        with torch.no_grad():
+            B = x_t.shape[0]
+            sk = control if control is not None else torch.zeros_like(x_t)
+            if sk.shape[-1] != x_t.shape[-1]:
+                sk = torch.nn.functional.interpolate(sk, size=x_t.shape[-2:], mode="bilinear", antialias=True)
+            x2 = torch.cat([x_t, x_t])
+            t2 = torch.cat([t, t])
+            ctx = torch.cat([text["uncond"], text["cond"]])
+            sk2 = torch.cat([torch.zeros_like(sk), sk])
+            e = self.net(x2, t2, ctx, sk2)
+            return e[:B], e[B:]
+
+
+def sample(net, cfg: EmbeddedPriorConfig, prompts: list, skeletons, steps: int = 50, scale: float = 3.0,
+           seed: int = 0):
+    """DDIM samples (B,3,R,R) in [0,1] for captions and skeleton images (B,3,R,R) in [0,1]."""
+    import torch
+    from diffusers import DDIMScheduler
+    sch = DDIMScheduler(num_train_timesteps=cfg.timesteps, beta_schedule="squaredcos_cap_v2", clip_sample=True)
+    sch.set_timesteps(steps)
+    g = torch.Generator().manual_seed(seed)
+    B = len(prompts)
+    x = torch.randn((B, 3, cfg.resolution, cfg.resolution), generator=g)
+    ids, _ = tokenize(prompts, cfg.max_tokens)
+    nul, _ = tokenize([""] * B, cfg.max_tokens)
+    with torch.no_grad():
+        ctx = torch.cat([net.context(nul), net.context(ids)])
+        sk = torch.cat([torch.zeros_like(skeletons), skeletons])
+        for t in sch.timesteps:
+            tt = torch.full((2 * B,), int(t), dtype=torch.int64)
+            e = net(torch.cat([x, x]), tt, ctx, sk)
+            eu, ec = e[:B], e[B:]
+            x = sch.step(eu + scale * (ec - eu), t, x).prev_sample
+    return ((x + 1) / 2).clamp(0, 1)
+
+
+def mid_t_losses(net, cfg: EmbeddedPriorConfig, x0, skeletons, prompts, mean_image, t_lo: int = 400,
+                 t_hi: int = 600, seed: int = 0, batch: int = 32) -> dict:
+    """Held-out ε-MSE at t ∈ [t_lo, t_hi] for the model and two trivial predictors: ε̂ = 0 (MSE ≈ 1) and the
+    best predictor if every image were the training mean, ε̂ = (x_t − √ᾱ μ)/√(1 − ᾱ)."""
+    import torch
+    a_all = noise_schedule(cfg.timesteps)
+    g = torch.Generator().manual_seed(seed)
+    tot = {"model": 0.0, "zero": 0.0, "mean_image": 0.0}
+    n = 0
+    with torch.no_grad():
+        for i in range(0, len(x0), batch):
+            x = x0[i:i + batch]
+            B = len(x)
+            t = torch.randint(t_lo, t_hi + 1, (B,), generator=g)
+            eps = torch.randn(x.shape, generator=g)
+            a = a_all[t].view(-1, 1, 1, 1)
+            xt = a.sqrt() * x + (1 - a).sqrt() * eps
+            ids, _ = tokenize(prompts[i:i + batch], cfg.max_tokens)
+            e = net(xt, t, net.context(ids), skeletons[i:i + batch])
+            tot["model"] += float(((e - eps) ** 2).mean()) * B
+            tot["zero"] += float((eps ** 2).mean()) * B
+            em = (xt - a.sqrt() * mean_image) / (1 - a).sqrt()
+            tot["mean_image"] += float(((em - eps) ** 2).mean()) * B
+            n += B
+    return {k: v / n for k, v in tot.items()}
