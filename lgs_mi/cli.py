@@ -2,6 +2,7 @@
 
   lgs-mi [--variant V] [--threads N] demo [-o DIR] [--quick] [--config YAML]
   lgs-mi validate renderer [--json FILE] [--families F ...] [--seeds N]
+  lgs-mi validate guidance [--scene S] [--iterations N] [--weights W] [-o DIR]
   lgs-mi view SURFELS.ply [MORE.ply ...] -o OUT.png [--size W H] [--eye X Y Z] [--target X Y Z] [--fov DEG]
   lgs-mi dataset SCENE.yaml -o DIR [--res N] [--shading lit|albedo] [--force]   |   lgs-mi dataset --check DIR
   lgs-mi scan SCENE.yaml -o DIR        lgs-mi render SCAN -o DIR [--res N] [--up z|y]
@@ -11,6 +12,8 @@
   lgs-mi photos DATASET -o DIR [--background room|white]
   lgs-mi colmap sfm IMAGES -o DIR [--masks DIR] [--intrinsics FX FY CX CY] [--peak-threshold P] [--gt transforms.json]
   lgs-mi colmap import MODEL -o transforms.json      lgs-mi colmap export transforms.json -o MODEL [--text]
+  lgs-mi prior render-data -o DIR [--subjects N] [--views V]     lgs-mi prior train DIR -o WEIGHTS [--steps N] [--resume]
+  lgs-mi prior sample --prompt TEXT [--pose P] [--weights W] -o GRID.png
   lgs-mi info
 """
 from __future__ import annotations
@@ -39,6 +42,13 @@ def _parser() -> argparse.ArgumentParser:
     vr.add_argument("--json", help="write the full results as JSON")
     vr.add_argument("--families", nargs="+", help="scene families (default: all)")
     vr.add_argument("--seeds", type=int, default=3, help="seeds per family (default 3)")
+    vg = vs.add_parser("guidance", help="SDS inpainting check: hidden region of a GT inner layer, random colours vs "
+                                        "nearest-visible fill vs SDS from the prior")
+    vg.add_argument("--scene", default="male_tshirt_trousers", help="scene spec name in scenes/")
+    vg.add_argument("--iterations", type=int, default=300)
+    vg.add_argument("--surfels", type=int, default=20000)
+    vg.add_argument("--weights", help="embedded prior weights (default: the package's)")
+    vg.add_argument("-o", "--out", default="runs/validate_guidance", help="folder for the picture and JSON")
 
     r = sub.add_parser("view", help="render surfel PLY files (2DGS layout) to PNGs")
     r.add_argument("ply", nargs="+", help="surfel PLY file(s); several render together as layers")
@@ -127,6 +137,33 @@ def _parser() -> argparse.ArgumentParser:
     ce.add_argument("-o", "--out", required=True, help="model folder to write")
     ce.add_argument("--text", action="store_true", help="text model instead of binary")
 
+    pr = sub.add_parser("prior", help="the embedded diffusion prior: render its training data, train it, sample it")
+    prs = pr.add_subparsers(dest="what", required=True)
+    prd = prs.add_parser("render-data", help="Mitsuba renders of random dressed Anny bodies with captions and "
+                                             "OpenPose skeletons (resumable)")
+    prd.add_argument("-o", "--out", required=True)
+    prd.add_argument("--subjects", type=int, default=300)
+    prd.add_argument("--views", type=int, default=12, help="SDS cameras per subject")
+    prd.add_argument("--resolution", type=int, default=64)
+    prd.add_argument("--seed", type=int, default=0)
+    prt = prs.add_parser("train", help="train the prior on render-data output; writes fp16 safetensors")
+    prt.add_argument("data")
+    prt.add_argument("-o", "--out", required=True, help="weights file (.safetensors); WEIGHTS.ckpt beside it")
+    prt.add_argument("--steps", type=int, default=6000)
+    prt.add_argument("--batch", type=int, default=16)
+    prt.add_argument("--threads", type=int, default=2, help="torch threads")
+    prt.add_argument("--resume", action="store_true", help="continue from WEIGHTS.ckpt (more --steps extends)")
+    prs_ = prs.add_parser("sample", help="an image grid from the prior for a prompt and a body pose")
+    prs_.add_argument("--prompt", required=True, help='e.g. "a photo of a man wearing pants and a white tank top"')
+    prs_.add_argument("--pose", default="canonical", help="canonical, sds (arms lowered) or a named pose")
+    prs_.add_argument("--phenotype", default="male", help="body preset (male, female, ...)")
+    prs_.add_argument("--weights", help="weights file (default: the package's)")
+    prs_.add_argument("--views", type=int, default=8, help="azimuths around the body")
+    prs_.add_argument("--per-view", type=int, default=2, help="samples per view (different seeds)")
+    prs_.add_argument("--scale", type=float, default=3.0, help="classifier-free guidance scale")
+    prs_.add_argument("--steps", type=int, default=50, help="DDIM steps")
+    prs_.add_argument("-o", "--out", required=True, help="output PNG")
+
     sub.add_parser("info", help="print the backend, LLVM and package versions")
     return p
 
@@ -141,7 +178,7 @@ def main(argv=None) -> int:
         return 2
     try:
         return _COMMANDS[args.command](args)
-    except ValueError as e:
+    except (ValueError, FileNotFoundError) as e:
         print(f"lgs-mi: error: {e}", file=sys.stderr)
         return 2
     except RuntimeError as e:
@@ -257,6 +294,15 @@ def _cmd_demo(args) -> int:
 
 
 def _cmd_validate(args) -> int:
+    if args.what == "guidance":
+        from .guidance.embedded import EmbeddedPrior
+        from .guidance.validate import GuidanceValidationConfig, format_table, run_guidance_validation
+        cfg = GuidanceValidationConfig(scene=args.scene, iterations=args.iterations, surfels=args.surfels)
+        r = run_guidance_validation(cfg, EmbeddedPrior(args.weights), out=args.out)
+        print(format_table(r))
+        print(f"wrote {args.out}/guidance_validation.png and .json")
+        c = r["conditions"]
+        return 0 if c["sds"]["psnr_hidden"] > c["random"]["psnr_hidden"] else 1
     from lgs_mi_validation import crosscheck
     s = crosscheck.run(args.families, seeds=tuple(range(args.seeds)))
     print(crosscheck.format_table(s))
@@ -368,6 +414,29 @@ def _cmd_mesh(args) -> int:
     return 0
 
 
+def _cmd_prior(args) -> int:
+    if args.what == "render-data":
+        from .guidance.prior_data import render_prior_data
+        meta = render_prior_data(args.out, subjects=args.subjects, views=args.views, resolution=args.resolution,
+                                 seed=args.seed)
+        n = sum(len(c) for c in meta["shards"].values())
+        print(f"wrote {n} images of {args.subjects} subjects to {args.out}")
+        return 0
+    if args.what == "train":
+        from .guidance.prior_train import PriorTrainConfig, train_prior
+        cfg = PriorTrainConfig(steps=args.steps, batch=args.batch, threads=args.threads)
+        r = train_prior(args.data, args.out, cfg, resume=args.resume)
+        ev = r["eval"][-1]
+        print(f"wrote {args.out}: {r['steps']} steps, {r['parameters']} parameters; held-out ε-MSE at t∈[400,600] "
+              f"{ev['model']:.4f} (trivial: zero {ev['zero']:.4f}, mean image {ev['mean_image']:.4f})")
+        return 0
+    from .guidance.sampling import sample_grid
+    path = sample_grid(args.prompt, args.pose, args.phenotype, args.out, weights=args.weights, views=args.views,
+                       per_view=args.per_view, scale=args.scale, steps=args.steps)
+    print(f"wrote {path}")
+    return 0
+
+
 def _cmd_info(args) -> int:
     import drjit as dr
     import mitsuba as mi
@@ -382,7 +451,8 @@ def _cmd_info(args) -> int:
 
 _COMMANDS = {"demo": _cmd_demo, "validate": _cmd_validate, "view": _cmd_view, "dataset": _cmd_dataset,
              "scan": _cmd_scan, "render": _cmd_render_scan, "train": _cmd_train, "mesh": _cmd_mesh,
-             "preprocess": _cmd_preprocess, "photos": _cmd_photos, "colmap": _cmd_colmap, "info": _cmd_info}
+             "preprocess": _cmd_preprocess, "photos": _cmd_photos, "colmap": _cmd_colmap, "prior": _cmd_prior,
+             "info": _cmd_info}
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -175,3 +175,90 @@ def test_stage1_with_sds_guidance_moves_surfels_and_resumes(tiny_dataset, tiny_s
     c.train()
     np.testing.assert_allclose([h["loss"] for h in c.history], [h["loss"] for h in a.history], rtol=2e-3)
     np.testing.assert_allclose([h["sds"] for h in c.history], [h["sds"] for h in a.history], rtol=2e-3)
+
+
+def _rigid(w, tau, centre):
+    """numpy x -> R(w)(x - c) + c + tau as a 4x4, R from the unit quaternion normalise(1, w/2)."""
+    th = np.linalg.norm(w)
+    q = np.array([1.0, *(0.5 * np.asarray(w))]) / np.sqrt(1 + 0.25 * th ** 2)
+    a, b, c, d = q
+    R = np.array([[a * a + b * b - c * c - d * d, 2 * (b * c - a * d), 2 * (b * d + a * c)],
+                  [2 * (b * c + a * d), a * a - b * b + c * c - d * d, 2 * (c * d - a * b)],
+                  [2 * (b * d - a * c), 2 * (c * d + a * b), a * a - b * b - c * c + d * d]])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(centre) + np.asarray(tau) - R @ np.asarray(centre)
+    return T
+
+
+def test_camera_correction_is_a_camera_motion_with_exact_gradients():
+    """Moving the scene by δ = (ω, τ) and the camera by the same rigid motion gives the same image, and the
+    moved surfels' gradient with respect to δ matches central differences."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from lgs_mi.render import RenderOptions, render
+    from lgs_mi.render.camera import Camera
+    from lgs_mi.shapes import humanoid
+    from lgs_mi.train.camera_refine import rigid_cloud
+    cloud = humanoid(6000, garment=False, seed=0)[0]
+    centre = np.array([0.0, 0.0, 0.9])
+    cam = Camera.look_at(centre + [0.3, -2.4, 0.2], centre, width=64, height=64, fov_y_deg=45)
+    opts = RenderOptions(K=64, background=(1.0, 1.0, 1.0), lowpass_extent=0.02)
+    w, tau = np.array([0.004, -0.003, 0.006]), np.array([0.004, -0.002, 0.003])
+    d = mi.Float(np.r_[w, tau].astype(np.float32))
+    moved = render(rigid_cloud(cloud, d, centre), Camera(cam.fx, cam.fy, cam.cx, cam.cy, 64, 64,
+                                                          _rigid(w, tau, centre) @ cam.c2w), opts).numpy("rgb")
+    ref = render(cloud, cam, opts).numpy("rgb")
+    # float32 ray casts: a handful of silhouette pixels may flip a surfel across the 1/255 alpha threshold
+    diff = np.abs(moved - ref).max(-1)
+    assert diff.mean() < 1e-4 and (diff > 1e-3).sum() <= 8
+    # gradient of the moved surfels (centres and frames; the renderer's own gradients are checked by
+    # `lgs-mi validate renderer`) with respect to δ, against central differences
+    from lgs_mi.render.surfel_math import quat_to_frame
+    rng = np.random.default_rng(1)
+    small = cloud.subset(np.arange(200))
+    wm = mi.Float(rng.normal(size=600).astype(np.float32))
+    wf = [mi.Vector3f(*[mi.Float(rng.normal(size=200).astype(np.float32)) for _ in range(3)]) for _ in range(3)]
+
+    def f(dd):
+        c = rigid_cloud(small, dd, centre)
+        fr = quat_to_frame(dr.unravel(mi.Vector4f, c.quats.array))
+        return dr.sum(c.means.array * wm) + sum(dr.sum(dr.dot(a, b)) for a, b in zip(fr, wf))
+
+    dd = mi.Float(np.zeros(6, np.float32))
+    dr.enable_grad(dd)
+    dr.backward(f(dd))
+    g = dd.grad.numpy()
+    h = 1e-3
+    for i in range(6):
+        e = np.zeros(6, np.float32)
+        e[i] = h
+        with dr.suspend_grad():
+            fd = (float(f(mi.Float(e))[0]) - float(f(mi.Float(-e))[0])) / (2 * h)
+        assert abs(fd - g[i]) <= 2e-3 * max(1.0, abs(fd)), (i, fd, g[i])
+
+
+def test_camera_refinement_trains_aligns_and_resumes(tiny_dataset, tmp_path):
+    from lgs_mi.train.stage1 import Stage1
+    from lgs_mi.train.trainer import Trainer
+    cfg = _cfg(iterations=6, checkpoint_every=3, eval_views=2, **{"camera_refine.enabled": "on",
+                                                                 "camera_refine.align_steps": 3,
+                                                                 "densify.start": 0, "densify.stop": 0})
+    a = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "a", progress=False)
+    a.train()
+    moved = np.abs(a.stage.views_fix.delta).sum(1) > 0
+    assert moved.sum() == 6                      # one view per iteration, each corrected once
+    ev = a.stage.evaluate(a.params, a.layers)
+    assert set(ev["camera_refine"]) == {"train", "test_alignment"}
+    assert len(a.stage.test_fix) == 2
+    b = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "b", progress=False)
+    b.train(until=3)
+    c = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "b", progress=False)
+    c.load()
+    c.train()
+    # Adam's first step is ±lr·sign(g): a component whose gradient is ~0 may take either sign from the float
+    # atomics of the backward pass, so a few of the 72 entries may differ; the rest must agree
+    same = np.isclose(c.stage.views_fix.delta, a.stage.views_fix.delta, rtol=1e-3, atol=1e-7)
+    assert same.mean() > 0.9, same.mean()
+    assert Stage1(tiny_dataset, _cfg()).views_fix is None      # 'auto' is off on a synthetic dataset

@@ -17,7 +17,6 @@ import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
 
 from .sds import Prior
 

@@ -30,6 +30,23 @@ def make_prior(cfg: GuidanceConfig):
     raise ValueError(f"guidance.prior {cfg.prior!r}: no prior to load")
 
 
+def skeleton_batch(joints, views, resolution: int):
+    """OpenPose-18 images (B,3,R,R) in [0,1] of world joints for SDS views (face points hidden from behind)."""
+    import torch
+
+    from ..body.keypoints import skeleton_image
+    from .prior_data import hide_back_face
+    ims = []
+    for v in views:
+        keep = hide_back_face(joints, v.camera)
+        ims.append(skeleton_image(np.where(keep[:, None], joints, np.nan), v.camera))
+    sk = torch.from_numpy(np.stack(ims)).float().permute(0, 3, 1, 2) / 255
+    if sk.shape[-1] != resolution:
+        sk = torch.nn.functional.interpolate(sk, size=(resolution, resolution), mode="bilinear",
+                                             antialias=sk.shape[-1] > resolution)
+    return sk
+
+
 class SDSHook:
     """``hook(it, render)`` → {'sds': Float} or {}; ``render(camera, background, pose)`` renders the stage's
     surfels ('canonical' or 'sds' pose) and returns a RenderOutput."""
@@ -63,20 +80,7 @@ class SDSHook:
 
     # ---- the term --------------------------------------------------------------------------------------
     def skeletons(self, views, pose: str):
-        import torch
-
-        from .prior_data import hide_back_face
-        from ..body.keypoints import skeleton_image
-        J = self.joints[pose]
-        ims = []
-        for v in views:
-            keep = hide_back_face(J, v.camera)
-            ims.append(skeleton_image(np.where(keep[:, None], J, np.nan), v.camera))
-        sk = torch.from_numpy(np.stack(ims)).float().permute(0, 3, 1, 2) / 255
-        R = self.prior.resolution
-        if sk.shape[-1] != R:
-            sk = torch.nn.functional.interpolate(sk, size=(R, R), mode="bilinear", antialias=sk.shape[-1] > R)
-        return sk
+        return skeleton_batch(self.joints[pose], views, self.prior.resolution)
 
     def __call__(self, it: int, render) -> dict:
         import drjit as dr

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..guidance.config import GuidanceConfig
+from .camera_refine import CameraRefineConfig
 
 
 @dataclass
@@ -73,6 +74,7 @@ class Stage1Config:
     grid_resolution: int = 96
     seed: int = 0
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    camera_refine: CameraRefineConfig = field(default_factory=CameraRefineConfig)
 
 
 PRESETS = {

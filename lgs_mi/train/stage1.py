@@ -48,19 +48,33 @@ class Stage1:
         self._targets: dict = {}
         self.extra_terms = []  # guidance hooks: hook(it, render) -> {name: term}
         self.guidance = "none"
-        g = cfg.guidance.validate()
-        if g.prior != "none":
-            from ..body.canonical import Poser
-            from ..guidance.hook import SDSHook, make_prior
-            from ..guidance.prior_data import SDS_POSE
-            prior = make_prior(g)
-            sds_body = bm.instance(ph, SDS_POSE)
-            self.sds_poser = Poser(self.grid, self.can.bone_transforms, sds_body.bone_transforms)
-            c = g.cameras
-            f_min = 0.5 * c.resolution / np.tan(np.radians(max(c.fovy)) / 2)
-            self.sds_lowpass_extent = (1 / np.sqrt(2)) * max(c.distance) / f_min
-            self.extra_terms.append(SDSHook(g, prior, self.can, sds_body, stage="outer", seed=cfg.seed))
-            self.guidance = prior.describe()
+        self._bm, self._ph = bm, ph
+        self.kind = meta.get("kind", "synthetic")
+        self.views_fix = None          # per-view camera corrections (estimated cameras)
+        if cfg.camera_refine.active(self.kind):
+            from .camera_refine import ViewCorrections
+            self.scene_centre = self.obs.vertices.mean(0)
+            self.views_fix = ViewCorrections([v.name for v in self.train], self.scene_centre, cfg.camera_refine,
+                                             cfg.iterations)
+        self.test_fix: dict = {}       # test-time alignment of held-out views (warm-started between evaluations)
+        if cfg.guidance.validate().prior != "none":
+            from ..guidance.hook import make_prior
+            self.attach_guidance(make_prior(cfg.guidance))
+
+    def attach_guidance(self, prior) -> None:
+        """Add the SDS term with ``prior`` (settings from ``cfg.guidance``), replacing any earlier one."""
+        from ..body.canonical import Poser
+        from ..guidance.hook import SDSHook
+        from ..guidance.prior_data import SDS_POSE
+        g = self.cfg.guidance.validate()
+        sds_body = self._bm.instance(self._ph, SDS_POSE)
+        self.sds_poser = Poser(self.grid, self.can.bone_transforms, sds_body.bone_transforms)
+        c = g.cameras
+        # one low-pass extent for every SDS view (the widest, farthest camera), so their proxies can be reused
+        f_min = 0.5 * c.resolution / np.tan(np.radians(max(c.fovy)) / 2)
+        self.sds_lowpass_extent = (1 / np.sqrt(2)) * max(c.distance) / f_min
+        self.extra_terms = [SDSHook(g, prior, self.can, sds_body, stage="outer", seed=self.cfg.seed)]
+        self.guidance = prior.describe()
 
     def init_params(self, rng):
         import mitsuba as mi
@@ -94,10 +108,14 @@ class Stage1:
             self._targets[view.name] = (mi.TensorXf(view.rgb), mi.TensorXf(view.alpha))
         return self._targets[view.name]
 
-    def render(self, params, layers, camera, bg, exact: bool = False):
-        """Pose and render; training renders reuse margin proxies, ``exact`` ones (evaluation) never do."""
+    def render(self, params, layers, camera, bg, exact: bool = False, delta=None):
+        """Pose and render; training renders reuse margin proxies, ``exact`` ones (evaluation) never do;
+        ``delta`` is a view's camera correction (``camera_refine``)."""
         from ..render import RenderOptions, render
         posed = self.poser.pose_cloud(self.cloud(params, layers))
+        if delta is not None:
+            from .camera_refine import rigid_cloud
+            posed = rigid_cloud(posed, delta, self.scene_centre)
         c = self.cfg
         return render(posed, camera, RenderOptions(K=c.K, background=bg, lowpass_extent=self.lowpass_extent,
                                                    proxy_margin=0.0 if exact else c.proxy_margin,
@@ -113,19 +131,57 @@ class Stage1:
         return render(cloud, camera, RenderOptions(K=c.K, background=bg, lowpass_extent=self.sds_lowpass_extent,
                                                    proxy_margin=c.proxy_margin, proxy_max_age=c.proxy_max_age))
 
+    def after_backward(self, it: int) -> None:
+        """The trainer's call after ``dr.backward``: steps the camera corrections (they have their own optimiser)."""
+        if self.views_fix is not None:
+            self.views_fix.step(it)
+
     def extra_state(self) -> dict:
-        return {f"hook{i}": h.state_dict() for i, h in enumerate(self.extra_terms) if hasattr(h, "state_dict")}
+        s = {f"hook{i}": h.state_dict() for i, h in enumerate(self.extra_terms) if hasattr(h, "state_dict")}
+        if self.views_fix is not None:
+            s["views_fix"] = self.views_fix.state_dict()
+        s["test_fix"] = {k: v.tolist() for k, v in self.test_fix.items()}
+        return s
 
     def load_extra_state(self, state: dict) -> None:
         for i, h in enumerate(self.extra_terms):
             if f"hook{i}" in state:
                 h.load_state_dict(state[f"hook{i}"])
+        if self.views_fix is not None and "views_fix" in state:
+            self.views_fix.load_state_dict(state["views_fix"])
+        self.test_fix = {k: np.asarray(v) for k, v in state.get("test_fix", {}).items()}
+
+    def align_test_view(self, params, layers, v) -> np.ndarray:
+        """Test-time alignment: δ of a held-out view fitted to its image (L1 over white), surfels frozen."""
+        import drjit as dr
+        import mitsuba as mi
+
+        from ..losses import l1
+        c = self.cfg.camera_refine
+        frozen = {k: mi.TensorXf(dr.detach(t)) for k, t in params.items()}
+        d = np.array(self.test_fix.get(v.name, np.zeros(6)), np.float64)
+        m, s2 = np.zeros(6), np.zeros(6)
+        lr = np.array([c.align_lr_rotation] * 3 + [c.align_lr_translation] * 3)
+        rgb_t, a_t = self._target(v)
+        target = rgb_t * a_t + (1.0 - a_t)
+        for k in range(c.align_steps):
+            dd = mi.Float(d.astype(np.float32))
+            dr.enable_grad(dd)
+            out = self.render(frozen, layers, v.camera, (1.0, 1.0, 1.0), delta=dd)
+            dr.backward(l1(out.rgb, target))
+            g = np.asarray(dr.grad(dd).numpy(), np.float64)
+            m = 0.9 * m + 0.1 * g
+            s2 = 0.999 * s2 + 0.001 * g * g
+            d -= lr * (m / (1 - 0.9 ** (k + 1))) / (np.sqrt(s2 / (1 - 0.999 ** (k + 1))) + 1e-12)
+        self.test_fix[v.name] = d
+        return d
 
     def step(self, it, params, layers, view, bg):
         import mitsuba as mi
 
         from ..losses import depth_distortion, dssim, l1, normal_consistency
-        out = self.render(params, layers, view.camera, bg)
+        delta = self.views_fix.variable(view.name) if self.views_fix is not None else None
+        out = self.render(params, layers, view.camera, bg, delta=delta)
         rgb_t, a_t = self._target(view)
         bgt = mi.TensorXf(np.broadcast_to(np.asarray(bg, np.float32), view.rgb.shape).copy())
         target = rgb_t * a_t + bgt * (1.0 - a_t)
@@ -149,13 +205,17 @@ class Stage1:
     # ---- evaluation -----------------------------------------------------------------------------------
     def evaluate(self, params, layers, out_dir: Path | None = None) -> dict:
         import drjit as dr
+        import mitsuba as mi
 
         from ..metrics import psnr, ssim
         from ..report import save_png
         rows = []
+        align = self.views_fix is not None
+        deltas = {v.name: self.align_test_view(params, layers, v) for v in self.test} if align else {}
         with dr.suspend_grad():
             for v in self.test:
-                o = self.render(params, layers, v.camera, (1.0, 1.0, 1.0), exact=True)
+                d = mi.Float(deltas[v.name].astype(np.float32)) if align else None
+                o = self.render(params, layers, v.camera, (1.0, 1.0, 1.0), exact=True, delta=d)
                 pred = np.clip(o.numpy("rgb"), 0, 1)
                 gt = v.rgb * v.alpha + (1 - v.alpha)
                 mask = (v.alpha > 0.5).astype(np.float64)
@@ -164,7 +224,13 @@ class Stage1:
                 if out_dir is not None:
                     save_png(Path(out_dir) / f"{v.name}.png", np.concatenate([gt, pred, np.abs(gt - pred) * 4], 1))
         mean = {k: float(np.mean([r[k] for r in rows])) for k in ("psnr", "ssim", "psnr_masked", "ssim_masked")}
-        return {"mean": mean, "views": rows}
+        res = {"mean": mean, "views": rows}
+        if align:
+            from .camera_refine import ViewCorrections
+            t = ViewCorrections(list(deltas), np.zeros(3), self.cfg.camera_refine, 1)
+            t.delta = np.array(list(deltas.values()))
+            res["camera_refine"] = {"train": self.views_fix.summary(), "test_alignment": t.summary()}
+        return res
 
 
 def run_stage1(data_dir, run_dir, cfg: Stage1Config, resume: bool = False, progress: bool = True) -> dict:
@@ -207,6 +273,12 @@ def run_stage1(data_dir, run_dir, cfg: Stage1Config, resume: bool = False, progr
           f"(masked {m['psnr_masked']:.2f} dB), SSIM {m['ssim']:.4f} (masked {m['ssim_masked']:.4f})")
     rep.p(f"Guidance (SDS prior): {stage.guidance}" + ("" if stage.guidance != "none" else
                                                        " — no diffusion prior guided this run"))
+    if "camera_refine" in final:
+        cr = final["camera_refine"]
+        rep.p(f"Camera refinement (estimated cameras): training-view corrections {cr['train']['rotation_deg_median']:.3f}° / "
+              f"{cr['train']['translation_mm_median']:.2f} mm (median); held-out views scored after test-time "
+              f"alignment ({cfg.camera_refine.align_steps} steps, surfels frozen): "
+              f"{cr['test_alignment']['rotation_deg_median']:.3f}° / {cr['test_alignment']['translation_mm_median']:.2f} mm.")
     rep.images([run / "loss.png"], run, ["loss and held-out PSNR"], width=480)
     rep.p(f"Canonical pose (blue, front and side) and the observed pose (grey). Canonical body vertices posed "
           f"through the {cfg.grid_resolution}-voxel skinning grid land {grid_err['mean_mm']:.2f} mm (mean), "

@@ -111,6 +111,8 @@ class Trainer:
                 raise NaNError(f"non-finite loss at iteration {self.it} (terms {bad or list(terms)}); the last good "
                                f"checkpoint is {self._ckpt_path()} (iteration kept there)")
             dr.backward(loss)
+            if hasattr(self.stage, "after_backward"):
+                self.stage.after_backward(self.it)
             self.stage.strategy.step_post_backward(out, view.camera.width)
             self.optim.lrs["means"] = self.pos_lr(self.it)
             self.params = self.optim.step(self.params)

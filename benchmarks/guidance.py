@@ -1,0 +1,95 @@
+"""SDS step benchmark: milliseconds per SDS step (render the SDS views + prior + backward into the surfels) for
+batch 1, 4 and 8 with the embedded prior, against a plain stage-1 iteration (no SDS) on the same dataset and
+preset, measured in one run (medians over iterations). Not a test.
+
+Without shipped weights it times a randomly initialised network of the same configuration (the cost does not
+depend on the weights) and says so.
+
+  .venv/bin/python benchmarks/guidance.py --data DATASET [--preset quick] [--iters 8] [--json FILE]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--preset", default="quick")
+    ap.add_argument("--set", nargs="*", default=[])
+    ap.add_argument("--iters", type=int, default=8)
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 4, 8])
+    ap.add_argument("--json")
+    a = ap.parse_args(argv)
+    sys.path.insert(0, str(ROOT))
+    import drjit as dr
+    from lgs_mi import backend
+    backend.init()
+    from lgs_mi.guidance.embedded import WEIGHTS, EmbeddedPrior, EmbeddedPriorConfig, build_net
+    from lgs_mi.train.config import stage1_config
+    from lgs_mi.train.stage1 import Stage1
+    from lgs_mi.train.trainer import Trainer
+    cfg = stage1_config(a.preset, overrides=a.set)
+    stage = Stage1(a.data, cfg)
+    tr = Trainer(stage, cfg, Path("/tmp/lgs_mi_bench_guidance"), progress=False)
+    if WEIGHTS.is_file():
+        prior, note = EmbeddedPrior(), "shipped weights"
+    else:
+        mc = EmbeddedPriorConfig()
+        prior, note = EmbeddedPrior(net=build_net(mc).eval().requires_grad_(False), cfg=mc), \
+            "no shipped weights: a random network of the same configuration"
+    for v in tr.params.values():
+        dr.enable_grad(v)
+
+    def T():
+        dr.sync_thread()
+        return time.perf_counter()
+
+    # a plain stage-1 iteration (forward + losses + backward), as the trainer runs it
+    plain = []
+    for it in range(a.iters + 2):
+        v = stage.train[it % len(stage.train)]
+        t0 = T()
+        out, terms = stage.step(cfg.iterations, tr.params, tr.layers, v, (1.0, 1.0, 1.0))
+        dr.backward(sum(terms.values()))
+        for p in tr.params.values():
+            dr.clear_grad(p)
+        plain.append(T() - t0)
+    base = statistics.median(plain[2:])
+    rows = []
+    for B in a.batches:
+        g = cfg.guidance
+        g.prior, g.batch, g.start, g.weight = "embedded", B, -1, 1e-5
+        stage.attach_guidance(prior)
+        hook = stage.extra_terms[0]
+        times = []
+        for it in range(a.iters + 2):
+            t0 = T()
+            terms = hook(it, lambda cam, bg, pose: stage.render_pose(tr.params, tr.layers, cam, bg, pose))
+            dr.backward(terms["sds"])
+            for p in tr.params.values():
+                dr.clear_grad(p)
+            times.append(T() - t0)
+        ms = 1000 * statistics.median(times[2:])
+        rows.append({"batch": B, "ms_per_sds_step": ms, "ratio_to_stage1_iteration": ms / (1000 * base)})
+    res = {"dataset": str(a.data), "preset": a.preset, "prior": prior.describe(), "weights": note,
+           "sds_resolution": cfg.guidance.cameras.resolution, "stage1_iteration_ms": 1000 * base, "rows": rows}
+    print(f"prior: {res['prior']} ({note}); SDS renders {res['sds_resolution']}², prior input {prior.resolution}²")
+    print(f"plain stage-1 iteration ({a.preset}): {1000 * base:.0f} ms (median of {a.iters})")
+    print(f"  {'batch':>5} {'ms/SDS step':>12} {'× stage-1 iteration':>20}")
+    for r in rows:
+        print(f"  {r['batch']:>5} {r['ms_per_sds_step']:>12.0f} {r['ratio_to_stage1_iteration']:>20.2f}")
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
