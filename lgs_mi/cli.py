@@ -423,8 +423,13 @@ def _cmd_prior(args) -> int:
         print(f"wrote {n} images of {args.subjects} subjects to {args.out}")
         return 0
     if args.what == "train":
+        import json
+
         from .guidance.prior_train import PriorTrainConfig, train_prior
         cfg = PriorTrainConfig(steps=args.steps, batch=args.batch, threads=args.threads)
+        meta = Path(args.data) / "captions.json"
+        if meta.is_file():      # the model's input size is the data's
+            cfg.model.resolution = int(json.loads(meta.read_text())["settings"]["resolution"])
         r = train_prior(args.data, args.out, cfg, resume=args.resume)
         ev = r["eval"][-1]
         print(f"wrote {args.out}: {r['steps']} steps, {r['parameters']} parameters; held-out ε-MSE at t∈[400,600] "

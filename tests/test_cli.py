@@ -96,3 +96,21 @@ def test_colmap_export_import_round_trip(tmp_path, capsys):
         assert np.allclose(got[f["file_path"]], f["transform_matrix"], atol=1e-9)
     assert main(["colmap", "import", str(tmp_path), "-o", str(tmp_path / "x.json")]) == 2
     assert "not a COLMAP model" in capsys.readouterr().err
+
+
+def test_prior_commands_render_train_sample(tmp_path, capsys):
+    """render-data → train → sample, end to end at 32² with a few steps; a missing weights file is a clear error."""
+    data, w = tmp_path / "pd", tmp_path / "w.safetensors"
+    assert main(["prior", "render-data", "-o", str(data), "--subjects", "2", "--views", "2",
+                 "--resolution", "32"]) == 0
+    assert main(["prior", "train", str(data), "-o", str(w), "--steps", "2", "--batch", "2", "--threads", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "held-out ε-MSE" in out and w.is_file()
+    grid = tmp_path / "g.png"
+    assert main(["prior", "sample", "--prompt", "a photo of a man wearing blue shorts", "--weights", str(w),
+                 "--views", "2", "--per-view", "1", "--steps", "2", "-o", str(grid)]) == 0
+    from PIL import Image
+    assert Image.open(grid).size == (64, 64)        # 2 views × 32 px; skeleton row + 1 sample row
+    assert main(["prior", "sample", "--prompt", "x", "--weights", str(tmp_path / "none.safetensors"),
+                 "-o", str(grid)]) == 2
+    assert "no embedded prior weights" in capsys.readouterr().err
