@@ -84,10 +84,12 @@ PRESETS = {
     "quick": dict(iterations=900, surfels=8000, resolution_scale=1.0, eval_every=300, checkpoint_every=300,
                   eval_views=6, lr=dict(sh=0.01), densify=dict(start=0, stop=0),
                   loss=dict(distortion_from=450, normal_from=600)),
-    # default: the same, longer, with 2DGS densification while the cloud is young and no opacity reset
-    "default": dict(iterations=3000, surfels=16000, lr=dict(sh=0.005), eval_every=1000,
-                    densify=dict(start=500, stop=1500, interval=100, opacity_reset_interval=0, max_surfels=60000),
-                    loss=dict(distortion_from=1500, normal_from=2000)),
+    # default: the quick recipe with twice the surfels and 2.7× the iterations, still without densification: the
+    # earlier default (16k surfels densified to 60k over 500-1,500) stood at 25.3 dB held-out masked PSNR at
+    # iteration 1,000 with 21k surfels, right after a densification step (quick: 31.1 dB at 900), and was too slow
+    # to finish here: 4-6 s per iteration at 30k surfels on 2 shared cores
+    "default": dict(iterations=2400, surfels=16000, lr=dict(sh=0.005), eval_every=600, checkpoint_every=600,
+                    densify=dict(start=0, stop=0), loss=dict(distortion_from=1200, normal_from=1600)),
     "paper": dict(iterations=10000, surfels=300000, eval_every=2000, checkpoint_every=1000, eval_views=72,
                   densify=dict(start=500, stop=8000, interval=100), loss=dict(distortion_from=2000, normal_from=3000)),
 }
