@@ -30,16 +30,17 @@ def make_prior(cfg: GuidanceConfig):
     raise ValueError(f"guidance.prior {cfg.prior!r}: no prior to load")
 
 
-def skeleton_batch(joints, views, resolution: int):
-    """OpenPose-18 images (B,3,R,R) in [0,1] of world joints for SDS views (face points hidden from behind)."""
+def skeleton_batch(joints, cameras, resolution: int):
+    """OpenPose-18 images (B,3,R,R) in [0,1] of world joints seen by ``cameras`` (face points hidden from
+    behind)."""
     import torch
 
     from ..body.keypoints import skeleton_image
     from .prior_data import hide_back_face
     ims = []
-    for v in views:
-        keep = hide_back_face(joints, v.camera)
-        ims.append(skeleton_image(np.where(keep[:, None], joints, np.nan), v.camera))
+    for cam in cameras:
+        keep = hide_back_face(joints, cam)
+        ims.append(skeleton_image(np.where(keep[:, None], joints, np.nan), cam))
     sk = torch.from_numpy(np.stack(ims)).float().permute(0, 3, 1, 2) / 255
     if sk.shape[-1] != resolution:
         sk = torch.nn.functional.interpolate(sk, size=(resolution, resolution), mode="bilinear",
@@ -80,7 +81,7 @@ class SDSHook:
 
     # ---- the term --------------------------------------------------------------------------------------
     def skeletons(self, views, pose: str):
-        return skeleton_batch(self.joints[pose], views, self.prior.resolution)
+        return skeleton_batch(self.joints[pose], [v.camera for v in views], self.prior.resolution)
 
     def __call__(self, it: int, render) -> dict:
         import drjit as dr

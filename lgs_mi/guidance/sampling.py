@@ -28,13 +28,11 @@ def body_views(body, views: int, resolution: int):
 
 def sample_grid(prompt: str, pose: str, phenotype: str, out, weights=None, views: int = 8, per_view: int = 2,
                 scale: float = 3.0, steps: int = 50, seed: int = 0) -> Path:
-    import torch
-
     from ..body import body_model
-    from ..body.keypoints import openpose18, skeleton_image
+    from ..body.keypoints import openpose18
     from ..report import save_png
     from .embedded import load_prior_net, sample, tokenize
-    from .prior_data import hide_back_face
+    from .hook import skeleton_batch
     net, cfg, _ = load_prior_net(weights)
     unknown = tokenize([prompt], cfg.max_tokens)[1]
     if unknown:
@@ -42,13 +40,9 @@ def sample_grid(prompt: str, pose: str, phenotype: str, out, weights=None, views
     body = body_model().instance(phenotype, pose_spec(pose))
     J = openpose18(body.keypoint_labels, body.keypoints)
     cams = body_views(body, views, cfg.resolution)
-    skel, prompts = [], []
-    for cam, direction in cams:
-        keep = hide_back_face(J, cam)
-        skel.append(skeleton_image(np.where(keep[:, None], J, np.nan), cam))
-        prompts.append(f"{prompt}, {direction} view")
-    sk = torch.from_numpy(np.stack(skel)).float().permute(0, 3, 1, 2) / 255
-    rows = [np.concatenate(list(np.stack(skel) / 255.0), 1)]
+    sk = skeleton_batch(J, [c for c, _ in cams], cfg.resolution)
+    prompts = [f"{prompt}, {direction} view" for _, direction in cams]
+    rows = [np.concatenate(list(sk.permute(0, 2, 3, 1).numpy()), 1)]
     for k in range(per_view):
         x = sample(net, cfg, prompts, sk, steps=steps, scale=scale, seed=seed + k)
         rows.append(np.concatenate(list(x.permute(0, 2, 3, 1).numpy()), 1))

@@ -187,7 +187,7 @@ def run_guidance_validation(cfg: GuidanceValidationConfig, prior=None, out=None,
         cloud.sh = mi.TensorXf(flat, sh.shape)
         views = sampler.sample(rng, cfg.batch, it)
         imgs = [render(cloud, v.camera, opts(tuple(float(c) for c in rng.random(3)))).rgb for v in views]
-        sk = skeleton_batch(joints, views, prior.resolution)
+        sk = skeleton_batch(joints, [v.camera for v in views], prior.resolution)
         prompts = [f"{caption}, {v.direction} view" for v in views]
 
         @dr.wrap(source="drjit", target="torch")

@@ -62,6 +62,14 @@ def rigid_cloud(cloud, delta, centre):
                        cloud.log_scales, cloud.opacity_logits, cloud.sh, cloud.layers)
 
 
+def correction_summary(delta: np.ndarray) -> dict:
+    """Median and max rotation (degrees) and translation (mm) of corrections δ (V, 6)."""
+    rot = np.degrees(np.linalg.norm(delta[:, :3], axis=1))
+    tr = np.linalg.norm(delta[:, 3:], axis=1) * 1000
+    return {"rotation_deg_median": float(np.median(rot)), "rotation_deg_max": float(rot.max()),
+            "translation_mm_median": float(np.median(tr)), "translation_mm_max": float(tr.max())}
+
+
 class ViewCorrections:
     """δ per training view, a sparse Adam over them, checkpoint state."""
 
@@ -116,10 +124,7 @@ class ViewCorrections:
         self.delta[i] -= self.lr(it) * mh / (np.sqrt(vh) + 1e-12)
 
     def summary(self) -> dict:
-        rot = np.degrees(np.linalg.norm(self.delta[:, :3], axis=1))
-        tr = np.linalg.norm(self.delta[:, 3:], axis=1) * 1000
-        return {"rotation_deg_median": float(np.median(rot)), "rotation_deg_max": float(rot.max()),
-                "translation_mm_median": float(np.median(tr)), "translation_mm_max": float(tr.max())}
+        return correction_summary(self.delta)
 
     def state_dict(self) -> dict:
         return {"delta": self.delta, "m": self.m, "v": self.v, "t": self.t}

@@ -226,10 +226,9 @@ class Stage1:
         mean = {k: float(np.mean([r[k] for r in rows])) for k in ("psnr", "ssim", "psnr_masked", "ssim_masked")}
         res = {"mean": mean, "views": rows}
         if align:
-            from .camera_refine import ViewCorrections
-            t = ViewCorrections(list(deltas), np.zeros(3), self.cfg.camera_refine, 1)
-            t.delta = np.array(list(deltas.values()))
-            res["camera_refine"] = {"train": self.views_fix.summary(), "test_alignment": t.summary()}
+            from .camera_refine import correction_summary
+            res["camera_refine"] = {"train": self.views_fix.summary(),
+                                    "test_alignment": correction_summary(np.array(list(deltas.values())))}
         return res
 
 
