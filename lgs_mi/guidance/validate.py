@@ -63,7 +63,8 @@ def inner_caption(spec: dict, gender: str) -> str:
 
 
 def layer_surfels(scan, n: int, rng, hide_distance: float):
-    """(means, normals, colours (linear), hidden mask) sampled by area on the inner layer's meshes."""
+    """(means, normals, colours (linear), hidden mask, total area m²) sampled by area on the inner layer's
+    meshes."""
     import drjit as dr
     import mitsuba as mi
     import trimesh
@@ -97,7 +98,7 @@ def layer_surfels(scan, n: int, rng, hide_distance: float):
                    mi.Vector3f(*[mi.Float(N[:, i].astype(np.float32)) for i in range(3)]))
     ray.maxt = mi.Float(hide_distance)
     hidden = np.asarray(dr.detach(sc.ray_test(ray)).numpy(), bool)
-    return P, N, C, hidden
+    return P, N, C, hidden, float(areas.sum())
 
 
 def _cloud(P, N, C, hidden, sigma, rng):
@@ -120,6 +121,7 @@ def run_guidance_validation(cfg: GuidanceValidationConfig, prior=None, out=None,
     from ..render import RenderOptions, render
     from ..scan.layered import build_scan, load_spec
     from ..surfels import SH_C0
+    from ..train.optim import adam_numpy
     from .cameras import SDSCameraSampler, orbit_camera
     from .config import SDSCameraConfig
     from .embedded import EmbeddedPrior
@@ -136,12 +138,9 @@ def run_guidance_validation(cfg: GuidanceValidationConfig, prior=None, out=None,
     body = scan.body_instance
     gender = "woman" if float(body.phenotype.get("gender", 0)) > 0.5 else "man"
     caption = inner_caption(scan.spec, gender)
-    P, N, C, hidden = layer_surfels(scan, cfg.surfels, rng, cfg.hide_distance)
+    P, N, C, hidden, area = layer_surfels(scan, cfg.surfels, rng, cfg.hide_distance)
     if hidden.sum() < 10:
         raise ValueError(f"scene {cfg.scene}: only {hidden.sum()} surfels are hidden by the outer garment")
-    area = sum(float(np.sum(np.linalg.norm(np.cross(m.vertices[m.faces[:, 1]] - m.vertices[m.faces[:, 0]],
-                                                        m.vertices[m.faces[:, 2]] - m.vertices[m.faces[:, 0]]),
-                                               axis=1)) / 2) for m in scan.layer_meshes("inner"))
     sigma = 1.2 * np.sqrt(area / len(P))     # random sampling leaves gaps at 0.8
     prior = prior or EmbeddedPrior()
     kp = dict(zip(body.keypoint_labels, body.keypoints))
@@ -198,10 +197,9 @@ def run_guidance_validation(cfg: GuidanceValidationConfig, prior=None, out=None,
         dr.backward(mi.Float(term(*imgs).array))
         gr = np.asarray(dr.grad(sh_hidden).numpy())
         # Adam on the hidden SH coefficients
-        m_adam = 0.9 * m_adam + 0.1 * gr
-        v_adam = 0.999 * v_adam + 0.001 * gr ** 2
-        step = cfg.lr * (m_adam / (1 - 0.9 ** (it + 1))) / (np.sqrt(v_adam / (1 - 0.999 ** (it + 1))) + 1e-8)
-        sh_hidden = mi.TensorXf((np.asarray(dr.detach(sh_hidden).numpy()) - step).astype(np.float32))
+        new = adam_numpy(np.asarray(dr.detach(sh_hidden).numpy(), np.float64), gr, m_adam, v_adam, it + 1, cfg.lr,
+                         eps=1e-8)
+        sh_hidden = mi.TensorXf(new.astype(np.float32))
         history.append(float(np.linalg.norm(gr)))
         if progress and (it + 1) % 50 == 0:
             progress(f"  SDS inpainting: {it + 1}/{cfg.iterations} iterations, {time.perf_counter() - t0:.0f} s")

@@ -115,13 +115,9 @@ class ViewCorrections:
         g = np.asarray(dr.grad(d).numpy(), np.float64)
         if not np.all(np.isfinite(g)):
             raise FloatingPointError(f"non-finite camera-correction gradient for view {self.names[i]}")
+        from .optim import adam_numpy
         self.t[i] += 1
-        b1, b2 = 0.9, 0.999
-        self.m[i] = b1 * self.m[i] + (1 - b1) * g
-        self.v[i] = b2 * self.v[i] + (1 - b2) * g * g
-        mh = self.m[i] / (1 - b1 ** self.t[i])
-        vh = self.v[i] / (1 - b2 ** self.t[i])
-        self.delta[i] -= self.lr(it) * mh / (np.sqrt(vh) + 1e-12)
+        self.delta[i] = adam_numpy(self.delta[i], g, self.m[i], self.v[i], int(self.t[i]), self.lr(it))
 
     def summary(self) -> dict:
         return correction_summary(self.delta)

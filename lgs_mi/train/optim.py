@@ -71,6 +71,17 @@ class Adam:
                 (self.m if key[0] == "m" else self.v)[key[2:]] = mi.TensorXf(np.asarray(val, np.float32))
 
 
+def adam_numpy(x, g, m, v, t: int, lr, eps: float = 1e-12, betas=(0.9, 0.999)):
+    """One Adam step on small numpy parameters (camera corrections, colours of a few surfels): updates ``m`` and
+    ``v`` in place, returns the new ``x``; ``t`` is the 1-based step count of these moments."""
+    b1, b2 = betas
+    m *= b1
+    m += (1 - b1) * g
+    v *= b2
+    v += (1 - b2) * g * g
+    return x - lr * (m / (1 - b1 ** t)) / (np.sqrt(v / (1 - b2 ** t)) + eps)
+
+
 def exp_schedule(lr_init: float, lr_final: float, max_steps: int):
     """3DGS position schedule: log-linear from lr_init to lr_final over max_steps."""
     def f(step: int) -> float:

@@ -157,6 +157,7 @@ class Stage1:
         import mitsuba as mi
 
         from ..losses import l1
+        from .optim import adam_numpy
         c = self.cfg.camera_refine
         frozen = {k: mi.TensorXf(dr.detach(t)) for k, t in params.items()}
         d = np.array(self.test_fix.get(v.name, np.zeros(6)), np.float64)
@@ -170,9 +171,7 @@ class Stage1:
             out = self.render(frozen, layers, v.camera, (1.0, 1.0, 1.0), delta=dd)
             dr.backward(l1(out.rgb, target))
             g = np.asarray(dr.grad(dd).numpy(), np.float64)
-            m = 0.9 * m + 0.1 * g
-            s2 = 0.999 * s2 + 0.001 * g * g
-            d -= lr * (m / (1 - 0.9 ** (k + 1))) / (np.sqrt(s2 / (1 - 0.999 ** (k + 1))) + 1e-12)
+            d = adam_numpy(d, g, m, s2, k + 1, lr)
         self.test_fix[v.name] = d
         return d
 
