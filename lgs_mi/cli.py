@@ -2,7 +2,7 @@
 
   lgs-mi [--variant V] [--threads N] demo [-o DIR] [--quick] [--config YAML]
   lgs-mi validate renderer [--json FILE] [--families F ...] [--seeds N]
-  lgs-mi validate guidance [--scene S] [--iterations N] [--weights W] [-o DIR]
+  lgs-mi validate guidance [--scene S] [--iterations N] [--weights W] [--clip DIR] [-o DIR]
   lgs-mi view SURFELS.ply [MORE.ply ...] -o OUT.png [--size W H] [--eye X Y Z] [--target X Y Z] [--fov DEG]
   lgs-mi dataset SCENE.yaml -o DIR [--res N] [--shading lit|albedo] [--force]   |   lgs-mi dataset --check DIR
   lgs-mi scan SCENE.yaml -o DIR        lgs-mi render SCAN -o DIR [--res N] [--up z|y]
@@ -48,6 +48,8 @@ def _parser() -> argparse.ArgumentParser:
     vg.add_argument("--iterations", type=int, default=300)
     vg.add_argument("--surfels", type=int, default=20000)
     vg.add_argument("--weights", help="embedded prior weights (default: the package's)")
+    vg.add_argument("--clip", default="", help="CLIP model folder (transformers layout) for the CLIP score "
+                                              "(default: LGS_MI_CLIP_PATH; none: not computed)")
     vg.add_argument("-o", "--out", default="runs/validate_guidance", help="folder for the picture and JSON")
 
     r = sub.add_parser("view", help="render surfel PLY files (2DGS layout) to PNGs")
@@ -297,7 +299,8 @@ def _cmd_validate(args) -> int:
     if args.what == "guidance":
         from .guidance.embedded import EmbeddedPrior
         from .guidance.validate import GuidanceValidationConfig, format_table, run_guidance_validation
-        cfg = GuidanceValidationConfig(scene=args.scene, iterations=args.iterations, surfels=args.surfels)
+        cfg = GuidanceValidationConfig(scene=args.scene, iterations=args.iterations, surfels=args.surfels,
+                                       clip_path=args.clip)
         r = run_guidance_validation(cfg, EmbeddedPrior(args.weights), out=args.out)
         print(format_table(r))
         print(f"wrote {args.out}/guidance_validation.png and .json")

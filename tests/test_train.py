@@ -262,3 +262,24 @@ def test_camera_refinement_trains_aligns_and_resumes(tiny_dataset, tmp_path):
     same = np.isclose(c.stage.views_fix.delta, a.stage.views_fix.delta, rtol=1e-3, atol=1e-7)
     assert same.mean() > 0.9, same.mean()
     assert Stage1(tiny_dataset, _cfg()).views_fix is None      # 'auto' is off on a synthetic dataset
+
+
+def test_train_azimuth_keeps_front_views_and_scores_the_rest_apart(tiny_dataset):
+    from lgs_mi.train.stage1 import Stage1
+    from lgs_mi.train.trainer import Trainer
+    full = Stage1(tiny_dataset, _cfg())
+    cfg = _cfg(train_azimuth=60.0, eval_views=6)
+    st = Stage1(tiny_dataset, cfg)
+    az = [st.azimuth(v) for v in full.train]
+    assert len(st.train) == sum(abs(a) <= 60.0 for a in az) and 0 < len(st.train) < len(full.train)
+    assert all(abs(st.azimuth(v)) <= 60.0 for v in st.train)
+    import tempfile
+    with tempfile.TemporaryDirectory() as d:
+        tr = Trainer(st, cfg, Path(d), progress=False)
+        ev = st.evaluate(tr.params, tr.layers)
+    n_cov = sum(r["covered"] for r in ev["views"])
+    assert ev["mean_covered"]["views"] == n_cov and ev["mean_uncovered"]["views"] == len(ev["views"]) - n_cov
+    unc = [r["psnr_masked"] for r in ev["views"] if not r["covered"]]
+    assert abs(ev["mean_uncovered"]["psnr_masked"] - np.mean(unc)) < 1e-9
+    with pytest.raises(ValueError, match="no training camera"):
+        Stage1(tiny_dataset, _cfg(train_azimuth=-1.0))

@@ -59,3 +59,23 @@ def make_tiny_sd(root, seed: int = 0, taesd: bool = True) -> dict:
                         num_encoder_blocks=(1, 1, 1, 1), num_decoder_blocks=(1, 1, 1, 1)).save_pretrained(ta)
         paths["taesd_path"] = str(ta)
     return paths
+
+
+def make_tiny_clip(root, seed: int = 0) -> str:
+    """A tiny random ``CLIPModel`` folder (text + vision towers, tokenizer, preprocessor config)."""
+    import torch
+    from transformers import CLIPConfig, CLIPModel
+    root = Path(root)
+    torch.manual_seed(seed)
+    n_vocab = _tokenizer(root, max_len=64)
+    cfg = CLIPConfig(text_config=dict(vocab_size=n_vocab, hidden_size=32, intermediate_size=37, num_hidden_layers=2,
+                                      num_attention_heads=4, max_position_embeddings=64, bos_token_id=0,
+                                      eos_token_id=1, pad_token_id=1),
+                     vision_config=dict(hidden_size=32, intermediate_size=37, num_hidden_layers=2,
+                                        num_attention_heads=4, image_size=32, patch_size=8),
+                     projection_dim=16)
+    CLIPModel(cfg).save_pretrained(root)
+    (root / "preprocessor_config.json").write_text(json.dumps(
+        {"image_mean": [0.48145466, 0.4578275, 0.40821073], "image_std": [0.26862954, 0.26130258, 0.27577711],
+         "crop_size": 32}))
+    return str(root)

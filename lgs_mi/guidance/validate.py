@@ -10,7 +10,8 @@ ones, and then
 - **SDS**: only the hidden surfels' colours are optimised with SDS from the prior (the visible ones fixed), with
   the caption of the GT inner layer ("a photo of a man wearing navy pants").
 
-Reported per condition: PSNR and SSIM inside the hidden region (pixels where hidden surfels carry ≥ 50 % of the
+Reported per condition: CLIP score of the renders against the caption where CLIP weights are given
+(``clip_score``), and PSNR and SSIM inside the hidden region (pixels where hidden surfels carry ≥ 50 % of the
 weight) of renders from ``eval_views`` cameras around the subject, against renders of the same surfels with their GT
 colours (so geometry and renderer are the same and only the inpainted colours differ).
 """
@@ -37,6 +38,7 @@ class GuidanceValidationConfig:
     eval_views: int = 8
     hide_distance: float = 0.08      # m along the outward normal
     seed: int = 0
+    clip_path: str = ""              # CLIP folder for the paper's CLIP score (or LGS_MI_CLIP_PATH); none: not computed
 
 
 def _colour_name(rgb_linear) -> str:
@@ -206,6 +208,9 @@ def run_guidance_validation(cfg: GuidanceValidationConfig, prior=None, out=None,
     cols["sds"] = C.copy()
     cols["sds"][hidden] = np.clip(np.asarray(sh_hidden.numpy())[:, 0, :] * SH_C0 + 0.5, 0, 1)
 
+    from .clip_score import clip_path as _clip_path, CLIPScorer, NO_WEIGHTS
+    cp = _clip_path(cfg.clip_path)
+    scorer = CLIPScorer(cp) if cp is not None else None
     rows, images = {}, {}
     with dr.suspend_grad():
         for name, col in cols.items():
@@ -216,7 +221,8 @@ def run_guidance_validation(cfg: GuidanceValidationConfig, prior=None, out=None,
                 ps.append(psnr(im, ref, mk.astype(np.float64)[..., None]))
                 ss.append(ssim(im, ref, mk.astype(np.float64)[..., None]))
                 ims.append(im)
-            rows[name] = {"psnr_hidden": float(np.mean(ps)), "ssim_hidden": float(np.mean(ss))}
+            rows[name] = {"psnr_hidden": float(np.mean(ps)), "ssim_hidden": float(np.mean(ss)),
+                          "clip": float(np.mean(scorer.scores(ims, caption))) if scorer else NO_WEIGHTS}
             images[name] = ims
     result = {"config": asdict(cfg), "prior": prior.describe(), "caption": caption, "surfels": int(len(P)),
               "hidden_surfels": int(hidden.sum()), "conditions": rows, "sds_grad_norm": history,
@@ -236,8 +242,10 @@ def run_guidance_validation(cfg: GuidanceValidationConfig, prior=None, out=None,
 def format_table(r: dict) -> str:
     lines = [f"SDS inpainting check on {r['config']['scene']} ({r['hidden_surfels']} of {r['surfels']} surfels "
              f"hidden by the outer garment; prior: {r['prior']}; caption \"{r['caption']}\")",
-             f"  {'condition':<10} {'PSNR hidden (dB)':>17} {'SSIM hidden':>12}"]
+             f"  {'condition':<10} {'PSNR hidden (dB)':>17} {'SSIM hidden':>12}  CLIP score"]
     for k, v in r["conditions"].items():
-        lines.append(f"  {k:<10} {v['psnr_hidden']:>17.2f} {v['ssim_hidden']:>12.4f}")
+        clip = v.get("clip", "")
+        clip = f"{clip:.2f}" if isinstance(clip, float) else clip
+        lines.append(f"  {k:<10} {v['psnr_hidden']:>17.2f} {v['ssim_hidden']:>12.4f}  {clip}")
     return "\n".join(lines)
 

@@ -73,6 +73,9 @@ class Stage1Config:
     checkpoint_every: int = 500
     grid_resolution: int = 96
     seed: int = 0
+    # training views only from cameras within ±train_azimuth degrees of the subject's front (180 = all); held-out
+    # views outside that range are scored apart as 'uncovered' (what guidance must inpaint)
+    train_azimuth: float = 180.0
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     camera_refine: CameraRefineConfig = field(default_factory=CameraRefineConfig)
 

@@ -36,6 +36,10 @@ class Stage1:
         bm = body_model()
         ph = body["phenotype"]
         self.can, self.obs, self.grid, self.poser = canonical_setup(bm, ph, body["pose"], cfg.grid_resolution)
+        if cfg.train_azimuth < 180.0:
+            self.train = [v for v in self.train if self.covered(v)]
+            if not self.train:
+                raise ValueError(f"train_azimuth={cfg.train_azimuth}: no training camera lies in that range")
         ext = np.ptp(self.obs.vertices, 0)
         self.extent = float(np.linalg.norm(ext)) / 2
         # 3DGS's spatial_lr_scale: 1.1 × the largest distance of a training camera from the cameras' centroid
@@ -60,6 +64,14 @@ class Stage1:
         if cfg.guidance.validate().prior != "none":
             from ..guidance.hook import make_prior
             self.attach_guidance(make_prior(cfg.guidance))
+
+    def azimuth(self, view) -> float:
+        """Degrees of the view's camera around the subject, 0 = in front (−Y), counter-clockwise from above."""
+        d = view.camera.center - self.obs.vertices.mean(0)
+        return float(np.degrees(np.arctan2(d[0], -d[1])))
+
+    def covered(self, view) -> bool:
+        return abs(self.azimuth(view)) <= self.cfg.train_azimuth
 
     def attach_guidance(self, prior) -> None:
         """Add the SDS term with ``prior`` (settings from ``cfg.guidance``), replacing any earlier one."""
@@ -222,8 +234,16 @@ class Stage1:
                              "psnr_masked": psnr(pred, gt, mask), "ssim_masked": ssim(pred, gt, mask)})
                 if out_dir is not None:
                     save_png(Path(out_dir) / f"{v.name}.png", np.concatenate([gt, pred, np.abs(gt - pred) * 4], 1))
-        mean = {k: float(np.mean([r[k] for r in rows])) for k in ("psnr", "ssim", "psnr_masked", "ssim_masked")}
+        keys = ("psnr", "ssim", "psnr_masked", "ssim_masked")
+        mean = {k: float(np.mean([r[k] for r in rows])) for k in keys}
         res = {"mean": mean, "views": rows}
+        if self.cfg.train_azimuth < 180.0:
+            for r, v in zip(rows, self.test):
+                r["covered"], r["azimuth"] = self.covered(v), self.azimuth(v)
+            for name, want in (("covered", True), ("uncovered", False)):
+                sel = [r for r in rows if r["covered"] == want]
+                if sel:
+                    res[f"mean_{name}"] = {k: float(np.mean([r[k] for r in sel])) for k in keys} | {"views": len(sel)}
         if align:
             from .camera_refine import correction_summary
             res["camera_refine"] = {"train": self.views_fix.summary(),

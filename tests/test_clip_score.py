@@ -1,0 +1,40 @@
+"""CLIP score from a local transformers folder (tiny random model): value, agreement with CLIPModel's own logits,
+no-weights and bad-folder handling."""
+import numpy as np
+import pytest
+
+from tiny_sd import make_tiny_clip
+
+
+@pytest.fixture(scope="module")
+def clip_dir(tmp_path_factory):
+    return make_tiny_clip(tmp_path_factory.mktemp("clip"))
+
+
+def test_clip_score_matches_clipmodel_logits(clip_dir):
+    import torch
+    from transformers import CLIPModel, CLIPTokenizer
+
+    from lgs_mi.guidance.clip_score import CLIPScorer
+    rng = np.random.default_rng(0)
+    imgs = rng.random((3, 48, 40, 3)).astype(np.float32)
+    texts = ["a photo of a man", "a photo of a woman wearing red shorts", "back view"]
+    sc = CLIPScorer(clip_dir)
+    s = sc.scores(imgs, texts)
+    assert len(s) == 3 and all(0 <= v <= 100 for v in s)
+    assert s == sc.scores(imgs, texts)
+    # independent path: CLIPModel's forward gives logit_scale.exp() · cos for every (image, text) pair
+    m = CLIPModel.from_pretrained(clip_dir).eval()
+    tok = CLIPTokenizer.from_pretrained(clip_dir)(texts, padding=True, return_tensors="pt")
+    with torch.no_grad():
+        out = m(input_ids=tok["input_ids"], attention_mask=tok["attention_mask"], pixel_values=sc._pixels(imgs))
+    cos = (out.logits_per_image.diagonal() / m.logit_scale.exp()).detach().numpy()
+    np.testing.assert_allclose(s, 100 * np.maximum(cos, 0), atol=1e-3)
+
+
+def test_clip_score_without_weights(monkeypatch, tmp_path):
+    from lgs_mi.guidance.clip_score import NO_WEIGHTS, clip_score
+    monkeypatch.delenv("LGS_MI_CLIP_PATH", raising=False)
+    assert clip_score(np.zeros((1, 8, 8, 3)), "x") == NO_WEIGHTS
+    with pytest.raises(FileNotFoundError, match="not a CLIP model folder"):
+        clip_score(np.zeros((1, 8, 8, 3)), "x", path=str(tmp_path))
