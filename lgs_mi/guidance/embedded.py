@@ -152,7 +152,9 @@ class EmbeddedPrior(Prior):
         ids, unk = tokenize(prompts, self.cfg.max_tokens)
         self.unknown_words |= set(unk)
         neg, unk2 = tokenize([negative] * len(prompts), self.cfg.max_tokens)
-        self.unknown_words |= set(unk2)
+        if unk2:   # a negative prompt written for SD (words it never saw): the trained unconditional instead
+            self.unknown_words |= {f"(negative) {w}" for w in unk2}
+            neg, _ = tokenize([""] * len(prompts), self.cfg.max_tokens)
         with torch.no_grad():
             return {"cond": self.net.context(ids), "uncond": self.net.context(neg)}
 

@@ -87,11 +87,14 @@ PRESETS = {
     "quick": dict(iterations=900, surfels=8000, resolution_scale=1.0, eval_every=300, checkpoint_every=300,
                   eval_views=6, lr=dict(sh=0.01), densify=dict(start=0, stop=0),
                   loss=dict(distortion_from=450, normal_from=600)),
-    # default: the quick recipe with twice the surfels and 2.7× the iterations, still without densification: the
-    # earlier default (16k surfels densified to 60k over 500-1,500) stood at 25.3 dB held-out masked PSNR at
-    # iteration 1,000 with 21k surfels, right after a densification step (quick: 31.1 dB at 900), and was too slow
-    # to finish here: 4-6 s per iteration at 30k surfels on 2 shared cores
-    "default": dict(iterations=2400, surfels=16000, lr=dict(sh=0.005), eval_every=600, checkpoint_every=600,
+    # default: the quick recipe with twice the surfels and 2.7x the iterations, no densification, and K = 64. At
+    # K = 32 the run degraded with length (held-out masked PSNR 30.6 / 22.0 / 17.5 dB at 600 / 1,200 / 2,400):
+    # 72 % of the rays that hit the subject filled the K-buffer while still transmissive, so the background showed
+    # through; the fit answered by growing surfels (22 % ended above σ = 3 cm) and fading others (16 % below
+    # opacity 0.05), whose tails filled the slots faster (its final state renders training views at 19.1 dB with
+    # K = 32 and at 27.2 dB with K = 128). K = 64: 31.5 / 32.3 dB at 600 /
+    # 1,200, 4 % saturated. The densified default (16k -> 60k surfels) stood at 25.3 dB at 1,000 and ran 4-6 s/it.
+    "default": dict(iterations=2400, surfels=16000, K=64, lr=dict(sh=0.005), eval_every=600, checkpoint_every=600,
                     densify=dict(start=0, stop=0), loss=dict(distortion_from=1200, normal_from=1600)),
     "paper": dict(iterations=10000, surfels=300000, eval_every=2000, checkpoint_every=1000, eval_views=72,
                   densify=dict(start=500, stop=8000, interval=100), loss=dict(distortion_from=2000, normal_from=3000)),

@@ -12,6 +12,7 @@ of the canonical layer in the canonical or the SDS pose from random SDS cameras,
 from __future__ import annotations
 
 import hashlib
+import sys
 import time
 from pathlib import Path
 
@@ -282,8 +283,14 @@ def run_stage1(data_dir, run_dir, cfg: Stage1Config, resume: bool = False, progr
     from ..body.figures import canonical_figure, grid_posing_error
     grid_err = grid_posing_error(stage.can, stage.obs, stage.poser)
     canonical_figure(stage.can, stage.obs, run / "canonical.png")
+    # rays that fill the K-buffer while still transmissive show the background through the subject; when they
+    # are common the fit runs away (surfels grow and fade to fill the slots: default at K = 32 fell from 30.6 to
+    # 17.5 dB over 600 -> 2,400 iterations, 72 % of hit rays saturated), so the run says so
+    tail = tr.history[-max(1, len(tr.history) // 10):]
+    saturated = float(np.mean([h.get("saturated", 0.0) for h in tail])) if tail else 0.0
     metrics = {"final": final, "evals": evals, "surfels": int(len(tr.layers)), "seconds": time.perf_counter() - t0,
-               "iterations": tr.it, "preset": cfg.preset, "grid_posing_error": grid_err, "guidance": stage.guidance}
+               "iterations": tr.it, "preset": cfg.preset, "grid_posing_error": grid_err, "guidance": stage.guidance,
+               "saturated_fraction": saturated}
     write_json(run / "metrics.json", metrics)
     rep = HtmlReport(f"lgs-mi stage 1: {Path(data_dir).name}")
     m = final["mean"]
@@ -291,6 +298,16 @@ def run_stage1(data_dir, run_dir, cfg: Stage1Config, resume: bool = False, progr
           f"(masked {m['psnr_masked']:.2f} dB), SSIM {m['ssim']:.4f} (masked {m['ssim_masked']:.4f})")
     rep.p(f"Guidance (SDS prior): {stage.guidance}" + ("" if stage.guidance != "none" else
                                                        " — no diffusion prior guided this run"))
+    if "mean_uncovered" in final:
+        mc, mu = final["mean_covered"], final["mean_uncovered"]
+        rep.p(f"Training views only within ±{cfg.train_azimuth:g}° of the front: held-out masked PSNR "
+              f"{mc['psnr_masked']:.2f} dB in {mc['views']} covered views, {mu['psnr_masked']:.2f} dB in "
+              f"{mu['views']} uncovered ones.")
+    if saturated > 0.1:
+        rep.p(f"WARNING: {100 * saturated:.0f} % of the rays that hit the subject filled the K-buffer (K = {cfg.K}) "
+              f"while still transmissive over the last tenth of training; raise K.")
+        if progress:
+            print(f"warning: {100 * saturated:.0f} % of hit rays saturated K = {cfg.K}; raise K", file=sys.stderr)
     if "camera_refine" in final:
         cr = final["camera_refine"]
         rep.p(f"Camera refinement (estimated cameras): training-view corrections {cr['train']['rotation_deg_median']:.3f}° / "
