@@ -163,7 +163,7 @@ def _parser() -> argparse.ArgumentParser:
     prs_.add_argument("--views", type=int, default=8, help="azimuths around the body")
     prs_.add_argument("--per-view", type=int, default=2, help="samples per view (different seeds)")
     prs_.add_argument("--scale", type=float, default=3.0, help="classifier-free guidance scale")
-    prs_.add_argument("--steps", type=int, default=50, help="DDIM steps")
+    prs_.add_argument("--steps", type=int, default=100, help="sampling steps (ancestral DDPM)")
     prs_.add_argument("-o", "--out", required=True, help="output PNG")
 
     sub.add_parser("info", help="print the backend, LLVM and package versions")

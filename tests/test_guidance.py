@@ -249,3 +249,23 @@ def test_render_prior_data_writes_resumable_shards(tmp_path):
     assert again == [] and len(msgs) == 2
     with pytest.raises(ValueError, match="other settings"):
         render_prior_data(tmp_path / "d", subjects=3, views=2, resolution=32, shard_size=1)
+
+
+def test_shipped_prior_beats_trivial_predictors_on_fresh_renders(tmp_path):
+    """The package's embedded prior on subjects it never saw (another seed): held-out ε-MSE at mid timesteps well
+    below the mean-image predictor (the best that ignores the image content)."""
+    import torch
+
+    from lgs_mi.guidance.embedded import WEIGHTS, load_prior_net, mid_t_losses
+    from lgs_mi.guidance.prior_data import load_prior_data, render_prior_data
+    assert WEIGHTS.is_file(), "the embedded prior's weights must ship with the package"
+    net, cfg, record = load_prior_net()
+    assert cfg.resolution == 64 and record["steps"] >= 1000
+    render_prior_data(tmp_path, subjects=6, views=4, resolution=cfg.resolution, seed=777, progress=lambda *a: None)
+    rgba, skel, caps = load_prior_data(tmp_path)
+    a = torch.from_numpy(rgba).float() / 255
+    bg = torch.from_numpy(np.random.default_rng(0).random((len(a), 1, 1, 3))).float()
+    x0 = (a[..., :3] * a[..., 3:] + bg * (1 - a[..., 3:])).permute(0, 3, 1, 2) * 2 - 1
+    sk = torch.from_numpy(skel).float().permute(0, 3, 1, 2) / 255
+    r = mid_t_losses(net, cfg, x0, sk, caps, x0.mean(0))
+    assert r["model"] < 0.3 * r["mean_image"] and r["mean_image"] < r["zero"], r

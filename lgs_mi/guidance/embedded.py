@@ -175,10 +175,12 @@ class EmbeddedPrior(Prior):
 
 def sample(net, cfg: EmbeddedPriorConfig, prompts: list, skeletons, steps: int = 50, scale: float = 3.0,
            seed: int = 0):
-    """DDIM samples (B,3,R,R) in [0,1] for captions and skeleton images (B,3,R,R) in [0,1]."""
+    """Ancestral (DDPM) samples (B,3,R,R) in [0,1] for captions and skeleton images (B,3,R,R) in [0,1], ``steps``
+    strided steps. Deterministic DDIM (η = 0) left a grain of unremoved noise over the whole image with the shipped
+    weights; the ancestral sampler gives the flat backgrounds of the training renders."""
     import torch
-    from diffusers import DDIMScheduler
-    sch = DDIMScheduler(num_train_timesteps=cfg.timesteps, beta_schedule="squaredcos_cap_v2", clip_sample=True)
+    from diffusers import DDPMScheduler
+    sch = DDPMScheduler(num_train_timesteps=cfg.timesteps, beta_schedule="squaredcos_cap_v2", clip_sample=True)
     sch.set_timesteps(steps)
     g = torch.Generator().manual_seed(seed)
     B = len(prompts)
@@ -192,7 +194,7 @@ def sample(net, cfg: EmbeddedPriorConfig, prompts: list, skeletons, steps: int =
             tt = torch.full((2 * B,), int(t), dtype=torch.int64)
             e = net(torch.cat([x, x]), tt, ctx, sk)
             eu, ec = e[:B], e[B:]
-            x = sch.step(eu + scale * (ec - eu), t, x).prev_sample
+            x = sch.step(eu + scale * (ec - eu), t, x, generator=g).prev_sample
     return ((x + 1) / 2).clamp(0, 1)
 
 

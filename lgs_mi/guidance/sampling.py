@@ -1,6 +1,6 @@
 """Sample grids from the embedded prior (``lgs-mi prior sample``): an Anny body in a pose, ``views`` cameras
 around it (front at azimuth 0, distance 1.75 m, fovy 50°, elevation 0°), its OpenPose skeleton per view, the prompt
-with each view's direction suffix, and ``per_view`` DDIM samples per view. The grid's first row shows the skeletons
+with each view's direction suffix, and ``per_view`` ancestral samples per view. The grid's first row shows the skeletons
 the prior was conditioned on."""
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ def body_views(body, views: int, resolution: int):
 
 
 def sample_grid(prompt: str, pose: str, phenotype: str, out, weights=None, views: int = 8, per_view: int = 2,
-                scale: float = 3.0, steps: int = 50, seed: int = 0) -> Path:
+                scale: float = 3.0, steps: int = 100, seed: int = 0) -> Path:
     from ..body import body_model
     from ..body.keypoints import openpose18
     from ..report import save_png
