@@ -83,8 +83,10 @@ class Stage1Config:
 PRESETS = {
     # quick (measured on male_tshirt_trousers at 256², one run each): no densification — at 600-1,200
     # iterations it added surfels faster than they settled (held-out masked PSNR fell from 26.4 to 10.9 dB at
-    # 128²); SH rate 4× 3DGS's for the short schedule; geometric terms late (each costs ~0.5 dB of PSNR)
-    "quick": dict(iterations=900, surfels=8000, resolution_scale=1.0, eval_every=300, checkpoint_every=300,
+    # 128²); SH rate 4× 3DGS's for the short schedule; geometric terms late (each costs ~0.5 dB of PSNR);
+    # K = 64: at K = 32 69-73 % of the rays that hit the subject saturated (the demo's 128² dataset: 24.7 dB
+    # masked at K = 32, 29.9 dB at K = 64)
+    "quick": dict(iterations=900, surfels=8000, K=64, resolution_scale=1.0, eval_every=300, checkpoint_every=300,
                   eval_views=6, lr=dict(sh=0.01), densify=dict(start=0, stop=0),
                   loss=dict(distortion_from=450, normal_from=600)),
     # default: the quick recipe with twice the surfels and 2.7x the iterations, no densification, and K = 64. At
