@@ -37,6 +37,7 @@ class Stage1:
         bm = body_model()
         ph = body["phenotype"]
         self.can, self.obs, self.grid, self.poser = canonical_setup(bm, ph, body["pose"], cfg.grid_resolution)
+        self.scene_centre = self.obs.vertices.mean(0)   # the observed body's centre: azimuths, camera corrections
         if cfg.train_azimuth < 180.0:
             self.train = [v for v in self.train if self.covered(v)]
             if not self.train:
@@ -47,7 +48,7 @@ class Stage1:
         cc = np.array([v.camera.center for v in self.train])
         self.spatial_lr_scale = 1.1 * float(np.linalg.norm(cc - cc.mean(0), axis=1).max())
         cam0 = self.train[0].camera
-        dist = float(np.linalg.norm(cam0.center - self.obs.vertices.mean(0)))
+        dist = float(np.linalg.norm(cam0.center - self.scene_centre))
         self.lowpass_extent = (1 / np.sqrt(2)) * dist / cam0.fx
         self.strategy = DensifyStrategy(cfg.densify, self.extent)
         self._targets: dict = {}
@@ -58,7 +59,6 @@ class Stage1:
         self.views_fix = None          # per-view camera corrections (estimated cameras)
         if cfg.camera_refine.active(self.kind):
             from .camera_refine import ViewCorrections
-            self.scene_centre = self.obs.vertices.mean(0)
             self.views_fix = ViewCorrections([v.name for v in self.train], self.scene_centre, cfg.camera_refine,
                                              cfg.iterations)
         self.test_fix: dict = {}       # test-time alignment of held-out views (warm-started between evaluations)
@@ -68,7 +68,7 @@ class Stage1:
 
     def azimuth(self, view) -> float:
         """Degrees of the view's camera around the subject, 0 = in front (−Y), counter-clockwise from above."""
-        d = view.camera.center - self.obs.vertices.mean(0)
+        d = view.camera.center - self.scene_centre
         return float(np.degrees(np.arctan2(d[0], -d[1])))
 
     def covered(self, view) -> bool:
