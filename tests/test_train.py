@@ -81,19 +81,27 @@ def test_resume_continues_the_same_run(tiny_dataset, tmp_path):
     from lgs_mi.train.stage1 import Stage1
     from lgs_mi.train.trainer import Trainer
     cfg = _cfg(iterations=30, checkpoint_every=15)
-    a = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "a", progress=False)
-    a.train()
-    b = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "b", progress=False)
-    b.train(until=15)  # "interrupted" after its checkpoint at 15
-    c = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "b", progress=False)
-    c.load()
-    assert c.it == 15
-    c.train()
+    # one Dr.Jit thread: the backward's float atomics then add in a fixed order, so two runs of a seed agree to
+    # the bit (with several threads they differ by ~1e-7 at first, grown to ~1e-3 by the densification splits)
+    threads = dr.thread_count()
+    dr.set_thread_count(1)
+    try:
+        a = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "a", progress=False)
+        a.train()
+        b = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "b", progress=False)
+        b.train(until=15)  # "interrupted" after its checkpoint at 15
+        c = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "b", progress=False)
+        c.load()
+        assert c.it == 15
+        c.train()
+    finally:
+        dr.set_thread_count(threads)
     la = [h["loss"] for h in a.history]
     lc = [h["loss"] for h in c.history]
     assert len(la) == len(lc) == 30
-    # same views, backgrounds and densification; float atomics in the backward allow tiny differences
+    # same views, backgrounds and densification
     np.testing.assert_allclose(lc, la, rtol=2e-3)
+    np.testing.assert_array_equal(lc, la)
     assert len(c.layers) == len(a.layers)
 
 
@@ -264,7 +272,7 @@ def test_camera_refinement_trains_aligns_and_resumes(tiny_dataset, tmp_path):
     assert Stage1(tiny_dataset, _cfg()).views_fix is None      # 'auto' is off on a synthetic dataset
 
 
-def test_train_azimuth_keeps_front_views_and_scores_the_rest_apart(tiny_dataset):
+def test_train_azimuth_keeps_front_views_and_scores_the_rest_apart(tiny_dataset, tmp_path):
     from lgs_mi.train.stage1 import Stage1
     from lgs_mi.train.trainer import Trainer
     full = Stage1(tiny_dataset, _cfg())
@@ -273,10 +281,8 @@ def test_train_azimuth_keeps_front_views_and_scores_the_rest_apart(tiny_dataset)
     az = [st.azimuth(v) for v in full.train]
     assert len(st.train) == sum(abs(a) <= 60.0 for a in az) and 0 < len(st.train) < len(full.train)
     assert all(abs(st.azimuth(v)) <= 60.0 for v in st.train)
-    import tempfile
-    with tempfile.TemporaryDirectory() as d:
-        tr = Trainer(st, cfg, Path(d), progress=False)
-        ev = st.evaluate(tr.params, tr.layers)
+    tr = Trainer(st, cfg, tmp_path / "run", progress=False)
+    ev = st.evaluate(tr.params, tr.layers)
     n_cov = sum(r["covered"] for r in ev["views"])
     assert ev["mean_covered"]["views"] == n_cov and ev["mean_uncovered"]["views"] == len(ev["views"]) - n_cov
     unc = [r["psnr_masked"] for r in ev["views"] if not r["covered"]]
