@@ -12,7 +12,8 @@
   lgs-mi photos DATASET -o DIR [--background room|white]
   lgs-mi colmap sfm IMAGES -o DIR [--masks DIR] [--intrinsics FX FY CX CY] [--peak-threshold P] [--gt transforms.json]
   lgs-mi colmap import MODEL -o transforms.json      lgs-mi colmap export transforms.json -o MODEL [--text]
-  lgs-mi prior render-data -o DIR [--subjects N] [--views V]     lgs-mi prior train DIR -o WEIGHTS [--steps N] [--resume]
+  lgs-mi prior render-data -o DIR [--subjects N] [--views V]
+  lgs-mi prior train DIR -o WEIGHTS [--steps N] [--resume] [--init W] [--prediction v|epsilon]
   lgs-mi prior sample --prompt TEXT [--pose P] [--weights W] -o GRID.png
   lgs-mi info
 """
@@ -155,6 +156,10 @@ def _parser() -> argparse.ArgumentParser:
     prt.add_argument("--batch", type=int, default=16)
     prt.add_argument("--threads", type=int, default=2, help="torch threads")
     prt.add_argument("--resume", action="store_true", help="continue from WEIGHTS.ckpt (more --steps extends)")
+    prt.add_argument("--init", default="", help="start from these weights (same architecture), e.g. to fine-tune")
+    prt.add_argument("--prediction", choices=("v", "epsilon"), default="v", help="what the network predicts")
+    prt.add_argument("--lr", type=float, default=4e-4)
+    prt.add_argument("--eval-every", type=int, default=1000, help="held-out evaluation every N steps")
     prs_ = prs.add_parser("sample", help="an image grid from the prior for a prompt and a body pose")
     prs_.add_argument("--prompt", required=True, help='e.g. "a photo of a man wearing pants and a white tank top"')
     prs_.add_argument("--pose", default="canonical", help="canonical, sds (arms lowered) or a named pose")
@@ -429,14 +434,17 @@ def _cmd_prior(args) -> int:
         import json
 
         from .guidance.prior_train import PriorTrainConfig, train_prior
-        cfg = PriorTrainConfig(steps=args.steps, batch=args.batch, threads=args.threads)
+        cfg = PriorTrainConfig(steps=args.steps, batch=args.batch, threads=args.threads, init=args.init, lr=args.lr,
+                               eval_every=args.eval_every)
+        cfg.model.prediction = args.prediction
         meta = Path(args.data) / "captions.json"
         if meta.is_file():      # the model's input size is the data's
             cfg.model.resolution = int(json.loads(meta.read_text())["settings"]["resolution"])
         r = train_prior(args.data, args.out, cfg, resume=args.resume)
         ev = r["eval"][-1]
         print(f"wrote {args.out}: {r['steps']} steps, {r['parameters']} parameters; held-out ε-MSE at t∈[400,600] "
-              f"{ev['model']:.4f} (trivial: zero {ev['zero']:.4f}, mean image {ev['mean_image']:.4f})")
+              f"{ev['model']:.4f} (trivial: zero {ev['zero']:.4f}, mean image {ev['mean_image']:.4f}); x₀-MSE at "
+              f"t∈[700,900]: " + ", ".join(f"{k} {v:.4f}" for k, v in ev["x0_high_t"].items()))
         return 0
     from .guidance.sampling import sample_grid
     path = sample_grid(args.prompt, args.pose, args.phenotype, args.out, weights=args.weights, views=args.views,

@@ -209,12 +209,13 @@ def _fake_prior_data(folder, n_subjects=6, views=2, R=32, seed=0):
     return folder
 
 
-def test_prior_training_resumes_and_weights_round_trip(tmp_path):
+@pytest.mark.parametrize("prediction", ["v", "epsilon"])
+def test_prior_training_resumes_and_weights_round_trip(tmp_path, prediction):
     from lgs_mi.guidance.embedded import EmbeddedPrior, EmbeddedPriorConfig, load_prior_net
     from lgs_mi.guidance.prior_train import PriorTrainConfig, train_prior
     data = _fake_prior_data(tmp_path / "data")
     cfg = PriorTrainConfig(steps=6, batch=2, warmup=2, eval_every=3, checkpoint_every=3, holdout=0.34, threads=1,
-                           model=EmbeddedPriorConfig(resolution=32, channels=(8, 16)))
+                           model=EmbeddedPriorConfig(resolution=32, channels=(8, 16), prediction=prediction))
     a = train_prior(data, tmp_path / "a.safetensors", cfg, progress=False)
     # stopped at 3 (its checkpoint), then resumed with more steps: the same losses as the uninterrupted run
     import dataclasses
@@ -226,12 +227,42 @@ def test_prior_training_resumes_and_weights_round_trip(tmp_path):
         train_prior(data, c_path, cfg, progress=False)
     net, mcfg, rec = load_prior_net(tmp_path / "a.safetensors")
     assert mcfg == cfg.model and rec["steps"] == 6 and rec["held_out_images"] == 4
-    assert set(rec["eval"][-1]) >= {"model", "zero", "mean_image"}
+    assert set(rec["eval"][-1]) >= {"model", "zero", "mean_image", "x0_high_t"}
+    assert set(rec["eval"][-1]["x0_high_t"]) == {"right", "other_skeleton", "other_caption", "none"}
+    # fine-tuning starts from the weights given (the first loss of a 0-lr run is the trained net's)
+    d = train_prior(data, tmp_path / "d.safetensors", dataclasses.replace(cfg, steps=1, lr=0.0,
+                                                                           init=str(tmp_path / "a.safetensors")),
+                    progress=False)
+    fresh = train_prior(data, tmp_path / "e.safetensors", dataclasses.replace(cfg, steps=1, lr=0.0), progress=False)
+    assert d["loss"][0] != fresh["loss"][0]
+    with pytest.raises(ValueError, match="architecture"):
+        train_prior(data, tmp_path / "f.safetensors", dataclasses.replace(
+            cfg, init=str(tmp_path / "a.safetensors"), model=EmbeddedPriorConfig(resolution=32, channels=(8, 8))),
+            progress=False)
     p = EmbeddedPrior(tmp_path / "a.safetensors")
     x = torch.rand(2, 3, 32, 32)
     t = torch.tensor([100, 700])
     e1 = p.eps(x, t, p.text(["a photo of a man"] * 2, ""), torch.rand(2, 3, 32, 32))
     assert e1[0].shape == (2, 3, 32, 32) and torch.isfinite(e1[1]).all()
+
+
+def test_v_prediction_gives_the_noise():
+    """predict_eps of a network that outputs the exact v (or ε) is the exact ε, and training_target is that v."""
+    from lgs_mi.guidance.embedded import EmbeddedPriorConfig, noise_schedule, predict_eps, training_target
+    A = noise_schedule(1000).double()
+    g = torch.Generator().manual_seed(0)
+    x0, eps = torch.rand(3, 3, 8, 8, generator=g, dtype=torch.float64) * 2 - 1, \
+        torch.randn(3, 3, 8, 8, generator=g, dtype=torch.float64)
+    t = torch.tensor([20, 500, 980])
+    a = A[t].view(-1, 1, 1, 1)
+    x_t = a.sqrt() * x0 + (1 - a).sqrt() * eps
+    for pred in ("v", "epsilon"):
+        cfg = EmbeddedPriorConfig(prediction=pred)
+        target = training_target(cfg, x0, eps, a)
+        net = lambda x, tt, ctx, sk: target
+        torch.testing.assert_close(predict_eps(net, cfg, x_t, t, None, None, A), eps, rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="prediction"):
+        predict_eps(lambda *a: x0, EmbeddedPriorConfig(prediction="x0"), x_t, t, None, None, A)
 
 
 def test_render_prior_data_writes_resumable_shards(tmp_path):
@@ -251,12 +282,15 @@ def test_render_prior_data_writes_resumable_shards(tmp_path):
         render_prior_data(tmp_path / "d", subjects=3, views=2, resolution=32, shard_size=1)
 
 
+COND_MARGIN = 0.9
+
+
 def test_shipped_prior_beats_trivial_predictors_on_fresh_renders(tmp_path):
     """The package's embedded prior on subjects it never saw (another seed): held-out ε-MSE at mid timesteps well
-    below the mean-image predictor (the best that ignores the image content)."""
+    below the mean-image predictor (the best that ignores the image content), and the conditioning matters."""
     import torch
 
-    from lgs_mi.guidance.embedded import WEIGHTS, load_prior_net, mid_t_losses
+    from lgs_mi.guidance.embedded import WEIGHTS, conditioning_losses, load_prior_net, mid_t_losses
     from lgs_mi.guidance.prior_data import load_prior_data, render_prior_data
     assert WEIGHTS.is_file(), "the embedded prior's weights must ship with the package"
     net, cfg, record = load_prior_net()
@@ -269,3 +303,8 @@ def test_shipped_prior_beats_trivial_predictors_on_fresh_renders(tmp_path):
     sk = torch.from_numpy(skel).float().permute(0, 3, 1, 2) / 255
     r = mid_t_losses(net, cfg, x0, sk, caps, x0.mean(0))
     assert r["model"] < 0.3 * r["mean_image"] and r["mean_image"] < r["zero"], r
+    # it reads its conditioning: at high noise its clean-image estimate is clearly worse with another image's
+    # skeleton, another caption, or none (the first, ε-predicting weights scored all four within 0.5 %)
+    c = conditioning_losses(net, cfg, x0, sk, caps)
+    assert c["right"] < COND_MARGIN * min(c["other_skeleton"], c["none"]), c
+    assert c["right"] < c["other_caption"], c

@@ -5,7 +5,12 @@ so the UNet works at 32² and stays cheap on a CPU), with the OpenPose skeleton 
 concatenated as 12 more input channels, and cross-attention on the caption. The caption encoder is a learned
 word embedding over the caption grammar's closed vocabulary (:data:`VOCAB`: genders, garments, colours, view
 directions) plus learned positions — the captions the project writes are all it must read; unknown words map to
-``<unk>`` and are reported. ε-prediction, cosine noise schedule (1000 steps), x₀ = 2·image − 1.
+``<unk>`` and are reported. Cosine noise schedule (1000 steps), x₀ = 2·image − 1. The network predicts
+``v = √ᾱ ε − √(1−ᾱ) x₀`` (``prediction="v"``, the shipped weights) or ε (``"epsilon"``, the first weights);
+:func:`predict_eps` turns either into ε̂ for SDS and the held-out losses. With ε-prediction the loss weights x₀
+errors by the SNR, so at high noise — where the caption and the skeleton decide the picture — it hardly trains
+at all: the first ε weights gave the same held-out loss with the conditioning removed or swapped. v-prediction
+weights x₀ errors by SNR + 1, which keeps the high-noise steps in the objective.
 
 Classifier-free guidance as SD + ControlNet in guess mode: the unconditional branch has an empty caption *and* no
 skeleton (a black image); training drops each with probability 0.1.
@@ -37,6 +42,7 @@ class EmbeddedPriorConfig:
     max_tokens: int = 20
     attention_head_dim: int = 8
     timesteps: int = 1000
+    prediction: str = "epsilon"        # "epsilon" or "v" (what the network outputs)
 
 
 def tokenize(texts: list, max_tokens: int = 20) -> tuple:
@@ -82,6 +88,22 @@ def build_net(cfg: EmbeddedPriorConfig):
             return F.pixel_shuffle(self.unet(h, t, encoder_hidden_states=ctx).sample, 2)
 
     return Net()
+
+
+def predict_eps(net, cfg: EmbeddedPriorConfig, x_t, t, ctx, skeleton, alphas_cumprod):
+    """ε̂ from the network, whatever it predicts (v: ε = √(1−ᾱ) x_t + √ᾱ v)."""
+    out = net(x_t, t, ctx, skeleton)
+    if cfg.prediction == "epsilon":
+        return out
+    if cfg.prediction != "v":
+        raise ValueError(f"prediction {cfg.prediction!r}: use 'epsilon' or 'v'")
+    a = alphas_cumprod[t].view(-1, 1, 1, 1).to(x_t.dtype)
+    return (1 - a).sqrt() * x_t + a.sqrt() * out
+
+
+def training_target(cfg: EmbeddedPriorConfig, x0, eps, a):
+    """What the network is trained to output for x₀, ε at ᾱ = a (B,1,1,1)."""
+    return eps if cfg.prediction == "epsilon" else a.sqrt() * eps - (1 - a).sqrt() * x0
 
 
 def noise_schedule(T: int = 1000):
@@ -169,7 +191,7 @@ class EmbeddedPrior(Prior):
             t2 = torch.cat([t, t])
             ctx = torch.cat([text["uncond"], text["cond"]])
             sk2 = torch.cat([torch.zeros_like(sk), sk])
-            e = self.net(x2, t2, ctx, sk2)
+            e = predict_eps(self.net, self.cfg, x2, t2, ctx, sk2, self.alphas_cumprod)
             return e[:B], e[B:]
 
 
@@ -181,6 +203,7 @@ def sample(net, cfg: EmbeddedPriorConfig, prompts: list, skeletons, steps: int =
     import torch
     from diffusers import DDPMScheduler
     sch = DDPMScheduler(num_train_timesteps=cfg.timesteps, beta_schedule="squaredcos_cap_v2", clip_sample=True)
+    A = sch.alphas_cumprod.float()
     sch.set_timesteps(steps)
     g = torch.Generator().manual_seed(seed)
     B = len(prompts)
@@ -192,7 +215,7 @@ def sample(net, cfg: EmbeddedPriorConfig, prompts: list, skeletons, steps: int =
         sk = torch.cat([torch.zeros_like(skeletons), skeletons])
         for t in sch.timesteps:
             tt = torch.full((2 * B,), int(t), dtype=torch.int64)
-            e = net(torch.cat([x, x]), tt, ctx, sk)
+            e = predict_eps(net, cfg, torch.cat([x, x]), tt, ctx, sk, A)
             eu, ec = e[:B], e[B:]
             x = sch.step(eu + scale * (ec - eu), t, x, generator=g).prev_sample
     return ((x + 1) / 2).clamp(0, 1)
@@ -216,10 +239,41 @@ def mid_t_losses(net, cfg: EmbeddedPriorConfig, x0, skeletons, prompts, mean_ima
             a = a_all[t].view(-1, 1, 1, 1)
             xt = a.sqrt() * x + (1 - a).sqrt() * eps
             ids, _ = tokenize(prompts[i:i + batch], cfg.max_tokens)
-            e = net(xt, t, net.context(ids), skeletons[i:i + batch])
+            e = predict_eps(net, cfg, xt, t, net.context(ids), skeletons[i:i + batch], a_all)
             tot["model"] += float(((e - eps) ** 2).mean()) * B
             tot["zero"] += float((eps ** 2).mean()) * B
             em = (xt - a.sqrt() * mean_image) / (1 - a).sqrt()
             tot["mean_image"] += float(((em - eps) ** 2).mean()) * B
             n += B
+    return {k: v / n for k, v in tot.items()}
+
+
+def conditioning_losses(net, cfg: EmbeddedPriorConfig, x0, skeletons, prompts, t_lo: int = 700, t_hi: int = 900,
+                        seed: int = 0, batch: int = 32) -> dict:
+    """Held-out x₀-MSE (of x̂₀ from ε̂, in [−1, 1] units) at high noise with the right conditioning, with each
+    part shifted to another image of the set (another subject's or view's skeleton, another caption), and with
+    none (the unconditional branch). A prior that reads its conditioning scores ``right`` clearly below the
+    others; the same noise and t serve every variant."""
+    import torch
+    a_all = noise_schedule(cfg.timesteps)
+    g = torch.Generator().manual_seed(seed)
+    n = len(x0)
+    shift = max(1, n // 2)       # far apart in the set: another subject, not a neighbouring view
+    perm = (torch.arange(n) + shift) % n
+    variants = {"right": (prompts, skeletons), "other_skeleton": (prompts, skeletons[perm]),
+                "other_caption": ([prompts[int(j)] for j in perm], skeletons),
+                "none": ([""] * n, torch.zeros_like(skeletons))}
+    t = torch.randint(t_lo, t_hi + 1, (n,), generator=g)
+    eps = torch.randn(x0.shape, generator=g)
+    tot = dict.fromkeys(variants, 0.0)
+    with torch.no_grad():
+        for i in range(0, n, batch):
+            sl = slice(i, i + batch)
+            a = a_all[t[sl]].view(-1, 1, 1, 1)
+            xt = a.sqrt() * x0[sl] + (1 - a).sqrt() * eps[sl]
+            for k, (pr, sk) in variants.items():
+                ids, _ = tokenize(pr[sl], cfg.max_tokens)
+                e = predict_eps(net, cfg, xt, t[sl], net.context(ids), sk[sl], a_all)
+                x0h = ((xt - (1 - a).sqrt() * e) / a.sqrt()).clamp(-1, 1)
+                tot[k] += float(((x0h - x0[sl]) ** 2).mean()) * len(xt)
     return {k: v / n for k, v in tot.items()}

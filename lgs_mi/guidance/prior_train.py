@@ -1,8 +1,9 @@
-"""Training of the embedded prior (``lgs-mi prior train DATA -o WEIGHTS``): ε-prediction MSE, AdamW, an EMA of the
-weights (what ships), caption and skeleton dropout 0.1 each for classifier-free guidance, RGBA renders composited
+"""Training of the embedded prior (``lgs-mi prior train DATA -o WEIGHTS``): v-prediction MSE (or ε, see
+:mod:`.embedded`), AdamW, an EMA of the weights (what ships), optionally starting from other weights (``init``:
+the shipped v weights were fine-tuned from the first, ε-predicting ones), caption and skeleton dropout 0.1 each for classifier-free guidance, RGBA renders composited
 over a random uniform background per sample (SDS renders use one). The last 5 % of the subjects are held out;
 every ``eval_every`` steps the held-out ε-MSE at mid timesteps (t ∈ [400, 600]) is logged against two trivial
-predictors. A checkpoint (``WEIGHTS.ckpt``) every ``checkpoint_every`` steps makes ``--resume`` continue exactly
+predictors, and the high-noise x₀-MSE with the right, shifted and no conditioning. A checkpoint (``WEIGHTS.ckpt``) every ``checkpoint_every`` steps makes ``--resume`` continue exactly
 (with the same settings; ``steps`` may grow, which extends a finished run);
 the EMA weights are written as fp16 safetensors at the end.
 """
@@ -16,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .embedded import EmbeddedPriorConfig, build_net, mid_t_losses, noise_schedule, save_prior, tokenize
+from .embedded import (EmbeddedPriorConfig, build_net, conditioning_losses, mid_t_losses, noise_schedule,
+                       save_prior, tokenize, training_target)
 
 
 @dataclass
@@ -33,7 +35,8 @@ class PriorTrainConfig:
     checkpoint_every: int = 250
     threads: int = 2
     seed: int = 0
-    model: EmbeddedPriorConfig = field(default_factory=EmbeddedPriorConfig)
+    init: str = ""                  # weights file to start from (same architecture; its prediction may differ)
+    model: EmbeddedPriorConfig = field(default_factory=lambda: EmbeddedPriorConfig(prediction="v"))
 
 
 def _split(n_images: int, views: int, holdout: float):
@@ -72,6 +75,14 @@ def train_prior(data_dir, out, cfg: PriorTrainConfig, resume: bool = False, prog
     tr, ho = _split(len(rgba), views, cfg.holdout)
     torch.manual_seed(cfg.seed)
     net = build_net(cfg.model)
+    if cfg.init:
+        from .embedded import load_prior_net
+        src, src_cfg, _ = load_prior_net(cfg.init)
+        if {k: v for k, v in asdict(src_cfg).items() if k != "prediction"} != \
+                {k: v for k, v in asdict(cfg.model).items() if k != "prediction"}:
+            raise ValueError(f"{cfg.init}: another architecture ({src_cfg}) than the model's ({cfg.model})")
+        net.load_state_dict(src.state_dict())
+        del src
     ema = build_net(cfg.model)
     ema.load_state_dict(net.state_dict())
     ema.requires_grad_(False)
@@ -107,6 +118,9 @@ def train_prior(data_dir, out, cfg: PriorTrainConfig, resume: bool = False, prog
 
     def evaluate():
         r = mid_t_losses(ema, cfg.model, hx, hs, hc, mean_image)
+        sub = slice(None, None, 3)
+        c = conditioning_losses(ema, cfg.model, hx[sub], hs[sub], hc[sub])
+        r["x0_high_t"] = c
         log["eval"].append({"step": step, **r})
         return r
 
@@ -122,7 +136,7 @@ def train_prior(data_dir, out, cfg: PriorTrainConfig, resume: bool = False, prog
         eps = torch.randn(x0.shape, generator=gen)
         a = a_all[t].view(-1, 1, 1, 1)
         xt = a.sqrt() * x0 + (1 - a).sqrt() * eps
-        loss = ((net(xt, t, net.context(ids), sk) - eps) ** 2).mean()
+        loss = ((net(xt, t, net.context(ids), sk) - training_target(cfg.model, x0, eps, a)) ** 2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
@@ -138,7 +152,8 @@ def train_prior(data_dir, out, cfg: PriorTrainConfig, resume: bool = False, prog
             r = evaluate()
             if progress:
                 print(f"\n  held-out ε-MSE at t∈[400,600]: model {r['model']:.4f}, zero {r['zero']:.4f}, "
-                      f"mean image {r['mean_image']:.4f}", file=sys.stderr)
+                      f"mean image {r['mean_image']:.4f}; x₀-MSE at t∈[700,900]: "
+                      + ", ".join(f"{k} {v:.4f}" for k, v in r["x0_high_t"].items()), file=sys.stderr)
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             tmp = ckpt.with_suffix(".tmp")
             torch.save({"net": net.state_dict(), "ema": ema.state_dict(), "opt": opt.state_dict(),
