@@ -68,7 +68,8 @@ class DemoConfig:
                              "validation_seeds": 1, "fit_surfels": 3000, "fit_resolution": 96,
                              "fit_iterations": 25, "dataset_scene": "tiny", "dataset_resolution": 64,
                              "stage1_set": ["iterations=150", "eval_every=150", "checkpoint_every=150",
-                                            "densify.max_surfels=6000", "resolution_scale=1.0", "lr.sh=0.02"],
+                                            "densify.max_surfels=6000", "resolution_scale=1.0", "lr.sh=0.02",
+                                            "guidance.start=75"],
                              "mesh_resolution": 128})
 
 

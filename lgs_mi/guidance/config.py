@@ -41,7 +41,8 @@ class SDSCameraConfig:
 
 @dataclass
 class GuidanceConfig:
-    prior: str = "none"                   # 'none', 'embedded' (ships with the package) or 'sd' (local weights)
+    prior: str = "embedded"               # 'embedded' (ships with the package; the default), 'sd' (local weights)
+                                          # or 'none'
     weight: float = 1e-5                  # w_sds: dL/dx0 = weight · w(t) · (ε̂ − ε)
     batch: int = 1
     start: int = 300                      # SDS active for start < it < stop (recipe: 300 < it < 30000)

@@ -33,12 +33,14 @@ class GuidanceValidationConfig:
     iterations: int = 300
     batch: int = 2
     lr: float = 0.02
-    guidance_scale: float = 7.5
+    guidance_scale: float = 3.0      # the embedded prior's: 7.5 over-saturated (hidden PSNR 14.68 dB against 17.77)
     resolution: int = 128            # SDS and evaluation renders
     eval_views: int = 8
     hide_distance: float = 0.08      # m along the outward normal
     seed: int = 0
     clip_path: str = ""              # CLIP folder for the paper's CLIP score (or LGS_MI_CLIP_PATH); none: not computed
+    zoom_prob: float = 0.2           # share of SDS views that are torso close-ups (recipe: the back zoom-in, p 0.2)
+    zoom_all_sides: bool = False     # close-ups from every azimuth (the recipe's back zoom looks from behind only)
 
 
 def _colour_name(rgb_linear) -> str:
@@ -169,6 +171,9 @@ def run_guidance_validation(cfg: GuidanceValidationConfig, prior=None, out=None,
     g = GuidanceConfig(prior="embedded", guidance_scale=cfg.guidance_scale,
                        cameras=SDSCameraConfig(resolution=cfg.resolution, canonical_prob=0.0))
     g.cameras.back.start = 0
+    g.cameras.back.prob = cfg.zoom_prob
+    if cfg.zoom_all_sides:
+        g.cameras.back.azimuth = (-180.0, 180.0)
     sds = SDS(prior, g.guidance_scale, g.t_range, g.weighting, g.seed)
     sampler = SDSCameraSampler(g.cameras, pelvis, height)
     joints = openpose18(body.keypoint_labels, body.keypoints)

@@ -6,8 +6,9 @@ observed pose with the skinning grid and renders one training view. Loss (recipe
 0.8·L1 + 0.2·(1 − SSIM) on the image composited over the step's background, plus λ_dist·distortion after
 ``distortion_from`` and λ_normal·normal consistency after ``normal_from``, both summed inside the subject's mask
 and divided by the pixel count (2DGS's image mean).
-With ``guidance.prior`` set, an :class:`~lgs_mi.guidance.hook.SDSHook` adds the SDS term (recipe §1.6-1.7: renders
-of the canonical layer in the canonical or the SDS pose from random SDS cameras, the outer prompt).
+Unless ``guidance.prior=none`` (the default is the embedded prior), an :class:`~lgs_mi.guidance.hook.SDSHook` adds
+the SDS term (recipe §1.6-1.7: renders of the canonical layer in the canonical or the SDS pose from random SDS
+cameras, the outer prompt).
 """
 from __future__ import annotations
 
