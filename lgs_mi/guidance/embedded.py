@@ -164,6 +164,9 @@ class EmbeddedPrior(Prior):
     def describe(self) -> str:
         r = self.record
         steps = f", {r['steps']} training steps" if "steps" in r else ""
+        init = (r.get("train") or {}).get("init")
+        if init:
+            steps += f" (fine-tuned from {Path(init).name})"
         return f"embedded pixel prior ({Path(self.path).name}, {self.resolution}²{steps})"
 
     def encode(self, images):
