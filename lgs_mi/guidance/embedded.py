@@ -44,6 +44,10 @@ class EmbeddedPriorConfig:
     timesteps: int = 1000
     prediction: str = "epsilon"        # "epsilon" or "v" (what the network outputs)
 
+    def __post_init__(self):
+        if self.prediction not in ("epsilon", "v"):
+            raise ValueError(f"prediction {self.prediction!r}: use 'epsilon' or 'v'")
+
 
 def tokenize(texts: list, max_tokens: int = 20) -> tuple:
     """(ids (B, max_tokens) int64, unknown words) — lower-case words, commas dropped, <bos> first."""
@@ -95,8 +99,6 @@ def predict_eps(net, cfg: EmbeddedPriorConfig, x_t, t, ctx, skeleton, alphas_cum
     out = net(x_t, t, ctx, skeleton)
     if cfg.prediction == "epsilon":
         return out
-    if cfg.prediction != "v":
-        raise ValueError(f"prediction {cfg.prediction!r}: use 'epsilon' or 'v'")
     a = alphas_cumprod[t].view(-1, 1, 1, 1).to(x_t.dtype)
     return (1 - a).sqrt() * x_t + a.sqrt() * out
 

@@ -1,11 +1,12 @@
 """Training of the embedded prior (``lgs-mi prior train DATA -o WEIGHTS``): v-prediction MSE (or ε, see
 :mod:`.embedded`), AdamW, an EMA of the weights (what ships), optionally starting from other weights (``init``:
-the shipped v weights were fine-tuned from the first, ε-predicting ones), caption and skeleton dropout 0.1 each for classifier-free guidance, RGBA renders composited
-over a random uniform background per sample (SDS renders use one). The last 5 % of the subjects are held out;
-every ``eval_every`` steps the held-out ε-MSE at mid timesteps (t ∈ [400, 600]) is logged against two trivial
-predictors, and the high-noise x₀-MSE with the right, shifted and no conditioning. A checkpoint (``WEIGHTS.ckpt``) every ``checkpoint_every`` steps makes ``--resume`` continue exactly
-(with the same settings; ``steps`` may grow, which extends a finished run);
-the EMA weights are written as fp16 safetensors at the end.
+the shipped v weights were fine-tuned from the first, ε-predicting ones), caption and skeleton dropout 0.1 each
+for classifier-free guidance, RGBA renders composited over a random uniform background per sample (SDS renders use
+one). The last 5 % of the subjects are held out; every ``eval_every`` steps the held-out ε-MSE at mid timesteps
+(t ∈ [400, 600]) is logged against two trivial predictors, and the high-noise x₀-MSE with the right, shifted and no
+conditioning. A checkpoint (``WEIGHTS.ckpt``) every ``checkpoint_every`` steps makes ``--resume`` continue exactly
+(with the same settings; ``steps`` may grow, which extends a finished run); the EMA weights are written as fp16
+safetensors at the end.
 """
 from __future__ import annotations
 
@@ -17,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .embedded import (EmbeddedPriorConfig, build_net, conditioning_losses, mid_t_losses, noise_schedule,
-                       save_prior, tokenize, training_target)
+from .embedded import (EmbeddedPriorConfig, build_net, conditioning_losses, load_prior_net, mid_t_losses,
+                       noise_schedule, save_prior, tokenize, training_target)
 
 
 @dataclass
@@ -76,7 +77,6 @@ def train_prior(data_dir, out, cfg: PriorTrainConfig, resume: bool = False, prog
     torch.manual_seed(cfg.seed)
     net = build_net(cfg.model)
     if cfg.init:
-        from .embedded import load_prior_net
         src, src_cfg, _ = load_prior_net(cfg.init)
         if {k: v for k, v in asdict(src_cfg).items() if k != "prediction"} != \
                 {k: v for k, v in asdict(cfg.model).items() if k != "prediction"}:
