@@ -34,7 +34,7 @@ def main(argv=None) -> int:
     backend.init()
     from lgs_mi.guidance.embedded import WEIGHTS, EmbeddedPrior, EmbeddedPriorConfig, build_net
     from lgs_mi.train.config import stage1_config
-    from lgs_mi.train.stage1 import Stage1
+    from lgs_mi.train.stages.whole import Stage1
     from lgs_mi.train.trainer import Trainer
     cfg = stage1_config(a.preset, overrides=a.set)
     stage = Stage1(a.data, cfg)
@@ -68,11 +68,11 @@ def main(argv=None) -> int:
         g = cfg.guidance
         g.prior, g.batch, g.start, g.weight = "embedded", B, -1, 1e-5
         stage.attach_guidance(prior)
-        hook = stage.extra_terms[0]
+        hook = stage.sds
         times = []
         for it in range(a.iters + 2):
             t0 = T()
-            terms = hook(it, lambda cam, bg, pose: stage.render_pose(tr.params, tr.layers, cam, bg, pose))
+            terms = hook(it, lambda cam, bg, pose: stage.ctx.render(stage.cloud(tr.params, tr.layers), cam, bg, pose=pose))
             dr.backward(terms["sds"])
             for p in tr.params.values():
                 dr.clear_grad(p)

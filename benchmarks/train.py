@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     from lgs_mi.render.surfel_math import surfel_frame
     from lgs_mi.render.tracer import record, resort
     from lgs_mi.train.config import stage1_config
-    from lgs_mi.train.stage1 import Stage1
+    from lgs_mi.train.stages.whole import Stage1
     from lgs_mi.train.trainer import Trainer
 
     cfg = stage1_config(a.preset, overrides=a.set)
@@ -57,13 +57,13 @@ def main(argv=None) -> int:
     builds = 0
     for it in range(a.iters + 2):
         v = stage.train[it % len(stage.train)]
-        opts = RenderOptions(K=cfg.K, background=(1.0, 1.0, 1.0), lowpass_extent=stage.lowpass_extent,
+        opts = RenderOptions(K=cfg.K, background=(1.0, 1.0, 1.0), lowpass_extent=stage.ctx.lowpass_extent,
                              proxy_margin=cfg.proxy_margin, proxy_max_age=cfg.proxy_max_age)
         t0 = T()
-        posed = stage.poser.pose_cloud(stage.cloud(tr.params, tr.layers))
+        posed = stage.ctx.poser.pose_cloud(stage.cloud(tr.params, tr.layers))
         dr.eval(posed.means.array, posed.quats.array)
         t1 = T()
-        S = surfel_frame(posed, v.camera, stage.lowpass_extent, opts.support_sigmas, None)
+        S = surfel_frame(posed, v.camera, stage.ctx.lowpass_extent, opts.support_sigmas, None)
         px, built = CACHE.get(S, opts.proxy_margin, opts.proxy_max_age)
         builds += built
         t2 = T()
@@ -81,7 +81,7 @@ def main(argv=None) -> int:
         dr.scatter(inv, dr.arange(mi.UInt32, dr.width(kb.rays)), kb.rays)
         rgb = dr.select(kb.hits > 0, dr.gather(mi.Color3f, c["rgb"], inv, kb.hits > 0), mi.Color3f(1, 1, 1))
         img = mi.TensorXf(dr.ravel(rgb), shape=(v.camera.height, v.camera.width, 3))
-        rgb_t, a_t = stage._target(v)
+        rgb_t, a_t = stage.ctx.target(v)
         target = rgb_t * a_t + (1.0 - a_t)
         loss = 0.8 * l1(img, target) + 0.2 * dssim(img, target)
         dr.eval(loss)

@@ -8,6 +8,7 @@
   lgs-mi scan SCENE.yaml -o DIR        lgs-mi render SCAN -o DIR [--res N] [--up z|y]
   lgs-mi train stage1 --data DIR -o RUN [--preset quick|default|paper] [--set k=v ...] [--resume]
   lgs-mi mesh RUN [--resolution N] [--threshold M]
+  lgs-mi decompose DATASET -o RUN [--preset quick|default|paper] [--set stage2.KEY=V ...] [--resume]
   lgs-mi preprocess IMAGES -o DATASET --masks DIR [--cameras transforms.json | --camera-distance M]
   lgs-mi photos DATASET -o DIR [--background room|white]
   lgs-mi colmap sfm IMAGES -o DIR [--masks DIR] [--intrinsics FX FY CX CY] [--peak-threshold P] [--gt transforms.json]
@@ -93,6 +94,15 @@ def _parser() -> argparse.ArgumentParser:
     t1.add_argument("--config", help="YAML with Stage1Config fields (applied after the preset)")
     t1.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides, e.g. iterations=300")
     t1.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+
+    de = sub.add_parser("decompose", help="the layered decomposition: stage 1 -> mesh + garment vote -> stage 2 "
+                                          "(inner layer) -> stage 3 (outer layer), layers, evaluation, report")
+    de.add_argument("data", help="dataset folder (lgs-mi dataset or lgs-mi preprocess)")
+    de.add_argument("-o", "--out", required=True, help="run folder (one sub-folder per stage)")
+    de.add_argument("--preset", default="quick", choices=["quick", "default", "paper"])
+    de.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="overrides per stage, e.g. stage2.dummy=false stage3.scale_clip=none stage1.iterations=300")
+    de.add_argument("--resume", action="store_true", help="continue at the stage and iteration where it stopped")
 
     me = sub.add_parser("mesh", help="mesh a stage-1 run: TSDF, garment vote, coarse garment layer, evaluation")
     me.add_argument("run", help="stage-1 run folder")
@@ -403,12 +413,29 @@ def _cmd_render_scan(args) -> int:
 
 def _cmd_train(args) -> int:
     from .train.config import stage1_config
-    from .train.stage1 import run_stage1
+    from .train.stages.whole import run_stage1
     cfg = stage1_config(args.preset, args.config, args.set)
     m = run_stage1(args.data, args.out, cfg, resume=args.resume)
     f = m["final"]["mean"]
     print(f"{args.out}: {m['iterations']} iterations, {m['surfels']} surfels, {m['seconds']:.0f} s; held-out PSNR "
           f"{f['psnr']:.2f} dB (masked {f['psnr_masked']:.2f}), SSIM {f['ssim']:.4f}; report {args.out}/report.html")
+    return 0
+
+
+def _cmd_decompose(args) -> int:
+    from .pipeline.decompose import decompose_config, run_decompose
+    cfg = decompose_config(args.preset, args.set)
+    m = run_decompose(args.data, args.out, cfg, resume=args.resume)
+    c, L = m["composite"], m["layers"]
+    line = (f"{args.out}: recomposition {c['psnr']:.2f} dB (masked {c['psnr_masked']:.2f}) on {m['views']} held-out "
+            f"views")
+    if "inner_psnr_hidden" in L:
+        line += f"; inner layer under the garment {L['inner_psnr_hidden']:.2f} dB"
+    if "outer_iou" in L:
+        line += f"; outer IoU {L['outer_iou']:.3f}"
+    if m.get("body_under_garment"):
+        line += f"; body-under-garment error {1000 * m['body_under_garment']['mean_m']:.1f} mm mean"
+    print(line + f"; report {args.out}/report.html")
     return 0
 
 
@@ -467,6 +494,7 @@ def _cmd_info(args) -> int:
 
 _COMMANDS = {"demo": _cmd_demo, "validate": _cmd_validate, "view": _cmd_view, "dataset": _cmd_dataset,
              "scan": _cmd_scan, "render": _cmd_render_scan, "train": _cmd_train, "mesh": _cmd_mesh,
+             "decompose": _cmd_decompose,
              "preprocess": _cmd_preprocess, "photos": _cmd_photos, "colmap": _cmd_colmap, "prior": _cmd_prior,
              "info": _cmd_info}
 

@@ -207,7 +207,7 @@ def _demo_stage1(cfg, out: Path, rep, progress):
 
     from .mesh.run import run_mesh
     from .train.config import stage1_config
-    from .train.stage1 import run_stage1
+    from .train.stages.whole import run_stage1
     run = out / "stage1"
     if run.exists():
         shutil.rmtree(run)

@@ -52,7 +52,7 @@ def test_adam_matches_reference_update():
 
 
 def test_stage1_learns(tiny_dataset, tmp_path):
-    from lgs_mi.train.stage1 import Stage1
+    from lgs_mi.train.stages.whole import Stage1
     from lgs_mi.train.trainer import Trainer
     cfg = _cfg(iterations=100, **{"lr.sh": 0.02, "densify.stop": 60})
     stage = Stage1(tiny_dataset, cfg)
@@ -66,7 +66,7 @@ def test_stage1_learns(tiny_dataset, tmp_path):
 
 
 def test_stage1_run_writes_its_outputs(tiny_dataset, tmp_path):
-    from lgs_mi.train.stage1 import run_stage1
+    from lgs_mi.train.stages.whole import run_stage1
     m = run_stage1(tiny_dataset, tmp_path / "run", _cfg(iterations=20, checkpoint_every=10, eval_every=10),
                    progress=False)
     assert len(m["evals"]) == 2 and m["iterations"] == 20
@@ -78,7 +78,7 @@ def test_stage1_run_writes_its_outputs(tiny_dataset, tmp_path):
 
 
 def test_resume_continues_the_same_run(tiny_dataset, tmp_path):
-    from lgs_mi.train.stage1 import Stage1
+    from lgs_mi.train.stages.whole import Stage1
     from lgs_mi.train.trainer import Trainer
     cfg = _cfg(iterations=30, checkpoint_every=15)
     # one Dr.Jit thread: the backward's float atomics then add in a fixed order, so two runs of a seed agree to
@@ -106,7 +106,7 @@ def test_resume_continues_the_same_run(tiny_dataset, tmp_path):
 
 
 def test_bad_inputs(tiny_dataset, tmp_path):
-    from lgs_mi.train.stage1 import Stage1
+    from lgs_mi.train.stages.whole import Stage1
     with pytest.raises(ValueError, match="unknown key"):
         stage1_config("quick", overrides=["iterationz=3"])
     with pytest.raises(ValueError, match="unknown preset"):
@@ -126,7 +126,7 @@ def test_mesh_of_a_run_and_its_evaluation(tiny_dataset, tmp_path):
     import trimesh
     from lgs_mi.mesh.evaluate import geometry_metrics
     from lgs_mi.mesh.run import run_mesh
-    from lgs_mi.train.stage1 import run_stage1
+    from lgs_mi.train.stages.whole import run_stage1
     run_stage1(tiny_dataset, tmp_path / "run", _cfg(iterations=30, eval_every=30, **{"lr.sh": 0.02}), progress=False)
     m = run_mesh(tmp_path / "run", resolution=96, progress=lambda *a: None)
     canon = trimesh.load(tmp_path / "run" / "mesh" / "canonical.ply", process=False)
@@ -159,7 +159,7 @@ def _sds_cfg(paths, **kw):
 
 def test_stage1_with_sds_guidance_moves_surfels_and_resumes(tiny_dataset, tiny_sd_paths, tmp_path):
     """SDS alone (image losses off) moves the surfels; the run resumes to the same SDS draws and losses."""
-    from lgs_mi.train.stage1 import Stage1
+    from lgs_mi.train.stages.whole import Stage1
     from lgs_mi.train.trainer import Trainer
     cfg = _sds_cfg(tiny_sd_paths, iterations=2, **{"loss.l1": 0.0, "loss.dssim": 0.0, "densify.start": 0,
                                                    "densify.stop": 0})
@@ -170,7 +170,7 @@ def test_stage1_with_sds_guidance_moves_surfels_and_resumes(tiny_dataset, tiny_s
     tr.train()
     assert all("sds" in h for h in tr.history)
     assert np.abs(tr.params["means"].numpy() - before).max() > 0
-    last = st.extra_terms[0].last
+    last = st.sds.last
     assert last["pose"] in ("canonical", "sds") and len(last["t"]) == 2
     # resume: same SDS timesteps and losses as an uninterrupted run
     cfg = _sds_cfg(tiny_sd_paths, iterations=4, checkpoint_every=2, **{"densify.start": 0, "densify.stop": 0})
@@ -248,7 +248,7 @@ def test_camera_correction_is_a_camera_motion_with_exact_gradients():
 
 
 def test_camera_refinement_trains_aligns_and_resumes(tiny_dataset, tmp_path):
-    from lgs_mi.train.stage1 import Stage1
+    from lgs_mi.train.stages.whole import Stage1
     from lgs_mi.train.trainer import Trainer
     cfg = _cfg(iterations=6, checkpoint_every=3, eval_views=2, **{"camera_refine.enabled": "on",
                                                                  "camera_refine.align_steps": 3,
@@ -273,14 +273,14 @@ def test_camera_refinement_trains_aligns_and_resumes(tiny_dataset, tmp_path):
 
 
 def test_train_azimuth_keeps_front_views_and_scores_the_rest_apart(tiny_dataset, tmp_path):
-    from lgs_mi.train.stage1 import Stage1
+    from lgs_mi.train.stages.whole import Stage1
     from lgs_mi.train.trainer import Trainer
     full = Stage1(tiny_dataset, _cfg())
     cfg = _cfg(train_azimuth=60.0, eval_views=6)
     st = Stage1(tiny_dataset, cfg)
-    az = [st.azimuth(v) for v in full.train]
+    az = [st.ctx.azimuth(v) for v in full.train]
     assert len(st.train) == sum(abs(a) <= 60.0 for a in az) and 0 < len(st.train) < len(full.train)
-    assert all(abs(st.azimuth(v)) <= 60.0 for v in st.train)
+    assert all(abs(st.ctx.azimuth(v)) <= 60.0 for v in st.train)
     tr = Trainer(st, cfg, tmp_path / "run", progress=False)
     ev = st.evaluate(tr.params, tr.layers)
     n_cov = sum(r["covered"] for r in ev["views"])

@@ -63,6 +63,39 @@ def sample_subject(rng: np.random.Generator, index: int) -> dict:
     return {"spec": spec, "caption": caption, "outer": bool(outer), "gender": gender}
 
 
+def colour_name(hex_colour: str) -> str:
+    """The PALETTE name nearest to a ``#rrggbb`` colour (RGB distance)."""
+    h = str(hex_colour).lstrip("#")
+    rgb = np.array([int(h[i:i + 2], 16) for i in (0, 2, 4)], float)
+    pal = {k: np.array([int(v[i:i + 2], 16) for i in (1, 3, 5)], float) for k, v in PALETTE.items()}
+    return min(pal, key=lambda k: float(((pal[k] - rgb) ** 2).sum()))
+
+
+def caption_for_spec(spec: dict, gender: str, layer: str = "outer") -> str:
+    """A scene spec's caption in the vocabulary the embedded prior was trained on: the garments of the inner layer
+    (``layer='inner'``, e.g. "a photo of a man wearing navy pants and a white tank top") or of the whole subject
+    (``'outer'``, e.g. "a photo of a man wearing a red shirt and navy pants"). Garment kinds outside that
+    vocabulary are named by their kind."""
+    from ..scan.garments import KINDS
+    tops, bottoms = [], []
+    for g in spec.get("garments", []):
+        kind = g.get("kind", "")
+        where = KINDS[kind][0] if kind in KINDS else "outer"
+        if layer == "inner" and where != "inner":
+            continue
+        col = g.get("texture", {}).get("color")
+        cname = f"{colour_name(col)} " if isinstance(col, str) and col.startswith("#") else ""
+        striped = "striped " if g.get("texture", {}).get("pattern") == "stripes" else ""
+        if kind in BOTTOMS:
+            bottoms.append(f"{cname}{BOTTOMS[kind]}")
+        elif kind == "tanktop":
+            tops.append(f"a {cname}tank top")
+        else:
+            tops.append(f"a {cname}{striped}{TOPS.get(kind, kind)}")
+    what = " and ".join(tops + bottoms) if layer == "outer" else " and ".join(bottoms + tops)
+    return f"a photo of a {gender} wearing {what}" if what else f"a photo of a {gender}"
+
+
 def hide_back_face(joints, camera) -> np.ndarray:
     """Mask of OpenPose joints to draw: from behind, the nose, eyes and ears are left out when they are farther
     from the camera than the neck (the recipe's back-view handling)."""

@@ -1,7 +1,6 @@
 """``lgs-mi mesh RUN``: canonical + posed mesh of a stage-1 run, garment vote, coarse garment layer, evaluation."""
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -12,35 +11,29 @@ def run_mesh(run_dir, resolution: int = 256, threshold: float = 0.015, progress=
     import trimesh
 
     from ..report import write_json
-    from ..train.config import stage1_config
-    from ..train.stage1 import Stage1
-    from ..train.trainer import Trainer
+    from ..train.checkpoint import cloud_from_run, load_run
+    from ..train.config import restore_config, stage_config
+    from ..train.context import SubjectContext
     from .evaluate import garment_iou, geometry_metrics, load_gt_scan
     from .garment import surfels_near, vote_garment
     from .tsdf import extract_mesh
     run = Path(run_dir)
-    info_p = run / "config.json"
-    if not info_p.is_file() or not (run / "checkpoint.npz").is_file():
-        raise ValueError(f"{run}: not a stage-1 run (needs config.json and checkpoint.npz)")
-    info = json.loads(info_p.read_text())
-    cfg = stage1_config(info["config"]["preset"])
-    _restore(cfg, info["config"])
-    stage = Stage1(info["data"], cfg)
-    tr = Trainer(stage, cfg, run, progress=False)
-    tr.load()
+    info = load_run(run)
+    if info["stage"] != "stage1":
+        raise ValueError(f"{run}: a {info['stage']} run; 'lgs-mi mesh' meshes a stage-1 run")
+    cfg = restore_config(stage_config("stage1", info["config"]["preset"]), info["config"])
+    ctx = SubjectContext(info["data"], cfg)
     t0 = time.perf_counter()
-    cloud = stage.cloud(tr.params, tr.layers)
+    cloud = cloud_from_run(info)
     progress("  TSDF fusion of the canonical surfels ...")
     v, f, fusion = extract_mesh(cloud, resolution=resolution)
-    import mitsuba as mi
-    y, _ = stage.poser.pose_points(mi.Point3f(*[mi.Float(v[:, i].astype(np.float32)) for i in range(3)]))
-    vp = np.stack([np.asarray(c, np.float64) for c in (y.x, y.y, y.z)], 1)
+    vp = pose_vertices(ctx.poser, v)
     out = run / "mesh"
     out.mkdir(exist_ok=True)
     trimesh.Trimesh(v, f, process=False).export(out / "canonical.ply")
     trimesh.Trimesh(vp, f, process=False).export(out / "posed.ply")
     progress("  garment vote over the training views ...")
-    garment, seen = vote_garment(vp, f, stage.train)
+    garment, seen = vote_garment(vp, f, ctx.train)
     gf = f[garment]
     trimesh.Trimesh(vp, gf, process=False).export(out / "garment_posed.ply")
     trimesh.Trimesh(v, gf, process=False).export(out / "garment_canonical.ply")
@@ -63,12 +56,8 @@ def run_mesh(run_dir, resolution: int = 256, threshold: float = 0.015, progress=
     return metrics
 
 
-def _restore(cfg, d: dict):
-    """Copy saved config values back into the dataclass tree."""
-    import dataclasses
-    for k, v in d.items():
-        cur = getattr(cfg, k)
-        if dataclasses.is_dataclass(cur):
-            _restore(cur, v)
-        else:
-            setattr(cfg, k, v)
+def pose_vertices(poser, v: np.ndarray) -> np.ndarray:
+    """Canonical vertices (V,3) posed by a Poser (numpy in, numpy out)."""
+    import mitsuba as mi
+    y, _ = poser.pose_points(mi.Point3f(*[mi.Float(v[:, i].astype(np.float32)) for i in range(3)]))
+    return np.stack([np.asarray(c, np.float64) for c in (y.x, y.y, y.z)], 1)

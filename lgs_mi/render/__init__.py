@@ -90,8 +90,9 @@ class SurfelStatistics:
         self.max_weight = np.zeros(n)
         self.views_seen = np.zeros(n, dtype=np.int64)
 
-    def add(self, out: RenderOutput, scale: float = 1.0) -> None:
-        s = out.surfel_stats()
+    def add(self, out: RenderOutput, scale: float = 1.0, rows: int | None = None) -> None:
+        """Add one view; ``rows``: only the first rows of the render's surfels (the rest are frozen layers)."""
+        s = {k: v[:rows] for k, v in out.surfel_stats().items()}
         self.grad2d_sum += np.where(s["visible"], s["grad2d"] * scale, 0.0)
         self.max_weight = np.maximum(self.max_weight, s["max_weight"])
         self.views_seen += s["visible"]
@@ -125,7 +126,7 @@ def _lowpass_floor(cloud, camera: Camera, opts: RenderOptions) -> float:
     m = np.asarray(cloud.means.numpy(), dtype=np.float64)
     centre = 0.5 * (m.min(0) + m.max(0))
     dist = float(np.linalg.norm(centre - camera.center))
-    return opts.lowpass_sigma_px * max(dist, opts.near) / (0.5 * (camera.fx + camera.fy))
+    return opts.lowpass_floor(dist, 0.5 * (camera.fx + camera.fy))
 
 
 def render(clouds, camera: Camera, options: RenderOptions | None = None) -> RenderOutput:

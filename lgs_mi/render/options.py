@@ -52,6 +52,13 @@ class RenderOptions:
     proxy_margin: float = 0.0
     proxy_max_age: int = 20
 
+    def lowpass_floor(self, distance: float, focal: float) -> float:
+        """The low-pass floor ℓ (metres): ``lowpass_sigma_px`` pixels of a camera with focal length ``focal``
+        (pixels) at ``distance`` metres (at least ``near``). The one rule for every caller: the renderer's default,
+        a training context's fixed extent (the first training camera at the subject's centre), the SDS views'
+        (the widest, farthest SDS camera)."""
+        return self.lowpass_sigma_px * max(float(distance), self.near) / float(focal)
+
     def validate(self) -> None:
         if int(self.K) != self.K or self.K < 1:
             raise ValueError(f"RenderOptions.K: must be a positive integer, got {self.K!r}")

@@ -52,7 +52,9 @@ class LossConfig:
 
 
 @dataclass
-class Stage1Config:
+class StageConfig:
+    """The fields every stage shares: schedule, surfel initialisation, renderer, optimiser, losses, evaluation,
+    guidance. Each stage's config adds only its own knobs."""
     preset: str = "default"
     iterations: int = 3000
     surfels: int = 30000
@@ -80,6 +82,41 @@ class Stage1Config:
     camera_refine: CameraRefineConfig = field(default_factory=CameraRefineConfig)
 
 
+@dataclass
+class Stage1Config(StageConfig):
+    """Stage 1 (one layer for the whole subject) adds nothing to the shared fields."""
+
+
+@dataclass
+class Stage2Config(StageConfig):
+    """Stage 2, the inner layer (recipe §1.9): new inner surfels on the canonical body, the coarse garment frozen,
+    a frozen dummy body guiding the occluded depth."""
+    segmentation: float = 1.0          # L1 of the layer label image against the body / garment / background masks
+    dummy: bool = True                 # dummy-body guidance (the paper's ablation: false)
+    dummy_surfels: int = 0             # opaque surfels on the canonical body; 0 = 2 × surfels
+    dummy_distortion: float = 30000.0  # weight of the distortion of inner ∪ dummy inside the garment mask
+    body_dilation_px: float = 13.0     # garment dilation cut out of the body mask, in pixels at 1024² (scaled)
+    scale_clip: float = 0.02           # per-axis scale ceiling (m) after every step; 0 = none
+
+
+@dataclass
+class Stage3Config(StageConfig):
+    """Stage 3, the outer layer (recipe §1.10): outer surfels re-sampled on the coarse garment mesh, the inner
+    layer frozen, frozen dummy garment surfels, the scale constraint and distance pruning to the garment mesh."""
+    segmentation: float = 1.0
+    dummy: bool = True                 # dummy-garment guidance
+    dummy_surfels: int = 0             # opaque surfels on the garment mesh; 0 = 2 × surfels
+    dummy_distortion: float = 30000.0  # distortion of outer ∪ dummy over the whole image
+    dummy_normal: float = 0.008        # normal consistency of the outer ∪ dummy render ...
+    dummy_normal_from: int = 2500      # ... after this iteration
+    scale_clip: float = 0.01           # the paper's scaling constraint (m); 0 = none
+    prune_distance: float = 0.02       # prune outer surfels farther than this from the garment mesh (m) ...
+    prune_distance_late: float = 0.03  # ... and this after ``prune_late_from`` of the iterations
+    prune_late_from: float = 0.6
+    prune_every: int = 1200            # distance pruning every this many iterations, after ``prune_from``
+    prune_from: int = 2000
+
+
 PRESETS = {
     # quick (measured on male_tshirt_trousers at 256², one run each): no densification — at 600-1,200
     # iterations it added surfels faster than they settled (held-out masked PSNR fell from 26.4 to 10.9 dB at
@@ -103,6 +140,34 @@ PRESETS = {
 }
 
 
+# stages 2 and 3: the recipe's schedule (15,000 / 10,200 iterations, 50k inner / 70k outer surfels, SDS 1.5e-5 /
+# 8e-6) scaled like stage 1's presets; presets change numbers, never code paths
+STAGE2_PRESETS = {
+    "quick": dict(iterations=600, surfels=6000, K=64, eval_every=300, checkpoint_every=300, eval_views=6,
+                  lr=dict(sh=0.01), densify=dict(start=0, stop=0), loss=dict(distortion_from=300, normal_from=400),
+                  guidance=dict(weight=1.5e-5, start=0)),
+    "default": dict(iterations=1800, surfels=12000, K=64, lr=dict(sh=0.005), eval_every=600, checkpoint_every=600,
+                    densify=dict(start=0, stop=0), loss=dict(distortion_from=900, normal_from=1200),
+                    guidance=dict(weight=1.5e-5, start=0)),
+    "paper": dict(iterations=15000, surfels=50000, dummy_surfels=100000, eval_every=3000, checkpoint_every=1000,
+                  eval_views=72, densify=dict(start=300, stop=15000, interval=300, min_opacity=0.005,
+                                             percent_dense=0.01, opacity_reset_interval=3000),
+                  loss=dict(distortion_from=2000, normal_from=6000), guidance=dict(weight=1.5e-5, start=0)),
+}
+STAGE3_PRESETS = {
+    "quick": dict(iterations=600, surfels=4000, K=64, eval_every=300, checkpoint_every=300, eval_views=6,
+                  lr=dict(sh=0.01), densify=dict(start=0, stop=0), loss=dict(distortion_from=300, normal_from=400),
+                  dummy_normal_from=250, prune_every=150, prune_from=150, guidance=dict(weight=8e-6, start=50)),
+    "default": dict(iterations=1800, surfels=8000, K=64, lr=dict(sh=0.005), eval_every=600, checkpoint_every=600,
+                    densify=dict(start=0, stop=0), loss=dict(distortion_from=900, normal_from=1200),
+                    dummy_normal_from=750, prune_every=300, prune_from=300, guidance=dict(weight=8e-6, start=100)),
+    "paper": dict(iterations=10200, surfels=70000, dummy_surfels=100000, eval_every=2400, checkpoint_every=1000,
+                  eval_views=72, densify=dict(start=300, stop=12000, interval=300, min_opacity=0.005,
+                                             percent_dense=0.01, opacity_reset_interval=3600),
+                  loss=dict(distortion_from=2000, normal_from=3000), guidance=dict(weight=8e-6, start=300)),
+}
+
+
 def _merge(obj, updates: dict, where: str):
     names = {f.name: f for f in dataclasses.fields(obj)}
     for k, v in updates.items():
@@ -119,6 +184,8 @@ def _merge(obj, updates: dict, where: str):
                 setattr(obj, k, tuple(type(cur[0])(x) if cur else float(x) for x in items))
             except (TypeError, ValueError):
                 raise ValueError(f"config {where}{k}: cannot read {v!r} as a tuple like {cur}") from None
+        elif isinstance(cur, float) and isinstance(v, str) and v.lower() in ("none", "off"):
+            setattr(obj, k, 0.0)   # a float knob set to 'none' switches its constraint off (e.g. scale_clip)
         else:
             try:
                 setattr(obj, k, type(cur)(v) if not isinstance(cur, bool) else _bool(v))
@@ -136,28 +203,57 @@ def _bool(v):
     raise ValueError(v)
 
 
-def stage1_config(preset: str = "default", yaml_path=None, overrides=()) -> Stage1Config:
-    """Preset, then a YAML file, then ``a.b=value`` overrides."""
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
-    cfg = Stage1Config(preset=preset)
-    _merge(cfg, PRESETS[preset], "")
+STAGES = {"stage1": (Stage1Config, PRESETS), "stage2": (Stage2Config, STAGE2_PRESETS),
+          "stage3": (Stage3Config, STAGE3_PRESETS)}
+
+
+def _override_dict(ov: str) -> dict:
+    if "=" not in ov:
+        raise ValueError(f"override {ov!r}: expected key=value")
+    key, val = ov.split("=", 1)
+    parts = key.split(".")
+    d: dict = {}
+    cur = d
+    for p in parts[:-1]:
+        cur[p] = {}
+        cur = cur[p]
+    cur[parts[-1]] = val
+    return d
+
+
+def stage_config(stage: str, preset: str = "default", yaml_path=None, overrides=()):
+    """``stage``'s config: its preset, then a YAML file, then ``a.b=value`` overrides."""
+    if stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}; known: {sorted(STAGES)}")
+    cls, presets = STAGES[stage]
+    if preset not in presets:
+        raise ValueError(f"unknown preset {preset!r}; known: {sorted(presets)}")
+    cfg = cls(preset=preset)
+    _merge(cfg, presets[preset], "")
     if yaml_path:
         import yaml
         data = yaml.safe_load(Path(yaml_path).read_text()) or {}
         _merge(cfg, data, "")
     for ov in overrides:
-        if "=" not in ov:
-            raise ValueError(f"override {ov!r}: expected key=value")
-        key, val = ov.split("=", 1)
-        parts = key.split(".")
-        d: dict = {}
-        cur = d
-        for p in parts[:-1]:
-            cur[p] = {}
-            cur = cur[p]
-        cur[parts[-1]] = val
-        _merge(cfg, d, "")
+        _merge(cfg, _override_dict(ov), "")
     if cfg.background not in ("white", "black", "random"):
         raise ValueError("config background: must be 'white', 'black' or 'random'")
+    return cfg
+
+
+def stage1_config(preset: str = "default", yaml_path=None, overrides=()) -> Stage1Config:
+    """Stage 1's config: preset, then a YAML file, then ``a.b=value`` overrides."""
+    return stage_config("stage1", preset, yaml_path, overrides)
+
+
+def restore_config(cfg, saved: dict):
+    """Copy a saved config (``dataclasses.asdict`` of one, from a run's config.json) back into ``cfg``."""
+    for k, v in saved.items():
+        cur = getattr(cfg, k)
+        if dataclasses.is_dataclass(cur):
+            restore_config(cur, v)
+        elif isinstance(cur, tuple):
+            setattr(cfg, k, tuple(v))
+        else:
+            setattr(cfg, k, v)
     return cfg

@@ -31,11 +31,13 @@ class DensifyStrategy:
         from ..render import SurfelStatistics
         self.stats = SurfelStatistics(n)
 
-    def step_post_backward(self, out, width: int) -> None:
-        n = out.num_surfels
+    def step_post_backward(self, out, width: int, rows: int | None = None) -> None:
+        """Accumulate the view's statistics of the first ``rows`` surfels of the render (the trainable ones: stages
+        render them first, frozen layers after)."""
+        n = out.num_surfels if rows is None else rows
         if self.stats is None or len(self.stats.views_seen) != n:
             self.reset_stats(n)
-        self.stats.add(out, scale=width / 2.0)
+        self.stats.add(out, scale=width / 2.0, rows=n)
 
     def maybe_densify(self, it: int, params: dict, layers: np.ndarray, optim, rng) -> tuple[dict, np.ndarray, dict]:
         """Returns (params, layers, info); params are numpy arrays when something changed, else unchanged."""

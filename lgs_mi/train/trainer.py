@@ -19,7 +19,6 @@ import numpy as np
 from .. import backend
 from .optim import Adam, exp_schedule
 
-SURROGATE_TERMS = ("sds",)
 GROUP_LR = {"means": "position", "sh": "sh", "opacity_logits": "opacity", "log_scales": "scaling", "quats": "rotation"}
 
 
@@ -48,42 +47,34 @@ class Trainer:
         return self.run / "checkpoint.npz"
 
     def save(self) -> None:
-        import pickle
-        d = {f"param.{k}": np.asarray(v.numpy()) for k, v in self.params.items()}
-        d["layers"] = self.layers
+        from .checkpoint import write_checkpoint
         blob = {"it": self.it, "rng": self.rng.bit_generator.state, "history": self.history, "order": self._order,
                 "optim": self.optim.state_dict(), "strategy": self.stage.strategy.stats,
-                "dataset": self.stage.dataset_id,
-                "extra": self.stage.extra_state() if hasattr(self.stage, "extra_state") else {}}
-        d["state"] = np.frombuffer(pickle.dumps(blob), np.uint8)
-        tmp = self.run / "checkpoint.tmp.npz"
-        np.savez(tmp, **d)
-        tmp.replace(self._ckpt_path())
+                "dataset": self.stage.dataset_id, "extra": self.stage.extra_state()}
+        write_checkpoint(self._ckpt_path(), self.params, self.layers, blob)
         # proxies are rebuilt after every checkpoint, as they are in a run resumed from it: margin reuse would
         # otherwise make the two differ where rays saturate K (which hits are kept depends on the proxies)
         from ..render.proxies import CACHE
         CACHE.clear()
 
     def load(self) -> None:
-        import pickle
-
         import mitsuba as mi
+
+        from .checkpoint import read_checkpoint
         p = self._ckpt_path()
         if not p.is_file():
             raise ValueError(f"{self.run}: no checkpoint to resume from")
-        d = np.load(p)
-        blob = pickle.loads(d["state"].tobytes())
+        params, layers, blob = read_checkpoint(p)
         if blob["dataset"] != self.stage.dataset_id:
             raise ValueError(f"{self.run}: the run was made from another dataset ({blob['dataset']}); "
                              f"use a new run folder")
-        self.params = {k[6:]: mi.TensorXf(d[k].astype(np.float32)) for k in d.files if k.startswith("param.")}
-        self.layers = d["layers"]
+        self.params = {k: mi.TensorXf(v) for k, v in params.items()}
+        self.layers = layers
         self.it, self.history, self._order = blob["it"], blob["history"], blob["order"]
         self.rng.bit_generator.state = blob["rng"]
         self.optim.load_state_dict(blob["optim"])
         self.stage.strategy.stats = blob["strategy"]
-        if hasattr(self.stage, "load_extra_state"):
-            self.stage.load_extra_state(blob.get("extra", {}))
+        self.stage.load_extra_state(blob.get("extra", {}))
 
     # ---- loop ------------------------------------------------------------------------------------------
     def _next_view(self):
@@ -105,23 +96,23 @@ class Trainer:
             loss = sum(terms.values())
             values = {k: float(v[0]) for k, v in terms.items()}
             # surrogate terms (SDS: Σ g·x₀) carry a gradient, not a meaningful value: left out of the logged loss
-            lv = sum(v for k, v in values.items() if k not in SURROGATE_TERMS)
+            lv = sum(v for k, v in values.items() if k not in self.stage.surrogate_terms)
             if not all(np.isfinite(v) for v in values.values()):
                 bad = [k for k, v in values.items() if not np.isfinite(v)]
                 raise NaNError(f"non-finite loss at iteration {self.it} (terms {bad or list(terms)}); the last good "
                                f"checkpoint is {self._ckpt_path()} (iteration kept there)")
             dr.backward(loss)
-            if hasattr(self.stage, "after_backward"):
-                self.stage.after_backward(self.it)
-            self.stage.strategy.step_post_backward(out, view.camera.width)
+            self.stage.after_backward(self.it)
+            self.stage.strategy.step_post_backward(out, view.camera.width, rows=len(self.layers))
             self.optim.lrs["means"] = self.pos_lr(self.it)
             self.params = self.optim.step(self.params)
+            self.params, self.layers, post = self.stage.after_step(self.it, self.params, self.layers, self.optim)
             for k, v in self.params.items():
                 if not bool(dr.all(dr.isfinite(v.array))):
                     raise NaNError(f"non-finite parameter {k} after iteration {self.it}; last good checkpoint "
                                    f"{self._ckpt_path()}")
             self.history.append({"it": self.it, "loss": lv, **values,
-                                 "surfels": int(len(self.layers)), **out.stats_small})
+                                 "surfels": int(len(self.layers)), **out.stats_small, **post})
             self.it += 1
             new, layers, info = self.stage.strategy.maybe_densify(self.it, self.params, self.layers, self.optim,
                                                                    self.rng)

@@ -1,0 +1,133 @@
+"""``lgs-mi decompose DATASET -o RUN``: the whole layered decomposition — stage 1 → mesh + garment vote → stage 2 →
+stage 3 — each in its own sub-folder with checkpoints, then the layers, their meshes, the evaluation against the
+dataset's ground truth and a report.
+
+```
+RUN/decompose.json                 dataset hash, preset, the resolved configuration (checked on --resume)
+RUN/stage1/  (+ mesh/)             stage 1 run and its mesh, garment vote, coarse garment
+RUN/stage2/  RUN/stage3/           the inner and the outer stage (checkpoint, metrics, report each)
+RUN/layers/{inner,outer,composite}_{canonical,posed}.ply   surfels (2DGS layout + layer)
+RUN/layers/{inner,outer}_mesh.ply  canonical TSDF mesh of each layer
+RUN/metrics.json  RUN/report.html  RUN/eval/
+```
+A stage counts as finished when its ``metrics.json`` exists; ``--resume`` skips finished stages and continues the
+interrupted one from its last checkpoint. A RUN made from another dataset, or with another configuration, is
+refused.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..train.config import Stage1Config, Stage2Config, Stage3Config, stage_config
+
+STAGES = ("stage1", "stage2", "stage3")
+MESH_RESOLUTION = {"quick": 192, "default": 256, "paper": 512}
+
+
+@dataclass
+class DecomposeConfig:
+    preset: str = "default"
+    stage1: Stage1Config = field(default_factory=Stage1Config)
+    stage2: Stage2Config = field(default_factory=Stage2Config)
+    stage3: Stage3Config = field(default_factory=Stage3Config)
+    mesh_resolution: int = 256         # TSDF resolution of the stage-1 mesh and the layer meshes
+    garment_threshold: float = 0.015   # coarse garment: stage-1 surfels within this of the garment mesh (m)
+
+
+def decompose_config(preset: str = "default", overrides=()) -> DecomposeConfig:
+    """The preset for every stage, then ``stageN.key=value`` overrides (and ``mesh_resolution=``,
+    ``garment_threshold=``)."""
+    per = {s: [] for s in STAGES}
+    top = {}
+    for ov in overrides:
+        if "=" not in ov:
+            raise ValueError(f"override {ov!r}: expected key=value")
+        key, val = ov.split("=", 1)
+        head, _, rest = key.partition(".")
+        if head in per and rest:
+            per[head].append(f"{rest}={val}")
+        elif key in ("mesh_resolution", "garment_threshold"):
+            top[key] = val
+        else:
+            raise ValueError(f"override {ov!r}: expected stage1.KEY=V, stage2.KEY=V, stage3.KEY=V, "
+                             f"mesh_resolution=N or garment_threshold=M")
+    cfg = DecomposeConfig(preset=preset, **{s: stage_config(s, preset, overrides=per[s]) for s in STAGES})
+    cfg.mesh_resolution = int(top.get("mesh_resolution", MESH_RESOLUTION.get(preset, 256)))
+    cfg.garment_threshold = float(top.get("garment_threshold", cfg.garment_threshold))
+    return cfg
+
+
+def _finished(d: Path) -> bool:
+    return (d / "metrics.json").is_file()
+
+
+def run_decompose(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False, progress=print) -> dict:
+    from ..mesh.run import run_mesh
+    from ..report import write_json
+    from ..train.data import load_dataset
+    from ..train.stages.inner import Stage2
+    from ..train.stages.outer import Stage3
+    from ..train.stages.whole import run_stage1
+    from ..train.run import run_stage
+    data, run = Path(data_dir), Path(run_dir)
+    # bad input first: the dataset is checked before any stage starts
+    load_dataset(data, test_limit=1)
+    meta_p = data / "dataset.json"
+    dataset_id = json.loads(meta_p.read_text()).get("hash") if meta_p.is_file() else None
+    saved = {"dataset": dataset_id, "data": str(data.resolve()), "preset": cfg.preset,
+             "config": dataclasses.asdict(cfg)}
+    info_p = run / "decompose.json"
+    if info_p.is_file():
+        old = json.loads(info_p.read_text())
+        if not resume:
+            raise ValueError(f"{run}: holds a decomposition already; use --resume to continue it or choose a new folder")
+        if old.get("dataset") != dataset_id:
+            raise ValueError(f"{run}: was made from another dataset ({old.get('dataset')}, this one {dataset_id}); "
+                             f"use a new run folder")
+        if json.loads(json.dumps(old["config"])) != json.loads(json.dumps(saved["config"])):
+            raise ValueError(f"{run}: was made with another configuration (preset {old.get('preset')}); resume it "
+                             f"with the same --preset and --set values, or use a new run folder")
+    elif run.exists() and any(run.iterdir()):
+        raise ValueError(f"{run}: exists and is not a decomposition; choose a new folder")
+    run.mkdir(parents=True, exist_ok=True)
+    write_json(info_p, saved)
+    t0 = time.perf_counter()
+    times = {}
+    d1, d2, d3 = run / "stage1", run / "stage2", run / "stage3"
+    steps = [
+        ("stage1", d1, lambda r: run_stage1(data, d1, cfg.stage1, resume=r, progress=True)),
+        ("mesh", d1 / "mesh", None),
+        ("stage2", d2, lambda r: run_stage(Stage2(data, cfg.stage2, d1), cfg.stage2, d2, data, r, True,
+                                           f"lgs-mi stage 2 (inner layer): {data.name}")),
+        ("stage3", d3, lambda r: run_stage(Stage3(data, cfg.stage3, d1, d2), cfg.stage3, d3, data, r, True,
+                                           f"lgs-mi stage 3 (outer layer): {data.name}")),
+    ]
+    for name, d, fn in steps:
+        s0 = time.perf_counter()
+        if name == "mesh":
+            if (d / "mesh_metrics.json").is_file():
+                continue
+            progress(f"[decompose] mesh + garment vote of stage 1 (TSDF {cfg.mesh_resolution})")
+            run_mesh(d1, cfg.mesh_resolution, cfg.garment_threshold, progress=progress)
+        else:
+            if _finished(d):
+                progress(f"[decompose] {name}: finished, skipped")
+                continue
+            again = (d / "checkpoint.npz").is_file()
+            progress(f"[decompose] {name}" + (" (resumed from its checkpoint)" if again else ""))
+            fn(again)
+        times[name] = time.perf_counter() - s0
+    progress("[decompose] layers, layer meshes, evaluation against the ground truth")
+    from .layers import write_layers
+    metrics = write_layers(data, run, cfg, progress)
+    old_times = json.loads((run / "metrics.json").read_text()).get("stage_seconds", {}) \
+        if (run / "metrics.json").is_file() else {}
+    metrics["stage_seconds"] = {**old_times, **times}
+    metrics["seconds"] = sum(json.loads((run / s / "metrics.json").read_text())["seconds"] for s in STAGES)
+    metrics["wall_seconds_this_call"] = time.perf_counter() - t0
+    write_json(run / "metrics.json", metrics)
+    return metrics

@@ -1,0 +1,175 @@
+"""The decomposition's products and their scores: layer PLYs (canonical and posed), canonical layer meshes, the
+evaluation against the dataset's ground truth, and the report.
+
+Measured (on every held-out view the stages evaluate; metrics.json says how many):
+- recomposition: inner + outer against the test images, PSNR / SSIM over the full image and the subject;
+- the inner layer alone against ``gt/body``, in the visible and in the garment-hidden region
+  (``train.evaluate``), beside the same for the stage-1 coarse inner layer (stage-1 surfels not in the garment);
+- the outer layer alone against ``gt/garment``: PSNR / SSIM and the IoU of its alpha;
+- body-under-garment surface error: area samples of the GT canonical inner layer (body + inner garments, labels
+  1 and 3 of ``gt/meshes/canonical/scan.ply``) that the GT garment covers — a ray along the outward normal meets the
+  GT garment within ``COVER_DISTANCE`` — and their distance to the inner layer's TSDF mesh: mean / std / max (m),
+  the paper's Table 3b; the same for the stage-1 mesh as the baseline;
+- the outer surfels' distance to the GT canonical garment mesh (median, 99th percentile).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+COVER_DISTANCE = 0.08   # m: a GT inner point counts as under the garment if its normal ray meets it this close
+
+
+def _gt_canonical(data: Path):
+    import trimesh
+    p = data / "gt" / "meshes" / "canonical" / "scan.ply"
+    if not p.is_file():
+        return None
+    m = trimesh.load(p, process=False)
+    lab = np.load(p.with_suffix(".labels.npz"))["face_labels"]
+    return np.asarray(m.vertices), np.asarray(m.faces), lab
+
+
+def _ray_hits(vertices, faces, origins, directions, tmax: float) -> np.ndarray:
+    """Whether rays meet the mesh within ``tmax`` (Mitsuba ray casting)."""
+    import drjit as dr
+    import mitsuba as mi
+    mesh = mi.Mesh("m", len(vertices), len(faces), has_vertex_normals=False, has_vertex_texcoords=False)
+    p = mi.traverse(mesh)
+    p["vertex_positions"] = mi.Float(np.ascontiguousarray(vertices, np.float32).ravel())
+    p["faces"] = mi.UInt32(np.ascontiguousarray(faces, np.uint32).ravel())
+    p.update()
+    scene = mi.load_dict({"type": "scene", "m": mesh})
+    o = mi.Point3f(*[mi.Float(np.ascontiguousarray(origins[:, i], np.float32)) for i in range(3)])
+    d = mi.Vector3f(*[mi.Float(np.ascontiguousarray(directions[:, i], np.float32)) for i in range(3)])
+    ray = mi.Ray3f(o, d)
+    ray.maxt = mi.Float(tmax)
+    hit = scene.ray_test(ray)
+    dr.eval(hit)
+    return np.asarray(hit, bool)
+
+
+def surface_errors(pred_v, pred_f, gt, samples: int = 200000, dense: int = 1000000) -> dict:
+    """Distances (m) from GT inner-layer samples under the GT garment to a predicted mesh (module docstring)."""
+    import trimesh
+    from scipy.spatial import cKDTree
+    v, f, lab = gt
+    inner = trimesh.Trimesh(v, f[(lab == 1) | (lab == 3)], process=False)
+    gar_f = f[lab == 2]
+    if len(gar_f) == 0 or len(pred_f) == 0:
+        return {}
+    pts, fid = trimesh.sample.sample_surface(inner, samples, seed=0)
+    nrm = inner.face_normals[fid]
+    covered = _ray_hits(v, gar_f, pts + 1e-4 * nrm, nrm, COVER_DISTANCE)
+    q, _ = trimesh.sample.sample_surface(trimesh.Trimesh(pred_v, pred_f, process=False), dense, seed=1)
+    d, _ = cKDTree(q).query(pts[covered])
+    return {"mean_m": float(d.mean()), "std_m": float(d.std()), "max_m": float(d.max()),
+            "p99_m": float(np.percentile(d, 99)), "covered_fraction": float(covered.mean()),
+            "points": int(covered.sum())}
+
+
+def outer_distance(means, gt, dense: int = 1000000) -> dict:
+    import trimesh
+    from scipy.spatial import cKDTree
+    v, f, lab = gt
+    gf = f[lab == 2]
+    if len(gf) == 0:
+        return {}
+    s, _ = trimesh.sample.sample_surface(trimesh.Trimesh(v, gf, process=False), dense, seed=2)
+    d, _ = cKDTree(s).query(means)
+    return {"median_m": float(np.median(d)), "p99_m": float(np.percentile(d, 99)),
+            "within_0.02_m": float((d <= 0.02).mean())}
+
+
+def write_layers(data, run: Path, cfg, progress=print) -> dict:
+    import trimesh
+
+    from ..mesh.tsdf import extract_mesh
+    from ..report import HtmlReport
+    from ..surfels import SurfelCloud
+    from ..train.context import SubjectContext
+    from ..train.evaluate import evaluate_composite, evaluate_layers
+    from ..train.stages.base import INNER, OUTER
+    data = Path(data)
+    out = run / "layers"
+    out.mkdir(exist_ok=True)
+    ctx = SubjectContext(data, cfg.stage3)
+    inner = SurfelCloud.load_ply(run / "stage2" / "inner_canonical.ply").with_layer(INNER)
+    outer = SurfelCloud.load_ply(run / "stage3" / "outer_canonical.ply").with_layer(OUTER)
+    comp = SurfelCloud.concat([inner, outer])
+    for name, c in (("inner", inner), ("outer", outer), ("composite", comp)):
+        c.save_ply(out / f"{name}_canonical.ply")
+        ctx.poser.pose_cloud(c).save_ply(out / f"{name}_posed.ply")
+    progress("  layer meshes (TSDF of each layer's surfels)")
+    meshes = {}
+    for name, c in (("inner", inner), ("outer", outer)):
+        v, f, _ = extract_mesh(c, resolution=cfg.mesh_resolution)
+        trimesh.Trimesh(v, f, process=False).export(out / f"{name}_mesh.ply")
+        meshes[name] = (v, f)
+    progress("  held-out evaluation of the composite and of each layer")
+    ev = run / "eval"
+    composite = evaluate_composite(ctx, [inner, outer], ev)
+    layers = evaluate_layers(ctx, inner, outer, ev, prefix="layers_")
+    coarse_p = run / "stage1" / "mesh" / "inner_surfels.ply"
+    coarse = evaluate_layers(ctx, SurfelCloud.load_ply(coarse_p).with_layer(INNER)) if coarse_p.is_file() else {}
+    s1 = json.loads((run / "stage1" / "metrics.json").read_text())
+    metrics = {"views": len(ctx.test), "composite": composite["mean"], "layers": layers.get("mean", {}),
+               "layer_views": layers.get("views", 0), "stage1_composite": s1["final"]["mean"],
+               "stage1_coarse_inner": coarse.get("mean", {}),
+               "surfels": {"inner": len(inner), "outer": len(outer)}}
+    gt = _gt_canonical(data)
+    if gt is not None:
+        progress("  surface errors against the GT canonical layers")
+        metrics["body_under_garment"] = surface_errors(*meshes["inner"], gt)
+        s1_mesh = trimesh.load(run / "stage1" / "mesh" / "canonical.ply", process=False)
+        metrics["body_under_garment_stage1_mesh"] = surface_errors(np.asarray(s1_mesh.vertices),
+                                                                   np.asarray(s1_mesh.faces), gt)
+        metrics["outer_to_gt_garment"] = outer_distance(np.asarray(outer.means.numpy(), np.float64), gt)
+    _report(run, data, metrics, layers)
+    return metrics
+
+
+def _fmt(d: dict, k: str, unit: str = "", scale: float = 1.0, nd: int = 2) -> str:
+    return f"{scale * d[k]:.{nd}f}{unit}" if k in d else "–"
+
+
+def _report(run: Path, data: Path, m: dict, layers: dict) -> None:
+    from ..report import HtmlReport
+    rep = HtmlReport(f"lgs-mi decompose: {data.name}")
+    c, s1, L, cz = m["composite"], m["stage1_composite"], m["layers"], m["stage1_coarse_inner"]
+    rep.p(f"Held-out views: {m['views']} (layer renders on {m['layer_views']}). Inner layer {m['surfels']['inner']} "
+          f"surfels, outer layer {m['surfels']['outer']} surfels.")
+    rows = [["recomposition (inner + outer) vs GT image", _fmt(c, "psnr"), _fmt(c, "psnr_masked"),
+             _fmt(c, "ssim", nd=4), _fmt(c, "ssim_masked", nd=4)],
+            ["stage 1 alone (one layer) vs GT image", _fmt(s1, "psnr"), _fmt(s1, "psnr_masked"),
+             _fmt(s1, "ssim", nd=4), _fmt(s1, "ssim_masked", nd=4)],
+            ["inner alone vs gt/body (full | visible)", _fmt(L, "inner_psnr"), _fmt(L, "inner_psnr_visible"),
+             _fmt(L, "inner_ssim", nd=4), _fmt(L, "inner_ssim_visible", nd=4)],
+            ["inner alone vs gt/body, garment-hidden region", "", _fmt(L, "inner_psnr_hidden"), "",
+             _fmt(L, "inner_ssim_hidden", nd=4)],
+            ["stage-1 coarse inner, garment-hidden region", "", _fmt(cz, "inner_psnr_hidden"), "",
+             _fmt(cz, "inner_ssim_hidden", nd=4)],
+            ["outer alone vs gt/garment", _fmt(L, "outer_psnr"), f"IoU {_fmt(L, 'outer_iou', nd=3)}",
+             _fmt(L, "outer_ssim", nd=4), ""]]
+    rep.table(["", "PSNR (dB)", "PSNR masked / region", "SSIM", "SSIM masked / region"], rows)
+    if "body_under_garment" in m:
+        b, b1, o = m["body_under_garment"], m["body_under_garment_stage1_mesh"], m["outer_to_gt_garment"]
+        rep.p("Body-under-garment surface error: GT inner-layer points under the GT garment → nearest point of the "
+              "mesh (m).")
+        rep.table(["mesh", "mean", "std", "max", "p99", "points"],
+                  [["inner layer (stage 2)", *[_fmt(b, k, nd=4) for k in ("mean_m", "std_m", "max_m", "p99_m")],
+                    b.get("points", "–")],
+                   ["stage-1 mesh (one layer)", *[_fmt(b1, k, nd=4) for k in ("mean_m", "std_m", "max_m", "p99_m")],
+                    b1.get("points", "–")]])
+        rep.p(f"Outer surfels to the GT garment mesh: median {_fmt(o, 'median_m', ' m', nd=4)}, 99th percentile "
+              f"{_fmt(o, 'p99_m', ' m', nd=4)}, {_fmt(o, 'within_0.02_m', ' %', 100, 1)} within 0.02 m.")
+    rep.images([run / s / "loss.png" for s in ("stage1", "stage2", "stage3")], run,
+               ["stage 1 loss", "stage 2 loss", "stage 3 loss"], width=360)
+    for r in layers.get("per_view", []):
+        v = r["view"]
+        rep.images([run / "eval" / f"{v}.png", run / "eval" / f"layers_{v}.png"], run,
+                   [f"{v}: GT | composite | 4×|error|",
+                    f"{v}: gt/body | inner | hidden region (red) | gt/garment | outer"], width=520)
+    rep.write(run / "report.html")

@@ -1,0 +1,87 @@
+"""``run_stage``: train one stage with periodic held-out evaluation and write its outputs — checkpoint, config.json,
+metrics.json, history.json, loss curve, the stage's surfel PLYs and report.html (shared sections: summary, loss
+curve, K-buffer saturation, per-view table and images; then the stage's own)."""
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+
+def guard_run_dir(run: Path, resume: bool) -> None:
+    if run.exists() and (run / "checkpoint.npz").is_file() and not resume:
+        raise ValueError(f"{run}: holds a run already; use --resume to continue it or choose a new folder")
+
+
+def run_stage(stage, cfg, run_dir, data_dir, resume: bool = False, progress: bool = True,
+              title: str | None = None) -> dict:
+    from ..report import HtmlReport, write_json
+    from .trainer import Trainer
+    run = Path(run_dir)
+    guard_run_dir(run, resume)
+    tr = Trainer(stage, cfg, run, progress=progress)
+    if resume:
+        tr.load()
+    write_json(run / "config.json", {"stage": stage.name, "data": str(Path(data_dir).resolve()),
+                                     "config": asdict(cfg)})
+    evals = []
+    t0 = time.perf_counter()
+    while tr.it < cfg.iterations:
+        nxt = min(cfg.iterations, (tr.it // cfg.eval_every + 1) * cfg.eval_every)
+        tr.train(until=nxt)
+        ev = stage.evaluate(tr.params, tr.layers)
+        evals.append({"it": tr.it, **ev["mean"]})
+    final = stage.evaluate(tr.params, tr.layers, run / "eval")
+    tr.write_history()
+    stage.outputs(tr.params, tr.layers, run)
+    plot_history(run / "loss.png", tr.history, evals)
+    # rays that fill the K-buffer while still transmissive show the background through the subject; when they
+    # are common the fit runs away (surfels grow and fade to fill the slots: default at K = 32 fell from 30.6 to
+    # 17.5 dB over 600 -> 2,400 iterations, 72 % of hit rays saturated), so the run says so
+    tail = tr.history[-max(1, len(tr.history) // 10):]
+    saturated = float(np.mean([h.get("saturated", 0.0) for h in tail])) if tail else 0.0
+    metrics = {"final": final, "evals": evals, "surfels": int(len(tr.layers)), "seconds": time.perf_counter() - t0,
+               "iterations": tr.it, "preset": cfg.preset, "guidance": stage.guidance,
+               "saturated_fraction": saturated, **stage.extra_metrics()}
+    write_json(run / "metrics.json", metrics)
+    rep = HtmlReport(title or f"lgs-mi {stage.name}: {Path(data_dir).name}")
+    m = final["mean"]
+    rep.p(f"preset {cfg.preset}, {tr.it} iterations, {len(tr.layers)} surfels; held-out PSNR {m['psnr']:.2f} dB "
+          f"(masked {m['psnr_masked']:.2f} dB), SSIM {m['ssim']:.4f} (masked {m['ssim_masked']:.4f})")
+    rep.p(f"Guidance (SDS prior): {stage.guidance}" + ("" if stage.guidance != "none" else
+                                                       " — no diffusion prior guided this run"))
+    if saturated > 0.1:
+        rep.p(f"WARNING: {100 * saturated:.0f} % of the rays that hit the subject filled the K-buffer (K = {cfg.K}) "
+              f"while still transmissive over the last tenth of training; raise K.")
+        if progress:
+            print(f"warning: {100 * saturated:.0f} % of hit rays saturated K = {cfg.K}; raise K", file=sys.stderr)
+    rep.images([run / "loss.png"], run, ["loss and held-out PSNR"], width=480)
+    stage.report(rep, final, run, metrics)
+    rep.table(["view", "PSNR", "SSIM", "PSNR masked", "SSIM masked"],
+              [[r["view"], r["psnr"], r["ssim"], r["psnr_masked"], r["ssim_masked"]] for r in final["views"]])
+    shots = sorted((run / "eval").glob("*.png"))
+    rep.images(shots, run, [p.stem + ": GT | render | 4×|error|" for p in shots], width=420)
+    rep.write(run / "report.html")
+    return metrics
+
+
+def plot_history(path, history, evals):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    it = [h["it"] for h in history]
+    ax.plot(it, [h["loss"] for h in history], lw=0.6, color="tab:blue")
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss", color="tab:blue")
+    if evals:
+        ax2 = ax.twinx()
+        ax2.plot([e["it"] for e in evals], [e["psnr_masked"] for e in evals], "o-", color="tab:red")
+        ax2.set_ylabel("held-out masked PSNR (dB)", color="tab:red")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

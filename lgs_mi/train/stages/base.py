@@ -1,0 +1,187 @@
+"""The stage protocol: what the trainer may call on a stage, with no-op defaults, and the helpers stages share.
+
+A stage holds a :class:`~lgs_mi.train.context.SubjectContext` (the subject), its config, a densification strategy
+and its frozen layers. It supplies:
+
+- ``init_params(rng)`` → (params, layers): the trainable surfels (canonical space) and their layer labels;
+- ``step(it, params, layers, view, bg)`` → (RenderOutput, {name: term}): the loss terms of one iteration; the
+  trainer sums them and leaves the ``surrogate_terms`` (SDS: Σ g·x₀ carries a gradient, not a value) out of the
+  logged loss;
+- hooks with no-op defaults: ``after_backward(it)`` (own optimisers, e.g. camera corrections), ``after_step(it,
+  params, layers, optim)`` (scale clipping, distance pruning: row surgery through :func:`select_rows`),
+  ``extra_state()`` / ``load_extra_state()`` (checkpointed state beyond the parameters);
+- ``evaluate(params, layers, out_dir)`` → held-out metrics (``train.evaluate``);
+- ``outputs(params, layers, run_dir)``: the stage's surfel PLYs.
+
+Layer labels: 0 inner (body and inner garments), 1 outer garment, 2 dummy (guidance only, never optimised).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..strategy import DensifyStrategy
+
+INNER, OUTER, DUMMY = 0, 1, 2
+
+
+class Stage:
+    name = "stage"
+    surrogate_terms = ("sds",)
+
+    def __init__(self, ctx, cfg):
+        self.ctx, self.cfg = ctx, cfg
+        self.strategy = DensifyStrategy(cfg.densify, ctx.extent)
+        self.sds = None            # the SDS hook, when guidance is on
+        self.guidance = "none"     # the prior's description, for the report
+
+    # ---- what the trainer reads ------------------------------------------------------------------------
+    @property
+    def train(self):
+        return self.ctx.train
+
+    @property
+    def test(self):
+        return self.ctx.test
+
+    @property
+    def spatial_lr_scale(self) -> float:
+        return self.ctx.spatial_lr_scale
+
+    @property
+    def dataset_id(self) -> str:
+        return self.ctx.dataset_id
+
+    def init_params(self, rng):
+        raise NotImplementedError
+
+    def step(self, it, params, layers, view, bg):
+        raise NotImplementedError
+
+    def evaluate(self, params, layers, out_dir=None) -> dict:
+        raise NotImplementedError
+
+    def after_backward(self, it: int) -> None:
+        """Called after ``dr.backward``, before the Adam step."""
+
+    def after_step(self, it: int, params: dict, layers: np.ndarray, optim) -> tuple:
+        """Called after the Adam step: (params, layers, info)."""
+        return params, layers, {}
+
+    def extra_state(self) -> dict:
+        return {"sds": self.sds.state_dict()} if self.sds is not None else {}
+
+    def load_extra_state(self, state: dict) -> None:
+        if self.sds is not None and "sds" in state:
+            self.sds.load_state_dict(state["sds"])
+
+    def outputs(self, params, layers, run) -> None:
+        """Write the stage's surfel PLYs into the run folder."""
+
+    def extra_metrics(self) -> dict:
+        """Stage-specific entries of metrics.json."""
+        return {}
+
+    def report(self, rep, final: dict, run, metrics: dict) -> None:
+        """Stage-specific sections of report.html (after the shared summary and loss curve)."""
+
+    # ---- shared pieces ---------------------------------------------------------------------------------
+    def cloud(self, params, layers):
+        """The trainable surfels as a SurfelCloud (canonical space)."""
+        import mitsuba as mi
+
+        from ...surfels import SurfelCloud
+        return SurfelCloud(params["means"], params["quats"], params["log_scales"], params["opacity_logits"],
+                           params["sh"], mi.UInt32(np.asarray(layers).astype(np.uint32)))
+
+    def attach_guidance(self, prior, prompt_stage: str, prompt: str = "") -> None:
+        """The SDS term with ``prior`` (settings from ``cfg.guidance``); ``prompt`` replaces the stage's default
+        prompt unless the config names one."""
+        import dataclasses
+
+        from ...guidance.hook import SDSHook
+        g = self.cfg.guidance.validate()
+        if prompt and not g.prompt:
+            g = dataclasses.replace(g, prompt=prompt)
+        self.sds = SDSHook(g, prior, self.ctx.can, self.ctx.sds_body, stage=prompt_stage, seed=self.cfg.seed)
+        self.guidance = prior.describe()
+
+    def sds_terms(self, it, render) -> dict:
+        """{'sds': term} on active iterations; ``render(camera, bg, pose)`` renders what SDS sees."""
+        return self.sds(it, render) if self.sds is not None else {}
+
+    @staticmethod
+    def stats_small(out) -> dict:
+        return {"hits": out.stats["hits_per_hit_ray"], "saturated": out.stats["saturated_fraction_of_hit_rays"],
+                "residual_T": out.stats["residual_T_mean"], "proxy_ms": out.stats["proxy_build_ms"]}
+
+
+def sample_on_mesh(vertices, faces, n: int, rng, init_sigma: float, opacity: float, sh_degree: int = 0,
+                   rgb=None) -> dict:
+    """``n`` surfels by area on a mesh, along the face normals, σ = init_sigma·sqrt(area / n), one opacity;
+    grey (SH 0) unless ``rgb`` (N,3 linear). Returns numpy-backed Dr.Jit parameter tensors."""
+    import mitsuba as mi
+    import trimesh
+
+    from ...geometry import quats_from_normals
+    from ...surfels import SH_C0
+    m = trimesh.Trimesh(vertices, faces, process=False)
+    pts, fid = trimesh.sample.sample_surface(m, int(n), seed=int(rng.integers(1 << 31)))
+    nrm = m.face_normals[fid]
+    sigma = init_sigma * np.sqrt(m.area / n)
+    logit = np.log(opacity / (1 - opacity))
+    f32 = lambda a: mi.TensorXf(np.ascontiguousarray(a, np.float32))
+    sh = np.zeros((n, (sh_degree + 1) ** 2, 3))
+    if rgb is not None:
+        sh[:, 0, :] = (np.asarray(rgb) - 0.5) / SH_C0
+    return {"means": f32(pts), "quats": f32(quats_from_normals(nrm, rng)),
+            "log_scales": f32(np.full((n, 2), np.log(sigma))), "opacity_logits": f32(np.full(n, logit)),
+            "sh": f32(sh)}
+
+
+def dummy_cloud(vertices, faces, n: int, rng, init_sigma: float, sh_degree: int = 0):
+    """Frozen guidance surfels (recipe: opaque, on the surface, random colours, never optimised), layer DUMMY."""
+    import mitsuba as mi
+
+    from ...surfels import SurfelCloud
+    p = sample_on_mesh(vertices, faces, n, rng, init_sigma, 0.99, sh_degree, rgb=rng.random((n, 3)))
+    return SurfelCloud(p["means"], p["quats"], p["log_scales"], p["opacity_logits"], p["sh"],
+                       mi.UInt32(np.full(n, DUMMY, np.uint32)))
+
+
+def clip_scales(params: dict, max_scale: float) -> dict:
+    """log s ← min(log s, log max_scale) per axis (recipe: after every optimiser step); 0 = no clip."""
+    if not max_scale or max_scale <= 0:
+        return params
+    import drjit as dr
+    import mitsuba as mi
+    out = dict(params)
+    clipped = mi.TensorXf(dr.minimum(dr.detach(params["log_scales"]), float(np.log(max_scale))))
+    dr.enable_grad(clipped)
+    out["log_scales"] = clipped
+    return out
+
+
+def select_rows(params: dict, layers: np.ndarray, keep: np.ndarray, optim, strategy) -> tuple:
+    """Keep the surfels ``keep`` (bool mask): parameters, labels, Adam moments and densification statistics."""
+    import drjit as dr
+    import mitsuba as mi
+    idx = np.nonzero(keep)[0]
+    out = {}
+    for k, v in params.items():
+        a = np.asarray(v.numpy())[idx]
+        out[k] = mi.TensorXf(np.ascontiguousarray(a, np.float32))
+        dr.enable_grad(out[k])
+    optim.select_rows(idx)
+    strategy.reset_stats(len(idx))
+    return out, np.asarray(layers)[idx], {"pruned_far": int((~keep).sum()), "surfels": int(len(idx))}
+
+
+def frozen(cloud):
+    """A detached copy of a cloud: it renders, it takes no gradient."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from ...surfels import SurfelCloud
+    t = lambda x: mi.TensorXf(dr.detach(x))
+    return SurfelCloud(t(cloud.means), t(cloud.quats), t(cloud.log_scales), t(cloud.opacity_logits), t(cloud.sh),
+                       cloud.layers)

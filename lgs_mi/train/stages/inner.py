@@ -1,0 +1,76 @@
+"""Stage 2: the inner layer — the body and inner garments, complete where the outer garment hides them (paper
+Stage 2, recipe §1.9).
+
+- Trainable: ``surfels`` new inner surfels sampled on the canonical body (as stage 1's), layer 0.
+- Frozen partner: the coarse garment, the stage-1 surfels within 0.015 m of the voted garment mesh
+  (``<stage 1>/mesh/garment_surfels.ply``), layer 1.
+- Frozen dummy body (``dummy=true``): ``dummy_surfels`` opaque surfels on the canonical body surface, layer 2.
+- Terms (``layered``): masked RGB on body pixels, segmentation, distortion and normal on body pixels; the occluded
+  part of the distortion on inner ∪ dummy inside the garment mask, ``dummy_distortion``·mean(dist·M_garment)
+  (recipe 30000): dummy surfels sit on the body prior, so inner surfels under the garment that float away from it
+  spread the depth and are pulled onto the body; SDS on the inner layer alone, with the inner caption built from
+  the dataset's inner garments (e.g. "a photo of a man wearing navy pants").
+- After every step: per-axis scale clip at ``scale_clip`` (0.02 m).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..context import SubjectContext
+from .base import INNER, OUTER, clip_scales, dummy_cloud, frozen, sample_on_mesh
+from .layered import LayerStage
+
+
+class Stage2(LayerStage):
+    name = "stage2"
+    fits = "body"
+
+    def __init__(self, data_dir, cfg, stage1_dir):
+        from ...surfels import SurfelCloud
+        ctx = SubjectContext(data_dir, cfg)
+        garment = Path(stage1_dir) / "mesh" / "garment_surfels.ply"
+        if not garment.is_file():
+            raise ValueError(f"{garment}: missing; stage 2 needs the coarse garment of 'lgs-mi mesh {stage1_dir}'")
+        outer = frozen(SurfelCloud.load_ply(garment).with_layer(OUTER))
+        dummy = None
+        if cfg.dummy:
+            n = int(cfg.dummy_surfels or 2 * cfg.surfels)
+            dummy = dummy_cloud(ctx.can.vertices, ctx.can.faces, n, np.random.default_rng([cfg.seed, 2]),
+                                cfg.init_sigma, cfg.sh_degree)
+        super().__init__(ctx, cfg, outer, dummy)
+        self.body_dilation_px = cfg.body_dilation_px
+        self.prompt = ctx.caption("inner")
+        if cfg.guidance.validate().prior != "none":
+            from ...guidance.hook import make_prior
+            self.attach_guidance(make_prior(cfg.guidance), "inner", self.prompt)
+
+    def init_params(self, rng):
+        n = int(self.cfg.surfels)
+        params = sample_on_mesh(self.ctx.can.vertices, self.ctx.can.faces, n, rng, self.cfg.init_sigma,
+                                self.cfg.init_opacity, self.cfg.sh_degree)
+        self.strategy.reset_stats(n)
+        return params, np.full(n, INNER, np.int64)
+
+    def dummy_terms(self, it, mine, view, bg, M) -> dict:
+        from ...losses import depth_distortion
+        od = self.ctx.render([mine, self.dummy], view.camera, bg, num_labels=3)
+        return {"dummy_distortion": (self.cfg.dummy_distortion * M.garment_fraction)
+                * depth_distortion(od.distortion, M.garment)}
+
+    def after_step(self, it, params, layers, optim):
+        return clip_scales(params, self.cfg.scale_clip), layers, {}
+
+    def outputs(self, params, layers, run) -> None:
+        inner = self.cloud(params, layers)
+        inner.save_ply(run / "inner_canonical.ply")
+        self.ctx.poser.pose_cloud(inner).save_ply(run / "inner_posed.ply")
+
+    def extra_metrics(self) -> dict:
+        return {"prompt": self.prompt, "dummy_surfels": 0 if self.dummy is None else len(self.dummy),
+                "outer_surfels": len(self.partner)}
+
+    def report(self, rep, final, run, metrics) -> None:
+        rep.p(f"Inner layer over the frozen coarse garment ({metrics['outer_surfels']} surfels); dummy body: "
+              f"{metrics['dummy_surfels'] or 'off'} surfels; SDS prompt: “{self.prompt or 'default'}”.")

@@ -1,0 +1,101 @@
+"""What stages 2 and 3 share: one trainable layer fitted beside a frozen partner layer, with a frozen dummy layer
+guiding its depth (recipe §1.9-1.10).
+
+Per iteration (``LayerStage.step``):
+
+- the main render: trainable ∪ partner, posed, over the step's background (trainable surfels first, so the
+  densification statistics read their rows);
+- masked photometric term on the pixels this layer must explain (``fit_mask``: the body for stage 2, the garment
+  for stage 3): 0.8·L1 + 0.2·D-SSIM of the masked images, both as image means (recipe: ``mean()`` of masked
+  images, not normalised by the mask area);
+- the segmentation term on the label image (``losses.segmentation``);
+- distortion and normal consistency of the main render inside ``fit_mask`` after their start iterations (image
+  means, as stage 1's);
+- the dummy terms (``dummy_terms``, each stage's own) on a second render, trainable ∪ dummy;
+- SDS on what the stage's prompt describes (``sds_clouds``).
+
+Masks per training view from the dataset's labels (1 body, 2 outer garment, 3 inner garment): garment = label 2;
+body = subject minus the garment dilated by ``body_dilation_px`` pixels at 1024² (recipe: a 13×13 max-pool,
+scaled with the resolution; stage 3 does not dilate); background = label 0. The band between stays free.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .base import Stage
+
+LABEL_OUTER = 2
+
+
+@dataclass
+class ViewMasks:
+    body: object        # mi.TensorXf (H, W, 1)
+    garment: object
+    background: object
+    body_fraction: float
+    garment_fraction: float
+
+
+def view_masks(labels: np.ndarray, dilation_px_at_1024: float = 0.0) -> ViewMasks:
+    """Masks of one label map (H, W) (module docstring)."""
+    import mitsuba as mi
+    from scipy.ndimage import maximum_filter
+    garment = labels == LABEL_OUTER
+    subject = labels > 0
+    r = int(round(0.5 * (dilation_px_at_1024 - 1) * labels.shape[1] / 1024)) if dilation_px_at_1024 > 1 else 0
+    grown = maximum_filter(garment, size=2 * r + 1) if r > 0 else garment
+    body = subject & ~grown
+    f = lambda m: mi.TensorXf(np.ascontiguousarray(m[..., None], np.float32))
+    return ViewMasks(f(body), f(garment), f(~subject), float(body.mean()), float(garment.mean()))
+
+
+class LayerStage(Stage):
+    fits = "body"           # which mask the trainable layer's photometric term covers: 'body' or 'garment'
+    body_dilation_px = 0.0
+
+    def __init__(self, ctx, cfg, partner, dummy):
+        super().__init__(ctx, cfg)
+        self.partner = partner  # frozen SurfelCloud (the other layer)
+        self.dummy = dummy      # frozen dummy SurfelCloud, or None (ablation)
+        self._masks: dict = {}
+
+    def masks(self, view) -> ViewMasks:
+        if view.name not in self._masks:
+            self._masks[view.name] = view_masks(view.labels, self.body_dilation_px)
+        return self._masks[view.name]
+
+    def sds_clouds(self, mine) -> list:
+        return [mine]
+
+    def dummy_terms(self, it, mine, view, bg, M: ViewMasks) -> dict:
+        return {}
+
+    def step(self, it, params, layers, view, bg):
+        from ...losses import depth_distortion, dssim, l1, normal_consistency, segmentation
+        ctx, L = self.ctx, self.cfg.loss
+        mine = self.cloud(params, layers)
+        out = ctx.render([mine, self.partner], view.camera, bg, num_labels=2)
+        target = ctx.composite_target(view, bg)
+        M = self.masks(view)
+        fit, frac = (M.body, M.body_fraction) if self.fits == "body" else (M.garment, M.garment_fraction)
+        terms = {"l1": (L.l1 * frac) * l1(out.rgb, target, fit),
+                 "dssim": L.dssim * dssim(out.rgb * fit, target * fit)}
+        if self.cfg.segmentation:
+            terms["segmentation"] = self.cfg.segmentation * segmentation(out.labels, M.body, M.garment, M.background)
+        if L.distortion and it >= L.distortion_from:
+            terms["distortion"] = (L.distortion * frac) * depth_distortion(out.distortion, fit)
+        if L.normal and it >= L.normal_from:
+            terms["normal"] = (L.normal * frac) * normal_consistency(out.normal, out.depth, out.alpha, view.camera,
+                                                                      fit)
+        if self.dummy is not None:
+            terms.update(self.dummy_terms(it, mine, view, bg, M))
+        clouds = self.sds_clouds(mine)
+        terms.update(self.sds_terms(it, lambda cam, b, pose: ctx.render(clouds, cam, b, pose=pose)))
+        out.stats_small = self.stats_small(out)
+        return out, terms
+
+    def evaluate(self, params, layers, out_dir=None) -> dict:
+        from ..evaluate import evaluate_composite
+        return evaluate_composite(self.ctx, [self.cloud(params, layers), self.partner], out_dir)

@@ -1,0 +1,113 @@
+"""Stage 3: the outer layer — the garment, clean on its own (paper Stage 3, recipe §1.10).
+
+- Trainable: ``surfels`` outer surfels re-sampled on the coarse garment mesh
+  (``<stage 1>/mesh/garment_canonical.ply``), layer 1.
+- Frozen partner: the inner layer of stage 2 (``<stage 2>/inner_canonical.ply``), layer 0.
+- Frozen dummy garment (``dummy=true``): ``dummy_surfels`` opaque surfels on the garment mesh, layer 2.
+- Terms (``layered``): masked RGB on garment pixels, segmentation, distortion and normal on garment pixels; the
+  distortion of outer ∪ dummy over the whole image (``dummy_distortion``, recipe 30000) and, after
+  ``dummy_normal_from``, its normal consistency (``dummy_normal``, recipe 0.008); SDS on the composite inner +
+  outer with the whole subject's caption (only the outer layer takes the gradient).
+- After every step: the paper's scaling constraint, per-axis scales clipped at ``scale_clip`` (0.01 m); every
+  ``prune_every`` iterations after ``prune_from``, outer surfels farther than ``prune_distance`` (0.02 m; 0.03 m
+  after ``prune_late_from`` of the run) from the garment mesh are pruned.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..context import SubjectContext
+from .base import INNER, OUTER, clip_scales, dummy_cloud, frozen, sample_on_mesh, select_rows
+from .layered import LayerStage
+
+
+def load_garment_mesh(stage1_dir):
+    import trimesh
+    p = Path(stage1_dir) / "mesh" / "garment_canonical.ply"
+    if not p.is_file():
+        raise ValueError(f"{p}: missing; stage 3 needs the garment mesh of 'lgs-mi mesh {stage1_dir}'")
+    m = trimesh.load(p, process=False)
+    if len(m.faces) == 0:
+        raise ValueError(f"{p}: the garment vote kept no face; is there an outer garment (label 2) in the masks?")
+    return np.asarray(m.vertices), np.asarray(m.faces)
+
+
+class Stage3(LayerStage):
+    name = "stage3"
+    fits = "garment"
+
+    def __init__(self, data_dir, cfg, stage1_dir, stage2_dir):
+        from scipy.spatial import cKDTree
+        import trimesh
+
+        from ...surfels import SurfelCloud
+        ctx = SubjectContext(data_dir, cfg)
+        inner_p = Path(stage2_dir) / "inner_canonical.ply"
+        if not inner_p.is_file():
+            raise ValueError(f"{inner_p}: missing; stage 3 needs a finished stage 2")
+        inner = frozen(SurfelCloud.load_ply(inner_p).with_layer(INNER))
+        self.garment_v, self.garment_f = load_garment_mesh(stage1_dir)
+        dummy = None
+        if cfg.dummy:
+            n = int(cfg.dummy_surfels or 2 * cfg.surfels)
+            dummy = dummy_cloud(self.garment_v, self.garment_f, n, np.random.default_rng([cfg.seed, 3]),
+                                cfg.init_sigma, cfg.sh_degree)
+        super().__init__(ctx, cfg, inner, dummy)
+        # distance to the garment mesh: nearest of dense area samples (as LayerGS's garment extraction)
+        s, _ = trimesh.sample.sample_surface(trimesh.Trimesh(self.garment_v, self.garment_f, process=False), 200000,
+                                             seed=0)
+        self._tree = cKDTree(s)
+        self.prompt = ctx.caption("outer")
+        if cfg.guidance.validate().prior != "none":
+            from ...guidance.hook import make_prior
+            self.attach_guidance(make_prior(cfg.guidance), "outer", self.prompt)
+
+    def init_params(self, rng):
+        n = int(self.cfg.surfels)
+        params = sample_on_mesh(self.garment_v, self.garment_f, n, rng, self.cfg.init_sigma, self.cfg.init_opacity,
+                                self.cfg.sh_degree)
+        self.strategy.reset_stats(n)
+        return params, np.full(n, OUTER, np.int64)
+
+    def sds_clouds(self, mine) -> list:
+        return [mine, self.partner]
+
+    def dummy_terms(self, it, mine, view, bg, M) -> dict:
+        from ...losses import depth_distortion, normal_consistency
+        c = self.cfg
+        od = self.ctx.render([mine, self.dummy], view.camera, bg, num_labels=3)
+        terms = {"dummy_distortion": c.dummy_distortion * depth_distortion(od.distortion)}
+        if c.dummy_normal and it >= c.dummy_normal_from:
+            terms["dummy_normal"] = c.dummy_normal * normal_consistency(od.normal, od.depth, od.alpha, view.camera)
+        return terms
+
+    def prune_threshold(self, it: int) -> float:
+        c = self.cfg
+        return c.prune_distance_late if it >= c.prune_late_from * c.iterations else c.prune_distance
+
+    def after_step(self, it, params, layers, optim):
+        c = self.cfg
+        params = clip_scales(params, c.scale_clip)
+        k = it + 1
+        if c.prune_distance > 0 and c.prune_every > 0 and k >= c.prune_from and k % c.prune_every == 0:
+            d, _ = self._tree.query(np.asarray(params["means"].numpy(), np.float64))
+            keep = d <= self.prune_threshold(it)
+            if keep.any() and not keep.all():
+                return select_rows(params, layers, keep, optim, self.strategy)
+        return params, layers, {}
+
+    def outputs(self, params, layers, run) -> None:
+        outer = self.cloud(params, layers)
+        outer.save_ply(run / "outer_canonical.ply")
+        self.ctx.poser.pose_cloud(outer).save_ply(run / "outer_posed.ply")
+
+    def extra_metrics(self) -> dict:
+        return {"prompt": self.prompt, "dummy_surfels": 0 if self.dummy is None else len(self.dummy),
+                "inner_surfels": len(self.partner)}
+
+    def report(self, rep, final, run, metrics) -> None:
+        rep.p(f"Outer layer over the frozen inner layer ({metrics['inner_surfels']} surfels); dummy garment: "
+              f"{metrics['dummy_surfels'] or 'off'} surfels; scale clip {self.cfg.scale_clip or 'none'}; SDS prompt: "
+              f"“{self.prompt or 'default'}”.")
