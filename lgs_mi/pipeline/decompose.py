@@ -65,7 +65,9 @@ def _finished(d: Path) -> bool:
     return (d / "metrics.json").is_file()
 
 
-def run_decompose(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False, progress=print) -> dict:
+def run_decompose(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False, progress=print,
+                  bars: bool = True) -> dict:
+    """Run (or resume) the decomposition; ``progress`` takes one line per step, ``bars`` shows training bars."""
     from ..mesh.run import run_mesh
     from ..report import write_json
     from ..train.data import load_dataset
@@ -99,11 +101,11 @@ def run_decompose(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False,
     times = {}
     d1, d2, d3 = run / "stage1", run / "stage2", run / "stage3"
     steps = [
-        ("stage1", d1, lambda r: run_stage1(data, d1, cfg.stage1, resume=r, progress=True)),
+        ("stage1", d1, lambda r: run_stage1(data, d1, cfg.stage1, resume=r, progress=bars)),
         ("mesh", d1 / "mesh", None),
-        ("stage2", d2, lambda r: run_stage(Stage2(data, cfg.stage2, d1), cfg.stage2, d2, data, r, True,
+        ("stage2", d2, lambda r: run_stage(Stage2(data, cfg.stage2, d1), cfg.stage2, d2, data, r, bars,
                                            f"lgs-mi stage 2 (inner layer): {data.name}")),
-        ("stage3", d3, lambda r: run_stage(Stage3(data, cfg.stage3, d1, d2), cfg.stage3, d3, data, r, True,
+        ("stage3", d3, lambda r: run_stage(Stage3(data, cfg.stage3, d1, d2), cfg.stage3, d3, data, r, bars,
                                            f"lgs-mi stage 3 (outer layer): {data.name}")),
     ]
     for name, d, fn in steps:

@@ -92,6 +92,8 @@ class Stage2Config(StageConfig):
     """Stage 2, the inner layer (recipe §1.9): new inner surfels on the canonical body, the coarse garment frozen,
     a frozen dummy body guiding the occluded depth."""
     segmentation: float = 1.0          # L1 of the layer label image against the body / garment / background masks
+    init_colour: str = "nearest"       # 'nearest': each new surfel takes the colour of the nearest stage-1 surfel of
+                                       # its layer (coarse inner / coarse garment); 'grey' (the recipe: random)
     dummy: bool = True                 # dummy-body guidance (the paper's ablation: false)
     dummy_surfels: int = 0             # opaque surfels on the canonical body; 0 = 2 × surfels
     dummy_distortion: float = 30000.0  # weight of the distortion of inner ∪ dummy inside the garment mask
@@ -104,6 +106,7 @@ class Stage3Config(StageConfig):
     """Stage 3, the outer layer (recipe §1.10): outer surfels re-sampled on the coarse garment mesh, the inner
     layer frozen, frozen dummy garment surfels, the scale constraint and distance pruning to the garment mesh."""
     segmentation: float = 1.0
+    init_colour: str = "nearest"       # as stage 2's, from the coarse garment surfels
     dummy: bool = True                 # dummy-garment guidance
     dummy_surfels: int = 0             # opaque surfels on the garment mesh; 0 = 2 × surfels
     dummy_distortion: float = 30000.0  # distortion of outer ∪ dummy over the whole image
@@ -238,6 +241,9 @@ def stage_config(stage: str, preset: str = "default", yaml_path=None, overrides=
         _merge(cfg, _override_dict(ov), "")
     if cfg.background not in ("white", "black", "random"):
         raise ValueError("config background: must be 'white', 'black' or 'random'")
+    if isinstance(cfg, (Stage2Config, Stage3Config)) and cfg.init_colour not in ("nearest", "grey"):
+        raise ValueError(f"config {stage}.init_colour: {cfg.init_colour!r} is not 'nearest' or 'grey'")
+    cfg.guidance.validate()
     return cfg
 
 

@@ -138,6 +138,29 @@ def sample_on_mesh(vertices, faces, n: int, rng, init_sigma: float, opacity: flo
             "sh": f32(sh)}
 
 
+def nearest_colours(params: dict, source_ply, mode: str) -> dict:
+    """``mode='nearest'``: the SH of each surfel ← that of the nearest surfel of ``source_ply`` (an earlier stage's
+    layer, canonical space); ``'grey'`` or a missing file: unchanged."""
+    from pathlib import Path
+    if mode not in ("nearest", "grey"):
+        raise ValueError(f"init_colour: {mode!r} is not 'nearest' or 'grey'")
+    if mode == "grey" or not Path(source_ply).is_file():
+        return params
+    import mitsuba as mi
+    from scipy.spatial import cKDTree
+
+    from ...ply import read_surfel_ply
+    src = read_surfel_ply(source_ply)
+    x = np.asarray(params["means"].numpy(), np.float64)
+    _, idx = cKDTree(src["means"]).query(x)
+    sh = np.asarray(params["sh"].numpy()).copy()
+    k = min(sh.shape[1], src["sh"].shape[1])
+    sh[:, :k] = src["sh"][idx, :k]
+    out = dict(params)
+    out["sh"] = mi.TensorXf(np.ascontiguousarray(sh, np.float32))
+    return out
+
+
 def dummy_cloud(vertices, faces, n: int, rng, init_sigma: float, sh_degree: int = 0):
     """Frozen guidance surfels (recipe: opaque, on the surface, random colours, never optimised), layer DUMMY."""
     import mitsuba as mi

@@ -1,7 +1,8 @@
 """Stage 2: the inner layer — the body and inner garments, complete where the outer garment hides them (paper
 Stage 2, recipe §1.9).
 
-- Trainable: ``surfels`` new inner surfels sampled on the canonical body (as stage 1's), layer 0.
+- Trainable: ``surfels`` new inner surfels sampled on the canonical body (as stage 1's), layer 0, each with the
+  colour of the nearest stage-1 surfel outside the garment (``init_colour``; the recipe starts from random colours).
 - Frozen partner: the coarse garment, the stage-1 surfels within 0.015 m of the voted garment mesh
   (``<stage 1>/mesh/garment_surfels.ply``), layer 1.
 - Frozen dummy body (``dummy=true``): ``dummy_surfels`` opaque surfels on the canonical body surface, layer 2.
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..context import SubjectContext
-from .base import INNER, OUTER, clip_scales, dummy_cloud, frozen, sample_on_mesh
+from .base import INNER, OUTER, clip_scales, dummy_cloud, frozen, nearest_colours, sample_on_mesh
 from .layered import LayerStage
 
 
@@ -41,6 +42,7 @@ class Stage2(LayerStage):
                                 cfg.init_sigma, cfg.sh_degree)
         super().__init__(ctx, cfg, outer, dummy)
         self.body_dilation_px = cfg.body_dilation_px
+        self.colour_source = Path(stage1_dir) / "mesh" / "inner_surfels.ply"
         self.prompt = ctx.caption("inner")
         if cfg.guidance.validate().prior != "none":
             from ...guidance.hook import make_prior
@@ -50,6 +52,7 @@ class Stage2(LayerStage):
         n = int(self.cfg.surfels)
         params = sample_on_mesh(self.ctx.can.vertices, self.ctx.can.faces, n, rng, self.cfg.init_sigma,
                                 self.cfg.init_opacity, self.cfg.sh_degree)
+        params = nearest_colours(params, self.colour_source, self.cfg.init_colour)
         self.strategy.reset_stats(n)
         return params, np.full(n, INNER, np.int64)
 

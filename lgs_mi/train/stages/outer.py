@@ -1,7 +1,8 @@
 """Stage 3: the outer layer — the garment, clean on its own (paper Stage 3, recipe §1.10).
 
 - Trainable: ``surfels`` outer surfels re-sampled on the coarse garment mesh
-  (``<stage 1>/mesh/garment_canonical.ply``), layer 1.
+  (``<stage 1>/mesh/garment_canonical.ply``), layer 1, coloured from the nearest coarse-garment surfel
+  (``init_colour``).
 - Frozen partner: the inner layer of stage 2 (``<stage 2>/inner_canonical.ply``), layer 0.
 - Frozen dummy garment (``dummy=true``): ``dummy_surfels`` opaque surfels on the garment mesh, layer 2.
 - Terms (``layered``): masked RGB on garment pixels, segmentation, distortion and normal on garment pixels; the
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..context import SubjectContext
-from .base import INNER, OUTER, clip_scales, dummy_cloud, frozen, sample_on_mesh, select_rows
+from .base import INNER, OUTER, clip_scales, dummy_cloud, frozen, nearest_colours, sample_on_mesh, select_rows
 from .layered import LayerStage
 
 
@@ -49,6 +50,7 @@ class Stage3(LayerStage):
             raise ValueError(f"{inner_p}: missing; stage 3 needs a finished stage 2")
         inner = frozen(SurfelCloud.load_ply(inner_p).with_layer(INNER))
         self.garment_v, self.garment_f = load_garment_mesh(stage1_dir)
+        self.colour_source = Path(stage1_dir) / "mesh" / "garment_surfels.ply"
         dummy = None
         if cfg.dummy:
             n = int(cfg.dummy_surfels or 2 * cfg.surfels)
@@ -68,6 +70,7 @@ class Stage3(LayerStage):
         n = int(self.cfg.surfels)
         params = sample_on_mesh(self.garment_v, self.garment_f, n, rng, self.cfg.init_sigma, self.cfg.init_opacity,
                                 self.cfg.sh_degree)
+        params = nearest_colours(params, self.colour_source, self.cfg.init_colour)
         self.strategy.reset_stats(n)
         return params, np.full(n, OUTER, np.int64)
 

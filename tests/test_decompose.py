@@ -1,0 +1,263 @@
+"""Stages 2 and 3 and ``lgs-mi decompose`` on the tiny scene: the segmentation loss against a torch reference, the
+masks, the captions, each stage learning, resuming bit-exact and keeping its constraints, and the whole
+decomposition with its outputs, resume and refusals."""
+import json
+from pathlib import Path
+
+import drjit as dr
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    from lgs_mi.dataset.rig import RigConfig
+    from lgs_mi.dataset.writer import write_dataset
+    from lgs_mi.scan.layered import build_scan, load_spec
+    out = tmp_path_factory.mktemp("data") / "tiny"
+    scan = build_scan(load_spec(ROOT / "scenes" / "tiny.yaml"), texture_size=256)
+    write_dataset(scan, out, RigConfig(resolution=48, elevations_deg=(0.0, 20.0), azimuths=6), progress=False)
+    return out
+
+
+def _overrides(iterations=16):
+    ov = []
+    for s in ("stage1", "stage2", "stage3"):
+        ov += [f"{s}.iterations={iterations}", f"{s}.eval_every={iterations}", f"{s}.checkpoint_every=8",
+               f"{s}.eval_views=2", f"{s}.grid_resolution=48", f"{s}.guidance.prior=none", f"{s}.surfels=1200",
+               f"{s}.loss.distortion_from=4", f"{s}.loss.normal_from=6"]
+    return ov + ["stage1.lr.sh=0.02", "stage3.prune_every=5", "stage3.prune_from=5", "stage3.dummy_normal_from=4",
+                 "mesh_resolution=64"]
+
+
+@pytest.fixture(scope="module")
+def decomposed(tiny_dataset, tmp_path_factory):
+    from lgs_mi.pipeline.decompose import decompose_config, run_decompose
+    run = tmp_path_factory.mktemp("dec") / "run"
+    with one_thread():
+        m = run_decompose(tiny_dataset, run, decompose_config("quick", _overrides()), progress=lambda *a: None,
+                          bars=False)
+    return run, m
+
+
+class one_thread:
+    """One Dr.Jit thread: the backward's float atomics add in a fixed order, so a resumed run equals the
+    uninterrupted one to the bit (as the stage-1 resume test)."""
+
+    def __enter__(self):
+        self.n = dr.thread_count()
+        dr.set_thread_count(1)
+
+    def __exit__(self, *exc):
+        dr.set_thread_count(self.n)
+
+
+def test_segmentation_matches_a_torch_reference_value_and_gradient():
+    import mitsuba as mi
+    import torch
+
+    from lgs_mi.losses import segmentation
+    rng = np.random.default_rng(3)
+    H, W, L = 5, 7, 3
+    lab = rng.random((H, W, L)).astype(np.float32)
+    cls = rng.integers(0, 4, (H, W))       # 0 body, 1 garment, 2 background, 3 band (free)
+    masks = [(cls == k)[..., None].astype(np.float32) for k in range(3)]
+    t = mi.TensorXf(lab)
+    dr.enable_grad(t)
+    val = segmentation(t, *[mi.TensorXf(m) for m in masks])
+    dr.backward(val)
+    g = dr.grad(t).numpy()
+    # independent reference: per-pixel target colours (inner, outer) and L1, mean over all pixels
+    x = torch.tensor(lab, dtype=torch.float64, requires_grad=True)
+    target = torch.zeros(H, W, 2, dtype=torch.float64)
+    target[..., 0] = torch.tensor(cls == 0, dtype=torch.float64)
+    target[..., 1] = torch.tensor(cls == 1, dtype=torch.float64)
+    known = torch.tensor(cls < 3, dtype=torch.float64)[..., None]
+    ref = ((x[..., :2] - target).abs() * known).mean(-1).mean()
+    ref.backward()
+    assert abs(float(val[0]) - ref.item()) < 1e-6
+    np.testing.assert_allclose(g, x.grad.numpy(), atol=1e-7)
+    assert np.all(g[..., 2] == 0)          # the dummy channel takes no gradient
+    with pytest.raises(ValueError, match="mask body"):
+        segmentation(t, mi.TensorXf(np.zeros((H, W + 1, 1), np.float32)), *[mi.TensorXf(m) for m in masks[1:]])
+
+
+def test_view_masks_cut_the_dilated_garment_out_of_the_body():
+    from lgs_mi.train.stages.layered import view_masks
+    lab = np.zeros((64, 64), np.uint8)
+    lab[10:50, 10:50] = 1
+    lab[20:30, 20:30] = 2
+    m = view_masks(lab, 13.0 * 1024 / 64 / 6)     # radius 1 px at 64 px
+    body, gar, bg = (np.asarray(x.numpy())[..., 0] > 0.5 for x in (m.body, m.garment, m.background))
+    assert gar.sum() == 100 and bg.sum() == 64 * 64 - 1600
+    assert body.sum() == 1600 - 144           # the garment grown by one pixel on each side is not body
+    assert not (body & gar).any() and not (body & bg).any()
+    assert m.body_fraction == pytest.approx(body.mean())
+    m0 = view_masks(lab, 0.0)
+    assert np.asarray(m0.body.numpy()).sum() == 1500
+
+
+def test_captions_name_the_garments_of_each_layer():
+    from lgs_mi.guidance.prior_data import caption_for_spec
+    spec = {"garments": [{"kind": "trousers", "texture": {"pattern": "solid", "color": "#28324a"}},
+                         {"kind": "tshirt", "texture": {"pattern": "print", "color": "#b02a2a"}}]}
+    assert caption_for_spec(spec, "man", "inner") == "a photo of a man wearing navy pants"
+    assert caption_for_spec(spec, "man", "outer") == "a photo of a man wearing a red shirt and navy pants"
+    assert caption_for_spec({"garments": []}, "woman", "inner") == "a photo of a woman"
+
+
+def test_decompose_writes_layers_and_scores_them(decomposed):
+    run, m = decomposed
+    for f in ("layers/inner_canonical.ply", "layers/outer_posed.ply", "layers/composite_canonical.ply",
+              "layers/inner_mesh.ply", "layers/outer_mesh.ply", "report.html", "metrics.json",
+              "stage2/report.html", "stage3/report.html", "stage1/mesh/garment_canonical.ply"):
+        assert (run / f).is_file(), f
+    from lgs_mi.ply import read_surfel_ply
+    comp = read_surfel_ply(run / "layers" / "composite_canonical.ply")
+    assert set(np.unique(comp["layers"])) == {0, 1}
+    assert m["views"] == 2 and m["layer_views"] == 2
+    L = m["layers"]
+    for k in ("inner_psnr_hidden", "inner_psnr_visible", "outer_psnr", "outer_iou"):
+        assert np.isfinite(L[k]), k
+    assert 0 < L["outer_iou"] <= 1
+    b = m["body_under_garment"]
+    assert b["points"] > 1000 and 0 < b["mean_m"] <= b["max_m"]
+    assert 0 < m["outer_to_gt_garment"]["median_m"] < 0.05
+    # stage 3's outer surfels obey the scale constraint and the distance pruning
+    outer = read_surfel_ply(run / "stage3" / "outer_canonical.ply")
+    assert np.exp(outer["log_scales"]).max() <= 0.01 * (1 + 1e-5)
+    inner = read_surfel_ply(run / "stage2" / "inner_canonical.ply")
+    assert np.exp(inner["log_scales"]).max() <= 0.02 * (1 + 1e-5)
+    html = (run / "report.html").read_text()
+    assert "garment-hidden region" in html and "layers_test_" in html
+
+
+def test_decompose_resume_skips_finished_stages_and_refuses_other_inputs(decomposed, tiny_dataset, tmp_path):
+    from lgs_mi.pipeline.decompose import decompose_config, run_decompose
+    run, _ = decomposed
+    cfg = decompose_config("quick", _overrides())
+    with pytest.raises(ValueError, match="holds a decomposition"):
+        run_decompose(tiny_dataset, run, cfg, progress=lambda *a: None, bars=False)
+    with pytest.raises(ValueError, match="another configuration"):
+        run_decompose(tiny_dataset, run, decompose_config("quick", _overrides() + ["stage2.dummy=false"]),
+                      resume=True, progress=lambda *a: None, bars=False)
+    said = []
+    before = (run / "stage2" / "inner_canonical.ply").read_bytes()
+    run_decompose(tiny_dataset, run, cfg, resume=True, progress=said.append, bars=False)
+    assert sum("finished, skipped" in s for s in said) == 3
+    assert (run / "stage2" / "inner_canonical.ply").read_bytes() == before
+    other = tmp_path / "other"
+    import shutil
+    shutil.copytree(tiny_dataset, other)
+    meta = json.loads((other / "dataset.json").read_text())
+    meta["hash"] = "0" * 16
+    (other / "dataset.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="another dataset"):
+        run_decompose(other, run, cfg, resume=True, progress=lambda *a: None, bars=False)
+    with pytest.raises(ValueError, match="stage2.init_colour"):
+        decompose_config("quick", ["stage2.init_colour=blue"])
+    with pytest.raises(ValueError, match="expected stage1.KEY"):
+        decompose_config("quick", ["stage4.K=3"])
+
+
+@pytest.mark.parametrize("stage", ["stage2", "stage3"])
+def test_stage_learns_and_resumes_bit_exact(decomposed, tiny_dataset, tmp_path, stage):
+    from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.train.stages.inner import Stage2
+    from lgs_mi.train.stages.outer import Stage3
+    from lgs_mi.train.trainer import Trainer
+    run, _ = decomposed
+    cfg = getattr(decompose_config("quick", _overrides(iterations=12)), stage)
+    cfg.checkpoint_every = 6
+    make = (lambda: Stage2(tiny_dataset, cfg, run / "stage1")) if stage == "stage2" else \
+        (lambda: Stage3(tiny_dataset, cfg, run / "stage1", run / "stage2"))
+    with one_thread():
+        a = Trainer(make(), cfg, tmp_path / "a", progress=False)
+        a.train()
+        b = Trainer(make(), cfg, tmp_path / "b", progress=False)
+        b.train(until=6)
+        c = Trainer(make(), cfg, tmp_path / "b", progress=False)
+        c.load()
+        assert c.it == 6
+        c.train()
+    la, lc = [h["loss"] for h in a.history], [h["loss"] for h in c.history]
+    assert len(la) == len(lc) == 12
+    np.testing.assert_array_equal(lc, la)
+    np.testing.assert_array_equal(c.params["means"].numpy(), a.params["means"].numpy())
+    terms = set(a.history[-1])
+    assert {"l1", "dssim", "segmentation", "distortion", "normal", "dummy_distortion"} <= terms
+    l1 = [h["l1"] for h in a.history]
+    assert np.mean(l1[-4:]) < np.mean(l1[:4])
+    # the frozen layer did not move: the trainer steps only the stage's own parameters
+    from lgs_mi.ply import read_surfel_ply
+    src = run / "stage1" / "mesh" / "garment_surfels.ply" if stage == "stage2" else run / "stage2" / "inner_canonical.ply"
+    np.testing.assert_array_equal(a.stage.partner.means.numpy(), read_surfel_ply(src)["means"].astype(np.float32))
+
+
+def test_stage3_prunes_surfels_far_from_the_garment_mesh(decomposed, tiny_dataset):
+    import mitsuba as mi
+
+    from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.train.optim import Adam
+    from lgs_mi.train.stages.outer import Stage3
+    run, _ = decomposed
+    cfg = decompose_config("quick", _overrides()).stage3
+    st = Stage3(tiny_dataset, cfg, run / "stage1", run / "stage2")
+    params, layers = st.init_params(np.random.default_rng(0))
+    x = np.asarray(params["means"].numpy()).copy()
+    far = np.zeros(len(x), bool)
+    far[::100] = True
+    w, qx, qy, qz = (np.asarray(params["quats"].numpy(), np.float64)[far]).T
+    normal = np.stack([2 * (qx * qz + w * qy), 2 * (qy * qz - w * qx), 1 - 2 * (qx * qx + qy * qy)], 1)
+    x[far] += 0.025 * normal             # 2.5 cm off the mesh along the normal: pruned early, kept late
+    params["means"] = mi.TensorXf(x)
+    opt = Adam({k: 1e-3 for k in params})
+    for v in params.values():
+        dr.enable_grad(v)
+    dr.backward(sum(dr.sum(dr.square(v.array)) for v in params.values()))
+    params = opt.step(params)
+    # not a pruning iteration: nothing happens
+    same, _, info = st.after_step(cfg.prune_from, params, layers, opt)
+    assert not info and len(same["means"].numpy()) == len(x)
+    kept, kl, info = st.after_step(cfg.prune_from - 1, params, layers, opt)
+    assert info["pruned_far"] == far.sum() and len(kl) == len(x) - far.sum()
+    assert tuple(opt.m["means"].shape) == (len(kl), 3)
+    np.testing.assert_array_equal(np.asarray(kept["means"].numpy()), np.asarray(params["means"].numpy())[~far])
+    late = next(i for i in range(cfg.iterations) if (i + 1) % cfg.prune_every == 0
+                and i >= cfg.prune_late_from * cfg.iterations)
+    assert st.prune_threshold(late) == cfg.prune_distance_late
+    _, _, info = st.after_step(late, params, layers, Adam({}))
+    assert not info                        # within 0.03 m: nothing pruned after 60 % of the run
+
+
+def test_decompose_interrupted_in_stage2_resumes_to_the_same_layers(decomposed, tiny_dataset, tmp_path,
+                                                                    monkeypatch):
+    from lgs_mi.pipeline.decompose import decompose_config, run_decompose
+    from lgs_mi.train.trainer import Trainer
+    run_a, ma = decomposed
+    save = Trainer.save
+
+    def save_then_stop(self):
+        save(self)
+        if self.stage.name == "stage2" and self.it == 8:
+            raise KeyboardInterrupt("interrupted after the stage-2 checkpoint at iteration 8")
+
+    cfg = decompose_config("quick", _overrides())
+    run_b = tmp_path / "run"
+    with one_thread():
+        monkeypatch.setattr(Trainer, "save", save_then_stop)
+        with pytest.raises(KeyboardInterrupt):
+            run_decompose(tiny_dataset, run_b, cfg, progress=lambda *a: None, bars=False)
+        monkeypatch.setattr(Trainer, "save", save)
+        assert (run_b / "stage1" / "metrics.json").is_file() and not (run_b / "stage2" / "metrics.json").is_file()
+        said = []
+        mb = run_decompose(tiny_dataset, run_b, cfg, resume=True, progress=said.append, bars=False)
+    assert any("stage2 (resumed from its checkpoint)" in s for s in said)
+    for f in ("stage2/inner_canonical.ply", "stage3/outer_canonical.ply"):
+        assert (run_b / f).read_bytes() == (run_a / f).read_bytes(), f
+    assert mb["layers"] == ma["layers"]
+    hist_a = json.loads((run_a / "stage2" / "history.json").read_text())
+    hist_b = json.loads((run_b / "stage2" / "history.json").read_text())
+    assert [h["loss"] for h in hist_b] == [h["loss"] for h in hist_a]
