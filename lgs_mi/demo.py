@@ -41,8 +41,8 @@ class DemoConfig:
     fit_iterations: int = 60
     dataset_scene: str = "male_tshirt_trousers"  # a scenes/*.yaml name rendered as a dataset (empty: skip)
     dataset_resolution: int = 128
-    stage1_preset: str = "quick"    # stage 1 on that dataset ('' skips stage 1 and the mesh)
-    stage1_set: list = field(default_factory=lambda: ["resolution_scale=1.0"])
+    decompose_preset: str = "quick"  # the decomposition of that dataset ('' skips it): stage 1, mesh, stages 2, 3
+    decompose_set: list = field(default_factory=list)   # stageN.KEY=VALUE overrides (lgs-mi decompose --set)
     mesh_resolution: int = 192
 
     @classmethod
@@ -67,9 +67,13 @@ class DemoConfig:
         return DemoConfig(**{**asdict(self), "surfels": min(self.surfels, 10000), "resolution": 128,
                              "validation_seeds": 1, "fit_surfels": 3000, "fit_resolution": 96,
                              "fit_iterations": 25, "dataset_scene": "tiny", "dataset_resolution": 64,
-                             "stage1_set": ["iterations=150", "eval_every=150", "checkpoint_every=150",
-                                            "densify.max_surfels=6000", "resolution_scale=1.0", "lr.sh=0.02",
-                                            "guidance.start=75"],
+                             "decompose_set": ["stage1.iterations=150", "stage1.eval_every=150",
+                                               "stage1.checkpoint_every=150", "stage1.lr.sh=0.02",
+                                               "stage1.guidance.start=75"]
+                             + [f"{s}.{k}" for s in ("stage2", "stage3") for k in
+                                ("iterations=100", "eval_every=100", "checkpoint_every=100", "surfels=3000",
+                                 "lr.sh=0.02", "guidance.start=25", "loss.distortion_from=50",
+                                 "loss.normal_from=60")] + ["stage3.prune_every=50", "stage3.prune_from=50"],
                              "mesh_resolution": 128})
 
 
@@ -192,8 +196,8 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
         rep.images([out / "dataset" / "contact_sheet.png"], out, ["contact sheet"], width=600)
         summary["dataset"] = {"scene": cfg.dataset_scene, "views": meta["views"], "checks": scan.checks,
                               "check_ok": ds_ok, "convention_fraction": chk["convention_check"]["fraction"]}
-        if cfg.stage1_preset and ds_ok:
-            summary["stage1"], summary["mesh"] = _demo_stage1(cfg, out, rep, progress)
+        if cfg.decompose_preset and ds_ok:
+            summary["stage1"], summary["mesh"], summary["decompose"] = _demo_decompose(cfg, out, rep, progress)
     summary["elapsed_s"] = time.perf_counter() - t_start
     summary["pass"] = bool(xc["pass"] and fit["psnr"][-1] > fit["psnr"][0] + 3.0 and ds_ok)
     rep.p(f"Total {summary['elapsed_s']:.0f} s. Overall: {'PASS' if summary['pass'] else 'FAIL'}.")
@@ -202,41 +206,56 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     return summary
 
 
-def _demo_stage1(cfg, out: Path, rep, progress):
+def _demo_decompose(cfg, out: Path, rep, progress):
+    import json
     import shutil
 
-    from .mesh.run import run_mesh
-    from .train.config import stage1_config
-    from .train.stages.whole import run_stage1
-    run = out / "stage1"
+    from .pipeline.decompose import decompose_config, run_decompose
+    run = out / "decompose"
     if run.exists():
-        shutil.rmtree(run)
-    s1 = stage1_config(cfg.stage1_preset, overrides=cfg.stage1_set)
-    progress(f"[5/6] stage 1 ({cfg.stage1_preset} preset: {s1.iterations} iterations, {s1.surfels} initial surfels)")
-    m = run_stage1(out / "dataset", run, s1, progress=False)
+        shutil.rmtree(run)      # the demo's own output of an earlier demo run
+    dc = decompose_config(cfg.decompose_preset, list(cfg.decompose_set) + [f"mesh_resolution={cfg.mesh_resolution}"])
+    progress(f"[5/6] decomposition ({cfg.decompose_preset} preset): stage 1 ({dc.stage1.iterations} iterations, "
+             f"{dc.stage1.surfels} surfels), mesh + garment vote, stage 2 ({dc.stage2.iterations}), stage 3 "
+             f"({dc.stage3.iterations})")
+    md = run_decompose(out / "dataset", run, dc, progress=lambda *a: None, bars=False)
+    s1 = run / "stage1"
+    m = json.loads((s1 / "metrics.json").read_text())
+    mm = json.loads((s1 / "mesh" / "mesh_metrics.json").read_text())
     f = m["final"]["mean"]
     rep.h2("Stage 1: one surfel layer in canonical space")
-    rep.p(f"{cfg.stage1_preset} preset, {m['iterations']} iterations in {m['seconds']:.0f} s, {m['surfels']} surfels. "
-          f"Held-out test views: PSNR {f['psnr']:.2f} dB (inside the subject mask {f['psnr_masked']:.2f} dB), SSIM "
-          f"{f['ssim']:.4f} (masked {f['ssim_masked']:.4f}). Panels: ground truth | render | 4×|error|.")
-    rep.images([run / "loss.png"], out, ["loss and held-out masked PSNR"], width=420)
+    rep.p(f"{cfg.decompose_preset} preset, {m['iterations']} iterations in {m['seconds']:.0f} s, {m['surfels']} "
+          f"surfels. Held-out test views: PSNR {f['psnr']:.2f} dB (inside the subject mask {f['psnr_masked']:.2f} "
+          f"dB), SSIM {f['ssim']:.4f} (masked {f['ssim_masked']:.4f}). Panels: ground truth | render | 4×|error|.")
+    rep.images([s1 / "loss.png"], out, ["loss and held-out masked PSNR"], width=420)
     g = m["grid_posing_error"]
     rep.p(f"Canonical pose (blue; front and side) beside the observed pose (grey). The canonical body's vertices "
           f"posed through the skinning grid land {g['mean_mm']:.2f} mm (mean) / {g['max_mm']:.2f} mm (max) from the "
           f"observed body mesh.")
-    rep.images([run / "canonical.png"], out, ["canonical | observed"], width=800)
-    evs = sorted((run / "eval").glob("*.png"))[:4]
+    rep.images([s1 / "canonical.png"], out, ["canonical | observed"], width=800)
+    evs = sorted((s1 / "eval").glob("*.png"))[:4]
     rep.images(evs, out, [p.stem for p in evs], width=400)
-    progress("[6/6] mesh: TSDF, garment vote, coarse garment layer, evaluation against the GT scan")
-    mm = run_mesh(run, cfg.mesh_resolution, progress=lambda *a: None)
-    pics = _mesh_pictures(run / "mesh")
+    pics = _mesh_pictures(s1 / "mesh")
     rep.h2("Mesh and garment extraction")
     rep.table(["Chamfer (mm)", "F@5mm", "F@10mm", "normal error (°)", "garment IoU", "garment surfels",
                "inner surfels"], [[mm.get("chamfer_mm", float("nan")), mm.get("fscore_5mm", float("nan")),
                                    mm.get("fscore_10mm", float("nan")), mm.get("normal_error_deg", float("nan")),
                                    mm.get("garment_iou", float("nan")), mm["garment_surfels"], mm["inner_surfels"]]])
     rep.images(pics, out, ["posed mesh (grey) with voted garment faces (green)"] * len(pics), width=240)
-    return {"final": f, "iterations": m["iterations"], "seconds": m["seconds"], "surfels": m["surfels"]}, mm
+    progress("[6/6] layers: inner and outer against the GT layer renders and meshes")
+    c, L = md["composite"], md["layers"]
+    rep.h2("Decomposition: inner and outer layer")
+    rep.p(f"Stage 2 ({dc.stage2.iterations} iterations) and stage 3 ({dc.stage3.iterations}) in "
+          f"{md['stage_seconds'].get('stage2', 0) + md['stage_seconds'].get('stage3', 0):.0f} s. Recomposition "
+          f"masked PSNR {c['psnr_masked']:.2f} dB (stage 1 alone {f['psnr_masked']:.2f}); inner layer alone vs "
+          f"gt/body in the garment-hidden region {L.get('inner_psnr_hidden', float('nan')):.2f} dB (stage-1 coarse "
+          f"inner {md['stage1_coarse_inner'].get('inner_psnr_hidden', float('nan')):.2f}); outer alone vs "
+          f"gt/garment IoU {L.get('outer_iou', float('nan')):.3f}. Full report: decompose/report.html.")
+    shots = sorted((run / "eval").glob("layers_*.png"))[:3]
+    rep.images(shots, out, ["gt/body | inner | hidden region (red) | gt/garment | outer"] * len(shots), width=600)
+    return ({"final": f, "iterations": m["iterations"], "seconds": m["seconds"], "surfels": m["surfels"]}, mm,
+            {"composite": c, "layers": L, "stage_seconds": md["stage_seconds"],
+             "body_under_garment": md.get("body_under_garment", {})})
 
 
 def _mesh_pictures(mesh_dir: Path) -> list:

@@ -14,6 +14,6 @@ fit_resolution: 128
 fit_iterations: 60
 dataset_scene: male_tshirt_trousers   # scenes/<name>.yaml rendered as a dataset by the demo (empty to skip)
 dataset_resolution: 128
-stage1_preset: quick       # stage 1 on that dataset, then the mesh ('' skips both)
-stage1_set: [resolution_scale=1.0]
+decompose_preset: quick     # the decomposition of that dataset: stage 1, mesh, stages 2 and 3 ("" skips it)
+decompose_set: []
 mesh_resolution: 192

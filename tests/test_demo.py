@@ -6,9 +6,10 @@ from lgs_mi.demo import DemoConfig, run_demo
 def test_demo_runs_end_to_end_and_reports(tmp_path):
     cfg = DemoConfig(surfels=3000, views=2, resolution=64, validation_seeds=1, fit_surfels=1500, fit_views=2,
                      fit_resolution=64, fit_iterations=15, dataset_scene="tiny", dataset_resolution=48,
-                     stage1_set=["iterations=30", "eval_every=30", "checkpoint_every=30", "surfels=2500",
-                                 "densify.max_surfels=4000", "resolution_scale=1.0", "eval_views=3",
-                                 "grid_resolution=48"], mesh_resolution=96)
+                     decompose_set=[f"{st}.{k}" for st in ("stage1", "stage2", "stage3") for k in
+                                    ("iterations=20", "eval_every=20", "checkpoint_every=20", "surfels=2000",
+                                     "eval_views=2", "grid_resolution=48", "guidance.prior=none")],
+                     mesh_resolution=96)
     s = run_demo(tmp_path, cfg, progress=None)
     assert s["validation"]["pass"]
     assert s["fit"]["psnr"][-1] > s["fit"]["psnr"][0] + 3.0, s["fit"]["psnr"]
@@ -18,8 +19,11 @@ def test_demo_runs_end_to_end_and_reports(tmp_path):
     assert s["dataset"]["check_ok"] and s["dataset"]["checks"] == {"shorts_body_penetrations": 0,
                                                                 "tshirt_body_penetrations": 0}
     assert json.loads((tmp_path / "summary.json").read_text())["pass"] is True
-    assert s["stage1"]["iterations"] == 30 and "chamfer_mm" in s["mesh"] and s["mesh"]["garment_faces"] > 0
-    assert "Mesh and garment extraction" in html and "stage1/canonical.png" in html
+    assert s["stage1"]["iterations"] == 20 and "chamfer_mm" in s["mesh"] and s["mesh"]["garment_faces"] > 0
+    assert "Mesh and garment extraction" in html and "decompose/stage1/canonical.png" in html
+    assert "Decomposition: inner and outer layer" in html and "decompose/eval/layers_" in html
+    assert 0 < s["decompose"]["layers"]["outer_iou"] <= 1
     for f in ("views/view_01_labels.png", "fit/curve.png", "humanoid_body.ply", "validation_renderer.json",
-              "stage1/report.html", "stage1/mesh/posed.ply", "stage1/mesh/view_0.png"):
+              "decompose/stage1/report.html", "decompose/stage1/mesh/posed.ply", "decompose/stage1/mesh/view_0.png",
+              "decompose/report.html", "decompose/layers/composite_posed.ply"):
         assert (tmp_path / f).is_file(), f
