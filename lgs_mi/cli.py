@@ -441,7 +441,7 @@ def _cmd_decompose(args) -> int:
 
 
 def _cmd_mesh(args) -> int:
-    from .mesh.run import run_mesh
+    from .pipeline.mesh import run_mesh
     m = run_mesh(args.run, args.resolution, args.threshold)
     extra = (f"; Chamfer {m['chamfer_mm']:.1f} mm, F@5mm {m['fscore_5mm']:.3f}, F@10mm {m['fscore_10mm']:.3f}, "
              f"garment IoU {m['garment_iou']:.3f}") if "chamfer_mm" in m else ""

@@ -259,28 +259,17 @@ def _demo_decompose(cfg, out: Path, rep, progress):
 
 
 def _mesh_pictures(mesh_dir: Path) -> list:
+    """The posed stage-1 mesh (grey) with its voted garment faces (green), front / side / back."""
     import trimesh
 
-    from .dataset.mitsuba_gt import GTScene
-    from .render import Camera
-    from .report import save_png
-    from .scan.mesh import TexturedMesh
+    from .mesh.pictures import mesh_pictures
     m = trimesh.load(mesh_dir / "posed.ply", process=False)
     g = trimesh.load(mesh_dir / "garment_posed.ply", process=False)
-    v = np.asarray(m.vertices)
-    meshes = [TexturedMesh("m", v, np.asarray(m.faces), 1, vertex_colors=np.full(v.shape, 0.6))]
+    parts = [(np.asarray(m.vertices), np.asarray(m.faces), [0.6, 0.6, 0.6])]
     if len(g.faces):
-        gv = np.asarray(g.vertices) + 0.002 * np.asarray(g.vertex_normals)
-        meshes.append(TexturedMesh("g", gv, np.asarray(g.faces), 2, vertex_colors=np.tile([0.1, 0.6, 0.15], (len(gv), 1))))
-    sc = GTScene(meshes)
-    c = v.mean(0)
-    paths = []
-    for i, e in enumerate(([0, -3.2, 0.4], [3.2, -0.6, 0.4], [0, 3.2, 0.4])):
-        cam = Camera.look_at(c + np.array(e), c, width=240, height=300, fov_y_deg=40)
-        p = mesh_dir / f"view_{i}.png"
-        save_png(p, np.clip(sc.render(cam).rgb, 0, 1) ** (1 / 2.2))
-        paths.append(p)
-    return paths
+        parts.append((np.asarray(g.vertices) + 0.002 * np.asarray(g.vertex_normals), np.asarray(g.faces),
+                      [0.1, 0.6, 0.15]))
+    return mesh_pictures(parts, mesh_dir, "view")
 
 
 def smoke_fit(cfg: DemoConfig, out: Path) -> dict:

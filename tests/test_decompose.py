@@ -2,24 +2,11 @@
 masks, the captions, each stage learning, resuming bit-exact and keeping its constraints, and the whole
 decomposition with its outputs, resume and refusals."""
 import json
-from pathlib import Path
 
 import drjit as dr
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def tiny_dataset(tmp_path_factory):
-    from lgs_mi.dataset.rig import RigConfig
-    from lgs_mi.dataset.writer import write_dataset
-    from lgs_mi.scan.layered import build_scan, load_spec
-    out = tmp_path_factory.mktemp("data") / "tiny"
-    scan = build_scan(load_spec(ROOT / "scenes" / "tiny.yaml"), texture_size=256)
-    write_dataset(scan, out, RigConfig(resolution=48, elevations_deg=(0.0, 20.0), azimuths=6), progress=False)
-    return out
 
 
 def _overrides(iterations=16):
@@ -82,6 +69,28 @@ def test_segmentation_matches_a_torch_reference_value_and_gradient():
     assert np.all(g[..., 2] == 0)          # the dummy channel takes no gradient
     with pytest.raises(ValueError, match="mask body"):
         segmentation(t, mi.TensorXf(np.zeros((H, W + 1, 1), np.float32)), *[mi.TensorXf(m) for m in masks[1:]])
+
+
+def test_hidden_coverage_matches_a_torch_reference_value_and_gradient():
+    import mitsuba as mi
+    import torch
+
+    from lgs_mi.losses import hidden_coverage
+    rng = np.random.default_rng(4)
+    H, W, L = 6, 5, 3
+    lab = rng.random((H, W, L)).astype(np.float32)
+    m = (rng.random((H, W, 1)) < 0.4).astype(np.float32)
+    t = mi.TensorXf(lab)
+    dr.enable_grad(t)
+    val = hidden_coverage(t, mi.TensorXf(m))
+    dr.backward(val)
+    x = torch.tensor(lab, dtype=torch.float64, requires_grad=True)
+    mm = torch.tensor(m, dtype=torch.float64)[..., 0]
+    ref = ((1 - x[..., 0]) * mm).sum() / mm.sum()
+    ref.backward()
+    assert abs(float(val[0]) - ref.item()) < 1e-6
+    np.testing.assert_allclose(dr.grad(t).numpy(), x.grad.numpy(), atol=1e-7)
+    assert np.all(dr.grad(t).numpy()[..., 1:] == 0)
 
 
 def test_view_masks_cut_the_dilated_garment_out_of_the_body():
@@ -188,6 +197,7 @@ def test_stage_learns_and_resumes_bit_exact(decomposed, tiny_dataset, tmp_path, 
     np.testing.assert_array_equal(c.params["means"].numpy(), a.params["means"].numpy())
     terms = set(a.history[-1])
     assert {"l1", "dssim", "segmentation", "distortion", "normal", "dummy_distortion"} <= terms
+    assert ("hidden_coverage" in terms) == (stage == "stage2") and ("dummy_normal" in terms) == (stage == "stage3")
     l1 = [h["l1"] for h in a.history]
     assert np.mean(l1[-4:]) < np.mean(l1[:4])
     # the frozen layer did not move: the trainer steps only the stage's own parameters

@@ -10,18 +10,6 @@ import mitsuba as mi
 from lgs_mi.train.config import stage1_config
 from lgs_mi.train.optim import Adam, exp_schedule
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def tiny_dataset(tmp_path_factory):
-    from lgs_mi.dataset.writer import write_dataset
-    from lgs_mi.dataset.rig import RigConfig
-    from lgs_mi.scan.layered import build_scan, load_spec
-    out = tmp_path_factory.mktemp("data") / "tiny"
-    scan = build_scan(load_spec(ROOT / "scenes" / "tiny.yaml"), texture_size=256)
-    write_dataset(scan, out, RigConfig(resolution=48, elevations_deg=(0.0, 20.0), azimuths=6), progress=False)
-    return out
 
 
 def _cfg(**kw):
@@ -125,7 +113,7 @@ def test_bad_inputs(tiny_dataset, tmp_path):
 def test_mesh_of_a_run_and_its_evaluation(tiny_dataset, tmp_path):
     import trimesh
     from lgs_mi.mesh.evaluate import geometry_metrics
-    from lgs_mi.mesh.run import run_mesh
+    from lgs_mi.pipeline.mesh import run_mesh
     from lgs_mi.train.stages.whole import run_stage1
     run_stage1(tiny_dataset, tmp_path / "run", _cfg(iterations=30, eval_every=30, **{"lr.sh": 0.02}), progress=False)
     m = run_mesh(tmp_path / "run", resolution=96, progress=lambda *a: None)

@@ -143,6 +143,12 @@ class Poser:
         rest = self._apply(self._inverse_affine(Acan), mi.Vector3f(x), 1.0)
         return mi.Point3f(self._apply(Aobs, rest, 1.0)), (Acan, Aobs)
 
+    def pose_numpy(self, v: np.ndarray) -> np.ndarray:
+        """Canonical points (V,3) → observed points (V,3), numpy in and out."""
+        import mitsuba as mi
+        y, _ = self.pose_points(mi.Point3f(*[mi.Float(np.asarray(v)[:, i].astype(np.float32)) for i in range(3)]))
+        return np.stack([np.asarray(c, np.float64) for c in (y.x, y.y, y.z)], 1)
+
     def pose_cloud(self, cloud):
         """A SurfelCloud in canonical space → the same surfels in the observed pose (new tensors, differentiable)."""
         import drjit as dr

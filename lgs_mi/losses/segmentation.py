@@ -30,3 +30,15 @@ def segmentation(labels, body, garment, background):
     mb, mg, mo = body.array, garment.array, background.array
     per_pixel = mb * (dr.abs(l0 - 1.0) + dr.abs(l1)) + mg * (dr.abs(l0) + dr.abs(l1 - 1.0)) + mo * (dr.abs(l0) + dr.abs(l1))
     return dr.mean(0.5 * per_pixel)
+
+
+def hidden_coverage(labels, mask):
+    """Mean over ``mask`` of (1 − l_0), l_0 the first (inner) label channel of a render: the inner layer covers
+    those pixels (stage 2, inside the garment mask, on the inner ∪ dummy render)."""
+    H, W, L = labels.shape
+    if tuple(mask.shape) != (H, W, 1):
+        raise ValueError(f"hidden_coverage: mask must have shape ({H}, {W}, 1), got {tuple(mask.shape)}")
+    j = dr.arange(mi.UInt32, H * W)
+    l0 = dr.gather(mi.Float, labels.array, j * L)
+    m = mask.array
+    return dr.sum(m * (1.0 - l0)) / dr.maximum(dr.sum(m), 1e-12)

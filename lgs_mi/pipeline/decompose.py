@@ -68,7 +68,7 @@ def _finished(d: Path) -> bool:
 def run_decompose(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False, progress=print,
                   bars: bool = True) -> dict:
     """Run (or resume) the decomposition; ``progress`` takes one line per step, ``bars`` shows training bars."""
-    from ..mesh.run import run_mesh
+    from .mesh import run_mesh
     from ..report import write_json
     from ..train.data import load_dataset
     from ..train.stages.inner import Stage2

@@ -87,7 +87,6 @@ def write_layers(data, run: Path, cfg, progress=print) -> dict:
     import trimesh
 
     from ..mesh.tsdf import extract_mesh
-    from ..report import HtmlReport
     from ..surfels import SurfelCloud
     from ..train.context import SubjectContext
     from ..train.evaluate import evaluate_composite, evaluate_layers
@@ -114,10 +113,16 @@ def write_layers(data, run: Path, cfg, progress=print) -> dict:
     layers = evaluate_layers(ctx, inner, outer, ev, prefix="layers_")
     coarse_p = run / "stage1" / "mesh" / "inner_surfels.ply"
     coarse = evaluate_layers(ctx, SurfelCloud.load_ply(coarse_p).with_layer(INNER)) if coarse_p.is_file() else {}
+    # stage 2 alone: the inner layer with the coarse garment it was trained beside (the ablation "without stage 3")
+    coarse_outer = SurfelCloud.load_ply(run / "stage1" / "mesh" / "garment_surfels.ply").with_layer(OUTER)
+    s2_comp = evaluate_composite(ctx, [inner, coarse_outer])
+    s2_outer = evaluate_layers(ctx, inner, coarse_outer).get("mean", {})
     s1 = json.loads((run / "stage1" / "metrics.json").read_text())
     metrics = {"views": len(ctx.test), "composite": composite["mean"], "layers": layers.get("mean", {}),
                "layer_views": layers.get("views", 0), "stage1_composite": s1["final"]["mean"],
                "stage1_coarse_inner": coarse.get("mean", {}),
+               "stage2_only": {"composite": s2_comp["mean"],
+                               "outer": {k: v for k, v in s2_outer.items() if k.startswith("outer_")}},
                "surfels": {"inner": len(inner), "outer": len(outer)}}
     gt = _gt_canonical(data)
     if gt is not None:
@@ -127,6 +132,9 @@ def write_layers(data, run: Path, cfg, progress=print) -> dict:
         metrics["body_under_garment_stage1_mesh"] = surface_errors(np.asarray(s1_mesh.vertices),
                                                                    np.asarray(s1_mesh.faces), gt)
         metrics["outer_to_gt_garment"] = outer_distance(np.asarray(outer.means.numpy(), np.float64), gt)
+    from ..mesh.pictures import mesh_pictures
+    mesh_pictures([(*meshes["inner"], [0.6, 0.6, 0.6])], out, "inner_mesh")
+    mesh_pictures([(*meshes["inner"], [0.6, 0.6, 0.6]), (*meshes["outer"], [0.1, 0.6, 0.15])], out, "layers_mesh")
     _report(run, data, metrics, layers)
     return metrics
 
@@ -139,6 +147,7 @@ def _report(run: Path, data: Path, m: dict, layers: dict) -> None:
     from ..report import HtmlReport
     rep = HtmlReport(f"lgs-mi decompose: {data.name}")
     c, s1, L, cz = m["composite"], m["stage1_composite"], m["layers"], m["stage1_coarse_inner"]
+    s2c, s2o = m["stage2_only"]["composite"], m["stage2_only"]["outer"]
     rep.p(f"Held-out views: {m['views']} (layer renders on {m['layer_views']}). Inner layer {m['surfels']['inner']} "
           f"surfels, outer layer {m['surfels']['outer']} surfels.")
     rows = [["recomposition (inner + outer) vs GT image", _fmt(c, "psnr"), _fmt(c, "psnr_masked"),
@@ -152,7 +161,11 @@ def _report(run: Path, data: Path, m: dict, layers: dict) -> None:
             ["stage-1 coarse inner, garment-hidden region", "", _fmt(cz, "inner_psnr_hidden"), "",
              _fmt(cz, "inner_ssim_hidden", nd=4)],
             ["outer alone vs gt/garment", _fmt(L, "outer_psnr"), f"IoU {_fmt(L, 'outer_iou', nd=3)}",
-             _fmt(L, "outer_ssim", nd=4), ""]]
+             _fmt(L, "outer_ssim", nd=4), ""],
+            ["stage 2 alone: recomposition with the coarse garment", _fmt(s2c, "psnr"), _fmt(s2c, "psnr_masked"),
+             _fmt(s2c, "ssim", nd=4), _fmt(s2c, "ssim_masked", nd=4)],
+            ["stage 2 alone: coarse garment vs gt/garment", _fmt(s2o, "outer_psnr"),
+             f"IoU {_fmt(s2o, 'outer_iou', nd=3)}", _fmt(s2o, "outer_ssim", nd=4), ""]]
     rep.table(["", "PSNR (dB)", "PSNR masked / region", "SSIM", "SSIM masked / region"], rows)
     if "body_under_garment" in m:
         b, b1, o = m["body_under_garment"], m["body_under_garment_stage1_mesh"], m["outer_to_gt_garment"]
@@ -165,6 +178,8 @@ def _report(run: Path, data: Path, m: dict, layers: dict) -> None:
                     b1.get("points", "–")]])
         rep.p(f"Outer surfels to the GT garment mesh: median {_fmt(o, 'median_m', ' m', nd=4)}, 99th percentile "
               f"{_fmt(o, 'p99_m', ' m', nd=4)}, {_fmt(o, 'within_0.02_m', ' %', 100, 1)} within 0.02 m.")
+    rep.images(sorted((run / "layers").glob("inner_mesh_*.png")) + sorted((run / "layers").glob("layers_mesh_*.png")),
+               run, ["inner-layer mesh (canonical)"] * 3 + ["inner (grey) and outer (green) meshes"] * 3, width=200)
     rep.images([run / s / "loss.png" for s in ("stage1", "stage2", "stage3")], run,
                ["stage 1 loss", "stage 2 loss", "stage 3 loss"], width=360)
     for r in layers.get("per_view", []):

@@ -64,6 +64,10 @@ class RenderOutput:
         import drjit as dr
         return dr.width(self._max_weight)
 
+    def max_weights(self) -> np.ndarray:
+        """Per surfel (length N), the largest blending weight it had in any pixel of this render (forward only)."""
+        return np.asarray(self._max_weight.numpy())
+
     def surfel_stats(self) -> dict:
         """Per-surfel statistics for densification, valid after the backward pass (numpy arrays, length N).
 

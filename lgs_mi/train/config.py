@@ -92,11 +92,16 @@ class Stage2Config(StageConfig):
     """Stage 2, the inner layer (recipe §1.9): new inner surfels on the canonical body, the coarse garment frozen,
     a frozen dummy body guiding the occluded depth."""
     segmentation: float = 1.0          # L1 of the layer label image against the body / garment / background masks
-    init_colour: str = "nearest"       # 'nearest': each new surfel takes the colour of the nearest stage-1 surfel of
-                                       # its layer (coarse inner / coarse garment); 'grey' (the recipe: random)
+    init_colour: str = "grey"          # 'grey' (the recipe starts from random colours), or 'nearest': the colour of
+                                       # the nearest stage-1 surfel the training views saw as body / inner garment
+                                       # (under a t-shirt that is the trousers' navy at the waist: hidden-region
+                                       # PSNR 10.6 against 14.4 dB for grey after 300 iterations, docs/decomposition.md)
     dummy: bool = True                 # dummy-body guidance (the paper's ablation: false)
     dummy_surfels: int = 0             # opaque surfels on the canonical body; 0 = 2 × surfels
     dummy_distortion: float = 30000.0  # weight of the distortion of inner ∪ dummy inside the garment mask
+    hidden_coverage: float = 1.0       # mean over the garment mask of (1 − inner weight) in the inner ∪ dummy render:
+                                       # the inner layer covers the body where the garment hides it (not in the
+                                       # recipe; 0 turns it off)
     body_dilation_px: float = 13.0     # garment dilation cut out of the body mask, in pixels at 1024² (scaled)
     scale_clip: float = 0.02           # per-axis scale ceiling (m) after every step; 0 = none
 
@@ -106,7 +111,8 @@ class Stage3Config(StageConfig):
     """Stage 3, the outer layer (recipe §1.10): outer surfels re-sampled on the coarse garment mesh, the inner
     layer frozen, frozen dummy garment surfels, the scale constraint and distance pruning to the garment mesh."""
     segmentation: float = 1.0
-    init_colour: str = "nearest"       # as stage 2's, from the coarse garment surfels
+    init_colour: str = "nearest"       # as stage 2's, from the coarse garment surfels seen as garment (the garment is
+                                       # seen, so its nearest colour is its own)
     dummy: bool = True                 # dummy-garment guidance
     dummy_surfels: int = 0             # opaque surfels on the garment mesh; 0 = 2 × surfels
     dummy_distortion: float = 30000.0  # distortion of outer ∪ dummy over the whole image

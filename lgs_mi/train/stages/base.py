@@ -138,9 +138,30 @@ def sample_on_mesh(vertices, faces, n: int, rng, init_sigma: float, opacity: flo
             "sh": f32(sh)}
 
 
-def nearest_colours(params: dict, source_ply, mode: str) -> dict:
+def surfels_seen_as(ctx, cloud, views, labels, min_weight: float = 0.1) -> np.ndarray:
+    """Which surfels of a canonical cloud the training images coloured as one of ``labels``: in at least half of the
+    ``views`` where a surfel reaches blending weight ``min_weight`` (exact renders, observed pose), the label mask
+    at its projected centre is in ``labels``."""
+    import drjit as dr
+
+    x = ctx.poser.pose_numpy(np.asarray(cloud.means.numpy(), np.float64))
+    seen, agree = np.zeros(len(cloud)), np.zeros(len(cloud))
+    with dr.suspend_grad():
+        for v in views:
+            vis = ctx.render(cloud, v.camera, (1.0, 1.0, 1.0), exact=True).max_weights() >= min_weight
+            uv, z = v.camera.project(x)
+            px = np.clip(np.floor(np.nan_to_num(uv)).astype(int), 0, [v.camera.width - 1, v.camera.height - 1])
+            lab = v.labels[px[:, 1], px[:, 0]]
+            seen += vis
+            agree += vis & np.isin(lab, labels) & (z > 0)
+    return (seen > 0) & (agree >= 0.5 * seen)
+
+
+def nearest_colours(params: dict, ctx, source_ply, labels, mode: str, every: int = 3) -> dict:
     """``mode='nearest'``: the SH of each surfel ← that of the nearest surfel of ``source_ply`` (an earlier stage's
-    layer, canonical space); ``'grey'`` or a missing file: unchanged."""
+    layer, canonical space) that the training images coloured as one of ``labels`` (``surfels_seen_as``, one of
+    every ``every``-th training view), so surfels no camera saw start from the colour of the closest surface of
+    their layer that one did; ``'grey'`` or a missing file: unchanged."""
     from pathlib import Path
     if mode not in ("nearest", "grey"):
         raise ValueError(f"init_colour: {mode!r} is not 'nearest' or 'grey'")
@@ -149,13 +170,16 @@ def nearest_colours(params: dict, source_ply, mode: str) -> dict:
     import mitsuba as mi
     from scipy.spatial import cKDTree
 
-    from ...ply import read_surfel_ply
-    src = read_surfel_ply(source_ply)
-    x = np.asarray(params["means"].numpy(), np.float64)
-    _, idx = cKDTree(src["means"]).query(x)
+    from ...surfels import SurfelCloud
+    src = SurfelCloud.load_ply(source_ply)
+    ok = surfels_seen_as(ctx, src, ctx.train[::every], labels)
+    if not ok.any():
+        return params
+    means, sh_src = np.asarray(src.means.numpy(), np.float64)[ok], np.asarray(src.sh.numpy())[ok]
+    _, idx = cKDTree(means).query(np.asarray(params["means"].numpy(), np.float64))
     sh = np.asarray(params["sh"].numpy()).copy()
-    k = min(sh.shape[1], src["sh"].shape[1])
-    sh[:, :k] = src["sh"][idx, :k]
+    k = min(sh.shape[1], sh_src.shape[1])
+    sh[:, :k] = sh_src[idx, :k]
     out = dict(params)
     out["sh"] = mi.TensorXf(np.ascontiguousarray(sh, np.float32))
     return out

@@ -53,7 +53,9 @@ def view_masks(labels: np.ndarray, dilation_px_at_1024: float = 0.0) -> ViewMask
 
 class LayerStage(Stage):
     fits = "body"           # which mask the trainable layer's photometric term covers: 'body' or 'garment'
+    layer_name = "inner"    # the trained layer: its PLYs are {layer_name}_{canonical,posed}.ply
     body_dilation_px = 0.0
+    prompt = ""
 
     def __init__(self, ctx, cfg, partner, dummy):
         super().__init__(ctx, cfg)
@@ -95,6 +97,15 @@ class LayerStage(Stage):
         terms.update(self.sds_terms(it, lambda cam, b, pose: ctx.render(clouds, cam, b, pose=pose)))
         out.stats_small = self.stats_small(out)
         return out, terms
+
+    def outputs(self, params, layers, run) -> None:
+        cloud = self.cloud(params, layers)
+        cloud.save_ply(run / f"{self.layer_name}_canonical.ply")
+        self.ctx.poser.pose_cloud(cloud).save_ply(run / f"{self.layer_name}_posed.ply")
+
+    def extra_metrics(self) -> dict:
+        return {"prompt": self.prompt, "dummy_surfels": 0 if self.dummy is None else len(self.dummy),
+                "partner_surfels": len(self.partner)}
 
     def evaluate(self, params, layers, out_dir=None) -> dict:
         from ..evaluate import evaluate_composite

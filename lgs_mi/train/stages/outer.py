@@ -38,6 +38,7 @@ def load_garment_mesh(stage1_dir):
 class Stage3(LayerStage):
     name = "stage3"
     fits = "garment"
+    layer_name = "outer"
 
     def __init__(self, data_dir, cfg, stage1_dir, stage2_dir):
         from scipy.spatial import cKDTree
@@ -70,7 +71,7 @@ class Stage3(LayerStage):
         n = int(self.cfg.surfels)
         params = sample_on_mesh(self.garment_v, self.garment_f, n, rng, self.cfg.init_sigma, self.cfg.init_opacity,
                                 self.cfg.sh_degree)
-        params = nearest_colours(params, self.colour_source, self.cfg.init_colour)
+        params = nearest_colours(params, self.ctx, self.colour_source, (2,), self.cfg.init_colour)
         self.strategy.reset_stats(n)
         return params, np.full(n, OUTER, np.int64)
 
@@ -101,16 +102,7 @@ class Stage3(LayerStage):
                 return select_rows(params, layers, keep, optim, self.strategy)
         return params, layers, {}
 
-    def outputs(self, params, layers, run) -> None:
-        outer = self.cloud(params, layers)
-        outer.save_ply(run / "outer_canonical.ply")
-        self.ctx.poser.pose_cloud(outer).save_ply(run / "outer_posed.ply")
-
-    def extra_metrics(self) -> dict:
-        return {"prompt": self.prompt, "dummy_surfels": 0 if self.dummy is None else len(self.dummy),
-                "inner_surfels": len(self.partner)}
-
     def report(self, rep, final, run, metrics) -> None:
-        rep.p(f"Outer layer over the frozen inner layer ({metrics['inner_surfels']} surfels); dummy garment: "
+        rep.p(f"Outer layer over the frozen inner layer ({metrics['partner_surfels']} surfels); dummy garment: "
               f"{metrics['dummy_surfels'] or 'off'} surfels; scale clip {self.cfg.scale_clip or 'none'}; SDS prompt: "
               f"“{self.prompt or 'default'}”.")

@@ -14,9 +14,9 @@ def run_mesh(run_dir, resolution: int = 256, threshold: float = 0.015, progress=
     from ..train.checkpoint import cloud_from_run, load_run
     from ..train.config import restore_config, stage_config
     from ..train.context import SubjectContext
-    from .evaluate import garment_iou, geometry_metrics, load_gt_scan
-    from .garment import surfels_near, vote_garment
-    from .tsdf import extract_mesh
+    from ..mesh.evaluate import garment_iou, geometry_metrics, load_gt_scan
+    from ..mesh.garment import surfels_near, vote_garment
+    from ..mesh.tsdf import extract_mesh
     run = Path(run_dir)
     info = load_run(run)
     if info["stage"] != "stage1":
@@ -27,7 +27,7 @@ def run_mesh(run_dir, resolution: int = 256, threshold: float = 0.015, progress=
     cloud = cloud_from_run(info)
     progress("  TSDF fusion of the canonical surfels ...")
     v, f, fusion = extract_mesh(cloud, resolution=resolution)
-    vp = pose_vertices(ctx.poser, v)
+    vp = ctx.poser.pose_numpy(v)
     out = run / "mesh"
     out.mkdir(exist_ok=True)
     trimesh.Trimesh(v, f, process=False).export(out / "canonical.ply")
@@ -55,9 +55,3 @@ def run_mesh(run_dir, resolution: int = 256, threshold: float = 0.015, progress=
     write_json(out / "mesh_metrics.json", metrics)
     return metrics
 
-
-def pose_vertices(poser, v: np.ndarray) -> np.ndarray:
-    """Canonical vertices (V,3) posed by a Poser (numpy in, numpy out)."""
-    import mitsuba as mi
-    y, _ = poser.pose_points(mi.Point3f(*[mi.Float(v[:, i].astype(np.float32)) for i in range(3)]))
-    return np.stack([np.asarray(c, np.float64) for c in (y.x, y.y, y.z)], 1)
