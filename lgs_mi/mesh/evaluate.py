@@ -50,9 +50,10 @@ def garment_iou(v, f, garment_faces, gt_v, gt_f, gt_labels, garment_label: int =
     return float(inter / max(union, 1e-12))
 
 
-def load_gt_scan(dataset: Path):
+def load_gt_scan(dataset: Path, pose: str = "posed"):
+    """(vertices, faces, face labels) of the dataset's GT scan in the ``'posed'`` or ``'canonical'`` pose, or None."""
     import trimesh
-    p = Path(dataset) / "gt" / "meshes" / "posed" / "scan.ply"
+    p = Path(dataset) / "gt" / "meshes" / pose / "scan.ply"
     if not p.is_file():
         return None
     m = trimesh.load(p, process=False)

@@ -22,29 +22,16 @@ import numpy as np
 COVER_DISTANCE = 0.08   # m: a GT inner point counts as under the garment if its normal ray meets it this close
 
 
-def _gt_canonical(data: Path):
-    import trimesh
-    p = data / "gt" / "meshes" / "canonical" / "scan.ply"
-    if not p.is_file():
-        return None
-    m = trimesh.load(p, process=False)
-    lab = np.load(p.with_suffix(".labels.npz"))["face_labels"]
-    return np.asarray(m.vertices), np.asarray(m.faces), lab
-
-
 def _ray_hits(vertices, faces, origins, directions, tmax: float) -> np.ndarray:
-    """Whether rays meet the mesh within ``tmax`` (Mitsuba ray casting)."""
+    """Whether rays meet the mesh within ``tmax`` (Mitsuba ray casting, as the garment vote's ``face_ids``)."""
     import drjit as dr
     import mitsuba as mi
-    mesh = mi.Mesh("m", len(vertices), len(faces), has_vertex_normals=False, has_vertex_texcoords=False)
-    p = mi.traverse(mesh)
-    p["vertex_positions"] = mi.Float(np.ascontiguousarray(vertices, np.float32).ravel())
-    p["faces"] = mi.UInt32(np.ascontiguousarray(faces, np.uint32).ravel())
-    p.update()
-    scene = mi.load_dict({"type": "scene", "m": mesh})
-    o = mi.Point3f(*[mi.Float(np.ascontiguousarray(origins[:, i], np.float32)) for i in range(3)])
-    d = mi.Vector3f(*[mi.Float(np.ascontiguousarray(directions[:, i], np.float32)) for i in range(3)])
-    ray = mi.Ray3f(o, d)
+
+    from ..dataset.mitsuba_gt import GTScene
+    from ..scan.mesh import TexturedMesh
+    scene = GTScene([TexturedMesh("m", vertices, faces, 2, vertex_colors=np.zeros_like(vertices))]).scene
+    f32 = lambda a, i: mi.Float(np.ascontiguousarray(a[:, i], np.float32))
+    ray = mi.Ray3f(mi.Point3f(*[f32(origins, i) for i in range(3)]), mi.Vector3f(*[f32(directions, i) for i in range(3)]))
     ray.maxt = mi.Float(tmax)
     hit = scene.ray_test(ray)
     dr.eval(hit)
@@ -124,7 +111,8 @@ def write_layers(data, run: Path, cfg, progress=print) -> dict:
                "stage2_only": {"composite": s2_comp["mean"],
                                "outer": {k: v for k, v in s2_outer.items() if k.startswith("outer_")}},
                "surfels": {"inner": len(inner), "outer": len(outer)}}
-    gt = _gt_canonical(data)
+    from ..mesh.evaluate import load_gt_scan
+    gt = load_gt_scan(data, "canonical")
     if gt is not None:
         progress("  surface errors against the GT canonical layers")
         metrics["body_under_garment"] = surface_errors(*meshes["inner"], gt)

@@ -163,8 +163,6 @@ def nearest_colours(params: dict, ctx, source_ply, labels, mode: str, every: int
     every ``every``-th training view), so surfels no camera saw start from the colour of the closest surface of
     their layer that one did; ``'grey'`` or a missing file: unchanged."""
     from pathlib import Path
-    if mode not in ("nearest", "grey"):
-        raise ValueError(f"init_colour: {mode!r} is not 'nearest' or 'grey'")
     if mode == "grey" or not Path(source_ply).is_file():
         return params
     import mitsuba as mi
@@ -222,13 +220,3 @@ def select_rows(params: dict, layers: np.ndarray, keep: np.ndarray, optim, strat
     strategy.reset_stats(len(idx))
     return out, np.asarray(layers)[idx], {"pruned_far": int((~keep).sum()), "surfels": int(len(idx))}
 
-
-def frozen(cloud):
-    """A detached copy of a cloud: it renders, it takes no gradient."""
-    import drjit as dr
-    import mitsuba as mi
-
-    from ...surfels import SurfelCloud
-    t = lambda x: mi.TensorXf(dr.detach(x))
-    return SurfelCloud(t(cloud.means), t(cloud.quats), t(cloud.log_scales), t(cloud.opacity_logits), t(cloud.sh),
-                       cloud.layers)

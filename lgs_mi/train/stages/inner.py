@@ -22,10 +22,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from ..context import SubjectContext
-from .base import INNER, OUTER, clip_scales, dummy_cloud, frozen, nearest_colours, sample_on_mesh
+from .base import OUTER, clip_scales
 from .layered import LayerStage
 
 
@@ -33,6 +31,8 @@ class Stage2(LayerStage):
     name = "stage2"
     fits = "body"
     layer_name = "inner"
+    colour_labels = (1, 3)
+    dummy_seed = 2
 
     def __init__(self, data_dir, cfg, stage1_dir):
         from ...surfels import SurfelCloud
@@ -40,31 +40,12 @@ class Stage2(LayerStage):
         garment = Path(stage1_dir) / "mesh" / "garment_surfels.ply"
         if not garment.is_file():
             raise ValueError(f"{garment}: missing; stage 2 needs the coarse garment of 'lgs-mi mesh {stage1_dir}'")
-        outer = frozen(SurfelCloud.load_ply(garment).with_layer(OUTER))
-        dummy = None
-        if cfg.dummy:
-            n = int(cfg.dummy_surfels or 2 * cfg.surfels)
-            dummy = dummy_cloud(ctx.can.vertices, ctx.can.faces, n, np.random.default_rng([cfg.seed, 2]),
-                                cfg.init_sigma, cfg.sh_degree)
-        super().__init__(ctx, cfg, outer, dummy)
         self.body_dilation_px = cfg.body_dilation_px
-        self.colour_source = Path(stage1_dir) / "mesh" / "inner_surfels.ply"
-        self.prompt = ctx.caption("inner")
-        if cfg.guidance.validate().prior != "none":
-            from ...guidance.hook import make_prior
-            self.attach_guidance(make_prior(cfg.guidance), "inner", self.prompt)
-
-    def init_params(self, rng):
-        n = int(self.cfg.surfels)
-        params = sample_on_mesh(self.ctx.can.vertices, self.ctx.can.faces, n, rng, self.cfg.init_sigma,
-                                self.cfg.init_opacity, self.cfg.sh_degree)
-        params = nearest_colours(params, self.ctx, self.colour_source, (1, 3), self.cfg.init_colour)
-        self.strategy.reset_stats(n)
-        return params, np.full(n, INNER, np.int64)
+        super().__init__(ctx, cfg, SurfelCloud.load_ply(garment).with_layer(OUTER), (ctx.can.vertices, ctx.can.faces),
+                         Path(stage1_dir) / "mesh" / "inner_surfels.ply")
 
     def dummy_terms(self, it, mine, view, bg, M) -> dict:
-        from ...losses import depth_distortion
-        from ...losses import hidden_coverage
+        from ...losses import depth_distortion, hidden_coverage
         c = self.cfg
         od = self.ctx.render([mine, self.dummy], view.camera, bg, num_labels=3)
         terms = {"dummy_distortion": (c.dummy_distortion * M.garment_fraction)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .base import Stage
+from .base import INNER, OUTER, Stage, dummy_cloud, nearest_colours, sample_on_mesh
 
 LABEL_OUTER = 2
 
@@ -53,15 +53,37 @@ def view_masks(labels: np.ndarray, dilation_px_at_1024: float = 0.0) -> ViewMask
 
 class LayerStage(Stage):
     fits = "body"           # which mask the trainable layer's photometric term covers: 'body' or 'garment'
-    layer_name = "inner"    # the trained layer: its PLYs are {layer_name}_{canonical,posed}.ply
+    layer_name = "inner"    # the trained layer ('inner' or 'outer'): its label, SDS prompt and PLY names
+    colour_labels = (1, 3)  # dataset labels whose seen colours ``init_colour='nearest'`` copies
+    dummy_seed = 2          # the dummy layer's draw: np.random.default_rng([cfg.seed, dummy_seed])
     body_dilation_px = 0.0
-    prompt = ""
 
-    def __init__(self, ctx, cfg, partner, dummy):
+    def __init__(self, ctx, cfg, partner, surface, colour_source):
+        """``partner``: the frozen other layer (a SurfelCloud loaded from the previous stage, so it takes no
+        gradient); ``surface``: (vertices, faces) of the canonical mesh the trainable and the dummy surfels are
+        sampled on; ``colour_source``: the stage-1 surfel PLY ``init_colour='nearest'`` reads."""
         super().__init__(ctx, cfg)
-        self.partner = partner  # frozen SurfelCloud (the other layer)
-        self.dummy = dummy      # frozen dummy SurfelCloud, or None (ablation)
+        self.partner = partner
+        self.surface = surface
+        self.colour_source = colour_source
+        self.layer = INNER if self.layer_name == "inner" else OUTER
+        self.dummy = None       # frozen dummy SurfelCloud, or None (ablation)
+        if cfg.dummy:
+            n = int(cfg.dummy_surfels or 2 * cfg.surfels)
+            self.dummy = dummy_cloud(*surface, n, np.random.default_rng([cfg.seed, self.dummy_seed]), cfg.init_sigma,
+                                     cfg.sh_degree)
         self._masks: dict = {}
+        self.prompt = ctx.caption(self.layer_name)
+        if cfg.guidance.validate().prior != "none":
+            from ...guidance.hook import make_prior
+            self.attach_guidance(make_prior(cfg.guidance), self.layer_name, self.prompt)
+
+    def init_params(self, rng):
+        n = int(self.cfg.surfels)
+        params = sample_on_mesh(*self.surface, n, rng, self.cfg.init_sigma, self.cfg.init_opacity, self.cfg.sh_degree)
+        params = nearest_colours(params, self.ctx, self.colour_source, self.colour_labels, self.cfg.init_colour)
+        self.strategy.reset_stats(n)
+        return params, np.full(n, self.layer, np.int64)
 
     def masks(self, view) -> ViewMasks:
         if view.name not in self._masks:

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..context import SubjectContext
-from .base import INNER, OUTER, clip_scales, dummy_cloud, frozen, nearest_colours, sample_on_mesh, select_rows
+from .base import INNER, clip_scales, select_rows
 from .layered import LayerStage
 
 
@@ -39,6 +39,8 @@ class Stage3(LayerStage):
     name = "stage3"
     fits = "garment"
     layer_name = "outer"
+    colour_labels = (2,)
+    dummy_seed = 3
 
     def __init__(self, data_dir, cfg, stage1_dir, stage2_dir):
         from scipy.spatial import cKDTree
@@ -49,31 +51,12 @@ class Stage3(LayerStage):
         inner_p = Path(stage2_dir) / "inner_canonical.ply"
         if not inner_p.is_file():
             raise ValueError(f"{inner_p}: missing; stage 3 needs a finished stage 2")
-        inner = frozen(SurfelCloud.load_ply(inner_p).with_layer(INNER))
-        self.garment_v, self.garment_f = load_garment_mesh(stage1_dir)
-        self.colour_source = Path(stage1_dir) / "mesh" / "garment_surfels.ply"
-        dummy = None
-        if cfg.dummy:
-            n = int(cfg.dummy_surfels or 2 * cfg.surfels)
-            dummy = dummy_cloud(self.garment_v, self.garment_f, n, np.random.default_rng([cfg.seed, 3]),
-                                cfg.init_sigma, cfg.sh_degree)
-        super().__init__(ctx, cfg, inner, dummy)
+        gv, gf = load_garment_mesh(stage1_dir)
+        super().__init__(ctx, cfg, SurfelCloud.load_ply(inner_p).with_layer(INNER), (gv, gf),
+                         Path(stage1_dir) / "mesh" / "garment_surfels.ply")
         # distance to the garment mesh: nearest of dense area samples (as LayerGS's garment extraction)
-        s, _ = trimesh.sample.sample_surface(trimesh.Trimesh(self.garment_v, self.garment_f, process=False), 200000,
-                                             seed=0)
+        s, _ = trimesh.sample.sample_surface(trimesh.Trimesh(gv, gf, process=False), 200000, seed=0)
         self._tree = cKDTree(s)
-        self.prompt = ctx.caption("outer")
-        if cfg.guidance.validate().prior != "none":
-            from ...guidance.hook import make_prior
-            self.attach_guidance(make_prior(cfg.guidance), "outer", self.prompt)
-
-    def init_params(self, rng):
-        n = int(self.cfg.surfels)
-        params = sample_on_mesh(self.garment_v, self.garment_f, n, rng, self.cfg.init_sigma, self.cfg.init_opacity,
-                                self.cfg.sh_degree)
-        params = nearest_colours(params, self.ctx, self.colour_source, (2,), self.cfg.init_colour)
-        self.strategy.reset_stats(n)
-        return params, np.full(n, OUTER, np.int64)
 
     def sds_clouds(self, mine) -> list:
         return [mine, self.partner]
