@@ -4,5 +4,5 @@ seed: 7
 subject: {phenotype: female, pose: a_pose, skin_tone: 0.4}
 garments:
   - kind: makehuman
-    path: ../shared/assets/makehuman_cc0/female_sportsuit01/female_sportsuit01.mhclo
+    path: assets/makehuman_cc0/female_sportsuit01/female_sportsuit01.mhclo
     layer: outer

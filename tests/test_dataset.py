@@ -143,7 +143,7 @@ def test_4d_dress_loader_maps_labels_and_axes(tmp_path):
         load_4d_dress(tmp_path / "Meshes_pkl" / "mesh-f00011.pkl")
 
 
-SHARED = ROOT.parent / "shared" / "assets" / "makehuman_cc0" / "female_sportsuit01"
+SHARED = ROOT / "scenes" / "assets" / "makehuman_cc0" / "female_sportsuit01"
 
 
 def test_mhclo_parse_and_fit_on_the_cc0_fixture():
