@@ -120,11 +120,13 @@ def run_torch_ratio(reps: int) -> dict:
     from lgs_mi.render import Camera, RenderOptions, render
     from lgs_mi.shapes import humanoid
     from lgs_mi.surfels import SurfelCloud
+    from lgs_mi_validation.contract import RefCamera
     from lgs_mi_validation.reference import render_reference
 
     cloud = SurfelCloud.concat(humanoid(2000))
     cam = Camera.look_at([0.0, -2.0, 1.0], [0, 0, 0.9], width=64, height=64, fov_y_deg=55)
     opts = RenderOptions(K=32, lowpass_extent=0.01)
+    ref_cam = RefCamera(cam.K, cam.w2c[:3, :3], cam.w2c[:3, 3], cam.width, cam.height)  # timing only
     d = cloud.to_numpy()
     P = {k: torch.tensor(d[k], dtype=torch.float32) for k in ("means", "quats", "log_scales", "opacity_logits", "sh")}
     tdr, tref = [], []
@@ -134,7 +136,7 @@ def run_torch_ratio(reps: int) -> dict:
         dr.eval(out.rgb.array, out.depth.array)
         t1 = _timer()
         with torch.no_grad():
-            r = render_reference(P, d["layers"], cam, K=32, lowpass_extent=0.01)
+            r = render_reference(P, d["layers"], ref_cam, K=32, lowpass_extent=0.01)
         t2 = time.perf_counter()
         if i:
             tdr.append(1e3 * (t1 - t0))

@@ -1,7 +1,8 @@
 """The ``lgs-mi`` command line.
 
   lgs-mi [--variant V] [--threads N] demo [-o DIR] [--quick] [--config YAML]
-  lgs-mi validate renderer [--json FILE] [--families F ...] [--seeds N]
+  lgs-mi validate renderer [--json FILE] [--families F ...] [--seeds N] [--mutants [NAME ...]] [--jobs N]
+  lgs-mi validate mitsuba [--scan DIR] [--surfels N] [--res N] [-o DIR] [--json FILE]
   lgs-mi validate guidance [--scene S] [--iterations N] [--weights W] [--clip DIR] [-o DIR]
   lgs-mi view SURFELS.ply [MORE.ply ...] -o OUT.png [--size W H] [--eye X Y Z] [--target X Y Z] [--fov DEG]
   lgs-mi dataset SCENE.yaml -o DIR [--res N] [--shading lit|albedo] [--force]   |   lgs-mi dataset --check DIR
@@ -45,6 +46,18 @@ def _parser() -> argparse.ArgumentParser:
     vr.add_argument("--json", help="write the full results as JSON")
     vr.add_argument("--families", nargs="+", help="scene families (default: all)")
     vr.add_argument("--seeds", type=int, default=3, help="seeds per family (default 3)")
+    vr.add_argument("--mutants", nargs="*", metavar="NAME",
+                    help="instead: plant each bug of validation/mutants.py (or those named) in a copy of lgs_mi and "
+                         "check that the cross-checks catch it (minutes)")
+    vr.add_argument("--jobs", type=int, default=2, help="mutants run at once (default 2)")
+    vm = vs.add_parser("mitsuba", help="our render of a surfel cloud sampled on a mesh vs Mitsuba's render of the "
+                                       "mesh through its own perspective sensor")
+    vm.add_argument("--scan", help="a layered scan folder (lgs-mi scan, or DATASET/gt/meshes/posed) instead of the "
+                                   "built-in mesh")
+    vm.add_argument("--surfels", type=int, default=30000)
+    vm.add_argument("--res", type=int, default=128, help="image size of the rig's cameras")
+    vm.add_argument("-o", "--out", default="runs/validate_mitsuba", help="folder for the side-by-side picture")
+    vm.add_argument("--json", help="write the results as JSON")
     vg = vs.add_parser("guidance", help="SDS inpainting check: hidden region of a GT inner layer, random colours vs "
                                         "nearest-visible fill vs SDS from the prior")
     vg.add_argument("--scene", default="male_tshirt_trousers", help="scene spec name in scenes/")
@@ -322,6 +335,28 @@ def _cmd_validate(args) -> int:
         print(f"wrote {args.out}/guidance_validation.png and .json")
         c = r["conditions"]
         return 0 if c["sds"]["psnr_hidden"] > c["random"]["psnr_hidden"] else 1
+    if args.what == "mitsuba":
+        from lgs_mi_validation import mitsuba_check as mc
+        meshes, source = None, "built-in mesh"
+        if args.scan:
+            from .scan.loaders import load_scan
+            meshes, source = load_scan(args.scan).combined_meshes(), f"scan {args.scan}"
+        r = mc.run_mitsuba_check(mc.MitsubaCheckConfig(surfels=args.surfels, resolution=args.res), meshes, source,
+                                 out=args.out)
+        print(mc.format_table(r))
+        print(f"wrote {args.out}/validate_mitsuba.png (per camera: ours | Mitsuba | depth error)")
+        if args.json:
+            from .report import write_json
+            write_json(args.json, r)
+        return 0 if r["pass"] else 1
+    if args.mutants is not None:
+        from lgs_mi_validation import mutants
+        s = mutants.run_mutants(args.mutants or None, args.families, jobs=args.jobs)
+        print(mutants.format_table(s))
+        if args.json:
+            from .report import write_json
+            write_json(args.json, s)
+        return 0 if s["pass"] else 1
     from lgs_mi_validation import crosscheck
     s = crosscheck.run(args.families, seeds=tuple(range(args.seeds)))
     print(crosscheck.format_table(s))

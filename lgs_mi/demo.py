@@ -116,13 +116,13 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     progress(table)
     crosscheck.write_json(xc, out / "validation_renderer.json")
     rep.h2("Renderer cross-check")
-    rep.p("Every output and the gradient of a random linear functional of all outputs, for each parameter group, "
-          "compared between the Dr.Jit renderer (float32) and the torch reference (float64), and both against "
-          "central finite differences of the reference in float64. Worst case over seeds.")
+    rep.p("Per output: the forward error relative to the reference's largest value, the gradient of a random linear "
+          "functional of that output for each parameter group against the torch reference's autograd (float64) and "
+          "against central finite differences, the densification statistics; the reference builds its own camera, "
+          "constants and low-pass floor. Margin = worst error / tolerance over seeds (> 1 fails).")
     rep.pre(table)
     summary["validation"] = {"pass": xc["pass"], "elapsed_s": xc["elapsed_s"],
-                             "families": {k: {kk: v[kk] for kk in ("forward", "grad_vs_reference", "reference_vs_fd",
-                                                                     "drjit_vs_fd", "pass")}
+                             "families": {k: {"margins": v["margins"], "pass": v["pass"]}
                                           for k, v in xc["families"].items()}}
 
     # 2. showcase renders

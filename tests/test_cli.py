@@ -14,13 +14,14 @@ LGS = [sys.executable, "-m", "lgs_mi.cli"]
 
 def test_validate_renderer_writes_json(tmp_path):
     js = tmp_path / "v.json"
-    rc = main(["validate", "renderer", "--families", "random_cloud", "two_layers", "--seeds", "1", "--json", str(js)])
+    rc = main(["validate", "renderer", "--families", "random_cloud", "three_layers", "--seeds", "1", "--json", str(js)])
     assert rc == 0
     d = json.loads(js.read_text())
-    assert d["pass"] and set(d["families"]) == {"random_cloud", "two_layers"}
-    fam = d["families"]["random_cloud"]
-    assert set(fam["grad_vs_reference"]) == {"means", "quats", "log_scales", "opacity_logits", "sh"}
-    assert d["tolerances"]["forward_max_abs"] == 1e-4
+    assert d["pass"] and set(d["families"]) == {"random_cloud", "three_layers"}
+    run = d["families"]["random_cloud"]["runs"][0]
+    # one gradient per (output, parameter group) pair
+    assert len(run["grad"]) == 7 * 5 and "distortion/means" in run["grad"]
+    assert d["tolerances"]["forward"]["rgb"] == 1e-4
 
 
 def test_unknown_family_is_a_clear_error(capsys):

@@ -6,7 +6,8 @@ the Dr.Jit renderer: each surfel is the map H = P·[s_u t_u, s_v t_v, p; 0 0 1] 
 homogeneous pixel coordinates (P = K[R|t]); the pixel (x, y) defines the planes h_x = x·H₃ − H₁ and
 h_y = y·H₃ − H₂ (rows of H), whose intersection h_x × h_y gives (u, v) in σ units; z = H₃·(u, v, 1).
 
-Rules (the same contract as ``lgs_mi.render``): ρ = min(u² + v², 2‖c − pixel‖²) with c the projected centre,
+The reference carries its own contract (``contract.py``: the 2DGS constants, ℓ from the raw intrinsics, cameras
+as raw K / R / t) and imports nothing from ``lgs_mi``. Rules: ρ = min(u² + v², 2‖c − pixel‖²) with c the projected centre,
 α = min(α_max, o·exp(−ρ/2)); a surfel is in a pixel's list when |u·s_u| ≤ E_u, |v·s_v| ≤ E_v (E = 3.33·max(s, ℓ))
 and z ≥ near and α ≥ α_min; the list is sorted by z and cut to its first K entries; the
 walk stops, excluding the entry, once T·(1 − α) < T_min. Outputs are composited with a sequential loop, as a
@@ -18,6 +19,9 @@ import math
 
 import numpy as np
 import torch
+
+from . import contract
+from .contract import RefCamera
 
 SH_C0 = 0.28209479177387814
 
@@ -55,17 +59,32 @@ def sh_to_rgb(sh: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
     return torch.clamp((b[:, :, None] * sh).sum(1) + 0.5, min=0.0)
 
 
-def render_reference(params: dict, layers, camera, *, K: int = 32, background=(0.0, 0.0, 0.0), near: float = 0.2,
-                     alpha_max: float = 0.99, alpha_min: float = 1 / 255, T_min: float = 1e-4, lowpass: bool = True,
-                     lowpass_extent: float = 0.0, support_sigmas: float = math.sqrt(2 * math.log(255)),
-                     dist_near: float = 0.2, dist_far: float = 100.0, num_labels: int | None = None,
-                     return_active: bool = False) -> dict:
+def render_reference(params: dict, layers, camera: RefCamera, *, K: int = 32, background=(0.0, 0.0, 0.0),
+                     near: float = contract.NEAR, alpha_max: float = contract.ALPHA_MAX, alpha_min: float = contract.ALPHA_MIN,
+                     T_min: float = contract.T_MIN, lowpass: bool = True, lowpass_extent: float | None = None,
+                     support_sigmas: float = contract.SUPPORT_SIGMAS, dist_near: float = contract.DIST_NEAR,
+                     dist_far: float = contract.DIST_FAR, num_labels: int | None = None, return_active: bool = False) -> dict:
     """Render with torch. ``params``: tensors means (N,3), quats (N,4), log_scales (N,2), opacity_logits (N,),
-    sh (N,C,3) (any dtype/requires_grad); ``layers`` integer labels (N,). Returns (H,W,C) tensors."""
+    sh (N,C,3) (any dtype/requires_grad), optionally probe (N,2): a displacement of each centre by that many
+    pixels in the image plane at the centre's depth (its gradient is the screen-space gradient densification
+    reads). ``layers`` integer labels (N,). ``lowpass_extent`` None: ℓ by the contract's rule. Returns (H,W,C)
+    tensors; with ``return_active`` also the (pixel, surfel) contribution set, the median surfel, saturated rays
+    and the per-surfel largest weight ``max_weight`` (N,)."""
+    if not isinstance(camera, RefCamera):
+        raise TypeError("render_reference: camera must be a validation.contract.RefCamera (raw K, R, t)")
     means, quats, log_s, logit, sh = (params[k] for k in ("means", "quats", "log_scales", "opacity_logits", "sh"))
     dt = means.dtype
     n = means.shape[0]
     W, H = camera.width, camera.height
+    if lowpass_extent is None:
+        lowpass_extent = contract.lowpass_floor(means.detach().numpy(), camera)
+    cam_c = torch.tensor(camera.eye, dtype=dt)
+    if "probe" in params:
+        Rw = torch.tensor(camera.R, dtype=dt)
+        cz = ((means - cam_c) @ Rw[2]).detach()
+        pr = params["probe"]
+        means = means + (pr[:, :1] * cz[:, None] / float(camera.K[0, 0])) * Rw[0] \
+            + (pr[:, 1:] * cz[:, None] / float(camera.K[1, 1])) * Rw[1]
     layers = torch.as_tensor(np.asarray(layers), dtype=torch.long)
     L = num_labels or int(layers.max()) + 1
 
@@ -74,10 +93,9 @@ def render_reference(params: dict, layers, camera, *, K: int = 32, background=(0
     nrm = torch.cross(tu, tv, dim=1)
     s = torch.exp(log_s)
     opac = torch.sigmoid(logit)
-    cam_c = torch.tensor(camera.center, dtype=dt)
     rgb_s = sh_to_rgb(sh, torch.nn.functional.normalize(means - cam_c, dim=1))
 
-    P = torch.tensor(camera.K @ camera.w2c[:3, :], dtype=dt)  # 3x4 world → homogeneous pixels
+    P = torch.tensor(camera.P, dtype=dt)  # 3x4 world → homogeneous pixels
     zeros = torch.zeros(n, 1, dtype=dt)
     ones = torch.ones(n, 1, dtype=dt)
     S2W = torch.stack([torch.cat([s[:, :1] * tu, zeros], 1), torch.cat([s[:, 1:] * tv, zeros], 1),
@@ -100,9 +118,10 @@ def render_reference(params: dict, layers, camera, *, K: int = 32, background=(0
     if lowpass:
         c2d = torch.stack([H1[:, 2] / cz, H2[:, 2] / cz], 1)       # projected centre
         d2 = (px[..., 0] - c2d[None, :, 0]) ** 2 + (py[..., 0] - c2d[None, :, 1]) ** 2
-        rho2d = torch.where(cz[None] > 1e-6, 2.0 * d2, torch.full_like(d2, 1e30))
+        rho2d = torch.where(cz[None] > 1e-6, contract.FILTER_INV_SQUARE * d2, torch.full_like(d2, 1e30))
         rho = torch.minimum(rho, rho2d)
-    alpha = torch.clamp(opac[None] * torch.exp(-0.5 * rho), max=alpha_max)
+    raw_alpha = opac[None] * torch.exp(-0.5 * rho)
+    alpha = torch.clamp(raw_alpha, max=alpha_max)
     ext = support_sigmas * torch.clamp(s.detach(), min=lowpass_extent)
     listed = ok & ((u * s[None, :, 0]).detach().abs() <= ext[None, :, 0]) \
         & ((v * s[None, :, 1]).detach().abs() <= ext[None, :, 1]) & (z.detach() >= near)
@@ -111,7 +130,9 @@ def render_reference(params: dict, layers, camera, *, K: int = 32, background=(0
     listed = listed & (alpha.detach() >= alpha_min)
     # per-pixel depth sort of the listed surfels, cut to K
     key = torch.where(listed, z.detach(), torch.full_like(z, float("inf")))
-    order = torch.argsort(key, dim=1)[:, :min(K, n)]
+    # the walk needs no more places than the longest list (at most K)
+    depth_k = max(1, min(K, n, int(listed.sum(1).max())))
+    order = torch.argsort(key, dim=1)[:, :depth_k]
     g = lambda a: torch.gather(a, 1, order)
     a_k, z_k, lst_k = g(alpha), g(z), g(listed)
     sid = order
@@ -129,6 +150,15 @@ def render_reference(params: dict, layers, camera, *, K: int = 32, background=(0
     med_id = torch.full((nP,), -1, dtype=torch.long)
     lab = torch.zeros(nP, L, dtype=dt)
     active_set = torch.zeros(nP, n, dtype=torch.bool)
+    max_w = torch.zeros(n, dtype=dt)
+    # pixels whose discrete state float32 cannot settle: T before a hit within 1e-5 of 0.5 (which hit is the
+    # median) or T·(1 − α) within 1e-8 of T_min (where the walk stops)
+    amb_median = torch.zeros(nP, dtype=torch.bool)
+    # ... or two listed hits within 1e-5 m in depth (float32 order, and the renderer's advance_eps merges them)
+    zd = z_k.detach()
+    amb_stop = torch.zeros(nP, dtype=torch.bool)
+    if zd.shape[1] > 1:
+        amb_stop = (((zd[:, 1:] - zd[:, :-1]).abs() < 1e-5) & lst_k[:, 1:] & lst_k[:, :-1]).any(1)
     eye = cam_c
     for k in range(order.shape[1]):
         j = sid[:, k]
@@ -136,6 +166,8 @@ def render_reference(params: dict, layers, camera, *, K: int = 32, background=(0
         use = lst_k[:, k] & ~done & (ak.detach() >= alpha_min)
         test_T = T * (1 - ak)
         stop = use & (test_T.detach() < T_min)
+        amb_stop = amb_stop | (use & ((test_T.detach() - T_min).abs() < 1e-8))
+        amb_median = amb_median | (use & ~stop & ((T.detach() - 0.5).abs() < 1e-5))
         done = done | stop
         use = use & ~stop
         wk = torch.where(use, T * ak, torch.zeros_like(ak))
@@ -159,6 +191,7 @@ def render_reference(params: dict, layers, camera, *, K: int = 32, background=(0
         T = torch.where(use, T * (1 - ak), T)
         if return_active:
             active_set[torch.arange(nP)[use], j[use]] = True
+            max_w = max_w.scatter_reduce(0, j[use], wk.detach()[use], reduce="amax")
     bg = torch.tensor(background, dtype=dt)
     out = {
         "rgb": (C + (1 - A)[:, None] * bg).reshape(H, W, 3),
@@ -173,5 +206,9 @@ def render_reference(params: dict, layers, camera, *, K: int = 32, background=(0
     if return_active:
         out["active"] = active_set
         out["median_id"] = med_id
+        out["max_weight"] = max_w
+        out["clamped"] = (raw_alpha.detach() >= alpha_max) & listed   # (pixel, surfel) pairs at the α clamp
+        out["ambiguous_median"] = amb_median.reshape(H, W)
+        out["ambiguous"] = amb_stop.reshape(H, W)
         out["saturated"] = (lst_k.sum(1) >= K) & ~done & (T.detach() >= T_min)
     return out

@@ -1,0 +1,300 @@
+"""Mutation testing of the cross-checks: planted bugs that the checks must catch.
+
+Each :class:`Mutant` is a one-line source edit of ``lgs_mi`` (the old text must occur exactly once in its file, so
+a mutant can never go stale silently). ``run_mutants`` copies the package into a temporary folder per mutant,
+applies the edit there (the working tree is never touched) and runs the check in a child process whose
+``PYTHONPATH`` puts the copy first; the child verifies that it imported the copy. Checks:
+
+- ``renderer`` mutants run the renderer cross-check (``crosscheck.run_scene``, seed 0, every family in turn) and
+  are *caught* when some numeric check exceeds ``MARGIN`` × its tolerance (error / tolerance ≥ 3); a failing
+  family property alone is reported but does not count as caught;
+- ``mitsuba`` mutants (camera conventions) run ``lgs-mi validate mitsuba`` and are caught when it fails;
+- mutants of the other differentiable pieces (image losses, normal consistency, segmentation, posing, camera
+  corrections, SDS) run the pytest tests that hold those pieces against a torch version or finite differences,
+  and are caught when a test fails.
+
+A control run (no edit) must pass, or the harness itself is broken. ``lgs-mi validate renderer --mutants`` prints
+the table (mutant, kind, caught by which check, margin) and fails if any mutant survives.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+MARGIN = 3.0
+PKG = Path(__file__).resolve().parents[1] / "lgs_mi"
+
+
+@dataclass(frozen=True)
+class Mutant:
+    name: str
+    kind: str          # shared (a value both sides once shared), forward, gradient (forward unchanged), stats,
+    #                    training (margin-proxy path), camera, piece (a differentiable piece outside the renderer)
+    file: str          # relative to lgs_mi/
+    old: str
+    new: str
+    tests: tuple = ()  # pytest node ids (relative to the repository) for kind "piece"; empty: the cross-check
+    check: str = "renderer"   # or "mitsuba": ``lgs-mi validate mitsuba`` must fail
+
+
+M = Mutant
+RENDERER = (
+    # shared-mode: a default or convention the reference used to receive from lgs_mi
+    M("default_T_min", "shared", "render/options.py", "    T_min: float = 1e-4", "    T_min: float = 1e-3"),
+    M("default_alpha_max", "shared", "render/options.py", "    alpha_max: float = 0.99", "    alpha_max: float = 0.995"),
+    M("default_alpha_min", "shared", "render/options.py", "    alpha_min: float = 1.0 / 255.0",
+      "    alpha_min: float = 1.0 / 128.0"),
+    M("default_near", "shared", "render/options.py", "    near: float = 0.2", "    near: float = 0.25"),
+    M("default_lowpass_sigma", "shared", "render/options.py", "    lowpass_sigma_px: float = 1.0 / math.sqrt(2.0)",
+      "    lowpass_sigma_px: float = 1.0"),
+    M("default_support", "shared", "render/options.py",
+      "    support_sigmas: float = math.sqrt(2.0 * math.log(255.0))", "    support_sigmas: float = 3.0"),
+    M("default_dist_near", "shared", "render/options.py", "    dist_near: float = 0.2", "    dist_near: float = 0.1"),
+    M("look_at_focal_from_width", "shared", "render/camera.py",
+      "fx = 0.5 * height / np.tan(np.radians(fov_y_deg) / 2)", "fx = 0.5 * width / np.tan(np.radians(fov_y_deg) / 2)"),
+    M("pixel_centre_at_corner", "shared", "render/camera.py", "px = mi.Float(idx % w) + 0.5", "px = mi.Float(idx % w)"),
+    M("lowpass_floor_focal_fy", "shared", "render/__init__.py",
+      "return opts.lowpass_floor(dist, 0.5 * (camera.fx + camera.fy))", "return opts.lowpass_floor(dist, camera.fy)"),
+    M("lowpass_floor_mean_centre", "shared", "render/__init__.py", "centre = 0.5 * (m.min(0) + m.max(0))",
+      "centre = m.mean(0)"),
+    # cameras
+    M("ray_x_uses_fy", "camera", "render/camera.py", "(px - op(self.cx)) / op(self.fx)",
+      "(px - op(self.cx)) / op(self.fy)"),
+    M("ray_principal_point_swapped", "camera", "render/camera.py", "(py - op(self.cy)) / op(self.fy)",
+      "(py - op(self.cx)) / op(self.fy)"),
+    M("ray_rotation_transposed", "camera", "render/camera.py",
+      "r = [[op(self.c2w[i, j]) for j in range(3)] for i in range(3)]",
+      "r = [[op(self.c2w[j, i]) for j in range(3)] for i in range(3)]"),
+    M("projected_centre_x_uses_fy", "camera", "render/surfel_math.py",
+      "c2d = mi.Point2f(fx * cx_cam / safe_z + cx, fy * cy_cam / safe_z + cy)",
+      "c2d = mi.Point2f(fy * cx_cam / safe_z + cx, fy * cy_cam / safe_z + cy)"),
+    # forward maths
+    M("quaternion_order_xyzw", "forward", "render/surfel_math.py", "w, x, y, z = q.x, q.y, q.z, q.w",
+      "x, y, z, w = q.x, q.y, q.z, q.w"),
+    M("normal_faces_away", "forward", "render/surfel_math.py", "n_facing = dr.select(denom < 0, n, -n)",
+      "n_facing = dr.select(denom > 0, n, -n)"),
+    M("sh_degree1_sign", "forward", "render/surfel_math.py", "res += -SH_C1 * y * c(1) + SH_C1 * z * c(2)",
+      "res += SH_C1 * y * c(1) + SH_C1 * z * c(2)"),
+    M("sh_degree2_constant", "forward", "render/surfel_math.py", "SH_C2 = (1.0925484305920792, -1.0925484305920792,",
+      "SH_C2 = (1.0925484305920792, 1.0925484305920792,"),
+    M("sh_degree3_term", "forward", "render/surfel_math.py", "SH_C3[1] * xy * z * c(10)", "SH_C3[1] * xy * c(10)"),
+    M("lowpass_filter_inv_square_1", "forward", "render/surfel_math.py", "rho2d = 2.0 * dr.squared_norm(pix - c2d)",
+      "rho2d = 1.0 * dr.squared_norm(pix - c2d)"),
+    M("alpha_unclamped", "forward", "render/surfel_math.py",
+      "alpha = dr.minimum(opts.alpha_max, op * dr.exp(-0.5 * rho))", "alpha = op * dr.exp(-0.5 * rho)"),
+    M("depth_is_ray_distance", "forward", "render/surfel_math.py",
+      "z = t * (d.x * fwd[0] + d.y * fwd[1] + d.z * fwd[2])", "z = t"),
+    # (the near test in eval_hits, z >= near, is backed by the tracer starting each ray at the near plane: editing
+    #  either one alone changes nothing, an equivalent mutant; the start is what can go wrong unnoticed)
+    M("rays_start_past_near_plane", "forward", "render/tracer.py",
+      "t_near = opts.near / dr.maximum(", "t_near = 2 * opts.near / dr.maximum("),
+    M("termination_threshold_10x", "forward", "render/composite.py",
+      "include = dr.detach(T_before * (1.0 - alpha)) >= opts.T_min",
+      "include = dr.detach(T_before * (1.0 - alpha)) >= 10 * opts.T_min"),
+    M("kbuffer_one_slot_short", "forward", "render/tracer.py", "go_on = hit & (T >= opts.T_min) & (count < K)",
+      "go_on = hit & (T >= opts.T_min) & (count < K - 1)"),
+    M("median_uses_T_after", "forward", "render/composite.py",
+      "cand = (dr.detach(w) > 0) & (dr.detach(T_before) > 0.5)",
+      "cand = (dr.detach(w) > 0) & (dr.detach(T_before * (1.0 - alpha)) > 0.5)"),
+    M("distortion_on_metric_depth", "forward", "render/composite.py",
+      "m = (zf / (zf - zn)) * (1.0 - zn / dr.select(z > 1e-6, z, 1e-6))", "m = z"),
+    M("labels_reversed", "forward", "render/composite.py",
+      "labels = [bsum(dr.select(layer == l, w, 0.0)) for l in range(num_labels)]",
+      "labels = [bsum(dr.select(layer == num_labels - 1 - l, w, 0.0)) for l in range(num_labels)]"),
+    # gradient-only: the forward pass is unchanged
+    M("detach_distortion_depth", "gradient", "render/composite.py",
+      "m = (zf / (zf - zn)) * (1.0 - zn / dr.select(z > 1e-6, z, 1e-6))",
+      "m = (zf / (zf - zn)) * (1.0 - zn / dr.select(z > 1e-6, dr.detach(z), 1e-6))"),
+    M("detach_transmittance", "gradient", "render/composite.py", "w = dr.select(include, T_before * alpha, 0.0)",
+      "w = dr.select(include, dr.detach(T_before) * alpha, 0.0)"),
+    M("detach_view_direction", "gradient", "render/surfel_math.py", "dirs = dr.normalize(rel)",
+      "dirs = dr.normalize(dr.detach(rel))"),
+    M("detach_lowpass_centre", "gradient", "render/surfel_math.py", "rho2d = 2.0 * dr.squared_norm(pix - c2d)",
+      "rho2d = 2.0 * dr.squared_norm(pix - dr.detach(c2d))"),
+    # densification statistics
+    M("probe_x_uses_fy", "stats", "render/surfel_math.py", "p + right * (probe.x * czd / fx)",
+      "p + right * (probe.x * czd / fy)"),
+    M("max_weight_summed", "stats", "render/composite.py", "dr.scatter_reduce(dr.ReduceOp.Max, max_w,",
+      "dr.scatter_reduce(dr.ReduceOp.Add, max_w,"),
+    # the training render path
+    M("margin_proxies_not_resorted", "training", "render/__init__.py", "if proxy.margin > 0 and not built:",
+      "if False:"),
+)
+PIECES = (
+    M("ssim_c2", "piece", "losses/image.py", "C1, C2 = 0.01 ** 2, 0.03 ** 2", "C1, C2 = 0.01 ** 2, 0.3 ** 2",
+      ("tests/test_losses.py::test_ssim_matches_torch_and_gradients_match",)),
+    M("depth_normals_rotation_transposed", "piece", "losses/geometry.py",
+      "op(R[i, 0]) * n.x + op(R[i, 1]) * n.y + op(R[i, 2]) * n.z",
+      "op(R[0, i]) * n.x + op(R[1, i]) * n.y + op(R[2, i]) * n.z",
+      ("tests/test_losses.py::test_normals_from_depth_of_a_plane",)),
+    M("segmentation_garment_target", "piece", "losses/segmentation.py", "mg * (dr.abs(l0) + dr.abs(l1 - 1.0))",
+      "mg * (dr.abs(l0) + dr.abs(l1))",
+      ("tests/test_decompose.py::test_segmentation_matches_a_torch_reference_value_and_gradient",)),
+    M("posed_tangent_not_orthogonalised", "piece", "body/canonical.py",
+      "tv2 = dr.normalize(b - dr.dot(b, tu2) * tu2)", "tv2 = dr.normalize(b)",
+      ("tests/test_canonical.py::test_posing_matches_numpy_reference_and_keeps_rotations",)),
+    M("camera_correction_axes_swapped", "piece", "train/camera_refine.py",
+      "q = mi.Vector4f(1.0, 0.5 * w.x, 0.5 * w.y, 0.5 * w.z)", "q = mi.Vector4f(1.0, 0.5 * w.x, 0.5 * w.z, 0.5 * w.y)",
+      ("tests/test_train.py::test_camera_correction_is_a_camera_motion_with_exact_gradients",)),
+    M("sds_guidance_on_conditional", "piece", "guidance/sds.py", "e_hat = eu + self.scale * (ec - eu)",
+      "e_hat = ec + self.scale * (ec - eu)",
+      ("tests/test_guidance.py::test_sds_gradient_is_w_times_guided_noise_residual",)),
+)
+MITSUBA = (
+    M("pixel_centre_at_corner_vs_mitsuba", "camera", "render/camera.py", "px = mi.Float(idx % w) + 0.5",
+      "px = mi.Float(idx % w)", check="mitsuba"),
+    M("principal_point_mirrored_vs_mitsuba", "camera", "render/camera.py", "(px - op(self.cx)) / op(self.fx)",
+      "(px - (self.width - op(self.cx))) / op(self.fx)", check="mitsuba"),
+)
+MUTANTS = RENDERER + PIECES + MITSUBA
+
+
+def apply(m: Mutant, dest: Path) -> Path:
+    """Copy lgs_mi to ``dest``/lgs_mi and apply the mutant there; returns the copy's root."""
+    shutil.copytree(PKG, dest / "lgs_mi", ignore=shutil.ignore_patterns("__pycache__", "weights"))
+    w = PKG / "guidance" / "weights"
+    if w.exists():
+        (dest / "lgs_mi" / "guidance" / "weights").symlink_to(w)
+    if m.old:
+        f = dest / "lgs_mi" / m.file
+        src = f.read_text()
+        count = src.count(m.old)
+        if count != 1:
+            raise ValueError(f"mutant {m.name}: its text occurs {count} times in lgs_mi/{m.file} (need exactly 1)")
+        f.write_text(src.replace(m.old, m.new))
+    return dest
+
+
+def _child_mitsuba() -> dict:
+    """In the child process: the Mitsuba cross-check; margin = worst depth median error / its tolerance."""
+    import lgs_mi
+
+    from .mitsuba_check import run_mitsuba_check
+    r = run_mitsuba_check()
+    worst = max(r["cameras"].items(), key=lambda kv: kv[1]["depth_median_sigma"])
+    return {"margin": worst[1]["depth_median_sigma"] / r["tolerances"]["depth_median_sigma"], "check": "mitsuba",
+            "family": worst[0], "where": "depth median", "family_failed": [] if r["pass"] else ["mitsuba"],
+            "failed": not r["pass"], "imported": str(Path(lgs_mi.__file__).resolve())}
+
+
+def _child(families: list) -> dict:
+    """In the child process: run the cross-check family by family until a check fails by MARGIN."""
+    import lgs_mi
+    from lgs_mi import backend
+
+    from . import crosscheck
+    from .scenes import FAMILIES
+    backend.init()
+    if families == ["mitsuba"]:
+        return _child_mitsuba()
+    where = str(Path(lgs_mi.__file__).resolve())
+    best = {"margin": 0.0, "check": "", "family": "", "where": "", "family_failed": [], "imported": where}
+    for fam in families:
+        r = crosscheck.run_scene(FAMILIES[fam](0), fd_coords=4, seed=0)
+        for check, (mg, at) in crosscheck.margins(r).items():
+            if mg > best["margin"]:
+                best.update(margin=float(mg), check=check, family=fam, where=at)
+        ok = crosscheck.check_result(r)
+        if not (ok["family"] and ok["visible"]):
+            best["family_failed"].append(fam)
+        if best["margin"] >= MARGIN:
+            break
+    return best
+
+
+def _run_one(m: Mutant, families: list, threads: int, timeout: float) -> dict:
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix=f"lgs_mi_mutant_{m.name}_") as tmp:
+        root = apply(m, Path(tmp))
+        env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+                   LGS_MI_THREADS=str(threads), OMP_NUM_THREADS=str(threads), PYTHONDONTWRITEBYTECODE="1")
+        if m.tests:
+            # cwd is the copy (``python -c`` puts it first on sys.path); the wrapper refuses the working tree's lgs_mi
+            tests = [str(PKG.parent / t) for t in m.tests]
+            code = ("import sys, lgs_mi, pytest; from pathlib import Path; "
+                    f"sys.exit(3) if not str(Path(lgs_mi.__file__).resolve()).startswith({str(Path(tmp).resolve())!r}) "
+                    f"else sys.exit(pytest.main(['-q', '-x', '-p', 'no:cacheprovider', *{tests!r}]))")
+            cmd = [sys.executable, "-c", code]
+            cwd = tmp
+        else:
+            cmd = [sys.executable, "-m", "lgs_mi_validation.mutants", "--child",
+                   *(["mitsuba"] if m.check == "mitsuba" else families)]
+            cwd = tmp
+        try:
+            p = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return {"name": m.name, "kind": m.kind, "caught": False, "error": f"timed out after {timeout:.0f} s",
+                    "seconds": time.perf_counter() - t0}
+    res = {"name": m.name, "kind": m.kind, "seconds": time.perf_counter() - t0}
+    if m.tests:
+        # pytest: 0 passed, 1 a test failed; anything else (3: the copy was not imported) is a harness error
+        res.update(caught=p.returncode == 1, check="pytest", where=m.tests[0].split("::")[-1], margin=None,
+                   error=None if p.returncode in (0, 1) else f"exit {p.returncode}: " + (p.stdout + p.stderr)[-800:])
+        return res
+    lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
+    if p.returncode != 0 or not lines:
+        res.update(caught=False, error=(p.stdout + p.stderr)[-1500:])
+        return res
+    r = json.loads(lines[-1])
+    imported = r.pop("imported")
+    if not imported.startswith(str(Path(tmp).resolve())):
+        res.update(caught=False, error=f"the child imported {imported}, not the mutated copy")
+        return res
+    # the Mitsuba check has its own pass/fail; the renderer cross-check must fail by MARGIN
+    res.update(r, caught=r.pop("failed") if m.check == "mitsuba" else r["margin"] >= MARGIN, error=None)
+    return res
+
+
+def run_mutants(names=None, families=None, jobs: int = 2, threads: int = 1, timeout: float = 600,
+                progress=print) -> dict:
+    """Run the control and every mutant (or those in ``names``); returns a summary with one row per mutant."""
+    from .scenes import FAMILIES
+    families = list(families or FAMILIES)
+    chosen = [m for m in MUTANTS if not names or m.name in names]
+    unknown = set(names or ()) - {m.name for m in MUTANTS}
+    if unknown:
+        raise ValueError(f"unknown mutants {sorted(unknown)}; see validation/mutants.py")
+    t0 = time.perf_counter()
+    control = _run_one(Mutant("control", "control", "", "", ""), families, threads, timeout)
+    if control.get("error") or control["margin"] > 1.0 or control["family_failed"]:
+        raise RuntimeError(f"the unmutated control does not pass the cross-check: {control}")
+    rows = []
+    with ThreadPoolExecutor(max_workers=max(1, jobs)) as ex:
+        for r in ex.map(lambda m: _run_one(m, families, threads, timeout), chosen):
+            rows.append(r)
+            if progress:
+                progress(f"  {r['name']:34s} {'caught' if r['caught'] else 'SURVIVED'}"
+                         + (f"  ({r['error'][:200]})" if r.get("error") else ""))
+    caught = sum(r["caught"] for r in rows)
+    return {"control_margin": control["margin"], "mutants": rows, "caught": caught, "total": len(rows),
+            "pass": caught == len(rows), "margin_required": MARGIN, "elapsed_s": time.perf_counter() - t0}
+
+
+def format_table(s: dict) -> str:
+    lines = [f"{'mutant':34s} {'kind':9s} {'caught by':44s} {'margin':>8s}", "-" * 98]
+    for r in s["mutants"]:
+        if r.get("check") == "pytest":
+            by, mg = f"pytest {r['where']}"[:44], "fails"
+        elif r.get("check") == "mitsuba":
+            by, mg = "lgs-mi validate mitsuba", "fails"
+        elif r.get("error"):
+            by, mg = "ERROR", "-"
+        else:
+            by, mg = f"{r['family']} {r['check']} {r['where']}"[:44], f"{r['margin']:8.1f}"
+        lines.append(f"{r['name']:34s} {r['kind']:9s} {by:44s} {mg:>8s}{'' if r['caught'] else '  << SURVIVED'}")
+    lines.append(f"mutation score: {s['caught']}/{s['total']} caught (margin >= {s['margin_required']:g}x the "
+                 f"tolerance; control margin {s['control_margin']:.2f}) in {s['elapsed_s']:.0f} s")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "--child":
+        print(json.dumps(_child(sys.argv[2:])))
