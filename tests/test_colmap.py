@@ -63,7 +63,7 @@ def test_camera_errors_are_zero_under_a_similarity_and_flag_a_mirrored_view():
     est = {n: transform_camera(c, 1 / s, Ri, -Ri @ t / s) for n, c in gt.items()}
     e = camera_errors(est, gt)
     assert e["rotation_deg_max"] < 1e-5 and e["centre_rel_max"] < 1e-8 and e["wrong"] == []
-    # a back view registered as its front counterpart (the COLMAP failure mode of reference/colmap_findings.md)
+    # a back view registered as its front counterpart (the COLMAP failure mode of docs/sources.md §3)
     est["v06.png"] = est["v00.png"]
     e = camera_errors(est, gt)
     assert e["wrong"] == ["v06.png"] and e["per_image"]["v06.png"]["rotation_deg"] > 90

@@ -116,3 +116,31 @@ def test_normal_consistency_gradient_matches_finite_differences():
         e[i, j, 1] = 1e-3
         fd = (f(z, nrm + e) - f(z, nrm - e)) / 2e-3
         assert abs(fd - gn[i, j, 1]) < 1e-3 * max(1.0, abs(gn[i, j, 1]))
+
+
+def _numpy_normal_consistency(nrm, z, alpha, cam):
+    """mean(1 − α·n·n_d) with n_d from the depth map: back-projected pixel centres, central differences,
+    normalised, facing the camera, in world space, zero on the border — written here in numpy."""
+    H, W = z.shape[:2]
+    ys, xs = np.mgrid[0:H, 0:W] + 0.5
+    P = np.stack([(xs - cam.cx) / cam.fx * z[..., 0], (ys - cam.cy) / cam.fy * z[..., 0], z[..., 0]], -1)
+    nd = np.zeros((H, W, 3))
+    c = np.cross(P[1:-1, 2:] - P[1:-1, :-2], P[2:, 1:-1] - P[:-2, 1:-1])
+    c /= np.linalg.norm(c, axis=-1, keepdims=True)
+    ray = np.stack([(xs - cam.cx) / cam.fx, (ys - cam.cy) / cam.fy, np.ones_like(xs)], -1)[1:-1, 1:-1]
+    c = np.where((c * ray).sum(-1, keepdims=True) > 0, -c, c)
+    nd[1:-1, 1:-1] = c @ cam.c2w[:3, :3].T
+    return float(np.mean(1.0 - (nrm * nd).sum(-1) * alpha[..., 0]))
+
+
+def test_normal_consistency_value_matches_a_numpy_reference():
+    cam = Camera(30.0, 26.0, 7.5, 6.0, 14, 11, Camera.look_at([0.2, -2.0, 0.3], [0, 0, 0], width=14, height=11,
+                                                               fov_y_deg=40).c2w)
+    rng = np.random.default_rng(5)
+    z = _plane_depth(cam, np.array([0.1, -1.0, 0.2]) / np.linalg.norm([0.1, -1.0, 0.2]), np.zeros(3)) \
+        + rng.normal(0, 0.02, (11, 14, 1))
+    nrm = rng.normal(size=(11, 14, 3)) * 0.4 + np.array([0, -1.0, 0])
+    alpha = rng.uniform(0.2, 1, (11, 14, 1))
+    f32 = lambda a: mi.TensorXf(a.astype(np.float32))
+    v = float(normal_consistency(f32(nrm), f32(z), f32(alpha), cam)[0])
+    assert abs(v - _numpy_normal_consistency(nrm, z, alpha, cam)) < 1e-5

@@ -1,7 +1,7 @@
 """Cameras from images alone: COLMAP structure-from-motion through pycolmap, COLMAP model import/export, and the
 similarity alignment and error measures used to check the result (issue 5 §1).
 
-Settings follow ``reference/colmap_findings.md`` (measured on 72 synthetic renders of a clothed Anny body):
+Settings follow ``docs/sources.md`` §3 (measured on 72 synthetic renders of a clothed Anny body):
 SIFT ``peak_threshold`` 0.002 (the default 0.0067 finds ~150 keypoints on clean renders and fails), one shared
 SIMPLE_PINHOLE camera, exhaustive matching, incremental mapping, intrinsics fixed when known, no DSP-SIFT, and
 **no subject masks by default** (they remove the silhouette keypoints and registered fewer views in every case

@@ -4,7 +4,7 @@
 Backgrounds: ``white`` (the subject alone, as the dataset renders it) or ``room``, a static textured room (a closed
 cylinder of radius 4.5 m around the subject, multi-octave value noise (8–512 cells around, amplitude ×0.8 per octave) mixing a beige and a blue base,
 rendered unlit by Mitsuba from the same camera) under the subject, composited exactly with the subject's
-coverage in linear RGB. A real capture has such a background; ``reference/colmap_findings.md`` measured that it,
+coverage in linear RGB. A real capture has such a background; ``docs/sources.md`` §3 records that it,
 not the subject, carries the registration (0.02° against 0.4° on a white background at 512²).
 """
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Typed configuration of the diffusion guidance (SDS): the prior, the SDS maths, the SDS cameras, the schedule.
 
-Defaults follow the official LayerGS / GALA code (``reference/official_code_recipe.md`` §1.6): classifier-free
+Defaults follow the official LayerGS / GALA code (``docs/sources.md`` §1): classifier-free
 guidance 12, t ~ U[0.02, 0.98] with no annealing, w(t) = √ᾱ_t (1 − ᾱ_t), SD input 512², camera distance
 [1.5, 2.0], elevation [−30°, 30°], stratified azimuth, fovy [40°, 70°], the back zoom-in (p 0.2, distance
 [0.6, 0.8]) and the legs zoom-in (p 0.1), canonical pose with probability 0.5. The stage presets change the

@@ -3,7 +3,7 @@
 One symbolic Dr.Jit loop (a single kernel; the ray cast is allowed there because nothing is differentiated)
 casts ``ray_intersect_preliminary`` from just past each hit and scatters the ids of contributing hits into a
 flat [R·K] buffer, which is then evaluated, so the backward pass never re-traces
-(``reference/mitsuba_drjit_findings.md`` §2.4; a wavefront loop with one ``dr.eval`` per step measured 1.7×
+(``docs/sources.md`` §2; a wavefront loop with one ``dr.eval`` per step measured 1.7×
 slower on the human-scale scene). The primal transmittance uses the same α as the compositor, so a ray stops
 as soon as T·(1−α) < T_min. Only the rays that hit something are kept, in blocks of the deepest slot any ray
 used rather than K.
