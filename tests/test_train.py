@@ -93,6 +93,65 @@ def test_resume_continues_the_same_run(tiny_dataset, tmp_path):
     assert len(c.layers) == len(a.layers)
 
 
+def test_a_killed_and_resumed_run_reports_the_uninterrupted_run(tiny_dataset, tmp_path, monkeypatch):
+    """run_stage killed between a checkpoint and its evaluation, then resumed: the same evaluations, history and
+    config.json as the uninterrupted run; a changed setting is refused; the checkpoint holds no pickle."""
+    import json
+
+    from lgs_mi.train.checkpoint import read_checkpoint
+    from lgs_mi.train.run import run_stage
+    from lgs_mi.train.stages.whole import Stage1
+    cfg = _cfg(iterations=30, checkpoint_every=10, eval_every=10, **{"densify.stop": 20})
+    threads = dr.thread_count()
+    dr.set_thread_count(1)   # bit-exact at one thread (the trainer's docstring)
+    try:
+        ma = run_stage(Stage1(tiny_dataset, cfg), cfg, tmp_path / "a", tiny_dataset, progress=False)
+        calls, orig = [], Stage1.evaluate
+
+        def killed(self, *a, **k):
+            calls.append(1)
+            if len(calls) == 2:
+                raise KeyboardInterrupt   # after the checkpoint at 20, before its evaluation
+            return orig(self, *a, **k)
+        monkeypatch.setattr(Stage1, "evaluate", killed)
+        with pytest.raises(KeyboardInterrupt):
+            run_stage(Stage1(tiny_dataset, cfg), cfg, tmp_path / "b", tiny_dataset, progress=False)
+        monkeypatch.setattr(Stage1, "evaluate", orig)
+        mb = run_stage(Stage1(tiny_dataset, cfg), cfg, tmp_path / "b", tiny_dataset, resume=True, progress=False)
+        # resuming a finished run changes nothing
+        mc = run_stage(Stage1(tiny_dataset, cfg), cfg, tmp_path / "b", tiny_dataset, resume=True, progress=False)
+    finally:
+        dr.set_thread_count(threads)
+    assert [e["it"] for e in ma["evals"]] == [10, 20, 30]
+    assert mb["evals"] == ma["evals"] == mc["evals"]
+    assert mb["final"]["mean"] == ma["final"]["mean"]
+    assert mb["seconds"] > 0 and mc["seconds"] == mb["seconds"]   # all parts counted, the finished run unchanged
+    # the history is the same but for the proxy build times (wall clock)
+    ha, hb = ([{k: v for k, v in h.items() if k != "proxy_ms"} for h in json.loads((tmp_path / r / "history.json")
+               .read_text())] for r in "ab")
+    assert ha == hb and len(ha) == 30
+    assert json.loads((tmp_path / "a" / "config.json").read_text())["config"] == \
+        json.loads((tmp_path / "b" / "config.json").read_text())["config"]
+    with pytest.raises(ValueError, match="own settings.*surfels: 2500 -> 2000"):
+        cfg2 = _cfg(iterations=30, checkpoint_every=10, eval_every=10, surfels=2000, **{"densify.stop": 20})
+        run_stage(Stage1(tiny_dataset, cfg2), cfg2, tmp_path / "b", tiny_dataset, resume=True, progress=False)
+    with np.load(tmp_path / "b" / "checkpoint.npz", allow_pickle=False) as d:
+        assert "state.json" in d.files
+    (tmp_path / "b" / "checkpoint.npz").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="checkpoint.npz is damaged"):
+        read_checkpoint(tmp_path / "b" / "checkpoint.npz")
+
+
+def test_a_nan_stop_names_a_checkpoint_only_if_there_is_one(tiny_dataset, tmp_path):
+    from lgs_mi.train.stages.whole import Stage1
+    from lgs_mi.train.trainer import NaNError, Trainer
+    cfg = _cfg(iterations=10, checkpoint_every=5)
+    tr = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "n", progress=False)
+    tr.params["sh"] = tr.params["sh"] * float("nan")
+    with pytest.raises(NaNError, match="no checkpoint was written yet"):
+        tr.train()
+
+
 def test_bad_inputs(tiny_dataset, tmp_path):
     from lgs_mi.train.stages.whole import Stage1
     with pytest.raises(ValueError, match="unknown key"):

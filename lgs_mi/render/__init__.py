@@ -104,6 +104,16 @@ class SurfelStatistics:
     def mean_grad2d(self) -> np.ndarray:
         return self.grad2d_sum / np.maximum(self.views_seen, 1)
 
+    def state_dict(self) -> dict:
+        return {"grad2d_sum": self.grad2d_sum, "max_weight": self.max_weight, "views_seen": self.views_seen}
+
+    @classmethod
+    def from_state(cls, s: dict) -> "SurfelStatistics":
+        st = cls(len(s["views_seen"]))
+        st.grad2d_sum, st.max_weight, st.views_seen = (np.asarray(s[k]) for k in ("grad2d_sum", "max_weight",
+                                                                                  "views_seen"))
+        return st
+
 
 def _check_cloud(cloud, check_finite: bool) -> None:
     import drjit as dr

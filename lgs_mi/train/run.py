@@ -3,8 +3,8 @@ metrics.json, history.json, loss curve, the stage's surfel PLYs and report.html 
 curve, K-buffer saturation, per-view table and images; then the stage's own)."""
 from __future__ import annotations
 
+import json
 import sys
-import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -16,6 +16,31 @@ def guard_run_dir(run: Path, resume: bool) -> None:
         raise ValueError(f"{run}: holds a run already; use --resume to continue it or choose a new folder")
 
 
+def refuse_changed_config(run: Path, info: dict) -> None:
+    """A resumed run continues with its own settings: refuse a command line that asks for others."""
+    p = run / "config.json"
+    if not p.is_file():
+        raise ValueError(f"{run}: has a checkpoint but no config.json; cannot tell how it was made")
+    saved = json.loads(p.read_text())
+    now = json.loads(json.dumps(info, default=str))
+    if saved.get("data") != now["data"]:
+        raise ValueError(f"{run}: the run was made from {saved.get('data')}, not {now['data']}; use a new run folder")
+    diff = _diff(saved.get("config", {}), now["config"])
+    if diff:
+        raise ValueError(f"{run}: --resume continues a run with its own settings, but this command changes "
+                         + ", ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in diff[:8])
+                         + "; drop the change or start a new run folder")
+
+
+def _diff(a, b, prefix=""):
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [(prefix.rstrip("."), a, b)]
+
+
 def run_stage(stage, cfg, run_dir, data_dir, resume: bool = False, progress: bool = True,
               title: str | None = None) -> dict:
     from ..report import HtmlReport, write_json
@@ -23,17 +48,26 @@ def run_stage(stage, cfg, run_dir, data_dir, resume: bool = False, progress: boo
     run = Path(run_dir)
     guard_run_dir(run, resume)
     tr = Trainer(stage, cfg, run, progress=progress)
-    if resume:
+    info = {"stage": stage.name, "data": str(Path(data_dir).resolve()), "config": asdict(cfg)}
+    if resume and (run / "checkpoint.npz").is_file():
+        refuse_changed_config(run, info)
         tr.load()
-    write_json(run / "config.json", {"stage": stage.name, "data": str(Path(data_dir).resolve()),
-                                     "config": asdict(cfg)})
-    evals = []
-    t0 = time.perf_counter()
+    else:
+        write_json(run / "config.json", info)
+    evals = tr.evals
+
+    def evaluate():
+        ev = stage.evaluate(tr.params, tr.layers)
+        evals.append({"it": tr.it, **ev["mean"]})
+        tr.save()   # the checkpoint holds the evaluation too: a run resumed from it reports the same history
+
+    # a run stopped between a checkpoint at an evaluation point and that evaluation evaluates first
+    if 0 < tr.it < cfg.iterations and tr.it % cfg.eval_every == 0 and (not evals or evals[-1]["it"] != tr.it):
+        evaluate()
     while tr.it < cfg.iterations:
         nxt = min(cfg.iterations, (tr.it // cfg.eval_every + 1) * cfg.eval_every)
         tr.train(until=nxt)
-        ev = stage.evaluate(tr.params, tr.layers)
-        evals.append({"it": tr.it, **ev["mean"]})
+        evaluate()
     final = stage.evaluate(tr.params, tr.layers, run / "eval")
     tr.write_history()
     stage.outputs(tr.params, tr.layers, run)
@@ -43,7 +77,7 @@ def run_stage(stage, cfg, run_dir, data_dir, resume: bool = False, progress: boo
     # 17.5 dB over 600 -> 2,400 iterations, 72 % of hit rays saturated), so the run says so
     tail = tr.history[-max(1, len(tr.history) // 10):]
     saturated = float(np.mean([h.get("saturated", 0.0) for h in tail])) if tail else 0.0
-    metrics = {"final": final, "evals": evals, "surfels": int(len(tr.layers)), "seconds": time.perf_counter() - t0,
+    metrics = {"final": final, "evals": evals, "surfels": int(len(tr.layers)), "seconds": tr.saved_seconds,
                "iterations": tr.it, "preset": cfg.preset, "guidance": stage.guidance,
                "saturated_fraction": saturated, **stage.extra_metrics()}
     write_json(run / "metrics.json", metrics)

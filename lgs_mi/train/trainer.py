@@ -4,8 +4,10 @@ layers, loss terms), never by a copy of the loop.
 Per iteration: pick a training view (a seeded permutation per epoch) and a background, pose the canonical surfels
 into the observed pose (``Poser``), render, sum the stage's loss terms, stop on NaN (keeping the last good
 checkpoint), backward, let the densification strategy read the gradients, Adam step, densify. Checkpoints every
-``checkpoint_every`` iterations hold the parameters, optimizer moments, strategy statistics, RNG state and loss
-history, so ``--resume`` continues exactly where the run stopped.
+``checkpoint_every`` iterations (and after every held-out evaluation) hold the parameters, optimizer moments,
+strategy statistics, RNG state, loss history, the evaluations so far and the seconds spent, so ``--resume``
+continues where the run stopped. Bit-exact at one Dr.Jit thread; at more, the backward pass's float atomics make
+the order of gradient sums, and so the last bits, vary between runs (issue 17).
 """
 from __future__ import annotations
 
@@ -35,6 +37,10 @@ class Trainer:
         self.rng = np.random.default_rng(cfg.seed)
         self.it = 0
         self.history: list = []
+        self.evals: list = []          # held-out evaluations so far (run_stage appends)
+        self.saved_it: int | None = None
+        self.saved_seconds = 0.0       # training + evaluation seconds up to the last checkpoint, over all parts
+        self._seconds_before, self._t0 = 0.0, time.perf_counter()
         lr = cfg.lr
         sc = stage.spatial_lr_scale
         self.pos_lr = exp_schedule(lr.position_init * sc, lr.position_final * sc, cfg.iterations)
@@ -46,12 +52,19 @@ class Trainer:
     def _ckpt_path(self):
         return self.run / "checkpoint.npz"
 
+    def elapsed(self) -> float:
+        """Seconds of training, over every part of a resumed run."""
+        return self._seconds_before + time.perf_counter() - self._t0
+
     def save(self) -> None:
         from .checkpoint import write_checkpoint
-        blob = {"it": self.it, "rng": self.rng.bit_generator.state, "history": self.history, "order": self._order,
-                "optim": self.optim.state_dict(), "strategy": self.stage.strategy.stats,
-                "dataset": self.stage.dataset_id, "extra": self.stage.extra_state()}
+        st = self.stage.strategy.stats
+        blob = {"it": self.it, "rng": self.rng.bit_generator.state, "history": self.history,
+                "order": [int(i) for i in self._order], "optim": self.optim.state_dict(),
+                "strategy": None if st is None else st.state_dict(), "evals": self.evals,
+                "seconds": self.elapsed(), "dataset": self.stage.dataset_id, "extra": self.stage.extra_state()}
         write_checkpoint(self._ckpt_path(), self.params, self.layers, blob)
+        self.saved_it, self.saved_seconds = self.it, blob["seconds"]
         # proxies are rebuilt after every checkpoint, as they are in a run resumed from it: margin reuse would
         # otherwise make the two differ where rays saturate K (which hits are kept depends on the proxies)
         from ..render.proxies import CACHE
@@ -71,9 +84,12 @@ class Trainer:
         self.params = {k: mi.TensorXf(v) for k, v in params.items()}
         self.layers = layers
         self.it, self.history, self._order = blob["it"], blob["history"], blob["order"]
+        self.evals, self.saved_it, self.saved_seconds = blob["evals"], blob["it"], float(blob["seconds"])
+        self._seconds_before, self._t0 = self.saved_seconds, time.perf_counter()
         self.rng.bit_generator.state = blob["rng"]
         self.optim.load_state_dict(blob["optim"])
-        self.stage.strategy.stats = blob["strategy"]
+        from ..render import SurfelStatistics
+        self.stage.strategy.stats = None if blob["strategy"] is None else SurfelStatistics.from_state(blob["strategy"])
         self.stage.load_extra_state(blob.get("extra", {}))
 
     # ---- loop ------------------------------------------------------------------------------------------
@@ -99,8 +115,8 @@ class Trainer:
             lv = sum(v for k, v in values.items() if k not in self.stage.surrogate_terms)
             if not all(np.isfinite(v) for v in values.values()):
                 bad = [k for k, v in values.items() if not np.isfinite(v)]
-                raise NaNError(f"non-finite loss at iteration {self.it} (terms {bad or list(terms)}); the last good "
-                               f"checkpoint is {self._ckpt_path()} (iteration kept there)")
+                raise NaNError(f"non-finite loss at iteration {self.it} (terms {bad or list(terms)}); "
+                               + self._last_good())
             dr.backward(loss)
             self.stage.after_backward(self.it)
             self.stage.strategy.step_post_backward(out, view.camera.width, rows=len(self.layers))
@@ -109,8 +125,7 @@ class Trainer:
             self.params, self.layers, post = self.stage.after_step(self.it, self.params, self.layers, self.optim)
             for k, v in self.params.items():
                 if not bool(dr.all(dr.isfinite(v.array))):
-                    raise NaNError(f"non-finite parameter {k} after iteration {self.it}; last good checkpoint "
-                                   f"{self._ckpt_path()}")
+                    raise NaNError(f"non-finite parameter {k} after iteration {self.it}; " + self._last_good())
             self.history.append({"it": self.it, "loss": lv, **values,
                                  "surfels": int(len(self.layers)), **out.stats_small, **post})
             self.it += 1
@@ -128,6 +143,12 @@ class Trainer:
         if self.progress:
             print(file=sys.stderr)
         return {"iterations": self.it, "seconds": time.perf_counter() - t0}
+
+    def _last_good(self) -> str:
+        if self.saved_it is None:
+            return (f"no checkpoint was written yet (the first comes at iteration {self.cfg.checkpoint_every}); "
+                    f"nothing to resume from")
+        return f"the last good checkpoint is {self._ckpt_path()} (iteration {self.saved_it}; --resume continues there)"
 
     def _background(self):
         b = self.cfg.background
