@@ -4,6 +4,7 @@
   lgs-mi validate renderer [--json FILE] [--families F ...] [--seeds N] [--mutants [NAME ...]] [--jobs N]
   lgs-mi validate mitsuba [--scan DIR] [--surfels N] [--res N] [-o DIR] [--json FILE]
   lgs-mi validate guidance [--scene S] [--iterations N] [--weights W] [--clip DIR] [-o DIR]
+  lgs-mi export RUN --format 3dgs|2dgs|mesh [--layer inner|outer|composite] [--pose canonical|posed] -o FILE
   lgs-mi view SURFELS.ply [MORE.ply ...] -o OUT.png [--size W H] [--eye X Y Z] [--target X Y Z] [--fov DEG]
   lgs-mi dataset SCENE.yaml -o DIR [--res N] [--shading lit|albedo] [--force]   |   lgs-mi dataset --check DIR
   lgs-mi scan SCENE.yaml -o DIR        lgs-mi render SCAN -o DIR [--res N] [--up z|y]
@@ -67,6 +68,14 @@ def _parser() -> argparse.ArgumentParser:
     vg.add_argument("--clip", default="", help="CLIP model folder (transformers layout) for the CLIP score "
                                               "(default: LGS_MI_CLIP_PATH; none: not computed)")
     vg.add_argument("-o", "--out", default="runs/validate_guidance", help="folder for the picture and JSON")
+
+    ex = sub.add_parser("export", help="a run's layers as a 3DGS splat PLY (for splat viewers), the 2DGS layout, "
+                                       "or a layer mesh (PLY/OBJ/GLB)")
+    ex.add_argument("run", help="decomposition run folder, stage run folder, or surfel PLY")
+    ex.add_argument("--format", required=True, choices=["3dgs", "2dgs", "mesh"])
+    ex.add_argument("--layer", default="composite", choices=["inner", "outer", "composite"])
+    ex.add_argument("--pose", default="canonical", choices=["canonical", "posed"])
+    ex.add_argument("-o", "--out", required=True, help="output file")
 
     r = sub.add_parser("view", help="render surfel PLY files (2DGS layout) to PNGs")
     r.add_argument("ply", nargs="+", help="surfel PLY file(s); several render together as layers")
@@ -366,6 +375,13 @@ def _cmd_validate(args) -> int:
     return 0 if s["pass"] else 1
 
 
+def _cmd_export(args) -> int:
+    from .export import export_run
+    p = export_run(args.run, args.format, args.out, layer=args.layer, pose=args.pose)
+    print(f"wrote {p}")
+    return 0
+
+
 def _cmd_view(args) -> int:
     import numpy as np
 
@@ -528,7 +544,7 @@ def _cmd_info(args) -> int:
     return 0
 
 
-_COMMANDS = {"demo": _cmd_demo, "validate": _cmd_validate, "view": _cmd_view, "dataset": _cmd_dataset,
+_COMMANDS = {"demo": _cmd_demo, "validate": _cmd_validate, "export": _cmd_export, "view": _cmd_view, "dataset": _cmd_dataset,
              "scan": _cmd_scan, "render": _cmd_render_scan, "train": _cmd_train, "mesh": _cmd_mesh,
              "decompose": _cmd_decompose,
              "preprocess": _cmd_preprocess, "photos": _cmd_photos, "colmap": _cmd_colmap, "prior": _cmd_prior,

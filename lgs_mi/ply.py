@@ -4,18 +4,13 @@ Vertex properties, all float32 except ``layer`` (uint8): ``x y z nx ny nz f_dc_0
 scale_0 scale_1 rot_0..3 layer``, raw pre-activation values (log scales, opacity logit, quaternion w x y z).
 ``f_rest`` is channel-major, as 3DGS writes it: index c·(C−1) + (i−1) holds channel c of SH coefficient i.
 Splat viewers that read 2DGS files open these; 3DGS files (with ``scale_2``) load too, the third scale is
-dropped.
+dropped. Reading goes through plyfile (binary or ASCII); writing is one structured array.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
-
-_PLY_TYPES = {"float": "f4", "float32": "f4", "double": "f8", "float64": "f8", "uchar": "u1", "uint8": "u1",
-              "char": "i1", "int8": "i1", "ushort": "u2", "uint16": "u2", "short": "i2", "int16": "i2",
-              "uint": "u4", "uint32": "u4", "int": "i4", "int32": "i4"}
-
 
 def write_surfel_ply(path, d: dict) -> None:
     n = d["means"].shape[0]
@@ -51,45 +46,22 @@ def write_surfel_ply(path, d: dict) -> None:
 
 
 def read_surfel_ply(path) -> dict:
+    """Read a surfel PLY (any PLY format plyfile reads; one ``vertex`` element of scalar properties)."""
+    from plyfile import PlyData
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such surfel PLY file")
-    with open(path, "rb") as f:
-        if f.readline().strip() != b"ply":
-            raise ValueError(f"{path}: not a PLY file (missing 'ply' magic)")
-        fmt, n, props, in_vertex = None, None, [], False
-        while True:
-            line = f.readline()
-            if not line:
-                raise ValueError(f"{path}: PLY header has no end_header")
-            tok = line.decode("ascii", "replace").split()
-            if not tok or tok[0] in ("comment", "obj_info"):
-                continue
-            if tok[0] == "format":
-                fmt = tok[1]
-            elif tok[0] == "element":
-                in_vertex = tok[1] == "vertex"
-                if in_vertex:
-                    n = int(tok[2])
-                elif n is not None:
-                    raise ValueError(f"{path}: only a single 'vertex' element is supported for surfel PLYs")
-            elif tok[0] == "property" and in_vertex:
-                if tok[1] == "list":
-                    raise ValueError(f"{path}: list properties are not supported in surfel PLYs")
-                if tok[1] not in _PLY_TYPES:
-                    raise ValueError(f"{path}: unknown PLY property type {tok[1]!r}")
-                props.append((tok[2], _PLY_TYPES[tok[1]]))
-            elif tok[0] == "end_header":
-                break
-        if fmt != "binary_little_endian":
-            raise ValueError(f"{path}: PLY format {fmt!r} not supported (need binary_little_endian)")
-        if n is None:
-            raise ValueError(f"{path}: no vertex element")
-        dtype = np.dtype([(nm, "<" + t) for nm, t in props])
-        raw = f.read(dtype.itemsize * n)
-        if len(raw) != dtype.itemsize * n:
-            raise ValueError(f"{path}: truncated ({len(raw)} of {dtype.itemsize * n} data bytes)")
-        arr = np.frombuffer(raw, dtype=dtype)
+    try:
+        ply = PlyData.read(str(path))
+    except Exception as e:  # plyfile raises PlyParseError, ValueError, EOFError ... for damaged files
+        raise ValueError(f"{path}: not a readable PLY file ({type(e).__name__}: {e})") from None
+    if [el.name for el in ply.elements] != ["vertex"]:
+        raise ValueError(f"{path}: a surfel PLY has a single 'vertex' element, found "
+                         f"{[el.name for el in ply.elements]}")
+    arr = ply["vertex"].data
+    if any(arr.dtype[nm].subdtype is not None or arr.dtype[nm] == object for nm in arr.dtype.names):
+        raise ValueError(f"{path}: list properties are not supported in surfel PLYs")
+    n = len(arr)
     names = set(arr.dtype.names)
     need = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1",
             "rot_0", "rot_1", "rot_2", "rot_3"]

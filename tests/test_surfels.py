@@ -108,10 +108,10 @@ def test_ply_reads_3dgs_layout_and_rejects_bad_files(tmp_path):
     c = SurfelCloud.load_ply(p)
     assert len(c) == 3 and c.sh_degree == 0 and c.to_numpy()["layers"].tolist() == [0, 0, 0]
     p.write_bytes(head.encode() + arr.tobytes()[:-4])
-    with pytest.raises(ValueError, match="truncated"):
+    with pytest.raises(ValueError, match="g.ply: not a readable PLY file .*end-of-file"):
         SurfelCloud.load_ply(p)
     p.write_bytes(b"not a ply")
-    with pytest.raises(ValueError, match="magic"):
+    with pytest.raises(ValueError, match="g.ply: not a readable PLY file"):
         SurfelCloud.load_ply(p)
     with pytest.raises(ValueError, match="no such"):
         SurfelCloud.load_ply(tmp_path / "missing.ply")
