@@ -116,3 +116,13 @@ def _json_default(o):
     if isinstance(o, Path):
         return str(o)
     raise TypeError(type(o))
+
+
+def progress_bar(total: int, initial: int = 0, desc: str = "train"):
+    """A tqdm bar on stderr: live on a terminal; in a log (not a tty) one line about every 30 s."""
+    import sys
+
+    from tqdm import tqdm
+    tty = sys.stderr.isatty()
+    return tqdm(total=total, initial=initial, desc=f"  {desc}", unit="it", file=sys.stderr, dynamic_ncols=tty,
+                mininterval=0.2 if tty else 30.0, leave=True, ascii=not tty)

@@ -124,6 +124,10 @@ def train_prior(data_dir, out, cfg: PriorTrainConfig, resume: bool = False, prog
         log["eval"].append({"step": step, **r})
         return r
 
+    bar = None
+    if progress and step < cfg.steps:
+        from ..report import progress_bar
+        bar = progress_bar(cfg.steps, step, "prior")
     while step < cfg.steps:
         idx = rng.choice(tr, cfg.batch, replace=False)
         x0, sk, c = _batch(rgba, skel, caps, idx, rng, cfg, torch)
@@ -160,14 +164,12 @@ def train_prior(data_dir, out, cfg: PriorTrainConfig, resume: bool = False, prog
                         "sched": sched.state_dict(), "rng": rng.bit_generator.state, "gen": gen.get_state(),
                         "step": step, "log": log, "config": asdict(cfg), "data": meta["settings"]}, tmp)
             tmp.replace(ckpt)
-        if progress and (step % 25 == 0 or step == cfg.steps):
-            el = time.perf_counter() - t0
-            m = float(np.mean(log["loss"][-100:]))
-            sys.stderr.write(f"\r  prior [{'#' * int(30 * step / cfg.steps):.<30}] {step}/{cfg.steps} "
-                             f"loss {m:.4f} {el:.0f} s")
-            sys.stderr.flush()
-    if progress:
-        print(file=sys.stderr)
+        if bar is not None:
+            bar.update(1)
+            if step % 25 == 0:
+                bar.set_postfix(loss=f"{float(np.mean(log['loss'][-100:])):.4f}", refresh=False)
+    if bar is not None:
+        bar.close()
     record = {"steps": step, "images": int(len(tr)), "held_out_images": int(len(ho)), "parameters": int(n_params),
               "data": meta["settings"], "train": {k: v for k, v in asdict(cfg).items() if k != "model"},
               "eval": log["eval"], "seconds_this_run": time.perf_counter() - t0}

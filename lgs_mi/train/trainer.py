@@ -12,7 +12,6 @@ the order of gradient sums, and so the last bits, vary between runs (issue 17).
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -105,6 +104,10 @@ class Trainer:
         t0 = time.perf_counter()
         for k in self.params.values():
             dr.enable_grad(k)
+        bar = None
+        if self.progress and self.it < end:
+            from ..report import progress_bar
+            bar = progress_bar(end, self.it)
         while self.it < end:
             view = self._next_view()
             bg = self._background()
@@ -138,10 +141,11 @@ class Trainer:
                 self.history[-1].update(info)
             if self.it % cfg.checkpoint_every == 0 or self.it == end:
                 self.save()
-            if self.progress:
-                self._bar(lv, t0, end)
-        if self.progress:
-            print(file=sys.stderr)
+            if bar is not None:
+                bar.set_postfix(loss=f"{lv:.4f}", surfels=len(self.layers), refresh=False)
+                bar.update(1)
+        if bar is not None:
+            bar.close()
         return {"iterations": self.it, "seconds": time.perf_counter() - t0}
 
     def _last_good(self) -> str:
@@ -157,15 +161,6 @@ class Trainer:
         if b == "black":
             return (0.0, 0.0, 0.0)
         return tuple(float(v) for v in self.rng.random(3))
-
-    def _bar(self, loss, t0, end):
-        if not sys.stderr.isatty() and self.it % max(1, end // 20) and self.it != end:
-            return
-        el = time.perf_counter() - t0
-        n = int(30 * self.it / end)
-        sys.stderr.write(f"\r  train [{'#' * n}{'.' * (30 - n)}] {self.it}/{end} loss {loss:.4f} "
-                         f"surfels {len(self.layers)} {el:.0f} s" + ("" if sys.stderr.isatty() else "\n"))
-        sys.stderr.flush()
 
     def write_history(self) -> None:
         (self.run / "history.json").write_text(json.dumps(self.history))
