@@ -99,23 +99,11 @@ def _c2w(rc: RigCamera) -> np.ndarray:
 
 def surfels_on(meshes, n: int, rng, sigma_factor: float):
     """(SurfelCloud, σ): ``n`` surfels on the meshes by area, along face normals, coloured from the meshes."""
-    import trimesh
-
     from lgs_mi.geometry import quats_from_normals
+    from lgs_mi.scan.mesh import sample_surface_points
     from lgs_mi.surfels import SH_C0, SurfelCloud
-    areas = np.array([trimesh.Trimesh(m.vertices, m.faces, process=False).area for m in meshes])
-    counts = np.maximum(1, np.round(n * areas / areas.sum()).astype(int))
-    pts, nrm, col = [], [], []
-    for m, k in zip(meshes, counts):
-        tm = trimesh.Trimesh(m.vertices, m.faces, process=False)
-        p, fid = trimesh.sample.sample_surface(tm, int(k), seed=int(rng.integers(1 << 31)))
-        bary = trimesh.triangles.points_to_barycentric(tm.triangles[fid], p)
-        vc = m.sample_vertex_colors()[np.asarray(m.faces)[fid]]          # (k, 3 corners, 3)
-        pts.append(p)
-        nrm.append(tm.face_normals[fid])
-        col.append(np.clip((bary[:, :, None] * vc).sum(1), 0, 1))
-    pts, nrm, col = (np.concatenate(a) for a in (pts, nrm, col))
-    sigma = sigma_factor * math.sqrt(areas.sum() / len(pts))
+    pts, nrm, col, area = sample_surface_points(meshes, n, rng)
+    sigma = sigma_factor * math.sqrt(area / len(pts))
     sh = ((col - 0.5) / SH_C0)[:, None, :]
     cloud = SurfelCloud.from_numpy(pts, quats_from_normals(nrm, rng), np.full((len(pts), 2), math.log(sigma)),
                                    np.full(len(pts), math.log(0.99 / 0.01)), sh=sh)

@@ -71,28 +71,10 @@ def layer_surfels(scan, n: int, rng, hide_distance: float):
     meshes."""
     import drjit as dr
     import mitsuba as mi
-    import trimesh
 
     from ..dataset.mitsuba_gt import GTScene
-    meshes = scan.layer_meshes("inner")
-    areas = np.array([trimesh.Trimesh(m.vertices, m.faces, process=False).area for m in meshes])
-    counts = np.maximum(1, np.round(n * areas / areas.sum()).astype(int))
-    P, N, C = [], [], []
-    for m, k in zip(meshes, counts):
-        tm = trimesh.Trimesh(m.vertices, m.faces, process=False)
-        pts, fid = trimesh.sample.sample_surface(tm, int(k), seed=int(rng.integers(1 << 31)))
-        bary = trimesh.triangles.points_to_barycentric(tm.triangles[fid], pts)
-        if m.vertex_colors is not None:
-            col = np.einsum("nk,nkc->nc", bary, np.asarray(m.vertex_colors)[m.faces[fid]])
-        else:
-            uv = np.einsum("nk,nkc->nc", bary, np.asarray(m.uv)[np.asarray(m.face_uv)[fid]])
-            t = np.asarray(m.texture)
-            h, w = t.shape[:2]
-            col = t[np.clip(((1 - uv[:, 1]) * h).astype(int), 0, h - 1), np.clip((uv[:, 0] * w).astype(int), 0, w - 1)]
-        P.append(pts)
-        N.append(tm.face_normals[fid])
-        C.append(col)
-    P, N, C = np.concatenate(P), np.concatenate(N), np.clip(np.concatenate(C), 0, 1)
+    from ..scan.mesh import sample_surface_points
+    P, N, C, area = sample_surface_points(scan.layer_meshes("inner"), n, rng)
     outer = scan.layer_meshes("outer")
     if not outer:
         raise ValueError(f"scene {scan.name}: no outer garment, so nothing is hidden to inpaint")
@@ -102,7 +84,7 @@ def layer_surfels(scan, n: int, rng, hide_distance: float):
                    mi.Vector3f(*[mi.Float(N[:, i].astype(np.float32)) for i in range(3)]))
     ray.maxt = mi.Float(hide_distance)
     hidden = np.asarray(dr.detach(sc.ray_test(ray)).numpy(), bool)
-    return P, N, C, hidden, float(areas.sum())
+    return P, N, C, hidden, area
 
 
 def _cloud(P, N, C, hidden, sigma, rng):

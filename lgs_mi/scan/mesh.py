@@ -113,3 +113,29 @@ class TexturedMesh:
         x = np.clip((uv[:, 0] * w).astype(int), 0, w - 1)
         y = np.clip(((1 - uv[:, 1]) * h).astype(int), 0, h - 1)
         return t[y, x]
+
+
+def sample_surface_points(meshes, n: int, rng) -> tuple:
+    """(points (N,3), face normals (N,3), colours (N,3) linear, total area m²): about ``n`` points by area over
+    ``meshes`` (TexturedMesh), each coloured from its mesh at the point (vertex colours interpolated, or the
+    texture at the interpolated UV, nearest texel)."""
+    import trimesh
+    areas = np.array([trimesh.Trimesh(m.vertices, m.faces, process=False).area for m in meshes])
+    counts = np.maximum(1, np.round(n * areas / areas.sum()).astype(int))
+    P, N, C = [], [], []
+    for m, k in zip(meshes, counts):
+        tm = trimesh.Trimesh(m.vertices, m.faces, process=False)
+        pts, fid = trimesh.sample.sample_surface(tm, int(k), seed=int(rng.integers(1 << 31)))
+        bary = trimesh.triangles.points_to_barycentric(tm.triangles[fid], pts)
+        if m.vertex_colors is not None:
+            col = np.einsum("nk,nkc->nc", bary, np.asarray(m.vertex_colors)[m.faces[fid]])
+        else:
+            uv = np.einsum("nk,nkc->nc", bary, np.asarray(m.uv)[np.asarray(m.face_uv)[fid]])
+            t = np.asarray(m.texture)
+            h, w = t.shape[:2]
+            col = t[np.clip(((1 - uv[:, 1]) * h).astype(int), 0, h - 1), np.clip((uv[:, 0] * w).astype(int), 0, w - 1)]
+        P.append(pts)
+        N.append(tm.face_normals[fid])
+        C.append(col)
+    return np.concatenate(P), np.concatenate(N), np.clip(np.concatenate(C), 0, 1), float(areas.sum())
+
