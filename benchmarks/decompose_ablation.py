@@ -1,6 +1,7 @@
 """The paper's ablations of the decomposition on one dataset, from one stage 1: the full decomposition, without
-dummy-body guidance (``stage2.dummy=false``), without the scale constraint (``stage3.scale_clip=none``), and stage
-2 alone (the inner layer with the coarse garment; every decomposition's metrics.json has it as ``stage2_only``).
+dummy-body guidance (``stage2.dummy=false``), without the scale constraint (``stage3.scale_clip=none``), stages 2
+and 3 warm-started from stage 1's surfels of their layer (``warm_start``, not in the paper), and stage 2
+alone (the inner layer with the coarse garment; every decomposition's metrics.json has it as ``stage2_only``).
 Every variant shares the base run's stage 1 and mesh (copied), so the stages that differ are all that differ; all
 use the same seeds. Prints one table and writes it as JSON. Not a test.
 
@@ -16,7 +17,8 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-VARIANTS = {"full": [], "no_dummy": ["stage2.dummy=false"], "no_scale_clip": ["stage3.scale_clip=none"]}
+VARIANTS = {"full": [], "no_dummy": ["stage2.dummy=false"], "no_scale_clip": ["stage3.scale_clip=none"],
+            "warm_start": ["stage2.warm_start=true", "stage3.warm_start=true"]}
 
 
 def _row(name, m):

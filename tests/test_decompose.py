@@ -271,3 +271,53 @@ def test_decompose_interrupted_in_stage2_resumes_to_the_same_layers(decomposed, 
     hist_a = json.loads((run_a / "stage2" / "history.json").read_text())
     hist_b = json.loads((run_b / "stage2" / "history.json").read_text())
     assert [h["loss"] for h in hist_b] == [h["loss"] for h in hist_a]
+
+
+def test_export_writes_splats_a_second_reader_opens_and_layer_meshes(decomposed, tmp_path):
+    """3DGS export: plyfile reads it back; every Gaussian is the surfel's disk (in-plane scales kept, the third
+    along the normal 1 % of the smaller); meshes as OBJ/GLB; bad requests name the problem."""
+    import trimesh
+    from plyfile import PlyData
+
+    from lgs_mi.cli import main
+    from lgs_mi.ply import read_surfel_ply
+    from lgs_mi_validation.reference import quat_to_rotmat
+    import torch
+    run, _ = decomposed
+    out = tmp_path / "inner.splat.ply"
+    assert main(["export", str(run), "--format", "3dgs", "--layer", "inner", "-o", str(out)]) == 0
+    v = PlyData.read(str(out))["vertex"]
+    src = read_surfel_ply(run / "layers" / "inner_canonical.ply")
+    assert len(v) == len(src["means"])
+    np.testing.assert_allclose(np.stack([v["x"], v["y"], v["z"]], 1), src["means"], atol=1e-6)
+    np.testing.assert_allclose(np.stack([v["scale_0"], v["scale_1"]], 1), src["log_scales"], atol=1e-6)
+    assert np.all(v["scale_2"] < np.minimum(v["scale_0"], v["scale_1"]) - 4.5)
+    np.testing.assert_allclose(v["f_dc_0"], src["sh"][:, 0, 0], atol=1e-6)
+    # the covariance R diag(s²) Rᵀ has the surfel normal (third column of R) as its flattest axis
+    q = np.stack([v[f"rot_{i}"] for i in range(4)], 1)
+    R = quat_to_rotmat(torch.tensor(q, dtype=torch.float64)).numpy()
+    s = np.exp(np.stack([v["scale_0"], v["scale_1"], v["scale_2"]], 1))
+    cov = R @ (s[:, :, None] ** 2 * np.transpose(R, (0, 2, 1)))
+    w, e = np.linalg.eigh(cov[:5])
+    n_ref = quat_to_rotmat(torch.tensor(src["quats"][:5])).numpy()[:, :, 2]
+    assert np.all(np.abs((e[:, :, 0] * n_ref).sum(1)) > 0.999)
+    for suffix in (".obj", ".glb"):
+        m = tmp_path / f"outer{suffix}"
+        assert main(["export", str(run), "--format", "mesh", "--layer", "outer", "-o", str(m)]) == 0
+        assert len(trimesh.load(m, force="mesh").faces) > 100
+    assert main(["export", str(run), "--format", "mesh", "--layer", "composite", "-o", str(tmp_path / "c.obj")]) == 2
+    assert main(["export", str(tmp_path / "nope"), "--format", "3dgs", "-o", str(tmp_path / "x.ply")]) == 2
+
+
+def test_warm_start_trains_the_stage1_surfels_of_the_layer_too(decomposed, tiny_dataset):
+    from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.surfels import SurfelCloud
+    from lgs_mi.train.stages.inner import Stage2
+    run, _ = decomposed
+    cfg = decompose_config("quick", _overrides() + ["stage2.warm_start=true", "stage2.guidance.prior=none"]).stage2
+    st = Stage2(tiny_dataset, cfg, run / "stage1")
+    params, layers = st.init_params(np.random.default_rng(0))
+    coarse = SurfelCloud.load_ply(run / "stage1" / "mesh" / "inner_surfels.ply")
+    assert len(layers) == len(coarse) + cfg.surfels and (layers == 0).all()
+    np.testing.assert_allclose(np.asarray(params["means"].numpy())[:len(coarse)], coarse.means.numpy(), atol=1e-6)
+    assert np.asarray(params["log_scales"].numpy())[:len(coarse)].max() <= np.log(cfg.scale_clip) + 1e-6

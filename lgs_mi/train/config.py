@@ -96,6 +96,8 @@ class Stage2Config(StageConfig):
                                        # the nearest stage-1 surfel the training views saw as body / inner garment
                                        # (under a t-shirt that is the trousers' navy at the waist: hidden-region
                                        # PSNR 10.6 against 14.4 dB for grey after 300 iterations, docs/decomposition.md)
+    warm_start: bool = False           # the stage-1 coarse inner surfels join the new ones, trainable (not in the
+                                       # recipe: its 15,000 iterations re-learn the seen body from scratch)
     dummy: bool = True                 # dummy-body guidance (the paper's ablation: false)
     dummy_surfels: int = 0             # opaque surfels on the canonical body; 0 = 2 × surfels
     dummy_distortion: float = 30000.0  # weight of the distortion of inner ∪ dummy inside the garment mask
@@ -113,6 +115,7 @@ class Stage3Config(StageConfig):
     segmentation: float = 1.0
     init_colour: str = "nearest"       # as stage 2's, from the coarse garment surfels seen as garment (the garment is
                                        # seen, so its nearest colour is its own)
+    warm_start: bool = False           # the stage-1 coarse garment surfels join the new ones, trainable
     dummy: bool = True                 # dummy-garment guidance
     dummy_surfels: int = 0             # opaque surfels on the garment mesh; 0 = 2 × surfels
     dummy_distortion: float = 30000.0  # distortion of outer ∪ dummy over the whole image

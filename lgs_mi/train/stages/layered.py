@@ -82,8 +82,31 @@ class LayerStage(Stage):
         n = int(self.cfg.surfels)
         params = sample_on_mesh(*self.surface, n, rng, self.cfg.init_sigma, self.cfg.init_opacity, self.cfg.sh_degree)
         params = nearest_colours(params, self.ctx, self.colour_source, self.colour_labels, self.cfg.init_colour)
+        if self.cfg.warm_start:
+            params = self._with_stage1_surfels(params)
+            n = int(params["means"].shape[0])
         self.strategy.reset_stats(n)
         return params, np.full(n, self.layer, np.int64)
+
+    def _with_stage1_surfels(self, params: dict) -> dict:
+        """``warm_start``: stage 1's surfels of this layer (``colour_source``) first, then the new ones; their SH
+        cut or padded to the stage's degree, their scales clipped as every step clips them."""
+        import mitsuba as mi
+
+        from ...surfels import SurfelCloud
+        if not self.colour_source.is_file():
+            raise ValueError(f"{self.colour_source}: missing; warm_start needs stage 1's {self.layer_name} surfels")
+        w = SurfelCloud.load_ply(self.colour_source).to_numpy()
+        new = {k: np.asarray(v.numpy()) for k, v in params.items()}
+        c = new["sh"].shape[1]
+        sh = np.zeros((len(w["means"]), c, 3))
+        k = min(c, w["sh"].shape[1])
+        sh[:, :k] = w["sh"][:, :k]
+        w["sh"] = sh
+        if self.cfg.scale_clip:
+            w["log_scales"] = np.minimum(w["log_scales"], np.log(self.cfg.scale_clip))
+        return {key: mi.TensorXf(np.ascontiguousarray(np.concatenate([w[key], new[key]], 0), np.float32))
+                for key in new}
 
     def masks(self, view) -> ViewMasks:
         if view.name not in self._masks:
