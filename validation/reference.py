@@ -15,7 +15,6 @@ rasteriser does (no prefix sums), so the two implementations share no code path.
 """
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import torch
