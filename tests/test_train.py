@@ -146,9 +146,20 @@ def test_a_nan_stop_names_a_checkpoint_only_if_there_is_one(tiny_dataset, tmp_pa
     from lgs_mi.train.stages.whole import Stage1
     from lgs_mi.train.trainer import NaNError, Trainer
     cfg = _cfg(iterations=10, checkpoint_every=5)
-    tr = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "n", progress=False)
-    tr.params["sh"] = tr.params["sh"] * float("nan")
+    st = Stage1(tiny_dataset, cfg)
+    tr = Trainer(st, cfg, tmp_path / "n", progress=False)
+    good = st.step
+
+    def nan_step(*a, **k):   # a loss that goes non-finite
+        out, terms = good(*a, **k)
+        return out, {name: v * float("nan") for name, v in terms.items()}
+    st.step = nan_step
     with pytest.raises(NaNError, match="no checkpoint was written yet"):
+        tr.train()
+    st.step = good
+    tr.train(until=5)
+    st.step = nan_step
+    with pytest.raises(NaNError, match=r"checkpoint.npz \(iteration 5; --resume"):
         tr.train()
 
 
