@@ -9,7 +9,12 @@ OUTSIDE = re.compile(r"\.\./shared|shared/DESIGN|reference/(official_code_recipe
 
 
 def test_no_tracked_file_points_outside_the_repository():
-    files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    try:
+        files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True,
+                               check=True).stdout.split()
+    except (OSError, subprocess.CalledProcessError):   # not a git checkout: every file but the environment's
+        files = [str(p.relative_to(ROOT)) for p in ROOT.rglob("*") if p.is_file()
+                 and not {".venv", ".git", ".cache", "runs"} & set(p.relative_to(ROOT).parts)]
     bad = []
     for f in files:
         p = ROOT / f
