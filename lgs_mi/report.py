@@ -118,11 +118,27 @@ def _json_default(o):
     raise TypeError(type(o))
 
 
+class _LogLines:
+    """A file for tqdm in a log: each refresh becomes one line instead of a carriage-return overwrite."""
+
+    def __init__(self, f):
+        self.f = f
+
+    def write(self, s):
+        s = s.replace("\r", "").strip()
+        if s:
+            self.f.write(s + "\n")
+
+    def flush(self):
+        self.f.flush()
+
+
 def progress_bar(total: int, initial: int = 0, desc: str = "train"):
     """A tqdm bar on stderr: live on a terminal; in a log (not a tty) one line about every 30 s."""
     import sys
 
     from tqdm import tqdm
     tty = sys.stderr.isatty()
-    return tqdm(total=total, initial=initial, desc=f"  {desc}", unit="it", file=sys.stderr, dynamic_ncols=tty,
+    return tqdm(total=total, initial=initial, desc=f"  {desc}", unit="it",
+                file=sys.stderr if tty else _LogLines(sys.stderr), dynamic_ncols=tty,
                 mininterval=0.2 if tty else 30.0, leave=True, ascii=not tty)
