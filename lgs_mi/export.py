@@ -16,8 +16,6 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import numpy as np
-
 FORMATS = ("3dgs", "2dgs", "mesh")
 FLAT = math.log(0.01)   # scale_2 = min(scale_0, scale_1) + ln 0.01
 
@@ -36,30 +34,13 @@ def _surfel_source(src: Path, layer: str, pose: str) -> Path:
 
 
 def write_3dgs_ply(path, d: dict) -> None:
-    """A surfel dict (``lgs_mi.ply`` keys) as a 3DGS PLY, through plyfile."""
+    """A surfel dict (``lgs_mi.ply`` keys) as a 3DGS PLY (rows from ``ply.surfel_array``), through plyfile."""
     from plyfile import PlyData, PlyElement
-    n, c = d["means"].shape[0], d["sh"].shape[1]
-    names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
-    names += [f"f_rest_{i}" for i in range(3 * (c - 1))]
-    names += ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
-    arr = np.zeros(n, dtype=[(nm, "f4") for nm in names])
-    arr["x"], arr["y"], arr["z"] = np.asarray(d["means"]).T
-    sh = np.asarray(d["sh"])
-    for ch in range(3):
-        arr[f"f_dc_{ch}"] = sh[:, 0, ch]
-        for i in range(1, c):
-            arr[f"f_rest_{ch * (c - 1) + i - 1}"] = sh[:, i, ch]
-    ls = np.asarray(d["log_scales"])
-    arr["opacity"] = d["opacity_logits"]
-    arr["scale_0"], arr["scale_1"] = ls.T
-    arr["scale_2"] = ls.min(1) + FLAT
-    q = np.asarray(d["quats"], np.float64)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    for i in range(4):
-        arr[f"rot_{i}"] = q[:, i]
+
+    from .ply import surfel_array
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    PlyData([PlyElement.describe(arr, "vertex")], text=False,
+    PlyData([PlyElement.describe(surfel_array(d, third_scale=FLAT), "vertex")], text=False,
             comments=["lgs-mi surfels as flat 3D Gaussians (scale_2 = 1% of the smaller scale)"]).write(str(path))
 
 

@@ -12,29 +12,44 @@ from pathlib import Path
 
 import numpy as np
 
-def write_surfel_ply(path, d: dict) -> None:
+def surfel_array(d: dict, third_scale: float | None = None) -> np.ndarray:
+    """The vertex rows of a surfel dict: the 2DGS layout plus ``layer``, or with ``third_scale`` (a log-ratio) the
+    3DGS layout: ``scale_2 = min(scale_0, scale_1) + third_scale`` instead of ``layer`` (``lgs_mi.export``)."""
     n = d["means"].shape[0]
     c = d["sh"].shape[1]
     names = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
     names += [f"f_rest_{i}" for i in range(3 * (c - 1))]
-    names += ["opacity", "scale_0", "scale_1", "rot_0", "rot_1", "rot_2", "rot_3"]
-    dtype = [(nm, "<f4") for nm in names] + [("layer", "u1")]
-    if d["layers"].max(initial=0) > 255:
-        raise ValueError("layer labels above 255 do not fit the PLY 'layer' uchar property")
+    names += ["opacity", "scale_0", "scale_1"] + (["scale_2"] if third_scale is not None else [])
+    names += ["rot_0", "rot_1", "rot_2", "rot_3"]
+    dtype = [(nm, "<f4") for nm in names] + ([("layer", "u1")] if third_scale is None else [])
     arr = np.zeros(n, dtype=dtype)
-    arr["x"], arr["y"], arr["z"] = d["means"].T
-    sh = d["sh"]
+    arr["x"], arr["y"], arr["z"] = np.asarray(d["means"]).T
+    sh = np.asarray(d["sh"])
     for ch in range(3):
         arr[f"f_dc_{ch}"] = sh[:, 0, ch]
         for i in range(1, c):
             arr[f"f_rest_{ch * (c - 1) + i - 1}"] = sh[:, i, ch]
+    ls = np.asarray(d["log_scales"])
     arr["opacity"] = d["opacity_logits"]
-    arr["scale_0"], arr["scale_1"] = d["log_scales"].T
+    arr["scale_0"], arr["scale_1"] = ls.T
+    q = np.asarray(d["quats"])
+    if third_scale is None:
+        if d["layers"].max(initial=0) > 255:
+            raise ValueError("layer labels above 255 do not fit the PLY 'layer' uchar property")
+        arr["layer"] = d["layers"]
+    else:
+        arr["scale_2"] = ls.min(1) + third_scale
+        q = q / np.linalg.norm(q, axis=1, keepdims=True)   # viewers take the quaternion as given
     for i in range(4):
-        arr[f"rot_{i}"] = d["quats"][:, i]
-    arr["layer"] = d["layers"]
+        arr[f"rot_{i}"] = q[:, i]
+    return arr
+
+
+def write_surfel_ply(path, d: dict) -> None:
+    arr = surfel_array(d)
+    names = [nm for nm in arr.dtype.names if nm != "layer"]
     header = ["ply", "format binary_little_endian 1.0", "comment lgs-mi 2D Gaussian surfels (2DGS layout + layer)",
-              f"element vertex {n}"]
+              f"element vertex {len(arr)}"]
     header += [f"property float {nm}" for nm in names] + ["property uchar layer", "end_header"]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
