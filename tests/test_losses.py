@@ -59,6 +59,25 @@ def test_ssim_matches_torch_and_gradients_match():
     assert float(dssim(B, B)[0]) < 1e-6
 
 
+def test_dssim_gradient_in_both_images_without_mask():
+    """The analytic backward pass of ``dssim`` in the target too (layered stages differentiate both), no mask,
+    odd sizes: against torch autograd."""
+    rng = np.random.default_rng(3)
+    a, b = _img(rng, 17, 13), _img(rng, 17, 13)
+    b = 0.5 * a + 0.5 * b
+    ta, tb = (torch.tensor(v.transpose(2, 0, 1), requires_grad=True) for v in (a, b))
+    tl = 1 - _torch_ssim_map(ta, tb).mean()
+    tl.backward()
+    A, B = mi.TensorXf(a.astype(np.float32)), mi.TensorXf(b.astype(np.float32))
+    dr.enable_grad(A, B)
+    loss = dssim(A * 1.0, B * 1.0)
+    dr.backward(loss)
+    assert abs(float(loss[0]) - float(tl.detach())) < 1e-5
+    for X, t in ((A, ta), (B, tb)):
+        g, gt = np.asarray(dr.grad(X).numpy()), t.grad.numpy().transpose(1, 2, 0)
+        assert np.linalg.norm(g - gt) / np.linalg.norm(gt) < 1e-4
+
+
 def test_l1_masked_and_shape_errors():
     rng = np.random.default_rng(1)
     a, b = _img(rng), _img(rng)

@@ -84,10 +84,12 @@ class Poser:
             raise ValueError("Poser: bone transforms must both be (B, 4, 4)")
         self.grid = grid
         self.n_bones = len(T_can)
-        f32 = lambda a: mi.Float(np.ascontiguousarray(a, dtype=np.float32).ravel())
-        self._Tcan, self._Tobs = f32(T_can), f32(T_obs)
-        self._bones = mi.UInt32(grid.bones.astype(np.uint32).ravel())
-        self._w = f32(grid.weights)
+        # A_x(w) = Σ_b w_b T_b^x is linear in w and the lookup is trilinear in the voxels' weights, so the blend
+        # of a point is the trilinear blend of per-voxel matrices: 8 corners × 24 entries gathered per point
+        # instead of 8 corners × 8 bones × (2 + 24) (8k surfels: forward kernel 17 → 1.0 ms, backward 22 → 1.4 ms)
+        rows = lambda T: np.einsum("vt,vtij->vij", grid.weights.astype(np.float64),
+                                   np.asarray(T, np.float64)[grid.bones][:, :, :3, :]).reshape(-1, 12)
+        self._A = mi.Float(np.ascontiguousarray(np.concatenate([rows(T_can), rows(T_obs)], 1), np.float32).ravel())
         self.T_can, self.T_obs = T_can, T_obs
 
     def _blend(self, x):
@@ -96,26 +98,20 @@ class Poser:
         import mitsuba as mi
         g = self.grid
         nx, ny, nz = g.shape
-        top = g.bones.shape[1]
         u = (mi.Vector3f(dr.detach(x)) - mi.Vector3f(*[float(v) for v in g.origin])) / g.spacing
         u = mi.Vector3f(dr.clip(u.x, 0, nx - 1 - 1e-4), dr.clip(u.y, 0, ny - 1 - 1e-4), dr.clip(u.z, 0, nz - 1 - 1e-4))
         # trilinear weights depend on x differentiably (through the fractional part)
         ud = (mi.Vector3f(x) - mi.Vector3f(*[float(v) for v in g.origin])) / g.spacing
         i0 = mi.Vector3u(mi.UInt32(dr.floor(u.x)), mi.UInt32(dr.floor(u.y)), mi.UInt32(dr.floor(u.z)))
         f = ud - mi.Vector3f(i0)
-        Acan = [mi.Float(0.0) for _ in range(12)]
-        Aobs = [mi.Float(0.0) for _ in range(12)]
+        A = [mi.Float(0.0) for _ in range(24)]
         for c in range(8):
             o = ((c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1)
             wc = (f.x if o[0] else 1 - f.x) * (f.y if o[1] else 1 - f.y) * (f.z if o[2] else 1 - f.z)
             vid = (i0.x + o[0]) + nx * ((i0.y + o[1]) + ny * (i0.z + o[2]))
-            for t in range(top):
-                b = dr.gather(mi.UInt32, self._bones, vid * top + t)
-                w = wc * dr.gather(mi.Float, self._w, vid * top + t)
-                for e in range(12):
-                    Acan[e] += w * dr.gather(mi.Float, self._Tcan, b * 16 + e)
-                    Aobs[e] += w * dr.gather(mi.Float, self._Tobs, b * 16 + e)
-        return Acan, Aobs
+            for e in range(24):
+                A[e] += wc * dr.gather(mi.Float, self._A, vid * 24 + e)
+        return A[:12], A[12:]
 
     @staticmethod
     def _apply(A, v, w1: float):

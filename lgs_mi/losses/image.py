@@ -64,6 +64,8 @@ def _blur(x, H, W, C):
         xx = px + (k - r)
         ok = (xx >= 0) & (xx < W)
         tmp += g[k] * dr.gather(mi.Float, x, mi.UInt32((py * W + dr.select(ok, xx, 0)) * C) + c, ok)
+    # evaluated, or Dr.Jit re-indexes the first pass into the second's gathers: 121 gathers per element, not 22
+    dr.eval(tmp)
     out = dr.zeros(mi.Float, H * W * C)
     for k in range(WINDOW):
         yy = py + (k - r)
@@ -86,6 +88,68 @@ def ssim_map(pred, target):
 
 
 def dssim(pred, target, mask=None):
-    """1 − mean SSIM (over the mask)."""
+    """1 − mean SSIM (over the mask), differentiable in ``pred`` and ``target``.
+
+    A custom operation (:class:`_DSSIM`) with the analytic gradient: taping :func:`ssim_map` would turn each of
+    the 220 gathers per pixel into an atomic scatter-add in the backward pass (measured 3× the forward's cost,
+    a third of a stage-1 iteration at 128²). With the blurred moments μ_x, E[x²], E[xy] of each pixel, S =
+    A₁A₂/(B₁B₂) (A₁ = 2μ_xμ_y + C₁, A₂ = 2σ_xy + C₂, B₁ = μ_x² + μ_y² + C₁, B₂ = σ_x² + σ_y² + C₂) and
+    a = ∂L/∂S per pixel,
+
+        ∂L/∂x = G(a·∂S/∂μ_x) + 2x·G(a·∂S/∂E[x²]) + y·G(a·∂S/∂E[xy])
+        ∂S/∂μ_x = 2S·(μ_y/A₁ − μ_y/A₂ − μ_x/B₁ + μ_x/B₂),  ∂S/∂E[x²] = −S/B₂,  ∂S/∂E[xy] = 2S/A₂
+
+    where G is the same zero-padded Gaussian blur (its own adjoint: the window is symmetric). Checked against
+    torch autograd and central differences in ``tests/test_losses.py``.
+    """
     H, W, C = _shape(pred)
-    return 1.0 - _masked_mean(ssim_map(pred, target), mask, H, W, C)
+    if tuple(target.shape) != (H, W, C):
+        raise ValueError(f"ssim: shapes differ {tuple(pred.shape)} vs {tuple(target.shape)}")
+    m = None if mask is None else _broadcast_mask(mask, H, W, C)
+    grad_y = dr.grad_enabled(target.array)
+    return dr.custom(_DSSIM, pred.array, target.array, m, (H, W, C), grad_y)
+
+
+def _evaluated(a):
+    dr.eval(a)
+    return a
+
+
+class _DSSIM(dr.CustomOp):
+    """1 − masked mean SSIM of flat (H·W·C) images with an analytic backward pass (see :func:`dssim`)."""
+
+    def eval(self, x, y, m, shape, grad_y):
+        H, W, C = self.shape = shape
+        self.grad_y = grad_y
+        blur = lambda a: _blur(_evaluated(a), H, W, C)
+        self.x, self.y = x, y
+        mx, my = blur(x), blur(y)
+        exx, eyy, exy = blur(x * x), blur(y * y), blur(x * y)
+        a1 = 2 * mx * my + C1
+        a2 = 2 * (exy - mx * my) + C2
+        b1 = mx * mx + my * my + C1
+        b2 = (exx - mx * mx) + (eyy - my * my) + C2
+        S = (a1 * a2) / (b1 * b2)
+        self.m = m if m is not None else dr.full(mi.Float, 1.0, H * W * C)
+        self.msum = dr.maximum(dr.sum(self.m), 1e-12)
+        self.moments = mx, my, a1, a2, b1, b2, S
+        dr.eval(mx, my, a1, a2, b1, b2, S, self.msum)
+        return 1.0 - dr.sum(S * self.m) / self.msum
+
+    def forward(self):
+        raise NotImplementedError("dssim: forward-mode derivatives are not implemented (only reverse mode)")
+
+    def backward(self):
+        H, W, C = self.shape
+        blur = lambda a: _blur(_evaluated(a), H, W, C)
+        mx, my, a1, a2, b1, b2, S = self.moments
+        a = -self.grad_out() * self.m / self.msum        # ∂L/∂S per pixel
+        dexy = blur(a * 2 * S / a2)
+        self.set_grad_in("x", blur(a * 2 * S * (my / a1 - my / a2 - mx / b1 + mx / b2))
+                         + 2 * self.x * blur(a * (-S / b2)) + self.y * dexy)
+        if self.grad_y:
+            self.set_grad_in("y", blur(a * 2 * S * (mx / a1 - mx / a2 - my / b1 + my / b2))
+                             + 2 * self.y * blur(a * (-S / b2)) + self.x * dexy)
+
+    def name(self):
+        return "dssim"
