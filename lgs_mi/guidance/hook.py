@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..timing import TIMER
 from .cameras import SDSCameraSampler
 from .config import GuidanceConfig, default_prompt
 from .sds import SDS
@@ -90,8 +91,10 @@ class SDSHook:
             return {}
         views = self.sampler.sample(self.rng, self.cfg.batch, it)
         pose = "canonical" if self.rng.random() < self.cfg.cameras.canonical_prob else "sds"
-        images = [render(v.camera, tuple(float(c) for c in self.rng.random(3)), pose).rgb for v in views]
-        sk = self.skeletons(views, pose)
+        with TIMER.phase("sds: render views"):
+            images = [render(v.camera, tuple(float(c) for c in self.rng.random(3)), pose).rgb for v in views]
+        with TIMER.phase("sds: skeletons"):
+            sk = self.skeletons(views, pose)
         suffix = self.cfg.direction_suffix
         prompts = [f"{self.prompt}, {v.direction} view" if suffix else self.prompt for v in views]
         sds = self.sds
@@ -105,5 +108,7 @@ class SDSHook:
                          "zoom": [v.zoom for v in views], "directions": [v.direction for v in views]}
             return loss.reshape(1)
 
-        out = term(*images)
+        with TIMER.phase("sds: prior (torch)"):
+            out = term(*images)
+            dr.eval(out)
         return {"sds": self.cfg.weight * mi.Float(out.array)}

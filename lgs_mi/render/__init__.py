@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import backend
+from ..timing import TIMER
 from .camera import Camera
 from .options import RenderOptions
 
@@ -172,8 +173,9 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None) -> Rend
     clouds = list(clouds)
     if not clouds or not all(isinstance(c, SurfelCloud) for c in clouds):
         raise ValueError("render: clouds must be a SurfelCloud or a non-empty sequence of SurfelClouds")
-    for c in clouds:
-        _check_cloud(c, opts.check_finite)
+    with TIMER.phase("pose + input checks"):   # the finite check forces the (lazy) posing kernels
+        for c in clouds:
+            _check_cloud(c, opts.check_finite)
     cloud = SurfelCloud.concat(clouds)
     n = len(cloud)
     num_labels = opts.num_labels or int(dr.max(cloud.layers)[0]) + 1
@@ -186,72 +188,75 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None) -> Rend
 
     probe = dr.zeros(mi.Vector2f, n)
     dr.enable_grad(probe)
-    floor = _lowpass_floor(cloud, camera, opts)
-    S = surfel_frame(cloud, camera, floor, opts.support_sigmas, probe)
-    proxy, built = CACHE.get(S, opts.proxy_margin, opts.proxy_max_age, key=opts.lowpass_extent)
+    with TIMER.phase("proxies"):
+        floor = _lowpass_floor(cloud, camera, opts)
+        S = surfel_frame(cloud, camera, floor, opts.support_sigmas, probe)
+        proxy, built = CACHE.get(S, opts.proxy_margin, opts.proxy_max_age, key=opts.lowpass_extent)
 
-    o, d, pix = camera.rays()
-    fwd = tuple(dr.opaque(mi.Float, float(v)) for v in camera.forward)
-    kb = record(proxy.scene, S, o, d, pix, fwd, opts)
-    resorted = 0
-    if proxy.margin > 0 and not built:
-        kb, resorted = resort(kb, S, o, d, pix, fwd, opts)
+    with TIMER.phase("trace"):
+        o, d, pix = camera.rays()
+        fwd = tuple(dr.opaque(mi.Float, float(v)) for v in camera.forward)
+        kb = record(proxy.scene, S, o, d, pix, fwd, opts)
+        resorted = 0
+        if proxy.margin > 0 and not built:
+            kb, resorted = resort(kb, S, o, d, pix, fwd, opts)
     R = camera.width * camera.height
     has_hits = dr.width(kb.rays) > 0
 
     H, W = camera.height, camera.width
-    if has_hits:
-        c = composite(S, kb, o, d, pix, fwd, bg_dr, num_labels, opts)
-        inv = dr.zeros(mi.UInt32, R)
-        dr.scatter(inv, dr.arange(mi.UInt32, dr.width(kb.rays)), kb.rays)
-        hitmask = kb.hits > 0
-        expand = lambda x: dr.gather(type(x), x, inv, hitmask)
-        rgb = dr.select(hitmask, expand(c["rgb"]), bg_dr)
-        fields = {k: expand(c[k]) for k in ("alpha", "depth", "median_depth", "distortion")}
-        normal = expand(c["normal"])
-        labels = [expand(x) for x in c["labels"]]
-        max_w = c["max_weight"]
-        T_final = c["T_final"]
-    else:
-        rgb = dr.zeros(mi.Color3f, R) + bg_dr
-        fields = {k: dr.zeros(mi.Float, R) for k in ("alpha", "depth", "median_depth", "distortion")}
-        normal = dr.zeros(mi.Vector3f, R)
-        labels = [dr.zeros(mi.Float, R) for _ in range(num_labels)]
-        max_w = dr.zeros(mi.Float, n)
-        T_final = mi.Float(1.0)
+    with TIMER.phase("composite"):
+        if has_hits:
+            c = composite(S, kb, o, d, pix, fwd, bg_dr, num_labels, opts)
+            inv = dr.zeros(mi.UInt32, R)
+            dr.scatter(inv, dr.arange(mi.UInt32, dr.width(kb.rays)), kb.rays)
+            hitmask = kb.hits > 0
+            expand = lambda x: dr.gather(type(x), x, inv, hitmask)
+            rgb = dr.select(hitmask, expand(c["rgb"]), bg_dr)
+            fields = {k: expand(c[k]) for k in ("alpha", "depth", "median_depth", "distortion")}
+            normal = expand(c["normal"])
+            labels = [expand(x) for x in c["labels"]]
+            max_w = c["max_weight"]
+            T_final = c["T_final"]
+        else:
+            rgb = dr.zeros(mi.Color3f, R) + bg_dr
+            fields = {k: dr.zeros(mi.Float, R) for k in ("alpha", "depth", "median_depth", "distortion")}
+            normal = dr.zeros(mi.Vector3f, R)
+            labels = [dr.zeros(mi.Float, R) for _ in range(num_labels)]
+            max_w = dr.zeros(mi.Float, n)
+            T_final = mi.Float(1.0)
 
-    def tensor(x, ch):
-        if ch == 1:
-            return mi.TensorXf(x, shape=(H, W, 1))
-        return mi.TensorXf(dr.ravel(x), shape=(H, W, ch))
+        def tensor(x, ch):
+            if ch == 1:
+                return mi.TensorXf(x, shape=(H, W, 1))
+            return mi.TensorXf(dr.ravel(x), shape=(H, W, ch))
 
-    lab = _stack_channels(labels, H, W)
-    dr.eval(max_w)
-    hits_np = np.asarray(kb.hits.numpy())
-    sat = float(dr.count(kb.saturated)[0]) if has_hits else 0.0
-    nhit_rays = int((hits_np > 0).sum())
-    stats = {
-        "rays": R,
-        "rays_hit": nhit_rays,
-        "hits_per_ray": float(hits_np.mean()),
-        "hits_per_hit_ray": float(hits_np[hits_np > 0].mean()) if nhit_rays else 0.0,
-        "max_hits": int(hits_np.max(initial=0)),
-        "saturated_rays": int(sat),
-        "saturated_fraction": sat / R,
-        "saturated_fraction_of_hit_rays": sat / max(nhit_rays, 1),
-        "out_of_steps_rays": int(dr.count(kb.out_of_steps)[0]),
-        "casts_per_ray": kb.casts / R,
-        "residual_T_mean": float(dr.mean(T_final)[0]) if has_hits else 1.0,  # over the rays that hit
-        "K": int(opts.K),
-        "proxy_built": bool(built),
-        "proxy_build_ms": proxy.build_ms if built else 0.0,
-        "proxy_reused": bool(proxy.margin > 0 and not built),
-        "resorted_rays": resorted,
-        "lowpass_extent": floor,
-    }
-    return RenderOutput(tensor(rgb, 3), tensor(fields["alpha"], 1), tensor(fields["depth"], 1),
-                        tensor(fields["median_depth"], 1), tensor(normal, 3), tensor(fields["distortion"], 1),
-                        lab, bg, stats, probe, max_w)
+        lab = _stack_channels(labels, H, W)
+        dr.eval(max_w)
+        hits_np = np.asarray(kb.hits.numpy())
+        sat = float(dr.count(kb.saturated)[0]) if has_hits else 0.0
+        nhit_rays = int((hits_np > 0).sum())
+        stats = {
+            "rays": R,
+            "rays_hit": nhit_rays,
+            "hits_per_ray": float(hits_np.mean()),
+            "hits_per_hit_ray": float(hits_np[hits_np > 0].mean()) if nhit_rays else 0.0,
+            "max_hits": int(hits_np.max(initial=0)),
+            "saturated_rays": int(sat),
+            "saturated_fraction": sat / R,
+            "saturated_fraction_of_hit_rays": sat / max(nhit_rays, 1),
+            "out_of_steps_rays": int(dr.count(kb.out_of_steps)[0]),
+            "casts_per_ray": kb.casts / R,
+            "residual_T_mean": float(dr.mean(T_final)[0]) if has_hits else 1.0,  # over the rays that hit
+            "K": int(opts.K),
+            "proxy_built": bool(built),
+            "proxy_build_ms": proxy.build_ms if built else 0.0,
+            "proxy_reused": bool(proxy.margin > 0 and not built),
+            "resorted_rays": resorted,
+            "lowpass_extent": floor,
+        }
+        return RenderOutput(tensor(rgb, 3), tensor(fields["alpha"], 1), tensor(fields["depth"], 1),
+                            tensor(fields["median_depth"], 1), tensor(normal, 3), tensor(fields["distortion"], 1),
+                            lab, bg, stats, probe, max_w)
 
 
 def _stack_channels(chans, H, W):

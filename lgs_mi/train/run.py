@@ -44,6 +44,7 @@ def _diff(a, b, prefix=""):
 def run_stage(stage, cfg, run_dir, data_dir, resume: bool = False, progress: bool = True,
               title: str | None = None) -> dict:
     from ..report import HtmlReport, write_json
+    from ..timing import TIMER
     from .trainer import Trainer
     run = Path(run_dir)
     guard_run_dir(run, resume)
@@ -57,9 +58,11 @@ def run_stage(stage, cfg, run_dir, data_dir, resume: bool = False, progress: boo
     evals = tr.evals
 
     def evaluate():
-        ev = stage.evaluate(tr.params, tr.layers)
+        with TIMER.phase("evaluation"):
+            ev = stage.evaluate(tr.params, tr.layers)
         evals.append({"it": tr.it, **ev["mean"]})
-        tr.save()   # the checkpoint holds the evaluation too: a run resumed from it reports the same history
+        with TIMER.phase("checkpoint"):
+            tr.save()   # the checkpoint holds the evaluation too: a run resumed from it reports the same history
 
     # a run stopped between a checkpoint at an evaluation point and that evaluation evaluates first
     if 0 < tr.it < cfg.iterations and tr.it % cfg.eval_every == 0 and (not evals or evals[-1]["it"] != tr.it):
@@ -68,10 +71,12 @@ def run_stage(stage, cfg, run_dir, data_dir, resume: bool = False, progress: boo
         nxt = min(cfg.iterations, (tr.it // cfg.eval_every + 1) * cfg.eval_every)
         tr.train(until=nxt)
         evaluate()
-    final = stage.evaluate(tr.params, tr.layers, run / "eval")
-    tr.write_history()
-    stage.outputs(tr.params, tr.layers, run)
-    plot_history(run / "loss.png", tr.history, evals)
+    with TIMER.phase("final evaluation + images"):
+        final = stage.evaluate(tr.params, tr.layers, run / "eval")
+    with TIMER.phase("outputs + report"):
+        tr.write_history()
+        stage.outputs(tr.params, tr.layers, run)
+        plot_history(run / "loss.png", tr.history, evals)
     # rays that fill the K-buffer while still transmissive show the background through the subject; when they
     # are common the fit runs away (surfels grow and fade to fill the slots: default at K = 32 fell from 30.6 to
     # 17.5 dB over 600 -> 2,400 iterations, 72 % of hit rays saturated), so the run says so
@@ -98,7 +103,8 @@ def run_stage(stage, cfg, run_dir, data_dir, resume: bool = False, progress: boo
               [[r["view"], r["psnr"], r["ssim"], r["psnr_masked"], r["ssim_masked"]] for r in final["views"]])
     shots = sorted((run / "eval").glob("*.png"))
     rep.images(shots, run, [p.stem + ": GT | render | 4×|error|" for p in shots], width=420)
-    rep.write(run / "report.html")
+    with TIMER.phase("outputs + report"):
+        rep.write(run / "report.html")
     return metrics
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import backend
+from ..timing import TIMER
 from .optim import Adam, exp_schedule
 
 GROUP_LR = {"means": "position", "sh": "sh", "opacity_logits": "opacity", "log_scales": "scaling", "quats": "rotation"}
@@ -111,36 +112,43 @@ class Trainer:
         while self.it < end:
             view = self._next_view()
             bg = self._background()
-            out, terms = self.stage.step(self.it, self.params, self.layers, view, bg)
-            loss = sum(terms.values())
-            values = {k: float(v[0]) for k, v in terms.items()}
+            with TIMER.phase("render + losses"):
+                out, terms = self.stage.step(self.it, self.params, self.layers, view, bg)
+                loss = sum(terms.values())
+            with TIMER.phase("loss values"):
+                values = {k: float(v[0]) for k, v in terms.items()}
             # surrogate terms (SDS: Σ g·x₀) carry a gradient, not a meaningful value: left out of the logged loss
             lv = sum(v for k, v in values.items() if k not in self.stage.surrogate_terms)
             if not all(np.isfinite(v) for v in values.values()):
                 bad = [k for k, v in values.items() if not np.isfinite(v)]
                 raise NaNError(f"non-finite loss at iteration {self.it} (terms {bad or list(terms)}); "
                                + self._last_good())
-            dr.backward(loss)
-            self.stage.after_backward(self.it)
-            self.stage.strategy.step_post_backward(out, view.camera.width, rows=len(self.layers))
-            self.optim.lrs["means"] = self.pos_lr(self.it)
-            self.params = self.optim.step(self.params)
-            self.params, self.layers, post = self.stage.after_step(self.it, self.params, self.layers, self.optim)
-            for k, v in self.params.items():
-                if not bool(dr.all(dr.isfinite(v.array))):
-                    raise NaNError(f"non-finite parameter {k} after iteration {self.it}; " + self._last_good())
+            with TIMER.phase("backward"):
+                dr.backward(loss)
+                self.stage.after_backward(self.it)
+                self.stage.strategy.step_post_backward(out, view.camera.width, rows=len(self.layers))
+            with TIMER.phase("optimizer"):
+                self.optim.lrs["means"] = self.pos_lr(self.it)
+                self.params = self.optim.step(self.params)
+                self.params, self.layers, post = self.stage.after_step(self.it, self.params, self.layers,
+                                                                       self.optim)
+                for k, v in self.params.items():
+                    if not bool(dr.all(dr.isfinite(v.array))):
+                        raise NaNError(f"non-finite parameter {k} after iteration {self.it}; " + self._last_good())
             self.history.append({"it": self.it, "loss": lv, **values,
                                  "surfels": int(len(self.layers)), **out.stats_small, **post})
             self.it += 1
-            new, layers, info = self.stage.strategy.maybe_densify(self.it, self.params, self.layers, self.optim,
-                                                                   self.rng)
+            with TIMER.phase("densify"):
+                new, layers, info = self.stage.strategy.maybe_densify(self.it, self.params, self.layers,
+                                                                       self.optim, self.rng)
             if info:
                 self.params, self.layers = new, layers
                 for v in self.params.values():
                     dr.enable_grad(v)
                 self.history[-1].update(info)
             if self.it % cfg.checkpoint_every == 0 or self.it == end:
-                self.save()
+                with TIMER.phase("checkpoint"):
+                    self.save()
             if bar is not None:
                 bar.set_postfix(loss=f"{lv:.4f}", surfels=len(self.layers), refresh=False)
                 bar.update(1)

@@ -1,0 +1,119 @@
+"""Stage benchmark: a stage as the trainer really runs it (``run_stage``: SDS, held-out evaluations, checkpoints,
+the final evaluation and report all included), with the share of each phase, against the wall time of the same run
+uninstrumented and against the machine's ray-casting limit. Not a test.
+
+Two runs of stage 1 on the same dataset and settings, in one process, the uninstrumented one first:
+  (1) plain: wall seconds, as ``lgs-mi train stage1`` spends them;
+  (2) instrumented: ``lgs_mi.timing.TIMER`` on (a sync at each phase end, nested phases charged their own time),
+      the phase table, and the agreement of its wall time with (1) (``instrumented_over_plain``).
+Then the bare K-layer cast (``benchmarks/render.py``'s loop: K closest-hit casts per ray, no evaluation) of each
+training view on exact proxies of the trained cloud in the observed pose, median over views, and
+``ratio_iteration_over_bare_cast``: seconds of the plain run's training iterations (everything amortised, setup
+excluded) per iteration over that cast.
+
+  .venv/bin/python benchmarks/stage.py --data DATASET [--preset quick] [--set KEY=VALUE ...] [--json FILE]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(data, cfg, run_dir):
+    from lgs_mi.train.run import run_stage
+    from lgs_mi.train.stages.whole import Stage1
+    t0 = time.perf_counter()
+    stage = Stage1(data, cfg)
+    t1 = time.perf_counter()
+    metrics = run_stage(stage, cfg, run_dir, data, progress=False)
+    t2 = time.perf_counter()
+    return stage, metrics, t1 - t0, t2 - t1
+
+
+def bare_cast_ms(stage, run_dir, K: int, reps: int = 3) -> float:
+    import drjit as dr
+    import mitsuba as mi
+
+    from lgs_mi.render import RenderOptions
+    from lgs_mi.render.proxies import ProxyScene, proxy_vertices
+    from lgs_mi.render.surfel_math import surfel_frame
+    from lgs_mi.surfels import SurfelCloud
+    from render import bare_loop
+
+    cloud = stage.ctx.poser.pose_cloud(SurfelCloud.load_ply(Path(run_dir) / "surfels_canonical.ply"))
+    opts = RenderOptions(K=K, lowpass_extent=stage.ctx.lowpass_extent)
+    times = []
+    for v in stage.train[:: max(1, len(stage.train) // 8)]:
+        S = surfel_frame(cloud, v.camera, opts.lowpass_extent, opts.support_sigmas, None)
+        px = ProxyScene(proxy_vertices(S), len(cloud))
+        o, d, _ = v.camera.rays()
+        dr.eval(o, d)
+        for i in range(reps + 1):
+            dr.sync_thread()
+            t0 = time.perf_counter()
+            bare_loop(px.scene, o, d, K, opts.advance_eps)
+            dr.sync_thread()
+            if i:
+                times.append(1e3 * (time.perf_counter() - t0))
+    return statistics.median(times)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--preset", default="quick")
+    ap.add_argument("--set", nargs="*", default=[])
+    ap.add_argument("--json")
+    a = ap.parse_args(argv)
+    sys.path.insert(0, str(ROOT))
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from lgs_mi import backend
+    backend.init()
+    from lgs_mi.timing import TIMER
+    from lgs_mi.train.config import stage1_config
+    cfg = stage1_config(a.preset, overrides=a.set)
+    tmp = Path(tempfile.mkdtemp(prefix="lgs_mi_bench_stage_"))
+    try:
+        stage, m_plain, setup_plain, wall_plain = _run(a.data, cfg, tmp / "plain")
+        TIMER.reset()
+        TIMER.enabled = True
+        _, m_inst, setup_inst, wall_inst = _run(a.data, cfg, tmp / "timed")
+        TIMER.enabled = False
+        phases = TIMER.summary()
+        bare = bare_cast_ms(stage, tmp / "plain", cfg.K)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    its = m_plain["iterations"]
+    timed = sum(p["seconds"] for p in phases.values())
+    per_it = 1e3 * m_plain["seconds"] / its
+    res = {"data": a.data, "preset": a.preset, "overrides": a.set, "iterations": its, "surfels": m_plain["surfels"],
+           "setup_s": setup_plain, "wall_s": wall_plain, "training_s": m_plain["seconds"],
+           "ms_per_iteration_amortised": per_it,
+           "instrumented_wall_s": wall_inst, "instrumented_over_plain": wall_inst / wall_plain,
+           "phases_cover": timed / wall_inst, "phases": phases,
+           "bare_cast_ms": bare, "ratio_iteration_over_bare_cast": per_it / bare,
+           "psnr_masked": [m_plain["final"]["mean"]["psnr_masked"], m_inst["final"]["mean"]["psnr_masked"]]}
+    print(f"stage 1 {a.preset} {' '.join(a.set)}: {its} iterations, {m_plain['surfels']} surfels; setup "
+          f"{setup_plain:.1f} s, run {wall_plain:.1f} s ({m_plain['seconds']:.1f} s training + evaluations: "
+          f"{per_it:.0f} ms per iteration amortised); instrumented {wall_inst:.1f} s "
+          f"({100 * (wall_inst / wall_plain - 1):+.1f} %), phases cover {100 * timed / wall_inst:.1f} %")
+    print(f"bare {cfg.K}-layer cast of a training view {bare:.1f} ms: iteration / bare cast "
+          f"{per_it / bare:.2f}")
+    for k, p in phases.items():
+        if p["share"] >= 0.002:
+            print(f"  {100 * p['share']:5.1f} %  {p['seconds']:7.2f} s  {p['calls']:5d}×  {k}")
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
