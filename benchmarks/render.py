@@ -5,7 +5,10 @@ memory is its own): forward ms (render with gradients enabled, proxies cached), 
 rebuild ms, peak RSS, hits per ray, and the ratios measured in the same process:
   (a) forward / bare K-layer ray_intersect_preliminary loop on the same proxies (the machine's ray-casting limit),
   (b) backward / forward,
-  (c) torch reference / Dr.Jit forward on a small scene (2k surfels, 64²).
+  (v) Mitsuba's volprim_rf_basic (ellipsoids, forward + backward) / ours (forward + backward) on the same
+      centres, rotations, scales, opacities and colours at the same N and resolution (``anchors.py``),
+and, for information only (not a target: it measures the reference's brute force), the torch reference / Dr.Jit
+forward on a small scene (2k surfels, 64²).
 Medians over repetitions after a warm-up (kernel compilation excluded). Not a test.
 
   .venv/bin/python benchmarks/render.py [--quick] [--json FILE] [--reps N]
@@ -32,24 +35,9 @@ def _timer():
     return time.perf_counter()
 
 
-def bare_loop(scene, o, d, K, eps):
-    """K successive closest-hit casts per ray, each from just past the previous hit; stops at a miss."""
-    import drjit as dr
-    import mitsuba as mi
-    R = dr.width(d)
-    with dr.suspend_grad():
-        def body(t, active, n):
-            pi = scene.ray_intersect_preliminary(mi.Ray3f(o + t * d, d), active=active)
-            hit = active & pi.is_valid()
-            n = n + dr.select(hit, 1, 0)
-            return dr.select(hit, t + pi.t + eps, t), hit & (n < K), n
-        t, a, n = dr.while_loop((dr.full(mi.Float, 0.2, R), dr.full(mi.Bool, True, R), dr.zeros(mi.UInt32, R)),
-                                lambda t, a, n: a, body)
-        dr.eval(t, n)
-    return int(dr.sum(n)[0])
-
-
 def run_one(n: int, res: int, reps: int, K: int = 32) -> dict:
+    sys.path.insert(0, str(Path(__file__).parent))
+    from anchors import bare_loop, volprim_ms
     import drjit as dr
     import mitsuba as mi
     import numpy as np
@@ -100,6 +88,8 @@ def run_one(n: int, res: int, reps: int, K: int = 32) -> dict:
                 bare.append(1e3 * (t2 - t1))
     med = statistics.median
     st = out.stats
+    vp = volprim_ms(cloud, cam, K, reps)
+    ours = med(fwd) + med(bwd)
     return {"surfels": len(cloud), "resolution": res, "K": K, "forward_ms": med(fwd), "backward_ms": med(bwd),
             "proxy_rebuild_ms": med(rebuild), "bare_loop_ms": med(bare),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -107,6 +97,7 @@ def run_one(n: int, res: int, reps: int, K: int = 32) -> dict:
             "casts_per_ray": st["casts_per_ray"], "bare_casts_per_ray": casts_bare / (res * res),
             "saturated_fraction_of_hit_rays": st["saturated_rays"] / max(st["rays_hit"], 1),
             "ratio_a_forward_over_bare": med(fwd) / med(bare), "ratio_b_backward_over_forward": med(bwd) / med(fwd),
+            **vp, "ratio_v_volprim_over_ours_fwd_bwd": (vp["volprim_forward_ms"] + vp["volprim_backward_ms"]) / ours,
             "reps": reps}
 
 
@@ -175,17 +166,19 @@ def main(argv=None) -> int:
         print(f"N={row['surfels']:>6} {res}²: fwd {row['forward_ms']:7.1f} ms  bwd {row['backward_ms']:6.1f} ms  "
               f"rebuild {row['proxy_rebuild_ms']:6.1f} ms  bare {row['bare_loop_ms']:6.1f} ms  "
               f"peak {row['peak_rss_mb']:6.0f} MB  hits/ray {row['hits_per_ray']:.2f}  "
-              f"(a) {row['ratio_a_forward_over_bare']:.2f}  (b) {row['ratio_b_backward_over_forward']:.2f}",
-              flush=True)
+              f"(a) {row['ratio_a_forward_over_bare']:.2f}  (b) {row['ratio_b_backward_over_forward']:.2f}  "
+              f"volprim fwd {row['volprim_forward_ms']:.0f} + bwd {row['volprim_backward_ms']:.0f} ms: "
+              f"(v) {row['ratio_v_volprim_over_ours_fwd_bwd']:.2f}", flush=True)
     r = subprocess.run([sys.executable, __file__, "--torch", "--reps", str(min(reps, 3))], capture_output=True,
                        text=True)
     if r.returncode:
         print(r.stderr, file=sys.stderr)
         return r.returncode
     tr = json.loads(r.stdout.strip().splitlines()[-1])
-    print(f"(c) torch reference / Dr.Jit, 2k surfels 64²: {tr['torch_reference_ms']:.0f} ms / "
+    print(f"(information) torch reference / Dr.Jit, 2k surfels 64²: {tr['torch_reference_ms']:.0f} ms / "
           f"{tr['drjit_forward_ms']:.1f} ms = {tr['ratio_c_torch_over_drjit']:.0f}")
-    targets = {"a_forward_over_bare": "<= 1.5", "b_backward_over_forward": "<= 0.5", "c_torch_over_drjit": ">= 100"}
+    targets = {"a_forward_over_bare": "<= 1.5", "b_backward_over_forward": "<= 0.5",
+               "v_volprim_over_ours_fwd_bwd": ">= 4 at 30k, 256²"}
     print("targets: " + ", ".join(f"({k}) {v}" for k, v in targets.items()))
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)

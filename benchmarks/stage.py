@@ -6,7 +6,7 @@ Two runs of stage 1 on the same dataset and settings, in one process, the uninst
   (1) plain: wall seconds, as ``lgs-mi train stage1`` spends them;
   (2) instrumented: ``lgs_mi.timing.TIMER`` on (a sync at each phase end, nested phases charged their own time),
       the phase table, and the agreement of its wall time with (1) (``instrumented_over_plain``).
-Then the bare K-layer cast (``benchmarks/render.py``'s loop: K closest-hit casts per ray, no evaluation) of each
+Then the bare K-layer cast (``benchmarks/anchors.py``: K closest-hit casts per ray, no evaluation) of each
 training view on exact proxies of the trained cloud in the observed pose, median over views, and
 ``ratio_iteration_over_bare_cast``: seconds of the plain run's training iterations (everything amortised, setup
 excluded) per iteration over that cast.
@@ -46,7 +46,7 @@ def bare_cast_ms(stage, run_dir, K: int, reps: int = 3) -> float:
     from lgs_mi.render.proxies import ProxyScene, proxy_vertices
     from lgs_mi.render.surfel_math import surfel_frame
     from lgs_mi.surfels import SurfelCloud
-    from render import bare_loop
+    from anchors import bare_loop
 
     cloud = stage.ctx.poser.pose_cloud(SurfelCloud.load_ply(Path(run_dir) / "surfels_canonical.ply"))
     opts = RenderOptions(K=K, lowpass_extent=stage.ctx.lowpass_extent)

@@ -6,7 +6,8 @@ flat [R·K] buffer, which is then evaluated, so the backward pass never re-trace
 (``docs/sources.md`` §2; a wavefront loop with one ``dr.eval`` per step measured 1.7×
 slower on the human-scale scene). The primal transmittance uses the same α as the compositor, so a ray stops
 as soon as T·(1−α) < T_min. Only the rays that hit something are kept, in blocks of the deepest slot any ray
-used rather than K.
+used rather than K, rounded up to a multiple of 8: the block size is compiled into the compositor's kernels
+(block sums and prefix sums), so an exact block made nearly every render of a fresh process compile new ones.
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ import mitsuba as mi
 from .surfel_math import SurfelFrame, eval_hits
 
 INVALID = 0xFFFFFFFF
+BLOCK_STEP = 8
 
 
 @dataclass
@@ -74,7 +76,7 @@ def record(scene: mi.Scene, S: SurfelFrame, o: mi.Point3f, d: mi.Vector3f, pix: 
         used = int(dr.max(count)[0])
         rays = dr.compress(count > 0)
         rh = dr.width(rays)
-        block = max(used, 1)
+        block = min(K, -(-max(used, 1) // BLOCK_STEP) * BLOCK_STEP)
         if rh > 0:
             j = dr.arange(mi.UInt32, rh * block)
             src = dr.gather(mi.UInt32, rays, j // block) * K + j % block
