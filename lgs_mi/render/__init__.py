@@ -210,7 +210,9 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None) -> Rend
             inv = dr.zeros(mi.UInt32, R)
             dr.scatter(inv, dr.arange(mi.UInt32, dr.width(kb.rays)), kb.rays)
             hitmask = kb.hits > 0
-            expand = lambda x: dr.gather(type(x), x, inv, hitmask)
+            # each hit ray has one pixel: the reverse scatter has no conflicts (and the default, Expand, compiles
+            # the number of hit rays into the backward kernel, so a fresh process compiled one per render)
+            expand = lambda x: dr.gather(type(x), x, inv, hitmask, mode=dr.ReduceMode.NoConflicts)
             rgb = dr.select(hitmask, expand(c["rgb"]), bg_dr)
             fields = {k: expand(c[k]) for k in ("alpha", "depth", "median_depth", "distortion")}
             normal = expand(c["normal"])

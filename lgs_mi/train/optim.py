@@ -24,8 +24,11 @@ class Adam:
         import mitsuba as mi
         self.t += 1
         out = {}
-        c1 = 1 - self.b1 ** self.t
-        c2 = 1 - self.b2 ** self.t
+        # opaque: the step's scalars change every iteration (bias correction, the decaying position rate); as
+        # literals they made every update kernel a new one, compiled afresh in every iteration of a fresh process
+        op = lambda x: dr.opaque(mi.Float, float(x))
+        c1 = op(1 - self.b1 ** self.t)
+        c2 = op(1 - self.b2 ** self.t)
         for k, p in params.items():
             lr = self.lrs.get(k, 0.0)
             g = dr.grad(p)
@@ -38,7 +41,7 @@ class Adam:
                 self.v[k] = dr.zeros(mi.TensorXf, p.shape)
             m = self.b1 * self.m[k] + (1 - self.b1) * g
             v = self.b2 * self.v[k] + (1 - self.b2) * dr.square(g)
-            new = dr.detach(p) - lr * (m / c1) / (dr.sqrt(v / c2) + self.eps)
+            new = dr.detach(p) - op(lr) * (m / c1) / (dr.sqrt(v / c2) + self.eps)
             dr.eval(m, v, new)
             self.m[k], self.v[k] = m, v
             out[k] = mi.TensorXf(new)
