@@ -44,10 +44,15 @@ def _broadcast_mask(mask, H, W, C):
     return dr.gather(mi.Float, mask.array, j // C)
 
 
-def l1(pred, target, mask=None):
+def _pair_shape(pred, target, what: str):
     H, W, C = _shape(pred)
     if tuple(target.shape) != (H, W, C):
-        raise ValueError(f"l1: shapes differ {tuple(pred.shape)} vs {tuple(target.shape)}")
+        raise ValueError(f"{what}: shapes differ {tuple(pred.shape)} vs {tuple(target.shape)}")
+    return H, W, C
+
+
+def l1(pred, target, mask=None):
+    H, W, C = _pair_shape(pred, target, "l1")
     return _masked_mean(dr.abs(pred.array - target.array), mask, H, W, C)
 
 
@@ -74,17 +79,21 @@ def _blur(x, H, W, C):
     return out
 
 
-def ssim_map(pred, target):
-    """Per-pixel, per-channel SSIM as a flat array (H·W·C)."""
-    H, W, C = _shape(pred)
-    if tuple(target.shape) != (H, W, C):
-        raise ValueError(f"ssim: shapes differ {tuple(pred.shape)} vs {tuple(target.shape)}")
-    x, y = pred.array, target.array
+def _ssim_terms(x, y, H, W, C):
+    """(μ_x, μ_y, A₁, A₂, B₁, B₂, S) of flat (H·W·C) images: S = A₁A₂/(B₁B₂) per pixel and channel."""
     mx, my = _blur(x, H, W, C), _blur(y, H, W, C)
     sxx = _blur(x * x, H, W, C) - mx * mx
     syy = _blur(y * y, H, W, C) - my * my
     sxy = _blur(x * y, H, W, C) - mx * my
-    return ((2 * mx * my + C1) * (2 * sxy + C2)) / ((mx * mx + my * my + C1) * (sxx + syy + C2))
+    a1, a2 = 2 * mx * my + C1, 2 * sxy + C2
+    b1, b2 = mx * mx + my * my + C1, sxx + syy + C2
+    return mx, my, a1, a2, b1, b2, (a1 * a2) / (b1 * b2)
+
+
+def ssim_map(pred, target):
+    """Per-pixel, per-channel SSIM as a flat array (H·W·C)."""
+    H, W, C = _pair_shape(pred, target, "ssim")
+    return _ssim_terms(pred.array, target.array, H, W, C)[-1]
 
 
 def dssim(pred, target, mask=None):
@@ -102,9 +111,7 @@ def dssim(pred, target, mask=None):
     where G is the same zero-padded Gaussian blur (its own adjoint: the window is symmetric). Checked against
     torch autograd and central differences in ``tests/test_losses.py``.
     """
-    H, W, C = _shape(pred)
-    if tuple(target.shape) != (H, W, C):
-        raise ValueError(f"ssim: shapes differ {tuple(pred.shape)} vs {tuple(target.shape)}")
+    H, W, C = _pair_shape(pred, target, "ssim")
     m = None if mask is None else _broadcast_mask(mask, H, W, C)
     grad_y = dr.grad_enabled(target.array)
     return dr.custom(_DSSIM, pred.array, target.array, m, (H, W, C), grad_y)
@@ -121,15 +128,8 @@ class _DSSIM(dr.CustomOp):
     def eval(self, x, y, m, shape, grad_y):
         H, W, C = self.shape = shape
         self.grad_y = grad_y
-        blur = lambda a: _blur(_evaluated(a), H, W, C)
         self.x, self.y = x, y
-        mx, my = blur(x), blur(y)
-        exx, eyy, exy = blur(x * x), blur(y * y), blur(x * y)
-        a1 = 2 * mx * my + C1
-        a2 = 2 * (exy - mx * my) + C2
-        b1 = mx * mx + my * my + C1
-        b2 = (exx - mx * mx) + (eyy - my * my) + C2
-        S = (a1 * a2) / (b1 * b2)
+        mx, my, a1, a2, b1, b2, S = _ssim_terms(_evaluated(x), _evaluated(y), H, W, C)
         self.m = m if m is not None else dr.full(mi.Float, 1.0, H * W * C)
         self.msum = dr.maximum(dr.sum(self.m), 1e-12)
         self.moments = mx, my, a1, a2, b1, b2, S
@@ -144,12 +144,13 @@ class _DSSIM(dr.CustomOp):
         blur = lambda a: _blur(_evaluated(a), H, W, C)
         mx, my, a1, a2, b1, b2, S = self.moments
         a = -self.grad_out() * self.m / self.msum        # ∂L/∂S per pixel
-        dexy = blur(a * 2 * S / a2)
+        dexy = blur(a * 2 * S / a2)                       # G(a·∂S/∂E[xy])
+        dsq = blur(a * (-S / b2))                         # G(a·∂S/∂E[x²]) = G(a·∂S/∂E[y²])
         self.set_grad_in("x", blur(a * 2 * S * (my / a1 - my / a2 - mx / b1 + mx / b2))
-                         + 2 * self.x * blur(a * (-S / b2)) + self.y * dexy)
+                         + 2 * self.x * dsq + self.y * dexy)
         if self.grad_y:
             self.set_grad_in("y", blur(a * 2 * S * (mx / a1 - mx / a2 - my / b1 + my / b2))
-                             + 2 * self.y * blur(a * (-S / b2)) + self.x * dexy)
+                             + 2 * self.y * dsq + self.x * dexy)
 
     def name(self):
         return "dssim"
