@@ -39,6 +39,30 @@ def bare_loop(scene, o, d, K, eps):
     return int(dr.sum(n)[0])
 
 
+def bare_cast_ms(cloud, cameras, K: int, lowpass_extent: float, reps: int = 2) -> float:
+    """Median milliseconds of :func:`bare_loop` over ``cameras``, on exact proxies (no margin) of ``cloud`` (already
+    in the pose the cameras see) with the renderer's support rule and the given low-pass extent."""
+    import drjit as dr
+
+    from lgs_mi.render import RenderOptions
+    from lgs_mi.render.proxies import ProxyScene, proxy_vertices
+    from lgs_mi.render.surfel_math import surfel_frame
+    opts = RenderOptions(K=K, lowpass_extent=lowpass_extent)
+    times = []
+    with dr.suspend_grad():
+        for cam in cameras:
+            S = surfel_frame(cloud, cam, lowpass_extent, opts.support_sigmas, None)
+            px = ProxyScene(proxy_vertices(S), len(cloud))
+            o, d, _ = cam.rays()
+            dr.eval(o, d)
+            for i in range(reps + 1):
+                t0 = _sync()
+                bare_loop(px.scene, o, d, K, opts.advance_eps)
+                if i:
+                    times.append(1e3 * (_sync() - t0))
+    return statistics.median(times)
+
+
 def volprim_ms(cloud, camera, K: int, reps: int = 3) -> dict:
     """Median forward and backward milliseconds of ``volprim_rf_basic`` (spp 1, ``max_depth`` = K) on the
     surfels of ``cloud`` as flattened 3D Gaussians, seen by ``camera`` (a ``lgs_mi.render.Camera``), with an L1

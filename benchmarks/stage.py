@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import statistics
 import sys
 import tempfile
 import time
@@ -36,34 +35,6 @@ def _run(data, cfg, run_dir):
     metrics = run_stage(stage, cfg, run_dir, data, progress=False)
     t2 = time.perf_counter()
     return stage, metrics, t1 - t0, t2 - t1
-
-
-def bare_cast_ms(stage, run_dir, K: int, reps: int = 3) -> float:
-    import drjit as dr
-    import mitsuba as mi
-
-    from lgs_mi.render import RenderOptions
-    from lgs_mi.render.proxies import ProxyScene, proxy_vertices
-    from lgs_mi.render.surfel_math import surfel_frame
-    from lgs_mi.surfels import SurfelCloud
-    from anchors import bare_loop
-
-    cloud = stage.ctx.poser.pose_cloud(SurfelCloud.load_ply(Path(run_dir) / "surfels_canonical.ply"))
-    opts = RenderOptions(K=K, lowpass_extent=stage.ctx.lowpass_extent)
-    times = []
-    for v in stage.train[:: max(1, len(stage.train) // 8)]:
-        S = surfel_frame(cloud, v.camera, opts.lowpass_extent, opts.support_sigmas, None)
-        px = ProxyScene(proxy_vertices(S), len(cloud))
-        o, d, _ = v.camera.rays()
-        dr.eval(o, d)
-        for i in range(reps + 1):
-            dr.sync_thread()
-            t0 = time.perf_counter()
-            bare_loop(px.scene, o, d, K, opts.advance_eps)
-            dr.sync_thread()
-            if i:
-                times.append(1e3 * (time.perf_counter() - t0))
-    return statistics.median(times)
 
 
 def main(argv=None) -> int:
@@ -88,7 +59,11 @@ def main(argv=None) -> int:
         _, m_inst, setup_inst, wall_inst = _run(a.data, cfg, tmp / "timed")
         TIMER.enabled = False
         phases = TIMER.summary()
-        bare = bare_cast_ms(stage, tmp / "plain", cfg.K)
+        from anchors import bare_cast_ms
+        from lgs_mi.surfels import SurfelCloud
+        trained = stage.ctx.poser.pose_cloud(SurfelCloud.load_ply(tmp / "plain" / "surfels_canonical.ply"))
+        bare = bare_cast_ms(trained, [v.camera for v in stage.train[:: max(1, len(stage.train) // 8)]], cfg.K,
+                            stage.ctx.lowpass_extent, reps=3)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     its = m_plain["iterations"]

@@ -3,7 +3,7 @@ rebuild (margin proxies, rebuilt when a surfel leaves its proxy or every ``proxy
 ``--set proxy_margin=0`` to rebuild every step), ray tracing (K-buffer record + depth re-sort), compositing,
 losses, backward and optimizer — measured with a sync after each phase (means over iterations, so the
 occasional rebuild is amortised), and ``ratio_iteration_over_bare_cast``: that iteration over the bare K-layer cast
-(``anchors.bare_loop``) of the same views on exact proxies of the final cloud. It times the loop body only; the
+(``anchors.bare_cast_ms``) of training views on exact proxies of the final cloud. It times the loop body only; the
 stage as the trainer runs it (SDS, evaluations, checkpoints) is ``benchmarks/stage.py``. Not a test.
 
   .venv/bin/python benchmarks/train.py --data DATASET [--preset quick] [--iters 20] [--json FILE]
@@ -97,28 +97,17 @@ def main(argv=None) -> int:
             for k, (x, y) in zip(phases, ((t0, t1), (t1, t2), (t2, t2b), (t2b, t3), (t3, t4), (t4, t5), (t5, t6), (t6, t7))):
                 phases[k].append(1e3 * (y - x))
     sys.path.insert(0, str(ROOT / "benchmarks"))
-    from anchors import bare_loop
-    from lgs_mi.render.proxies import ProxyScene, proxy_vertices
-    bare = []
+    from anchors import bare_cast_ms
     with dr.suspend_grad():
         posed = stage.ctx.poser.pose_cloud(stage.cloud(tr.params, tr.layers))
-        for v in stage.train[:4]:
-            S = surfel_frame(posed, v.camera, stage.ctx.lowpass_extent, opts.support_sigmas, None)
-            px = ProxyScene(proxy_vertices(S), len(tr.layers))
-            o, d, _ = v.camera.rays()
-            dr.eval(o, d)
-            for i in range(3):
-                t0 = T()
-                bare_loop(px.scene, o, d, cfg.K, opts.advance_eps)
-                if i:
-                    bare.append(1e3 * (T() - t0))
+    bare = bare_cast_ms(posed, [v.camera for v in stage.train[:4]], cfg.K, stage.ctx.lowpass_extent)
     med = {k: statistics.mean(v) for k, v in phases.items()}
     total = sum(med.values())
     res = {"data": a.data, "preset": a.preset, "surfels": len(tr.layers), "resolution": [stage.train[0].camera.width,
                                                                                          stage.train[0].camera.height],
            "ms_per_iteration": total, "phases_ms": med, "proxy_builds": builds, "iterations": a.iters + 2,
            "proxy_margin": cfg.proxy_margin, "shares": {k: v / total for k, v in med.items()},
-           "bare_cast_ms": statistics.median(bare), "ratio_iteration_over_bare_cast": total / statistics.median(bare)}
+           "bare_cast_ms": bare, "ratio_iteration_over_bare_cast": total / bare}
     print(f"{len(tr.layers)} surfels at {res['resolution'][0]}x{res['resolution'][1]}: {total:.0f} ms per iteration "
           f"(proxy margin {cfg.proxy_margin}: {builds} builds in {a.iters + 2} iterations)")
     for k, v in med.items():
