@@ -77,33 +77,32 @@ def run_stage(stage, cfg, run_dir, data_dir, resume: bool = False, progress: boo
         tr.write_history()
         stage.outputs(tr.params, tr.layers, run)
         plot_history(run / "loss.png", tr.history, evals)
-    # rays that fill the K-buffer while still transmissive show the background through the subject; when they
-    # are common the fit runs away (surfels grow and fade to fill the slots: default at K = 32 fell from 30.6 to
-    # 17.5 dB over 600 -> 2,400 iterations, 72 % of hit rays saturated), so the run says so
-    tail = tr.history[-max(1, len(tr.history) // 10):]
-    saturated = float(np.mean([h.get("saturated", 0.0) for h in tail])) if tail else 0.0
-    metrics = {"final": final, "evals": evals, "surfels": int(len(tr.layers)), "seconds": tr.saved_seconds,
-               "iterations": tr.it, "preset": cfg.preset, "guidance": stage.guidance,
-               "saturated_fraction": saturated, **stage.extra_metrics()}
-    write_json(run / "metrics.json", metrics)
-    rep = HtmlReport(title or f"lgs-mi {stage.name}: {Path(data_dir).name}")
-    m = final["mean"]
-    rep.p(f"preset {cfg.preset}, {tr.it} iterations, {len(tr.layers)} surfels; held-out PSNR {m['psnr']:.2f} dB "
-          f"(masked {m['psnr_masked']:.2f} dB), SSIM {m['ssim']:.4f} (masked {m['ssim_masked']:.4f})")
-    rep.p(f"Guidance (SDS prior): {stage.guidance}" + ("" if stage.guidance != "none" else
-                                                       " — no diffusion prior guided this run"))
-    if saturated > 0.1:
-        rep.p(f"WARNING: {100 * saturated:.0f} % of the rays that hit the subject filled the K-buffer (K = {cfg.K}) "
-              f"while still transmissive over the last tenth of training; raise K.")
-        if progress:
-            print(f"warning: {100 * saturated:.0f} % of hit rays saturated K = {cfg.K}; raise K", file=sys.stderr)
-    rep.images([run / "loss.png"], run, ["loss and held-out PSNR"], width=480)
-    stage.report(rep, final, run, metrics)
-    rep.table(["view", "PSNR", "SSIM", "PSNR masked", "SSIM masked"],
-              [[r["view"], r["psnr"], r["ssim"], r["psnr_masked"], r["ssim_masked"]] for r in final["views"]])
-    shots = sorted((run / "eval").glob("*.png"))
-    rep.images(shots, run, [p.stem + ": GT | render | 4×|error|" for p in shots], width=420)
-    with TIMER.phase("outputs + report"):
+        # rays that fill the K-buffer while still transmissive show the background through the subject; when they
+        # are common the fit runs away (surfels grow and fade to fill the slots: default at K = 32 fell from 30.6 to
+        # 17.5 dB over 600 -> 2,400 iterations, 72 % of hit rays saturated), so the run says so
+        tail = tr.history[-max(1, len(tr.history) // 10):]
+        saturated = float(np.mean([h.get("saturated", 0.0) for h in tail])) if tail else 0.0
+        metrics = {"final": final, "evals": evals, "surfels": int(len(tr.layers)), "seconds": tr.saved_seconds,
+                   "iterations": tr.it, "preset": cfg.preset, "guidance": stage.guidance,
+                   "saturated_fraction": saturated, **stage.extra_metrics()}
+        write_json(run / "metrics.json", metrics)
+        rep = HtmlReport(title or f"lgs-mi {stage.name}: {Path(data_dir).name}")
+        m = final["mean"]
+        rep.p(f"preset {cfg.preset}, {tr.it} iterations, {len(tr.layers)} surfels; held-out PSNR {m['psnr']:.2f} dB "
+              f"(masked {m['psnr_masked']:.2f} dB), SSIM {m['ssim']:.4f} (masked {m['ssim_masked']:.4f})")
+        rep.p(f"Guidance (SDS prior): {stage.guidance}" + ("" if stage.guidance != "none" else
+                                                           " — no diffusion prior guided this run"))
+        if saturated > 0.1:
+            rep.p(f"WARNING: {100 * saturated:.0f} % of the rays that hit the subject filled the K-buffer "
+                  f"(K = {cfg.K}) while still transmissive over the last tenth of training; raise K.")
+            if progress:
+                print(f"warning: {100 * saturated:.0f} % of hit rays saturated K = {cfg.K}; raise K", file=sys.stderr)
+        rep.images([run / "loss.png"], run, ["loss and held-out PSNR"], width=480)
+        stage.report(rep, final, run, metrics)
+        rep.table(["view", "PSNR", "SSIM", "PSNR masked", "SSIM masked"],
+                  [[r["view"], r["psnr"], r["ssim"], r["psnr_masked"], r["ssim_masked"]] for r in final["views"]])
+        shots = sorted((run / "eval").glob("*.png"))
+        rep.images(shots, run, [p.stem + ": GT | render | 4×|error|" for p in shots], width=420)
         rep.write(run / "report.html")
     return metrics
 
