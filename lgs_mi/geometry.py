@@ -28,6 +28,16 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     return q.reshape(R.shape[:-2] + (4,))
 
 
+def quat_matrix(q: np.ndarray) -> np.ndarray:
+    """(N,4) quaternions w x y z (normalised here) → (N,3,3) rotation matrices, columns t_u, t_v, n."""
+    q = np.asarray(q, np.float64)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], 1),
+                     np.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], 1),
+                     np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], 1)], 2)
+
+
 def frames_from_normals(normals: np.ndarray, rng=None) -> np.ndarray:
     """(N,3) normals → (N,3,3) rotations whose third column is the normal, with a random spin if ``rng``."""
     nrm = np.asarray(normals, dtype=np.float64)

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import DensifyConfig
+from ..geometry import quat_matrix
 
 
 def _logit(p):
@@ -70,10 +71,8 @@ class DensifyStrategy:
         prune[split] = True  # split surfels are replaced by their two samples
         keep = np.nonzero(~prune)[0]
         # split samples: two per surfel, in its tangent plane
-        q = P["quats"][split] / np.linalg.norm(P["quats"][split], axis=1, keepdims=True)
-        w, x, y, z = q.T
-        tu = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], 1)
-        tv = np.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], 1)
+        R = quat_matrix(P["quats"][split])
+        tu, tv = R[:, :, 0], R[:, :, 1]
         new = {k: [] for k in P}
         for _ in range(2):
             xi = rng.normal(size=(len(split), 2)) * scales[split]
