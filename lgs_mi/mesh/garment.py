@@ -67,3 +67,33 @@ def surfels_near(points: np.ndarray, vertices, faces, threshold: float = 0.015, 
     s, _ = trimesh.sample.sample_surface(trimesh.Trimesh(vertices, faces, process=False), samples, seed=0)
     d, _ = cKDTree(s).query(points)
     return d < threshold
+
+
+def layer_faces(vertices, faces, means, layers, layer: int = 1, k: int = 8, min_faces: int = 25) -> np.ndarray:
+    """Faces of a composite mesh that belong to ``layer``: most of the ``k`` surfels nearest to the face's centre
+    carry that label; components under ``min_faces`` faces are dropped.
+
+    This is how the outer layer's mesh is taken: a garment worn over a body is one sheet, seen only from outside.
+    The TSDF of the outer surfels alone sees the hollow garment through its openings and closes it into a slab
+    whose inner wall lies inside the body (measured on the demo's t-shirt: 45 % of its vertices inside the inner
+    layer's mesh, down to 10 cm); the composite's TSDF has only the outer surface there."""
+    import trimesh
+    from scipy.spatial import cKDTree
+    f = np.asarray(faces, np.int64)
+    _, idx = cKDTree(np.asarray(means, np.float64)).query(np.asarray(vertices, np.float64)[f].mean(1), k=k)
+    mine = (np.asarray(layers)[idx.reshape(len(f), -1)] == layer).mean(1) > 0.5
+    sel = np.nonzero(mine)[0]
+    keep = np.zeros(len(f), bool)
+    if len(sel):
+        comps = trimesh.graph.connected_components(trimesh.graph.face_adjacency(f[sel]), nodes=np.arange(len(sel)))
+        for c in comps:
+            if len(c) >= min_faces:
+                keep[sel[c]] = True
+    return keep
+
+
+def submesh(vertices, faces, keep: np.ndarray):
+    """(vertices, faces) of the faces ``keep`` with unused vertices removed."""
+    f = np.asarray(faces, np.int64)[keep]
+    vid, inv = np.unique(f, return_inverse=True)
+    return np.asarray(vertices)[vid], inv.reshape(-1, 3)

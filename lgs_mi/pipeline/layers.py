@@ -70,10 +70,21 @@ def outer_distance(means, gt, dense: int = 1000000) -> dict:
             "within_0.02_m": float((d <= 0.02).mean())}
 
 
+def layer_meshes(inner, composite, resolution: int) -> dict:
+    """{'inner': the TSDF mesh of the inner surfels, 'outer': the faces of the composite's TSDF mesh that belong to
+    the outer surfels (``mesh.garment.layer_faces``: one sheet, not the hollow slab of the outer surfels alone)}."""
+    from ..mesh.garment import layer_faces, submesh
+    from ..mesh.tsdf import extract_mesh
+    from ..train.stages.base import OUTER
+    vi, fi, _ = extract_mesh(inner, resolution=resolution)
+    vc, fc, _ = extract_mesh(composite, resolution=resolution)
+    keep = layer_faces(vc, fc, composite.means.numpy(), composite.layers.numpy(), OUTER)
+    return {"inner": (vi, fi), "outer": submesh(vc, fc, keep)}
+
+
 def write_layers(data, run: Path, cfg, progress=print) -> dict:
     import trimesh
 
-    from ..mesh.tsdf import extract_mesh
     from ..surfels import SurfelCloud
     from ..train.context import SubjectContext
     from ..train.evaluate import evaluate_composite, evaluate_layers
@@ -88,12 +99,10 @@ def write_layers(data, run: Path, cfg, progress=print) -> dict:
     for name, c in (("inner", inner), ("outer", outer), ("composite", comp)):
         c.save_ply(out / f"{name}_canonical.ply")
         ctx.poser.pose_cloud(c).save_ply(out / f"{name}_posed.ply")
-    progress("  layer meshes (TSDF of each layer's surfels)")
-    meshes = {}
-    for name, c in (("inner", inner), ("outer", outer)):
-        v, f, _ = extract_mesh(c, resolution=cfg.mesh_resolution)
+    progress("  layer meshes (TSDF of the inner surfels; the garment's sheet of the composite's TSDF)")
+    meshes = layer_meshes(inner, comp, cfg.mesh_resolution)
+    for name, (v, f) in meshes.items():
         trimesh.Trimesh(v, f, process=False).export(out / f"{name}_mesh.ply")
-        meshes[name] = (v, f)
     progress("  held-out evaluation of the composite and of each layer")
     ev = run / "eval"
     composite = evaluate_composite(ctx, [inner, outer], ev)

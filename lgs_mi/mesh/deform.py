@@ -1,0 +1,164 @@
+"""Garment–body penetration and its removal by a Laplacian deformation of the garment mesh (paper, "Mesh
+Extraction and Virtual Try-on": LBS for both layer meshes, then a Laplacian deformation of the outer layer).
+
+**Depth** of a point against a body mesh: its distance to the closest point c of the mesh, negative inside. Inside
+is decided by ray casting (the inner layer's TSDF mesh is closed), not by the normal at c: at a concave crease
+(the armpit of raised arms) the normal of the nearest face points into the other side, and a vertex pushed along
+it stays inside (measured: 38–50 of 171 such vertices left inside after three rounds). The way out is towards c.
+
+**De-penetration**: with x₀ the garment's vertices after skinning and L the uniform graph Laplacian of the
+garment mesh, solve
+
+    min_x ‖L x − L x₀‖² + w_c² Σ_{i∈C} ‖x_i − t_i‖² + w_a² Σ_{i∉C} ‖x_i − x₀_i‖²
+
+where C holds every vertex found closer than ``gap`` to the body (or inside it) and t_i = x_i + (gap − depth_i)·n_i
+pushes it out to the gap. The Laplacian term keeps the garment's shape (its differential coordinates), the weak
+anchors keep the rest in place. C grows and the targets are refreshed for ``iterations`` rounds (a moved vertex can
+pull a neighbour in). Vertices still inside after the last round are reported, then moved out along the normal
+towards their closest body point, and what is still inside after that (a fold of the posed body, as at raised
+shoulders, where the closest point leads into the other sheet) along the garment's own normal past the point
+where that ray leaves the body (at most ``max_push``: a longer ray went through a whole limb — measured
+moves of up to 0.56 m without the limit); ``project_rounds`` rounds, re-tested in between. Both counts are returned.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .binding import nearest_faces
+
+
+def inside_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Which points lie inside a closed, outward-wound mesh: of three rays (along +Z, +X and a skew direction),
+    at least two first meet the mesh from behind (their direction along its geometric normal). Mitsuba ray casts."""
+    import drjit as dr
+    import mitsuba as mi
+
+    scene = _scene(vertices, faces)
+    o = mi.Point3f(*[mi.Float(np.ascontiguousarray(points[:, i], np.float32)) for i in range(3)])
+    votes = np.zeros(len(points), int)
+    for d in ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.48, -0.6, 0.64)):
+        si = scene.ray_intersect(mi.Ray3f(o, mi.Vector3f(*d)))
+        back = si.is_valid() & (dr.dot(si.n, mi.Vector3f(*d)) > 0)
+        dr.eval(back)
+        votes += np.asarray(back, bool)
+    return votes >= 2
+
+
+def exit_distance(points, directions, vertices, faces, hits: int = 4) -> np.ndarray:
+    """Distance along each ray (point, unit direction) to where it leaves the mesh: the first intersection met from
+    behind, following up to ``hits`` intersections; 0 where the ray leaves no surface from behind."""
+    import drjit as dr
+    import mitsuba as mi
+    scene = _scene(vertices, faces)
+    f32 = lambda a, i: mi.Float(np.ascontiguousarray(a[:, i], np.float32))
+    d = mi.Vector3f(*[f32(directions, i) for i in range(3)])
+    t = np.zeros(len(points))
+    done = np.zeros(len(points), bool)
+    for _ in range(hits):
+        o = np.asarray(points) + (t + 1e-5)[:, None] * directions
+        si = scene.ray_intersect(mi.Ray3f(mi.Point3f(*[f32(o, i) for i in range(3)]), d))
+        back = si.is_valid() & (dr.dot(si.n, d) > 0)
+        dr.eval(back, si.t)
+        valid, back, ti = np.asarray(si.is_valid(), bool), np.asarray(back, bool), np.asarray(si.t, np.float64)
+        new = ~done & back
+        t[new] += ti[new] + 1e-5
+        done |= new | ~valid
+        step = ~done & valid
+        t[step] += ti[step] + 1e-5
+        if done.all():
+            break
+    return np.where(done, t, 0.0)
+
+
+def _scene(vertices, faces):
+    from ..dataset.mitsuba_gt import GTScene
+    from ..scan.mesh import TexturedMesh
+    v = np.asarray(vertices, np.float64)
+    return GTScene([TexturedMesh("m", v, np.asarray(faces, np.int64), 1, vertex_colors=np.zeros_like(v))]).scene
+
+
+def body_depth(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
+    """(signed distance (N,), outward unit direction (N,3)) of points against a closed body mesh: the distance to
+    the closest point c of the mesh, negative inside (``inside_mesh``); the direction from the point towards c
+    for a point inside, away from c for one outside (the face normal where the two are too close to tell)."""
+    import trimesh
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    fid = nearest_faces(points, v, f)
+    cp = trimesh.triangles.closest_point(v[f[fid]], points)
+    inside = inside_mesh(points, v, f)
+    d = points - cp
+    dist = np.linalg.norm(d, axis=1)
+    fn = trimesh.Trimesh(v, f, process=False).face_normals[fid]
+    sign = np.where(inside, -1.0, 1.0)
+    u = np.where(dist[:, None] > 1e-7, sign[:, None] * d / np.maximum(dist, 1e-12)[:, None], fn)
+    return sign * dist, u
+
+
+def uniform_laplacian(n_vertices: int, faces: np.ndarray):
+    """Sparse (V,V) L = I − D⁻¹A over the mesh's edges (isolated vertices: a zero row)."""
+    import scipy.sparse as sp
+    f = np.asarray(faces, np.int64)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = np.unique(np.sort(e, 1), axis=0)
+    A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                      shape=(n_vertices, n_vertices)).tocsr()
+    deg = np.asarray(A.sum(1)).ravel()
+    inv = np.where(deg > 0, 1.0 / np.maximum(deg, 1), 0.0)
+    return (sp.diags((deg > 0).astype(float)) - sp.diags(inv) @ A).tocsr()
+
+
+@dataclass
+class DepenetrationConfig:
+    gap: float = 0.003          # m: garment vertices end at least this far outside the body
+    iterations: int = 4         # rounds of solve → re-test
+    constraint_weight: float = 1.0
+    anchor_weight: float = 0.05
+    project_rounds: int = 3     # then move what is left inside out (module docstring; re-tested each round)
+    max_push: float = 0.02      # m: the longest move along the garment's normal (longer rays cross a whole limb)
+
+
+def depenetrate(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray, body_f: np.ndarray,
+                cfg: DepenetrationConfig = DepenetrationConfig()):
+    """(new garment vertices, counts) with counts = {'inside_before', 'inside_after_laplacian', 'inside_after',
+    'constrained', 'max_depth_before_m', 'mean_displacement_m'}."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import factorized
+    x0 = np.asarray(garment_v, np.float64)
+    depth, nrm = body_depth(x0, body_v, body_f)
+    counts = {"inside_before": int((depth < 0).sum()), "max_depth_before_m": float(max(0.0, -depth.min()))}
+    L = uniform_laplacian(len(x0), garment_f)
+    LtL = (L.T @ L).tocsr()
+    rhs_lap = LtL @ x0
+    C = depth < cfg.gap
+    target = x0.copy()
+    x = x0.copy()
+    for _ in range(cfg.iterations if C.any() else 0):
+        target[C] = x[C] + np.maximum(cfg.gap - depth[C], 0.0)[:, None] * nrm[C]
+        w = np.where(C, cfg.constraint_weight, cfg.anchor_weight) ** 2
+        anchor = np.where(C[:, None], target, x0)
+        solve = factorized((LtL + sp.diags(w)).tocsc())
+        b = rhs_lap + w[:, None] * anchor
+        x = np.stack([solve(b[:, j]) for j in range(3)], 1)
+        depth, nrm = body_depth(x, body_v, body_f)
+        C |= depth < cfg.gap
+    counts["inside_after_laplacian"] = int((depth < 0).sum())
+    counts["constrained"] = int(C.sum())
+    import trimesh
+    for r in range(cfg.project_rounds):
+        inside = depth < 0
+        if not inside.any():
+            break
+        if r == 0:
+            x[inside] += (cfg.gap - depth[inside])[:, None] * nrm[inside]
+        else:   # still inside: out along the garment's own normal, past where that ray leaves the body
+            gn = trimesh.Trimesh(x, garment_f, process=False).vertex_normals[inside]
+            t = exit_distance(x[inside], gn, body_v, body_f)
+            t = np.where((t > 0) & (t <= cfg.max_push), t + cfg.gap, 0.0)  # not through a whole limb
+            x[inside] += t[:, None] * gn
+        depth, nrm = body_depth(x, body_v, body_f)
+    counts["inside_after"] = int((depth < 0).sum())
+    counts["mean_displacement_m"] = float(np.linalg.norm(x - x0, axis=1).mean())
+    return x, counts
