@@ -127,6 +127,24 @@ def _parser() -> argparse.ArgumentParser:
                     help="overrides per stage, e.g. stage2.dummy=false stage3.scale_clip=none stage1.iterations=300")
     de.add_argument("--resume", action="store_true", help="continue at the stage and iteration where it stopped")
 
+    rp = sub.add_parser("repose", help="a decomposed run's layers in new poses (surfels bound to the layer meshes, "
+                                       "LBS, Laplacian de-penetration), scored against the generator's re-posed scan")
+    rp.add_argument("run", help="lgs-mi decompose run folder")
+    rp.add_argument("--pose", nargs="+", default=["arms_raised", "seated_bend"], metavar="NAME|FILE",
+                    help="named poses (arms_raised, seated_bend, walking, t_pose, random-<seed>, ...) or JSON/YAML "
+                         "files of bone rotations")
+    rp.add_argument("-o", "--out", required=True, help="output folder")
+    rp.add_argument("--views", type=int, default=6, help="held-out test cameras per pose")
+    rp.add_argument("--no-gif", action="store_true", help="skip the turntable and walking-cycle GIFs")
+    to = sub.add_parser("tryon", help="the garment of one decomposed run on the body of another, in any pose, scored "
+                                      "against the generator's scan of that body in that garment")
+    to.add_argument("--body", required=True, help="decompose run whose body and inner layer are kept")
+    to.add_argument("--garment", required=True, help="decompose run whose outer garment is worn")
+    to.add_argument("--pose", nargs="*", default=["arms_raised"], metavar="NAME|FILE", help="as for repose")
+    to.add_argument("-o", "--out", required=True, help="output folder")
+    to.add_argument("--views", type=int, default=6, help="held-out test cameras per pose")
+    to.add_argument("--no-gif", action="store_true", help="skip the turntable and walking-cycle GIFs")
+
     me = sub.add_parser("mesh", help="mesh a stage-1 run: TSDF, garment vote, coarse garment layer, evaluation")
     me.add_argument("run", help="stage-1 run folder")
     me.add_argument("--resolution", type=int, default=256, help="voxels along the subject's diagonal")
@@ -491,6 +509,29 @@ def _cmd_decompose(args) -> int:
     return 0
 
 
+def _print_poses(out, m) -> None:
+    for r in m["poses"]:
+        s, pen = r["mean"], r["penetration"]
+        print(f"  {r['pose']}: PSNR {s['psnr']:.2f} dB, masked {s['psnr_masked']:.2f} dB, IoU {s['iou']:.3f} on "
+              f"{r['views']} views; garment vertices inside the body {pen['inside_before']} -> "
+              f"{pen['inside_after']}")
+    print(f"report {out}/report.html")
+
+
+def _cmd_repose(args) -> int:
+    from .pipeline.repose import parse_pose, run_repose
+    poses = [parse_pose(p) for p in args.pose]
+    _print_poses(args.out, run_repose(args.run, poses, args.out, args.views, not args.no_gif))
+    return 0
+
+
+def _cmd_tryon(args) -> int:
+    from .pipeline.repose import parse_pose, run_tryon
+    poses = [parse_pose(p) for p in args.pose]
+    _print_poses(args.out, run_tryon(args.body, args.garment, poses, args.out, args.views, not args.no_gif))
+    return 0
+
+
 def _cmd_mesh(args) -> int:
     from .pipeline.mesh import run_mesh
     m = run_mesh(args.run, args.resolution, args.threshold)
@@ -546,7 +587,7 @@ def _cmd_info(args) -> int:
 
 _COMMANDS = {"demo": _cmd_demo, "validate": _cmd_validate, "export": _cmd_export, "view": _cmd_view, "dataset": _cmd_dataset,
              "scan": _cmd_scan, "render": _cmd_render_scan, "train": _cmd_train, "mesh": _cmd_mesh,
-             "decompose": _cmd_decompose,
+             "decompose": _cmd_decompose, "repose": _cmd_repose, "tryon": _cmd_tryon,
              "preprocess": _cmd_preprocess, "photos": _cmd_photos, "colmap": _cmd_colmap, "prior": _cmd_prior,
              "info": _cmd_info}
 

@@ -321,3 +321,25 @@ def test_warm_start_trains_the_stage1_surfels_of_the_layer_too(decomposed, tiny_
     assert len(layers) == len(coarse) + cfg.surfels and (layers == 0).all()
     np.testing.assert_allclose(np.asarray(params["means"].numpy())[:len(coarse)], coarse.means.numpy(), atol=1e-6)
     assert np.asarray(params["log_scales"].numpy())[:len(coarse)].max() <= np.log(cfg.scale_clip) + 1e-6
+
+
+def test_repose_and_tryon_write_scored_poses(decomposed, tmp_path):
+    """``lgs-mi repose`` / ``tryon`` on the tiny run: posed layers and meshes, GIFs, scores against the generator's
+    re-posed scan; in the capture pose the mesh-bound layers score as the decomposition's own held-out views."""
+    from lgs_mi.pipeline.repose import parse_pose, run_repose, run_tryon
+    run, m = decomposed
+    out = tmp_path / "repose"
+    r = run_repose(run, [parse_pose("arms_raised")], out, views=2, progress=lambda *a: None)
+    for f in ("capture/composite_posed.ply", "arms_raised/outer_mesh.ply", "arms_raised/test_000.png",
+              "turntable.gif", "walk.gif", "report.html", "metrics.json"):
+        assert (out / f).is_file(), f
+    cap, raised = r["poses"]
+    assert [p["pose"] for p in r["poses"]] == ["capture", "arms_raised"] and raised["views"] == 2
+    assert abs(cap["mean"]["psnr_masked"] - m["composite"]["psnr_masked"]) < 1.0
+    assert 0.5 < raised["mean"]["iou"] <= 1 and np.isfinite(raised["mean"]["psnr_masked"])
+    assert raised["penetration"]["inside_after"] <= raised["penetration"]["inside_before"]
+    assert len(r["walk"]["inside_after_per_frame"]) == 12
+    t = run_tryon(run, run, [], tmp_path / "tryon", views=2, gifs=False, progress=lambda *a: None)
+    assert t["transfer"]["garment_from"] == run.name and len(t["poses"]) == 1
+    # the same body: the garment does not move, so the capture pose scores as the repose did
+    assert abs(t["poses"][0]["mean"]["psnr_masked"] - cap["mean"]["psnr_masked"]) < 0.05

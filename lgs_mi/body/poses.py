@@ -103,3 +103,19 @@ def pose_parameters(pose, bone_labels) -> np.ndarray:
     if trans is not None:
         P[index[bone_labels[0]], :3, 3] = trans      # bone 0 is Anny's root
     return P
+
+
+def walk_cycle(frames: int = 12) -> list:
+    """A walking cycle as ``frames`` pose dicts: the ``walking`` pose's rotations scaled by sin of the phase, so the
+    legs and arms swing forward and back in turn (the knees bend by |sin|: a knee never bends backwards)."""
+    if frames < 2:
+        raise ValueError(f"walk_cycle: need at least 2 frames, got {frames}")
+    out = []
+    for i in range(frames):
+        s = float(np.sin(2 * np.pi * i / frames))
+        pose = {}
+        for bone, rv in POSES["walking"].items():
+            k = abs(s) if bone.startswith("lowerleg") or bone.startswith("lowerarm") else s
+            pose[bone] = [k * a for a in rv]
+        out.append(pose)
+    return out

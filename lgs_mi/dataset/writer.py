@@ -26,7 +26,7 @@ import numpy as np
 from ..report import save_png
 from ..scan.layered import LABELS, LAYERS, LayeredScan
 from .mitsuba_gt import GTScene
-from .rig import RigConfig, sphere_views
+from .rig import RigConfig, framing, sphere_views
 
 FORMAT_VERSION = 1
 LABEL_COLOURS = np.array([[0, 0, 0], [230, 190, 160], [60, 200, 80], [70, 110, 230], [220, 200, 40]]) / 255.0
@@ -37,7 +37,7 @@ def linear_to_srgb(x):
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
 
 
-def _rgba(view) -> np.ndarray:
+def rgba(view) -> np.ndarray:
     a = view.alpha[..., None]
     rgb = np.where(a > 0, view.rgb / np.maximum(a, 1e-6), 0.0)
     return np.concatenate([linear_to_srgb(rgb), a], -1)
@@ -74,11 +74,7 @@ def write_dataset(scan: LayeredScan, out_dir, rig: RigConfig, *, shading: str = 
     for sub in ("images", "masks", "gt/depth", "gt/normal", "gt/body", "gt/garment", "gt/meshes"):
         (tmp / sub).mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    allv = np.concatenate([m.vertices for m in scan.meshes()])
-    lo, hi = allv.min(0), allv.max(0)
-    center = 0.5 * (lo + hi)
-    ext = hi - lo
-    radius = 0.5 * float(max(ext[2], np.hypot(ext[0], ext[1])))  # frames the subject from every azimuth
+    center, radius = framing(scan.meshes())
     cams = {s: sphere_views(center, radius, rig, s) for s in ("train", "test")}
     full = GTScene(scan.combined_meshes())
     inner = GTScene(scan.layer_meshes("inner"))
@@ -92,16 +88,16 @@ def write_dataset(scan: LayeredScan, out_dir, rig: RigConfig, *, shading: str = 
         for cam in cl:
             v = full.render(cam, spp_side, shading, background=(0.0, 0.0, 0.0))
             name = cam.name
-            save_png(tmp / "images" / f"{name}.png", _rgba(v))
+            save_png(tmp / "images" / f"{name}.png", rgba(v))
             Image.fromarray(v.labels).save(tmp / "masks" / f"{name}.png")
             np.savez_compressed(tmp / "gt" / "depth" / f"{name}.npz", depth=v.depth)
             np.savez_compressed(tmp / "gt" / "normal" / f"{name}.npz", normal=v.normal)
             if split == "test":
                 save_png(tmp / "gt" / "body" / f"{name}.png",
-                         _rgba(inner.render(cam, spp_side, shading, background=(0.0, 0.0, 0.0))))
+                         rgba(inner.render(cam, spp_side, shading, background=(0.0, 0.0, 0.0))))
                 if outer is not None:
                     save_png(tmp / "gt" / "garment" / f"{name}.png",
-                             _rgba(outer.render(cam, spp_side, shading, background=(0.0, 0.0, 0.0))))
+                             rgba(outer.render(cam, spp_side, shading, background=(0.0, 0.0, 0.0))))
             f = cam.to_nerf()
             f.update({"file_path": f"images/{name}.png", "mask_path": f"masks/{name}.png",
                       "depth_path": f"gt/depth/{name}.npz", "normal_path": f"gt/normal/{name}.npz"})

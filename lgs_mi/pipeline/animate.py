@@ -1,0 +1,108 @@
+"""A decomposed run's layers made animatable: each layer's canonical mesh with its surfels bound to it
+(``mesh.binding``), skinned into any Anny pose through the subject's skinning grid, with the garment mesh
+de-penetrated from the posed inner-layer mesh by a Laplacian deformation (``mesh.deform``); and the transfer of a
+garment onto another subject's body (try-on).
+
+A :class:`LayerSet` is one body (phenotype, canonical body, skinning grid, inner layer) wearing one garment. For
+try-on the garment of run A is carried into body B's canonical space by the displacement of the canonical Anny
+bodies (same topology: vertex i of A's canonical body corresponds to vertex i of B's): a garment vertex moves by
+the inverse-distance-weighted displacement v_B − v_A of its ``k`` nearest body vertices. It is then de-penetrated
+from B's inner layer in canonical space, and skinned by B's grid like B's own layers.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..mesh.deform import DepenetrationConfig, depenetrate
+
+
+@dataclass
+class LayerSet:
+    name: str
+    data_dir: Path           # the dataset the body was decomposed from
+    phenotype: dict
+    capture_pose: object     # the dataset's pose
+    can: object              # canonical BodyInstance
+    grid: object             # SkinningGrid of the canonical body
+    inner_mesh: tuple        # (V,3), (F,3) canonical
+    outer_mesh: tuple        # canonical, in this body's space (transferred for try-on)
+    inner: object            # Binding of the inner surfels to the inner mesh
+    outer: object            # Binding of the outer surfels to the outer mesh (as it was bound)
+    K: int = 32
+    transfer: dict | None = None   # what try-on did to the garment (counts), None for a run's own garment
+
+    @classmethod
+    def from_run(cls, run_dir) -> "LayerSet":
+        """The layers of a finished ``lgs-mi decompose`` run (``RUN/layers``)."""
+        import trimesh
+
+        from ..body import body_model
+        from ..body.canonical import SkinningGrid
+        from ..mesh.binding import Binding
+        from ..surfels import SurfelCloud
+        from ..train.stages.base import INNER, OUTER
+        run = Path(run_dir)
+        lay = run / "layers"
+        need = [lay / f"{n}_{k}.ply" for n in ("inner", "outer") for k in ("canonical", "mesh")]
+        missing = [str(p.relative_to(run)) for p in need if not p.is_file()]
+        info_p = run / "decompose.json"
+        if not info_p.is_file() or missing:
+            raise ValueError(f"{run}: not a finished 'lgs-mi decompose' run (missing "
+                             f"{', '.join(missing) or 'decompose.json'})")
+        info = json.loads(info_p.read_text())
+        data = Path(info["data"])
+        if not (data / "body.json").is_file():
+            raise ValueError(f"{run}/decompose.json: its dataset {data} (field 'data') is gone or has no body.json")
+        body = json.loads((data / "body.json").read_text())
+        bm = body_model()
+        can = bm.instance(body["phenotype"], "canonical")
+        cfg = info["config"]["stage3"]
+        grid = SkinningGrid.build(can.vertices, can.weights, resolution=int(cfg["grid_resolution"]))
+        meshes = {}
+        for n in ("inner", "outer"):
+            m = trimesh.load(lay / f"{n}_mesh.ply", process=False)
+            if len(m.faces) == 0:
+                raise ValueError(f"{lay / f'{n}_mesh.ply'}: the {n} layer's mesh has no faces")
+            meshes[n] = (np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64))
+        inner = SurfelCloud.load_ply(lay / "inner_canonical.ply").with_layer(INNER)
+        outer = SurfelCloud.load_ply(lay / "outer_canonical.ply").with_layer(OUTER)
+        return cls(run.name, data, body["phenotype"], body["pose"], can, grid, meshes["inner"], meshes["outer"],
+                   Binding.bind(inner, *meshes["inner"]), Binding.bind(outer, *meshes["outer"]), int(cfg["K"]))
+
+    # ---- posing ------------------------------------------------------------------------------------------
+    def posed(self, pose, dcfg: DepenetrationConfig = DepenetrationConfig()) -> dict:
+        """{'inner', 'outer': posed SurfelClouds, 'inner_mesh', 'outer_mesh': posed meshes, 'penetration': counts}
+        for an Anny pose (a name, a dict of bone rotations, ``"capture"`` for the dataset's pose)."""
+        from ..body import body_model
+        from ..body.canonical import Poser
+        T = body_model().instance(self.phenotype, self.capture_pose if pose == "capture" else pose).bone_transforms
+        P = Poser(self.grid, self.can.bone_transforms, T)
+        vi = P.pose_numpy(self.inner_mesh[0])
+        vo = P.pose_numpy(self.outer_mesh[0])
+        vo, counts = depenetrate(vo, self.outer_mesh[1], vi, self.inner_mesh[1], dcfg)
+        return {"inner": self.inner.deform(vi), "outer": self.outer.deform(vo), "inner_mesh": (vi, self.inner_mesh[1]),
+                "outer_mesh": (vo, self.outer_mesh[1]), "penetration": counts}
+
+    # ---- try-on ------------------------------------------------------------------------------------------
+    def wearing(self, other: "LayerSet", k: int = 8, dcfg: DepenetrationConfig = DepenetrationConfig()) -> "LayerSet":
+        """This body and inner layer wearing ``other``'s garment (module docstring)."""
+        if len(other.can.vertices) != len(self.can.vertices):
+            raise ValueError(f"try-on: the bodies of {other.name} and {self.name} have different topologies")
+        v = transfer_points(other.outer_mesh[0], other.can.vertices, self.can.vertices, k)
+        v, counts = depenetrate(v, other.outer_mesh[1], *self.inner_mesh, dcfg)
+        return replace(self, name=f"{self.name}+{other.name}", outer_mesh=(v, other.outer_mesh[1]), outer=other.outer,
+                       transfer={"garment_from": other.name, **{f"canonical_{a}": b for a, b in counts.items()}})
+
+
+def transfer_points(points, src_body, dst_body, k: int = 8) -> np.ndarray:
+    """Points near ``src_body`` moved by the inverse-distance-weighted displacement of their ``k`` nearest body
+    vertices to ``dst_body`` (same topology)."""
+    from scipy.spatial import cKDTree
+    d, idx = cKDTree(src_body).query(points, k=k)
+    w = 1.0 / np.maximum(d, 1e-6) ** 2
+    w /= w.sum(1, keepdims=True)
+    return points + np.einsum("nk,nkj->nj", w, (dst_body - src_body)[idx])

@@ -1,0 +1,276 @@
+"""``lgs-mi repose RUN --pose P ... -o OUT`` and ``lgs-mi tryon --body RUN_B --garment RUN_A ... -o OUT``: a
+decomposed subject's layers in new poses, or wearing another subject's garment, scored against ground truth that
+the scan generator makes for the same case.
+
+Ground truth: the dataset's scene spec (``dataset.json`` ``spec``) built again by the generator in pose P — the
+same garment definitions on the same body (repose), or body B's subject and inner garments with run A's outer
+garment definition (try-on; its wrinkles take B's seed) — and rendered by Mitsuba like the dataset, with the
+dataset's shading and samples, from ``views`` cameras of the dataset's test rig framed on the posed GT scan
+(the held-out views' spacing: ``np.linspace`` over the 72 test cameras). Scores per pose: PSNR / SSIM over the
+full image and inside the GT subject (alpha > 0.5), and the silhouette IoU of the alphas. The same is computed in
+the dataset's own pose (``capture``), which separates what meshing and binding cost from what the new pose costs.
+
+```
+OUT/<pose>/{inner,outer,composite}_posed.ply   posed surfels (2DGS layout + layer)
+OUT/<pose>/{inner,outer}_mesh.ply              posed layer meshes (the garment after de-penetration)
+OUT/<pose>/test_NNN.png                        GT | ours | 4×|error|
+OUT/turntable.gif  OUT/walk.gif                the first pose from 24 azimuths; a walking cycle
+OUT/metrics.json  OUT/report.html
+```
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..mesh.deform import DepenetrationConfig
+
+WHITE = (1.0, 1.0, 1.0)
+
+
+def parse_pose(text: str):
+    """A pose argument: a named pose, ``random-<seed>``, ``capture``, or a JSON / YAML file holding a pose dict
+    (``lgs_mi.body.poses``). Returns (label, pose)."""
+    from ..body import body_model
+    from ..body.poses import pose_parameters
+    p = Path(text)
+    labels = body_model().bone_labels
+    if p.suffix.lower() in (".json", ".yaml", ".yml"):
+        if not p.is_file():
+            raise ValueError(f"--pose {text}: file not found")
+        import yaml
+        try:
+            pose = yaml.safe_load(p.read_text())
+        except yaml.YAMLError as e:
+            raise ValueError(f"{p}: not valid JSON / YAML ({e})") from None
+        try:
+            pose_parameters(pose, labels)
+        except ValueError as e:
+            raise ValueError(f"{p}: {e}") from None
+        return p.stem, pose
+    if text != "capture":
+        pose_parameters(text, labels)
+    return text, text
+
+
+def _dataset_meta(data: Path) -> dict:
+    meta_p = data / "dataset.json"
+    meta = json.loads(meta_p.read_text()) if meta_p.is_file() else {}
+    return meta
+
+
+def gt_scan(spec: dict, pose):
+    """The generator's scan of a scene spec with the subject in ``pose``."""
+    from ..scan.layered import build_scan
+    s = json.loads(json.dumps(spec))
+    s["subject"]["pose"] = pose
+    return build_scan(s)
+
+
+def tryon_spec(body_spec: dict, garment_spec: dict) -> dict:
+    """Body B's subject and inner garments with A's outer garment (module docstring)."""
+    from ..scan.garments import KINDS
+    outer = lambda g: (g.get("layer", "outer") if g["kind"] == "makehuman" else KINDS[g["kind"]][0]) == "outer"
+    worn = [g for g in garment_spec["garments"] if outer(g)]
+    if not worn:
+        raise ValueError(f"try-on: the garment run's scene {garment_spec.get('name')!r} has no outer garment")
+    s = json.loads(json.dumps(body_spec))
+    s["name"] = f"{body_spec['name']}_wearing_{garment_spec['name']}"
+    s["garments"] = [g for g in body_spec["garments"] if not outer(g)] + worn
+    return s
+
+
+def test_cameras(scan, rig: dict, views: int) -> list:
+    from ..dataset.rig import RigConfig, framing, sphere_views
+    r = dict(rig)
+    r["elevations_deg"] = tuple(r["elevations_deg"])
+    cams = sphere_views(*framing(scan.meshes()), RigConfig(**r), "test")
+    return [cams[i] for i in np.linspace(0, len(cams) - 1, min(views, len(cams))).astype(int)]
+
+
+def render_gt(scan, cams, meta: dict) -> list:
+    """(rgb over white, alpha) per camera, as the dataset renders its views."""
+    from ..dataset.mitsuba_gt import GTScene
+    from ..dataset.writer import rgba
+    sc = GTScene(scan.combined_meshes())
+    spp_side = int(round(np.sqrt(meta.get("spp", 9))))
+    out = []
+    for c in cams:
+        im = rgba(sc.render(c, spp_side, meta.get("shading", "lit"), background=(0.0, 0.0, 0.0)))
+        a = im[..., 3:]
+        out.append((im[..., :3] * a + (1 - a), a))
+    return out
+
+
+def render_clouds(clouds, cams, K: int, centre) -> list:
+    """(rgb over white, alpha) of posed clouds per camera (exact renders, the low-pass rule at ``centre``)."""
+    import drjit as dr
+
+    from ..render import RenderOptions, render
+    from ..surfels import SurfelCloud
+    cloud = SurfelCloud.concat(clouds)
+    rule = RenderOptions()
+    out = []
+    with dr.suspend_grad():
+        for c in cams:
+            ell = rule.lowpass_floor(np.linalg.norm(c.center - centre), c.fx)
+            o = render(cloud, c, RenderOptions(K=K, background=WHITE, lowpass_extent=ell))
+            out.append((np.clip(o.numpy("rgb"), 0, 1), o.numpy("alpha")))
+    return out
+
+
+def scores(pred, gt) -> dict:
+    from ..metrics import psnr, ssim
+    (p, pa), (g, ga) = pred, gt
+    m = (ga > 0.5).astype(np.float64)
+    a, b = pa[..., 0] > 0.5, ga[..., 0] > 0.5
+    return {"psnr": psnr(p, g), "ssim": ssim(p, g), "psnr_masked": psnr(p, g, m), "ssim_masked": ssim(p, g, m),
+            "iou": float((a & b).sum() / max((a | b).sum(), 1))}
+
+
+def evaluate_pose(layers, label: str, pose, spec: dict, meta: dict, views: int, out: Path,
+                  dcfg: DepenetrationConfig) -> dict:
+    """Pose ``layers``, write its PLYs, meshes and comparison images under ``out/label``; the scores."""
+    import trimesh
+
+    from ..report import save_png
+    from ..surfels import SurfelCloud
+    t0 = time.perf_counter()
+    d = out / label
+    d.mkdir(parents=True, exist_ok=True)
+    posed = layers.posed(pose, dcfg)
+    for n in ("inner", "outer"):
+        posed[n].save_ply(d / f"{n}_posed.ply")
+        trimesh.Trimesh(*posed[f"{n}_mesh"], process=False).export(d / f"{n}_mesh.ply")
+    SurfelCloud.concat([posed["inner"], posed["outer"]]).save_ply(d / "composite_posed.ply")
+    gt = gt_scan(spec, layers.capture_pose if pose == "capture" else pose)
+    cams = test_cameras(gt, meta["rig"], views)
+    gts = render_gt(gt, cams, meta)
+    preds = render_clouds([posed["inner"], posed["outer"]], cams, layers.K, np.concatenate(
+        [m.vertices for m in gt.meshes()]).mean(0))
+    rows = []
+    for c, p, g in zip(cams, preds, gts):
+        rows.append({"view": c.name, **scores(p, g)})
+        save_png(d / f"{c.name}.png", np.concatenate([g[0], p[0], 4 * np.abs(g[0] - p[0])], 1))
+    mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "view"}
+    return {"pose": label, "views": len(rows), "mean": mean, "per_view": rows, "penetration": posed["penetration"],
+            "gt_penetration": {k: v for k, v in gt.checks.items() if "penetration" in k},
+            "images": [f"{label}/{c.name}.png" for c in cams], "seconds": time.perf_counter() - t0}
+
+
+def turntable(layers, pose, path: Path, frames: int = 24, res: int = 160, dcfg=DepenetrationConfig()) -> None:
+    import imageio.v2 as imageio
+
+    from ..render.camera import Camera
+    posed = layers.posed(pose, dcfg)
+    allv = np.concatenate([posed["inner_mesh"][0], posed["outer_mesh"][0]])
+    lo, hi = allv.min(0), allv.max(0)
+    c = 0.5 * (lo + hi)
+    r = 0.5 * float(max(hi[2] - lo[2], np.hypot(*(hi - lo)[:2])))
+    dist = 1.1 * r / np.sin(np.radians(20))
+    cams = []
+    for i in range(frames):
+        az = 2 * np.pi * i / frames
+        eye = c + dist * np.array([np.cos(0.15) * np.sin(az), -np.cos(0.15) * np.cos(az), np.sin(0.15)])
+        cams.append(Camera.look_at(eye, c, width=res, height=res, fov_y_deg=40))
+    imgs = render_clouds([posed["inner"], posed["outer"]], cams, layers.K, c)
+    imageio.mimsave(path, [(255 * im).astype(np.uint8) for im, _ in imgs], duration=0.12, loop=0)
+
+
+def walk(layers, path: Path, frames: int = 12, res: int = 160, dcfg=DepenetrationConfig()) -> dict:
+    """A walking cycle (``body.poses.walk_cycle``) from the front-left; returns the garment vertices left inside the
+    body per frame."""
+    import imageio.v2 as imageio
+
+    from ..body.poses import walk_cycle
+    from ..render.camera import Camera
+    ims, inside = [], []
+    cam, c = None, None
+    for pose in walk_cycle(frames):
+        posed = layers.posed(pose, dcfg)
+        inside.append(posed["penetration"]["inside_after"])
+        if cam is None:
+            v = posed["inner_mesh"][0]
+            c = 0.5 * (v.min(0) + v.max(0))
+            r = 0.5 * float(np.ptp(v[:, 2]))
+            cam = Camera.look_at(c + 1.15 * r / np.sin(np.radians(20)) * np.array([0.5, -0.85, 0.15]), c,
+                                 width=res, height=res, fov_y_deg=40)
+        ims.append(render_clouds([posed["inner"], posed["outer"]], [cam], layers.K, c)[0][0])
+    imageio.mimsave(path, [(255 * im).astype(np.uint8) for im in ims], duration=0.1, loop=0)
+    return {"frames": frames, "inside_after_per_frame": inside}
+
+
+def run_poses(layers, poses, spec: dict, meta: dict, out: Path, views: int = 6, gifs: bool = True,
+              title: str = "", baseline: dict | None = None, progress=print) -> dict:
+    """Score ``layers`` in the capture pose and in every (label, pose), write the GIFs and the report."""
+    from ..report import write_json
+    out.mkdir(parents=True, exist_ok=True)
+    dcfg = DepenetrationConfig()
+    results = []
+    for label, pose in [("capture", "capture")] + [p for p in poses if p[0] != "capture"]:
+        progress(f"  {label}: pose, de-penetrate, render, ground truth")
+        results.append(evaluate_pose(layers, label, pose, spec, meta, views, out, dcfg))
+    metrics = {"subject": layers.name, "poses": results, "transfer": layers.transfer, "baseline": baseline or {}}
+    if gifs:
+        progress("  turntable and walking cycle")
+        turntable(layers, poses[0][1] if poses else "capture", out / "turntable.gif", dcfg=dcfg)
+        metrics["walk"] = walk(layers, out / "walk.gif", dcfg=dcfg)
+    write_json(out / "metrics.json", metrics)
+    _report(out, title or f"lgs-mi: {layers.name}", metrics, gifs)
+    return metrics
+
+
+def run_repose(run_dir, poses, out_dir, views: int = 6, gifs: bool = True, progress=print) -> dict:
+    from .animate import LayerSet
+    run, out = Path(run_dir), Path(out_dir)
+    layers = LayerSet.from_run(run)
+    meta = _dataset_meta(layers.data_dir)
+    if "spec" not in meta or "rig" not in meta:
+        raise ValueError(f"{layers.data_dir}/dataset.json: no scene 'spec' / 'rig' (not a generated dataset), so "
+                         f"there is no ground truth to repose against")
+    held = json.loads((run / "metrics.json").read_text()).get("composite", {}) if (run / "metrics.json").is_file() else {}
+    return run_poses(layers, poses, meta["spec"], meta, out, views, gifs, f"lgs-mi repose: {run.name}",
+                     {"heldout_capture_pose": held}, progress)
+
+
+def run_tryon(body_run, garment_run, poses, out_dir, views: int = 6, gifs: bool = True, progress=print) -> dict:
+    from .animate import LayerSet
+    body, garment = LayerSet.from_run(body_run), LayerSet.from_run(garment_run)
+    mb, mg = _dataset_meta(body.data_dir), _dataset_meta(garment.data_dir)
+    for m, d in ((mb, body.data_dir), (mg, garment.data_dir)):
+        if "spec" not in m or "rig" not in m:
+            raise ValueError(f"{d}/dataset.json: no scene 'spec' / 'rig' (not a generated dataset); no ground truth")
+    progress(f"  transferring {garment.name}'s garment onto {body.name}")
+    dressed = body.wearing(garment)
+    return run_poses(dressed, poses, tryon_spec(mb["spec"], mg["spec"]), mb, Path(out_dir), views, gifs,
+                     f"lgs-mi tryon: {garment.name}'s garment on {body.name}", None, progress)
+
+
+def _report(out: Path, title: str, m: dict, gifs: bool) -> None:
+    from ..report import HtmlReport
+    rep = HtmlReport(title)
+    b = (m.get("baseline") or {}).get("heldout_capture_pose", {})
+    if b:
+        rep.p(f"The decomposition's own held-out score in the capture pose (surfels posed directly, no meshes): "
+              f"masked PSNR {b.get('psnr_masked', float('nan')):.2f} dB, PSNR {b.get('psnr', float('nan')):.2f} dB.")
+    if m.get("transfer"):
+        t = m["transfer"]
+        rep.p(f"Garment from {t['garment_from']}: moved by the canonical bodies' displacement; "
+              f"{t['canonical_inside_before']} garment vertices inside the new body before de-penetration, "
+              f"{t['canonical_inside_after']} after.")
+    rows = []
+    for r in m["poses"]:
+        s, pen = r["mean"], r["penetration"]
+        rows.append([r["pose"], f"{s['psnr']:.2f}", f"{s['psnr_masked']:.2f}", f"{s['ssim_masked']:.4f}",
+                     f"{s['iou']:.3f}", pen["inside_before"], pen["inside_after_laplacian"], pen["inside_after"],
+                     f"{1000 * pen['mean_displacement_m']:.1f}"])
+    rep.table(["pose", "PSNR", "PSNR masked", "SSIM masked", "silhouette IoU", "garment vertices inside: after LBS",
+               "after Laplacian", "after projection", "mean garment move (mm)"], rows)
+    if gifs:
+        rep.images([out / "turntable.gif", out / "walk.gif"], out, ["turntable", "walking cycle"], width=240)
+    for r in m["poses"]:
+        rep.images([out / p for p in r["images"][:3]], out, [f"{r['pose']}: GT | ours | 4×|error|"] * 3, width=360)
+    rep.write(out / "report.html")
