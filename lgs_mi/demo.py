@@ -9,7 +9,10 @@
 4. a layered scan (Anny body + garments) of a scene spec rendered into a dataset by Mitsuba, checked, with its
    contact sheet;
 5. stage 1 on that dataset (quick preset), evaluated on the held-out test views;
-6. the mesh of stage 1 (TSDF), the garment vote and the coarse garment layer, evaluated against the GT scan.
+6. the mesh of stage 1 (TSDF), the garment vote and the coarse garment layer, evaluated against the GT scan;
+   stages 2 and 3, the layers, evaluated against the GT layer renders;
+7. the layers bound to their meshes and reposed (``lgs-mi repose``: arms raised, seated), scored against the
+   generator's re-posed scan, with a turntable and a walking-cycle GIF.
 """
 from __future__ import annotations
 
@@ -44,6 +47,7 @@ class DemoConfig:
     decompose_preset: str = "quick"  # the decomposition of that dataset ('' skips it): stage 1, mesh, stages 2, 3
     decompose_set: list = field(default_factory=list)   # stageN.KEY=VALUE overrides (lgs-mi decompose --set)
     mesh_resolution: int = 192
+    repose: list = field(default_factory=lambda: ["arms_raised", "seated_bend"])  # poses of step 7 ([] skips it)
 
     @classmethod
     def from_yaml(cls, path) -> "DemoConfig":
@@ -110,7 +114,7 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     # 1. cross-check
     xc_progress = progress
     progress = progress or (lambda *a: None)
-    progress("[1/6] renderer cross-check (Dr.Jit vs torch reference vs finite differences)")
+    progress("[1/7] renderer cross-check (Dr.Jit vs torch reference vs finite differences)")
     xc = crosscheck.run(None, seeds=tuple(range(cfg.validation_seeds)), progress=xc_progress)
     table = crosscheck.format_table(xc)
     progress(table)
@@ -126,7 +130,7 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
                                           for k, v in xc["families"].items()}}
 
     # 2. showcase renders
-    progress(f"[2/6] rendering the built-in humanoid ({cfg.surfels} surfels, {cfg.views} views, {cfg.resolution}²)")
+    progress(f"[2/7] rendering the built-in humanoid ({cfg.surfels} surfels, {cfg.views} views, {cfg.resolution}²)")
     body, garment = humanoid(cfg.surfels, garment_fraction=cfg.garment_fraction)
     body.save_ply(out / "humanoid_body.ply")
     garment.save_ply(out / "humanoid_garment.ply")
@@ -158,7 +162,7 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     summary["views"] = view_stats
 
     # 3. smoke fit
-    progress(f"[3/6] renderer smoke fit ({cfg.fit_surfels} surfels, {cfg.fit_views} views, "
+    progress(f"[3/7] renderer smoke fit ({cfg.fit_surfels} surfels, {cfg.fit_views} views, "
              f"{cfg.fit_iterations} iterations)")
     fit = smoke_fit(cfg, out)
     rep.h2("Renderer smoke fit")
@@ -178,7 +182,7 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
         from .dataset.writer import write_dataset
         from .scan.layered import build_scan, load_spec
         spec_path = REPO_SCENE.parent / f"{cfg.dataset_scene}.yaml"
-        progress(f"[4/6] layered scan and Mitsuba dataset of scenes/{cfg.dataset_scene}.yaml "
+        progress(f"[4/7] layered scan and Mitsuba dataset of scenes/{cfg.dataset_scene}.yaml "
                  "(the first run builds the body model's cache, ~1.5 min)")
         spec = load_spec(spec_path)
         scan = build_scan(spec)
@@ -198,6 +202,8 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
                               "check_ok": ds_ok, "convention_fraction": chk["convention_check"]["fraction"]}
         if cfg.decompose_preset and ds_ok:
             summary["stage1"], summary["mesh"], summary["decompose"] = _demo_decompose(cfg, out, rep, progress)
+            if cfg.repose:
+                summary["repose"] = _demo_repose(cfg, out, rep, progress)
     summary["elapsed_s"] = time.perf_counter() - t_start
     summary["pass"] = bool(xc["pass"] and fit["psnr"][-1] > fit["psnr"][0] + 3.0 and ds_ok)
     rep.p(f"Total {summary['elapsed_s']:.0f} s. Overall: {'PASS' if summary['pass'] else 'FAIL'}.")
@@ -215,7 +221,7 @@ def _demo_decompose(cfg, out: Path, rep, progress):
     if run.exists():
         shutil.rmtree(run)      # the demo's own output of an earlier demo run
     dc = decompose_config(cfg.decompose_preset, list(cfg.decompose_set) + [f"mesh_resolution={cfg.mesh_resolution}"])
-    progress(f"[5/6] decomposition ({cfg.decompose_preset} preset): stage 1 ({dc.stage1.iterations} iterations, "
+    progress(f"[5/7] decomposition ({cfg.decompose_preset} preset): stage 1 ({dc.stage1.iterations} iterations, "
              f"{dc.stage1.surfels} surfels), mesh + garment vote, stage 2 ({dc.stage2.iterations}), stage 3 "
              f"({dc.stage3.iterations})")
     md = run_decompose(out / "dataset", run, dc, progress=lambda *a: None, bars=False)
@@ -242,7 +248,7 @@ def _demo_decompose(cfg, out: Path, rep, progress):
                                    mm.get("fscore_10mm", float("nan")), mm.get("normal_error_deg", float("nan")),
                                    mm.get("garment_iou", float("nan")), mm["garment_surfels"], mm["inner_surfels"]]])
     rep.images(pics, out, ["posed mesh (grey) with voted garment faces (green)"] * len(pics), width=240)
-    progress("[6/6] layers: inner and outer against the GT layer renders and meshes")
+    progress("[6/7] layers: inner and outer against the GT layer renders and meshes")
     c, L = md["composite"], md["layers"]
     rep.h2("Decomposition: inner and outer layer")
     rep.p(f"Stage 2 ({dc.stage2.iterations} iterations) and stage 3 ({dc.stage3.iterations}) in "
@@ -256,6 +262,29 @@ def _demo_decompose(cfg, out: Path, rep, progress):
     return ({"final": f, "iterations": m["iterations"], "seconds": m["seconds"], "surfels": m["surfels"]}, mm,
             {"composite": c, "layers": L, "stage_seconds": md["stage_seconds"],
              "body_under_garment": md.get("body_under_garment", {})})
+
+
+def _demo_repose(cfg, out: Path, rep, progress) -> dict:
+    from .pipeline.repose import parse_pose, run_repose
+    progress(f"[7/7] repose: the layers bound to their meshes in {', '.join(cfg.repose)} and a walking cycle")
+    m = run_repose(out / "decompose", [parse_pose(p) for p in cfg.repose], out / "repose", views=6,
+                   progress=lambda *a: None)
+    rep.h2("Reposing: layer meshes with their surfels bound, LBS, Laplacian de-penetration")
+    rows = []
+    for r in m["poses"]:
+        s, pen = r["mean"], r["penetration"]
+        rows.append([r["pose"], f"{s['psnr_masked']:.2f}", f"{s['iou']:.3f}", pen["inside_before"], pen["inside_after"]])
+    rep.p("Against the generator's scan in the same pose, 6 test-rig views each ('capture': the dataset's own pose, "
+          "through the meshes). Full report: repose/report.html.")
+    rep.table(["pose", "PSNR masked (dB)", "silhouette IoU", "garment vertices inside the body: after LBS",
+               "after de-penetration"], rows)
+    rep.images([out / "repose" / "turntable.gif", out / "repose" / "walk.gif"], out, ["turntable", "walking cycle"],
+               width=240)
+    shots = [out / "repose" / r["images"][0] for r in m["poses"]]
+    rep.images(shots, out, [f"{r['pose']}: GT | ours | 4×|error|" for r in m["poses"]], width=420)
+    return {r["pose"]: {**{k: r["mean"][k] for k in ("psnr", "psnr_masked", "ssim_masked", "iou")},
+                        "garment_vertices_inside_before": r["penetration"]["inside_before"],
+                        "garment_vertices_inside_after": r["penetration"]["inside_after"]} for r in m["poses"]}
 
 
 def _mesh_pictures(mesh_dir: Path) -> list:

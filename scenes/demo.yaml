@@ -17,3 +17,4 @@ dataset_resolution: 128
 decompose_preset: quick     # the decomposition of that dataset: stage 1, mesh, stages 2 and 3 ("" skips it)
 decompose_set: [stage2.iterations=300, stage3.iterations=300]   # quick has 600 each (docs/decomposition.md)
 mesh_resolution: 192
+repose: [arms_raised, seated_bend]   # step 7: the layers reposed (lgs-mi repose); [] skips it

@@ -160,5 +160,9 @@ def depenetrate(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray
             x[inside] += t[:, None] * gn
         depth, nrm = body_depth(x, body_v, body_f)
     counts["inside_after"] = int((depth < 0).sum())
+    # where a posed body overlaps itself (LBS folds at raised shoulders, at the hip when seated) "inside" has no
+    # way out nearby; the count of body vertices inside the body itself says how much of that there is
+    bn = trimesh.Trimesh(body_v, body_f, process=False).vertex_normals
+    counts["body_self_overlap_vertices"] = int(inside_mesh(np.asarray(body_v) - 0.002 * bn, body_v, body_f).sum())
     counts["mean_displacement_m"] = float(np.linalg.norm(x - x0, axis=1).mean())
     return x, counts

@@ -266,9 +266,11 @@ def _report(out: Path, title: str, m: dict, gifs: bool) -> None:
         s, pen = r["mean"], r["penetration"]
         rows.append([r["pose"], f"{s['psnr']:.2f}", f"{s['psnr_masked']:.2f}", f"{s['ssim_masked']:.4f}",
                      f"{s['iou']:.3f}", pen["inside_before"], pen["inside_after_laplacian"], pen["inside_after"],
-                     f"{1000 * pen['mean_displacement_m']:.1f}"])
+                     pen["body_self_overlap_vertices"], f"{1000 * pen['mean_displacement_m']:.1f}"])
     rep.table(["pose", "PSNR", "PSNR masked", "SSIM masked", "silhouette IoU", "garment vertices inside: after LBS",
-               "after Laplacian", "after projection", "mean garment move (mm)"], rows)
+               "after Laplacian", "after projection", "inner-mesh vertices inside itself", "mean garment move (mm)"], rows)
+    rep.p("Garment vertices left inside the body sit where the posed inner-layer mesh overlaps itself (skinning folds "
+          "at raised shoulders or a bent hip): there no short move leads out of both sheets.")
     if gifs:
         rep.images([out / "turntable.gif", out / "walk.gif"], out, ["turntable", "walking cycle"], width=240)
     for r in m["poses"]:
