@@ -136,6 +136,8 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("-o", "--out", required=True, help="output folder")
     rp.add_argument("--views", type=int, default=6, help="held-out test cameras per pose")
     rp.add_argument("--no-gif", action="store_true", help="skip the turntable and walking-cycle GIFs")
+    rp.add_argument("--dino", default="", help="DINOv2 folder (transformers layout) for the DINO similarity; "
+                                               "default LGS_MI_DINO_PATH, else not computed")
     to = sub.add_parser("tryon", help="the garment of one decomposed run on the body of another, in any pose, scored "
                                       "against the generator's scan of that body in that garment")
     to.add_argument("--body", required=True, help="decompose run whose body and inner layer are kept")
@@ -144,6 +146,7 @@ def _parser() -> argparse.ArgumentParser:
     to.add_argument("-o", "--out", required=True, help="output folder")
     to.add_argument("--views", type=int, default=6, help="held-out test cameras per pose")
     to.add_argument("--no-gif", action="store_true", help="skip the turntable and walking-cycle GIFs")
+    to.add_argument("--dino", default="", help="as for repose")
 
     me = sub.add_parser("mesh", help="mesh a stage-1 run: TSDF, garment vote, coarse garment layer, evaluation")
     me.add_argument("run", help="stage-1 run folder")
@@ -512,23 +515,25 @@ def _cmd_decompose(args) -> int:
 def _print_poses(out, m) -> None:
     for r in m["poses"]:
         s, pen = r["mean"], r["penetration"]
-        print(f"  {r['pose']}: PSNR {s['psnr']:.2f} dB, masked {s['psnr_masked']:.2f} dB, IoU {s['iou']:.3f} on "
-              f"{r['views']} views; garment vertices inside the body {pen['inside_before']} -> "
-              f"{pen['inside_after']}")
+        dn = r["dino_similarity"]
+        print(f"  {r['pose']}: PSNR {s['psnr']:.2f} dB, masked {s['psnr_masked']:.2f} dB, IoU {s['iou']:.3f}, DINO "
+              f"{f'{dn:.3f}' if isinstance(dn, float) else dn} on {r['views']} views; garment vertices inside the "
+              f"body {pen['inside_before']} -> {pen['inside_after']}")
     print(f"report {out}/report.html")
 
 
 def _cmd_repose(args) -> int:
     from .pipeline.repose import parse_pose, run_repose
     poses = [parse_pose(p) for p in args.pose]
-    _print_poses(args.out, run_repose(args.run, poses, args.out, args.views, not args.no_gif))
+    _print_poses(args.out, run_repose(args.run, poses, args.out, args.views, not args.no_gif, dino=args.dino))
     return 0
 
 
 def _cmd_tryon(args) -> int:
     from .pipeline.repose import parse_pose, run_tryon
     poses = [parse_pose(p) for p in args.pose]
-    _print_poses(args.out, run_tryon(args.body, args.garment, poses, args.out, args.views, not args.no_gif))
+    _print_poses(args.out, run_tryon(args.body, args.garment, poses, args.out, args.views, not args.no_gif,
+                                          dino=args.dino))
     return 0
 
 

@@ -79,3 +79,17 @@ def make_tiny_clip(root, seed: int = 0) -> str:
         {"image_mean": [0.48145466, 0.4578275, 0.40821073], "image_std": [0.26862954, 0.26130258, 0.27577711],
          "crop_size": 32}))
     return str(root)
+
+
+def make_tiny_dino(root, seed: int = 0) -> str:
+    """A tiny random ``Dinov2Model`` folder with a preprocessor config."""
+    import torch
+    from transformers import Dinov2Config, Dinov2Model
+    root = Path(root)
+    torch.manual_seed(seed)
+    Dinov2Model(Dinov2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=4, intermediate_size=37,
+                             image_size=32, patch_size=8)).save_pretrained(root)
+    (root / "preprocessor_config.json").write_text(json.dumps({"crop_size": {"height": 32, "width": 32},
+                                                               "image_mean": [0.485, 0.456, 0.406],
+                                                               "image_std": [0.229, 0.224, 0.225]}))
+    return str(root)

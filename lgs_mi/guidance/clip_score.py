@@ -35,6 +35,22 @@ def clip_path(path: str = "") -> Path | None:
     return p
 
 
+def model_pixels(images, size: int, mean, std):
+    """(N,H,W,3) or (H,W,3) images in [0,1] → (N,3,size,size) model input: bicubic resize of the shorter side to
+    ``size``, centre crop, (x − mean) / std (``mean`` / ``std`` as (1,3,1,1) tensors)."""
+    import torch
+    x = torch.as_tensor(images, dtype=torch.float32)
+    if x.ndim == 3:
+        x = x[None]
+    x = x.permute(0, 3, 1, 2).clamp(0, 1)
+    h, w = x.shape[-2:]
+    s = size / min(h, w)
+    x = torch.nn.functional.interpolate(x, size=(max(size, round(h * s)), max(size, round(w * s))),
+                                        mode="bicubic", align_corners=False).clamp(0, 1)
+    top, left = (x.shape[-2] - size) // 2, (x.shape[-1] - size) // 2
+    return (x[..., top:top + size, left:left + size] - mean) / std
+
+
 class CLIPScorer:
     def __init__(self, path, device: str = "cpu"):
         import torch
@@ -50,18 +66,7 @@ class CLIPScorer:
         self.size = int(self.model.config.vision_config.image_size)
 
     def _pixels(self, images):
-        import torch
-        x = torch.as_tensor(images, dtype=torch.float32)
-        if x.ndim == 3:
-            x = x[None]
-        x = x.permute(0, 3, 1, 2).clamp(0, 1)
-        h, w = x.shape[-2:]
-        s = self.size / min(h, w)
-        x = torch.nn.functional.interpolate(x, size=(max(self.size, round(h * s)), max(self.size, round(w * s))),
-                                            mode="bicubic", align_corners=False).clamp(0, 1)
-        top, left = (x.shape[-2] - self.size) // 2, (x.shape[-1] - self.size) // 2
-        x = x[..., top:top + self.size, left:left + self.size]
-        return ((x - self.mean) / self.std).to(self.device)
+        return model_pixels(images, self.size, self.mean, self.std).to(self.device)
 
     def scores(self, images, texts) -> list:
         """Per image: 100 · max(cos, 0) against its text (one text for all, or one per image)."""

@@ -7,7 +7,8 @@ same garment definitions on the same body (repose), or body B's subject and inne
 garment definition (try-on; its wrinkles take B's seed) — and rendered by Mitsuba like the dataset, with the
 dataset's shading and samples, from ``views`` cameras of the dataset's test rig framed on the posed GT scan
 (the held-out views' spacing: ``np.linspace`` over the 72 test cameras). Scores per pose: PSNR / SSIM over the
-full image and inside the GT subject (alpha > 0.5), and the silhouette IoU of the alphas. The same is computed in
+full image and inside the GT subject (alpha > 0.5), the silhouette IoU of the alphas, and the DINO similarity to
+the GT render of the same camera when a DINOv2 folder is given (``dino_score``). The same is computed in
 the dataset's own pose (``capture``), which separates what meshing and binding cost from what the new pose costs.
 
 ```
@@ -132,7 +133,7 @@ def scores(pred, gt) -> dict:
 
 
 def evaluate_pose(layers, label: str, pose, spec: dict, meta: dict, views: int, out: Path,
-                  dcfg: DepenetrationConfig) -> dict:
+                  dcfg: DepenetrationConfig, dino: str = "") -> dict:
     """Pose ``layers``, write its PLYs, meshes and comparison images under ``out/label``; the scores."""
     import trimesh
 
@@ -156,7 +157,9 @@ def evaluate_pose(layers, label: str, pose, spec: dict, meta: dict, views: int, 
         rows.append({"view": c.name, **scores(p, g)})
         save_png(d / f"{c.name}.png", np.concatenate([g[0], p[0], 4 * np.abs(g[0] - p[0])], 1))
     mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "view"}
-    return {"pose": label, "views": len(rows), "mean": mean, "per_view": rows, "penetration": posed["penetration"],
+    from ..dino_score import dino_similarity
+    return {"pose": label, "views": len(rows), "mean": mean,
+            "dino_similarity": dino_similarity([p[0] for p in preds], [g[0] for g in gts], dino), "per_view": rows, "penetration": posed["penetration"],
             "gt_penetration": {k: v for k, v in gt.checks.items() if "penetration" in k},
             "images": [f"{label}/{c.name}.png" for c in cams], "seconds": time.perf_counter() - t0}
 
@@ -204,7 +207,7 @@ def walk(layers, path: Path, frames: int = 12, res: int = 160, dcfg=Depenetratio
 
 
 def run_poses(layers, poses, spec: dict, meta: dict, out: Path, views: int = 6, gifs: bool = True,
-              title: str = "", baseline: dict | None = None, progress=print) -> dict:
+              title: str = "", baseline: dict | None = None, progress=print, dino: str = "") -> dict:
     """Score ``layers`` in the capture pose and in every (label, pose), write the GIFs and the report."""
     from ..report import write_json
     out.mkdir(parents=True, exist_ok=True)
@@ -212,7 +215,7 @@ def run_poses(layers, poses, spec: dict, meta: dict, out: Path, views: int = 6, 
     results = []
     for label, pose in [("capture", "capture")] + [p for p in poses if p[0] != "capture"]:
         progress(f"  {label}: pose, de-penetrate, render, ground truth")
-        results.append(evaluate_pose(layers, label, pose, spec, meta, views, out, dcfg))
+        results.append(evaluate_pose(layers, label, pose, spec, meta, views, out, dcfg, dino))
     metrics = {"subject": layers.name, "poses": results, "transfer": layers.transfer, "baseline": baseline or {}}
     if gifs:
         progress("  turntable and walking cycle")
@@ -223,7 +226,7 @@ def run_poses(layers, poses, spec: dict, meta: dict, out: Path, views: int = 6, 
     return metrics
 
 
-def run_repose(run_dir, poses, out_dir, views: int = 6, gifs: bool = True, progress=print) -> dict:
+def run_repose(run_dir, poses, out_dir, views: int = 6, gifs: bool = True, progress=print, dino: str = "") -> dict:
     from .animate import LayerSet
     run, out = Path(run_dir), Path(out_dir)
     layers = LayerSet.from_run(run)
@@ -233,10 +236,11 @@ def run_repose(run_dir, poses, out_dir, views: int = 6, gifs: bool = True, progr
                          f"there is no ground truth to repose against")
     held = json.loads((run / "metrics.json").read_text()).get("composite", {}) if (run / "metrics.json").is_file() else {}
     return run_poses(layers, poses, meta["spec"], meta, out, views, gifs, f"lgs-mi repose: {run.name}",
-                     {"heldout_capture_pose": held}, progress)
+                     {"heldout_capture_pose": held}, progress, dino)
 
 
-def run_tryon(body_run, garment_run, poses, out_dir, views: int = 6, gifs: bool = True, progress=print) -> dict:
+def run_tryon(body_run, garment_run, poses, out_dir, views: int = 6, gifs: bool = True, progress=print,
+              dino: str = "") -> dict:
     from .animate import LayerSet
     body, garment = LayerSet.from_run(body_run), LayerSet.from_run(garment_run)
     mb, mg = _dataset_meta(body.data_dir), _dataset_meta(garment.data_dir)
@@ -246,7 +250,7 @@ def run_tryon(body_run, garment_run, poses, out_dir, views: int = 6, gifs: bool 
     progress(f"  transferring {garment.name}'s garment onto {body.name}")
     dressed = body.wearing(garment)
     return run_poses(dressed, poses, tryon_spec(mb["spec"], mg["spec"]), mb, Path(out_dir), views, gifs,
-                     f"lgs-mi tryon: {garment.name}'s garment on {body.name}", None, progress)
+                     f"lgs-mi tryon: {garment.name}'s garment on {body.name}", None, progress, dino)
 
 
 def _report(out: Path, title: str, m: dict, gifs: bool) -> None:
@@ -264,10 +268,11 @@ def _report(out: Path, title: str, m: dict, gifs: bool) -> None:
     rows = []
     for r in m["poses"]:
         s, pen = r["mean"], r["penetration"]
+        dn = r["dino_similarity"]
         rows.append([r["pose"], f"{s['psnr']:.2f}", f"{s['psnr_masked']:.2f}", f"{s['ssim_masked']:.4f}",
-                     f"{s['iou']:.3f}", pen["inside_before"], pen["inside_after_laplacian"], pen["inside_after"],
+                     f"{s['iou']:.3f}", f"{dn:.3f}" if isinstance(dn, float) else dn, pen["inside_before"], pen["inside_after_laplacian"], pen["inside_after"],
                      pen["body_self_overlap_vertices"], f"{1000 * pen['mean_displacement_m']:.1f}"])
-    rep.table(["pose", "PSNR", "PSNR masked", "SSIM masked", "silhouette IoU", "garment vertices inside: after LBS",
+    rep.table(["pose", "PSNR", "PSNR masked", "SSIM masked", "silhouette IoU", "DINO similarity", "garment vertices inside: after LBS",
                "after Laplacian", "after projection", "inner-mesh vertices inside itself", "mean garment move (mm)"], rows)
     rep.p("Garment vertices left inside the body sit where the posed inner-layer mesh overlaps itself (skinning folds "
           "at raised shoulders or a bent hip): there no short move leads out of both sheets.")
