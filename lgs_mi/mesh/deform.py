@@ -11,8 +11,11 @@ garment mesh, solve
 
     min_x ‖L x − L x₀‖² + w_c² Σ_{i∈C} ‖x_i − t_i‖² + w_a² Σ_{i∉C} ‖x_i − x₀_i‖²
 
-where C holds every vertex found closer than ``gap`` to the body (or inside it) and t_i = x_i + (gap − depth_i)·n_i
-pushes it out to the gap. The Laplacian term keeps the garment's shape (its differential coordinates), the weak
+where C holds every vertex found closer than its clearance g_i to the body (or inside it) and
+t_i = x_i + (g_i − depth_i)·n_i pushes it out to it. The clearance is ``gap``, or per vertex the clearance the
+garment had over its own body where it was reconstructed (``clearance``, at least ``gap``): a layer's surfels sit a
+few millimetres inside its TSDF mesh (measured: garment surfel centres 4.7 mm, inner ones 7.4 mm, medians), so a
+garment put 3 mm outside another body's mesh shows that body's surfels through it. The Laplacian term keeps the garment's shape (its differential coordinates), the weak
 anchors keep the rest in place. C grows and the targets are refreshed for ``iterations`` rounds (a moved vertex can
 pull a neighbour in). Vertices still inside after the last round are reported, then moved out along the normal
 towards their closest body point, and what is still inside after that (a fold of the posed body, as at raised
@@ -113,6 +116,7 @@ def uniform_laplacian(n_vertices: int, faces: np.ndarray):
 @dataclass
 class DepenetrationConfig:
     gap: float = 0.003          # m: garment vertices end at least this far outside the body
+    max_clearance: float = 0.03  # m: the most clearance a vertex keeps from its own body (``clearance``)
     iterations: int = 4         # rounds of solve → re-test
     constraint_weight: float = 1.0
     anchor_weight: float = 0.05
@@ -121,7 +125,7 @@ class DepenetrationConfig:
 
 
 def depenetrate(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray, body_f: np.ndarray,
-                cfg: DepenetrationConfig = DepenetrationConfig()):
+                cfg: DepenetrationConfig = DepenetrationConfig(), clearance: np.ndarray | None = None):
     """(new garment vertices, counts) with counts = {'inside_before', 'inside_after_laplacian', 'inside_after',
     'constrained', 'max_depth_before_m', 'mean_displacement_m'}."""
     import scipy.sparse as sp
@@ -132,18 +136,19 @@ def depenetrate(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray
     L = uniform_laplacian(len(x0), garment_f)
     LtL = (L.T @ L).tocsr()
     rhs_lap = LtL @ x0
-    C = depth < cfg.gap
+    g = np.full(len(x0), cfg.gap) if clearance is None else np.maximum(np.asarray(clearance, np.float64), cfg.gap)
+    C = depth < g
     target = x0.copy()
     x = x0.copy()
     for _ in range(cfg.iterations if C.any() else 0):
-        target[C] = x[C] + np.maximum(cfg.gap - depth[C], 0.0)[:, None] * nrm[C]
+        target[C] = x[C] + np.maximum(g[C] - depth[C], 0.0)[:, None] * nrm[C]
         w = np.where(C, cfg.constraint_weight, cfg.anchor_weight) ** 2
         anchor = np.where(C[:, None], target, x0)
         solve = factorized((LtL + sp.diags(w)).tocsc())
         b = rhs_lap + w[:, None] * anchor
         x = np.stack([solve(b[:, j]) for j in range(3)], 1)
         depth, nrm = body_depth(x, body_v, body_f)
-        C |= depth < cfg.gap
+        C |= depth < g
     counts["inside_after_laplacian"] = int((depth < 0).sum())
     counts["constrained"] = int(C.sum())
     import trimesh
@@ -152,11 +157,11 @@ def depenetrate(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray
         if not inside.any():
             break
         if r == 0:
-            x[inside] += (cfg.gap - depth[inside])[:, None] * nrm[inside]
+            x[inside] += (g[inside] - depth[inside])[:, None] * nrm[inside]
         else:   # still inside: out along the garment's own normal, past where that ray leaves the body
             gn = trimesh.Trimesh(x, garment_f, process=False).vertex_normals[inside]
             t = exit_distance(x[inside], gn, body_v, body_f)
-            t = np.where((t > 0) & (t <= cfg.max_push), t + cfg.gap, 0.0)  # not through a whole limb
+            t = np.where((t > 0) & (t <= cfg.max_push), t + g[inside], 0.0)  # not through a whole limb
             x[inside] += t[:, None] * gn
         depth, nrm = body_depth(x, body_v, body_f)
     counts["inside_after"] = int((depth < 0).sum())

@@ -7,7 +7,9 @@ A :class:`LayerSet` is one body (phenotype, canonical body, skinning grid, inner
 try-on the garment of run A is carried into body B's canonical space by the displacement of the canonical Anny
 bodies (same topology: vertex i of A's canonical body corresponds to vertex i of B's): a garment vertex moves by
 the inverse-distance-weighted displacement v_B − v_A of its ``k`` nearest body vertices. It is then de-penetrated
-from B's inner layer in canonical space, and skinned by B's grid like B's own layers.
+from B's inner layer in canonical space, and skinned by B's grid like B's own layers. In every pose and on every
+body the garment keeps, vertex by vertex, at least the clearance it had over its own inner layer in canonical space
+(``mesh.deform``).
 """
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..mesh.deform import DepenetrationConfig, depenetrate
+from ..mesh.deform import DepenetrationConfig, body_depth, depenetrate
 
 
 @dataclass
@@ -32,6 +34,7 @@ class LayerSet:
     outer_mesh: tuple        # canonical, in this body's space (transferred for try-on)
     inner: object            # Binding of the inner surfels to the inner mesh
     outer: object            # Binding of the outer surfels to the outer mesh (as it was bound)
+    clearance: np.ndarray | None = None   # (V_outer,) each garment vertex's clearance over its own inner mesh
     K: int = 32
     transfer: dict | None = None   # what try-on did to the garment (counts), None for a run's own garment
 
@@ -70,8 +73,11 @@ class LayerSet:
             meshes[n] = (np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64))
         inner = SurfelCloud.load_ply(lay / "inner_canonical.ply").with_layer(INNER)
         outer = SurfelCloud.load_ply(lay / "outer_canonical.ply").with_layer(OUTER)
+        depth, _ = body_depth(meshes["outer"][0], *meshes["inner"])
+        clearance = np.clip(depth, 0.0, DepenetrationConfig().max_clearance)
         return cls(run.name, data, body["phenotype"], body["pose"], can, grid, meshes["inner"], meshes["outer"],
-                   Binding.bind(inner, *meshes["inner"]), Binding.bind(outer, *meshes["outer"]), int(cfg["K"]))
+                   Binding.bind(inner, *meshes["inner"]), Binding.bind(outer, *meshes["outer"]), clearance,
+                   int(cfg["K"]))
 
     # ---- posing ------------------------------------------------------------------------------------------
     def posed(self, pose, dcfg: DepenetrationConfig = DepenetrationConfig()) -> dict:
@@ -83,7 +89,7 @@ class LayerSet:
         P = Poser(self.grid, self.can.bone_transforms, T)
         vi = P.pose_numpy(self.inner_mesh[0])
         vo = P.pose_numpy(self.outer_mesh[0])
-        vo, counts = depenetrate(vo, self.outer_mesh[1], vi, self.inner_mesh[1], dcfg)
+        vo, counts = depenetrate(vo, self.outer_mesh[1], vi, self.inner_mesh[1], dcfg, self.clearance)
         return {"inner": self.inner.deform(vi), "outer": self.outer.deform(vo), "inner_mesh": (vi, self.inner_mesh[1]),
                 "outer_mesh": (vo, self.outer_mesh[1]), "penetration": counts}
 
@@ -93,8 +99,9 @@ class LayerSet:
         if len(other.can.vertices) != len(self.can.vertices):
             raise ValueError(f"try-on: the bodies of {other.name} and {self.name} have different topologies")
         v = transfer_points(other.outer_mesh[0], other.can.vertices, self.can.vertices, k)
-        v, counts = depenetrate(v, other.outer_mesh[1], *self.inner_mesh, dcfg)
+        v, counts = depenetrate(v, other.outer_mesh[1], *self.inner_mesh, dcfg, other.clearance)
         return replace(self, name=f"{self.name}+{other.name}", outer_mesh=(v, other.outer_mesh[1]), outer=other.outer,
+                       clearance=other.clearance,
                        transfer={"garment_from": other.name, **{f"canonical_{a}": b for a, b in counts.items()}})
 
 
