@@ -127,6 +127,11 @@ def test_depenetration_pushes_a_dented_garment_out_and_keeps_the_rest():
     assert depth.min() > 0
     far = gv[:, 0] < 0.0
     assert np.linalg.norm(x[far] - gv[far], axis=1).max() < 0.005   # the far side stays where it was
+    assert counts["body_self_overlap_vertices"] == 0
+    # a body made of two interpenetrating spheres overlaps itself: the count says so
+    two = (np.concatenate([bv, bv + [0.3, 0, 0]]), np.concatenate([bf, bf + len(bv)]))
+    _, c2 = depenetrate(gv, gf, *two, cfg)
+    assert c2["body_self_overlap_vertices"] > 50
 
 
 def test_garment_transfer_follows_the_body_displacement():

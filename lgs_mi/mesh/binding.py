@@ -37,15 +37,16 @@ def face_bases(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.stack([e1, e2, n], 2)
 
 
-def nearest_faces(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, candidates: int = 16) -> np.ndarray:
+def nearest_faces(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, candidates: int = 16,
+                  tree=None) -> np.ndarray:
     """Index of the nearest triangle of each point: the exact point–triangle distance (trimesh) over the
-    ``candidates`` triangles whose centroids lie nearest."""
+    ``candidates`` triangles whose centroids lie nearest (``tree``: a prebuilt k-d tree of the centroids)."""
     import trimesh
     from scipy.spatial import cKDTree
     v = np.asarray(vertices, np.float64)
     tri = v[faces]
     k = min(candidates, len(faces))
-    _, cand = cKDTree(tri.mean(1)).query(points, k=k)
+    _, cand = (tree if tree is not None else cKDTree(tri.mean(1))).query(points, k=k)
     cand = cand.reshape(len(points), k)
     cp = trimesh.triangles.closest_point(tri[cand.ravel()], np.repeat(points, k, axis=0))
     d = np.linalg.norm(cp - np.repeat(points, k, axis=0), axis=1).reshape(len(points), k)

@@ -32,72 +32,85 @@ import numpy as np
 from .binding import nearest_faces
 
 
-def inside_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Which points lie inside a closed, outward-wound mesh: of three rays (along +Z, +X and a skew direction),
-    at least two first meet the mesh from behind (their direction along its geometric normal). Mitsuba ray casts."""
-    import drjit as dr
-    import mitsuba as mi
+class BodyMesh:
+    """A closed, outward-wound body mesh for the queries below, with what they share built once: the face
+    normals, a k-d tree of face centres and the Mitsuba scene for ray casts."""
 
-    scene = _scene(vertices, faces)
-    o = mi.Point3f(*[mi.Float(np.ascontiguousarray(points[:, i], np.float32)) for i in range(3)])
-    votes = np.zeros(len(points), int)
-    for d in ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.48, -0.6, 0.64)):
-        si = scene.ray_intersect(mi.Ray3f(o, mi.Vector3f(*d)))
-        back = si.is_valid() & (dr.dot(si.n, mi.Vector3f(*d)) > 0)
-        dr.eval(back)
-        votes += np.asarray(back, bool)
-    return votes >= 2
+    def __init__(self, vertices, faces):
+        import trimesh
+        from scipy.spatial import cKDTree
+        self.v = np.asarray(vertices, np.float64)
+        self.f = np.asarray(faces, np.int64)
+        m = trimesh.Trimesh(self.v, self.f, process=False)
+        self.face_normals, self.vertex_normals = m.face_normals, m.vertex_normals
+        self.tree = cKDTree(self.v[self.f].mean(1))
+        from ..dataset.mitsuba_gt import GTScene
+        from ..scan.mesh import TexturedMesh
+        self.scene = GTScene([TexturedMesh("m", self.v, self.f, 1, vertex_colors=np.zeros_like(self.v))]).scene
+
+    def inside(self, points: np.ndarray) -> np.ndarray:
+        """Which points lie inside: of three rays (along +Z, +X and a skew direction), at least two first meet the
+        mesh from behind (their direction along its geometric normal)."""
+        import drjit as dr
+        import mitsuba as mi
+        o = mi.Point3f(*[mi.Float(np.ascontiguousarray(points[:, i], np.float32)) for i in range(3)])
+        votes = np.zeros(len(points), int)
+        for d in ((0.0, 0.0, 1.0), (1.0, 0.0, 0.0), (0.48, -0.6, 0.64)):
+            si = self.scene.ray_intersect(mi.Ray3f(o, mi.Vector3f(*d)))
+            back = si.is_valid() & (dr.dot(si.n, mi.Vector3f(*d)) > 0)
+            dr.eval(back)
+            votes += np.asarray(back, bool)
+        return votes >= 2
+
+    def exit_distance(self, points, directions, hits: int = 4) -> np.ndarray:
+        """Distance along each ray (point, unit direction) to where it leaves the mesh: the first intersection met
+        from behind, following up to ``hits`` intersections; 0 where the ray leaves no surface from behind."""
+        import drjit as dr
+        import mitsuba as mi
+        f32 = lambda a, i: mi.Float(np.ascontiguousarray(a[:, i], np.float32))
+        d = mi.Vector3f(*[f32(directions, i) for i in range(3)])
+        t = np.zeros(len(points))
+        done = np.zeros(len(points), bool)
+        for _ in range(hits):
+            o = np.asarray(points) + (t + 1e-5)[:, None] * directions
+            si = self.scene.ray_intersect(mi.Ray3f(mi.Point3f(*[f32(o, i) for i in range(3)]), d))
+            back = si.is_valid() & (dr.dot(si.n, d) > 0)
+            dr.eval(back, si.t)
+            valid, back, ti = np.asarray(si.is_valid(), bool), np.asarray(back, bool), np.asarray(si.t, np.float64)
+            new = ~done & back
+            t[new] += ti[new] + 1e-5
+            done |= new | ~valid
+            step = ~done & valid
+            t[step] += ti[step] + 1e-5
+            if done.all():
+                break
+        return np.where(done, t, 0.0)
+
+    def depth(self, points: np.ndarray):
+        """(signed distance (N,), outward unit direction (N,3)): the distance to the closest point c of the mesh,
+        negative inside; the direction from the point towards c for a point inside, away from c for one outside
+        (the face normal where the two are too close to tell)."""
+        import trimesh
+        fid = nearest_faces(points, self.v, self.f, tree=self.tree)
+        cp = trimesh.triangles.closest_point(self.v[self.f[fid]], points)
+        d = points - cp
+        dist = np.linalg.norm(d, axis=1)
+        sign = np.where(self.inside(points), -1.0, 1.0)
+        u = np.where(dist[:, None] > 1e-7, sign[:, None] * d / np.maximum(dist, 1e-12)[:, None],
+                     self.face_normals[fid])
+        return sign * dist, u
+
+    def self_overlap(self) -> int:
+        """Vertices still inside the mesh when moved 2 mm outwards: where the mesh overlaps itself."""
+        return int(self.inside(self.v + 0.002 * self.vertex_normals).sum())
 
 
-def exit_distance(points, directions, vertices, faces, hits: int = 4) -> np.ndarray:
-    """Distance along each ray (point, unit direction) to where it leaves the mesh: the first intersection met from
-    behind, following up to ``hits`` intersections; 0 where the ray leaves no surface from behind."""
-    import drjit as dr
-    import mitsuba as mi
-    scene = _scene(vertices, faces)
-    f32 = lambda a, i: mi.Float(np.ascontiguousarray(a[:, i], np.float32))
-    d = mi.Vector3f(*[f32(directions, i) for i in range(3)])
-    t = np.zeros(len(points))
-    done = np.zeros(len(points), bool)
-    for _ in range(hits):
-        o = np.asarray(points) + (t + 1e-5)[:, None] * directions
-        si = scene.ray_intersect(mi.Ray3f(mi.Point3f(*[f32(o, i) for i in range(3)]), d))
-        back = si.is_valid() & (dr.dot(si.n, d) > 0)
-        dr.eval(back, si.t)
-        valid, back, ti = np.asarray(si.is_valid(), bool), np.asarray(back, bool), np.asarray(si.t, np.float64)
-        new = ~done & back
-        t[new] += ti[new] + 1e-5
-        done |= new | ~valid
-        step = ~done & valid
-        t[step] += ti[step] + 1e-5
-        if done.all():
-            break
-    return np.where(done, t, 0.0)
+def inside_mesh(points, vertices, faces) -> np.ndarray:
+    return BodyMesh(vertices, faces).inside(points)
 
 
-def _scene(vertices, faces):
-    from ..dataset.mitsuba_gt import GTScene
-    from ..scan.mesh import TexturedMesh
-    v = np.asarray(vertices, np.float64)
-    return GTScene([TexturedMesh("m", v, np.asarray(faces, np.int64), 1, vertex_colors=np.zeros_like(v))]).scene
-
-
-def body_depth(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray):
-    """(signed distance (N,), outward unit direction (N,3)) of points against a closed body mesh: the distance to
-    the closest point c of the mesh, negative inside (``inside_mesh``); the direction from the point towards c
-    for a point inside, away from c for one outside (the face normal where the two are too close to tell)."""
-    import trimesh
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces, np.int64)
-    fid = nearest_faces(points, v, f)
-    cp = trimesh.triangles.closest_point(v[f[fid]], points)
-    inside = inside_mesh(points, v, f)
-    d = points - cp
-    dist = np.linalg.norm(d, axis=1)
-    fn = trimesh.Trimesh(v, f, process=False).face_normals[fid]
-    sign = np.where(inside, -1.0, 1.0)
-    u = np.where(dist[:, None] > 1e-7, sign[:, None] * d / np.maximum(dist, 1e-12)[:, None], fn)
-    return sign * dist, u
+def body_depth(points, vertices, faces):
+    return BodyMesh(vertices, faces).depth(points)
 
 
 def uniform_laplacian(n_vertices: int, faces: np.ndarray):
@@ -131,7 +144,8 @@ def depenetrate(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray
     import scipy.sparse as sp
     from scipy.sparse.linalg import factorized
     x0 = np.asarray(garment_v, np.float64)
-    depth, nrm = body_depth(x0, body_v, body_f)
+    body = BodyMesh(body_v, body_f)
+    depth, nrm = body.depth(x0)
     counts = {"inside_before": int((depth < 0).sum()), "max_depth_before_m": float(max(0.0, -depth.min()))}
     L = uniform_laplacian(len(x0), garment_f)
     LtL = (L.T @ L).tocsr()
@@ -147,7 +161,7 @@ def depenetrate(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray
         solve = factorized((LtL + sp.diags(w)).tocsc())
         b = rhs_lap + w[:, None] * anchor
         x = np.stack([solve(b[:, j]) for j in range(3)], 1)
-        depth, nrm = body_depth(x, body_v, body_f)
+        depth, nrm = body.depth(x)
         C |= depth < g
     counts["inside_after_laplacian"] = int((depth < 0).sum())
     counts["constrained"] = int(C.sum())
@@ -160,14 +174,13 @@ def depenetrate(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray
             x[inside] += (g[inside] - depth[inside])[:, None] * nrm[inside]
         else:   # still inside: out along the garment's own normal, past where that ray leaves the body
             gn = trimesh.Trimesh(x, garment_f, process=False).vertex_normals[inside]
-            t = exit_distance(x[inside], gn, body_v, body_f)
+            t = body.exit_distance(x[inside], gn)
             t = np.where((t > 0) & (t <= cfg.max_push), t + g[inside], 0.0)  # not through a whole limb
             x[inside] += t[:, None] * gn
-        depth, nrm = body_depth(x, body_v, body_f)
+        depth, nrm = body.depth(x)
     counts["inside_after"] = int((depth < 0).sum())
     # where a posed body overlaps itself (LBS folds at raised shoulders, at the hip when seated) "inside" has no
-    # way out nearby; the count of body vertices inside the body itself says how much of that there is
-    bn = trimesh.Trimesh(body_v, body_f, process=False).vertex_normals
-    counts["body_self_overlap_vertices"] = int(inside_mesh(np.asarray(body_v) - 0.002 * bn, body_v, body_f).sum())
+    # way out nearby; body vertices still inside the body when moved 2 mm outwards say how much of that there is
+    counts["body_self_overlap_vertices"] = body.self_overlap()
     counts["mean_displacement_m"] = float(np.linalg.norm(x - x0, axis=1).mean())
     return x, counts
