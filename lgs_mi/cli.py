@@ -1,6 +1,6 @@
 """The ``lgs-mi`` command line.
 
-  lgs-mi [--variant V] [--threads N] demo [-o DIR] [--quick] [--config YAML]
+  lgs-mi [--variant V] [--threads N] demo [-o DIR] [--quick] [--tryon] [--config YAML]
   lgs-mi validate renderer [--json FILE] [--families F ...] [--seeds N] [--mutants [NAME ...]] [--jobs N]
   lgs-mi validate mitsuba [--scan DIR] [--surfels N] [--res N] [-o DIR] [--json FILE]
   lgs-mi validate guidance [--scene S] [--iterations N] [--weights W] [--clip DIR] [-o DIR]
@@ -40,6 +40,8 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("-o", "--out", default="runs/demo", help="output folder (default: runs/demo)")
     d.add_argument("--quick", action="store_true", help="smaller scenes, one validation seed, the tiny dataset")
     d.add_argument("--config", help="demo scene YAML (default: scenes/demo.yaml when present)")
+    d.add_argument("--tryon", action="store_true", help="also decompose a second subject (tryon_scene) and dress it "
+                                                        "in the first one's garment")
 
     v = sub.add_parser("validate", help="cross-checks")
     vs = v.add_subparsers(dest="what", required=True)
@@ -345,6 +347,8 @@ def _cmd_demo(args) -> int:
         cfg = DemoConfig()
     if args.quick:
         cfg = cfg.quick()
+    if args.tryon:
+        cfg.tryon = True
     s = run_demo(args.out, cfg)
     ds = s.get("dataset")
     print(f"report: {Path(args.out) / 'report.html'}  ({s['elapsed_s']:.0f} s; "

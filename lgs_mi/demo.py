@@ -48,6 +48,9 @@ class DemoConfig:
     decompose_set: list = field(default_factory=list)   # stageN.KEY=VALUE overrides (lgs-mi decompose --set)
     mesh_resolution: int = 192
     repose: list = field(default_factory=lambda: ["arms_raised", "seated_bend"])  # poses of step 7 ([] skips it)
+    tryon: bool = False                 # then decompose tryon_scene and dress it in the first subject's garment
+    tryon_scene: str = "female_longsleeve_shorts"
+    tryon_resolution: int = 64
 
     @classmethod
     def from_yaml(cls, path) -> "DemoConfig":
@@ -67,10 +70,15 @@ class DemoConfig:
             raise ValueError(f"{path}: subject {cfg.subject!r} is not built in (only 'humanoid')")
         return cfg
 
+    def decompose_config(self):
+        from .pipeline.decompose import decompose_config
+        return decompose_config(self.decompose_preset, list(self.decompose_set) + [f"mesh_resolution={self.mesh_resolution}"])
+
     def quick(self) -> "DemoConfig":
         return DemoConfig(**{**asdict(self), "surfels": min(self.surfels, 10000), "resolution": 128,
                              "validation_seeds": 1, "fit_surfels": 3000, "fit_resolution": 96,
                              "fit_iterations": 25, "dataset_scene": "tiny", "dataset_resolution": 64,
+                             "tryon_scene": "tiny_female", "tryon_resolution": 64,
                              "decompose_set": ["stage1.iterations=150", "stage1.eval_every=150",
                                                "stage1.checkpoint_every=150", "stage1.lr.sh=0.02",
                                                "stage1.guidance.start=75"]
@@ -179,16 +187,9 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     ds_ok = True
     if cfg.dataset_scene:
         from .dataset.check import check_dataset
-        from .dataset.writer import write_dataset
-        from .scan.layered import build_scan, load_spec
-        spec_path = REPO_SCENE.parent / f"{cfg.dataset_scene}.yaml"
         progress(f"[4/7] layered scan and Mitsuba dataset of scenes/{cfg.dataset_scene}.yaml "
                  "(the first run builds the body model's cache, ~1.5 min)")
-        spec = load_spec(spec_path)
-        scan = build_scan(spec)
-        from .dataset.rig import rig_from_spec
-        rig = rig_from_spec(spec, cfg.dataset_resolution or None)
-        meta = write_dataset(scan, out / "dataset", rig, force=True, progress=False)
+        scan, meta = scene_dataset(cfg.dataset_scene, cfg.dataset_resolution, out / "dataset")
         chk = check_dataset(out / "dataset")
         ds_ok = chk["ok"]
         rep.h2(f"Dataset of scenes/{cfg.dataset_scene}.yaml")
@@ -204,6 +205,8 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
             summary["stage1"], summary["mesh"], summary["decompose"] = _demo_decompose(cfg, out, rep, progress)
             if cfg.repose:
                 summary["repose"] = _demo_repose(cfg, out, rep, progress)
+            if cfg.tryon:
+                summary["tryon"] = _demo_tryon(cfg, out, rep, progress)
     summary["elapsed_s"] = time.perf_counter() - t_start
     summary["pass"] = bool(xc["pass"] and fit["psnr"][-1] > fit["psnr"][0] + 3.0 and ds_ok)
     rep.p(f"Total {summary['elapsed_s']:.0f} s. Overall: {'PASS' if summary['pass'] else 'FAIL'}.")
@@ -216,11 +219,11 @@ def _demo_decompose(cfg, out: Path, rep, progress):
     import json
     import shutil
 
-    from .pipeline.decompose import decompose_config, run_decompose
+    from .pipeline.decompose import run_decompose
     run = out / "decompose"
     if run.exists():
         shutil.rmtree(run)      # the demo's own output of an earlier demo run
-    dc = decompose_config(cfg.decompose_preset, list(cfg.decompose_set) + [f"mesh_resolution={cfg.mesh_resolution}"])
+    dc = cfg.decompose_config()
     progress(f"[5/7] decomposition ({cfg.decompose_preset} preset): stage 1 ({dc.stage1.iterations} iterations, "
              f"{dc.stage1.surfels} surfels), mesh + garment vote, stage 2 ({dc.stage2.iterations}), stage 3 "
              f"({dc.stage3.iterations})")
@@ -284,6 +287,45 @@ def _demo_repose(cfg, out: Path, rep, progress) -> dict:
     rep.images(shots, out, [f"{r['pose']}: GT | ours | 4×|error|" for r in m["poses"]], width=420)
     return {r["pose"]: {**{k: r["mean"][k] for k in ("psnr", "psnr_masked", "ssim_masked", "iou")},
                         "garment_vertices_inside_before": r["penetration"]["inside_before"],
+                        "garment_vertices_inside_after": r["penetration"]["inside_after"]} for r in m["poses"]}
+
+
+def scene_dataset(scene: str, resolution: int, dest: Path):
+    """(scan, dataset meta) of ``scenes/<scene>.yaml`` rendered into ``dest`` at ``resolution`` (the demo's own
+    folder: replaced)."""
+    from .dataset.rig import rig_from_spec
+    from .dataset.writer import write_dataset
+    from .scan.layered import build_scan, load_spec
+    spec = load_spec(REPO_SCENE.parent / f"{scene}.yaml")
+    scan = build_scan(spec)
+    return scan, write_dataset(scan, dest, rig_from_spec(spec, resolution or None), force=True, progress=False)
+
+
+def _demo_tryon(cfg, out: Path, rep, progress) -> dict:
+    import shutil
+
+    from .pipeline.decompose import run_decompose
+    from .pipeline.repose import parse_pose, run_tryon
+    progress(f"[try-on] scenes/{cfg.tryon_scene}.yaml at {cfg.tryon_resolution}², decomposed, dressed in the first "
+             f"subject's garment")
+    scene_dataset(cfg.tryon_scene, cfg.tryon_resolution, out / "tryon_dataset")
+    run = out / "tryon_decompose"
+    if run.exists():
+        shutil.rmtree(run)      # the demo's own output of an earlier demo run
+    run_decompose(out / "tryon_dataset", run, cfg.decompose_config(), progress=lambda *a: None, bars=False)
+    m = run_tryon(run, out / "decompose", [parse_pose(p) for p in cfg.repose], out / "tryon", views=6,
+                  progress=lambda *a: None)
+    rep.h2(f"Try-on: the garment of scenes/{cfg.dataset_scene}.yaml on scenes/{cfg.tryon_scene}.yaml")
+    t = m["transfer"]
+    rep.p(f"Garment carried by the canonical bodies' displacement: {t['canonical_inside_before']} garment vertices "
+          f"inside the new body's inner layer before de-penetration, {t['canonical_inside_after']} after. Scored "
+          f"against the generator's scan of that body in that garment. Full report: tryon/report.html.")
+    rep.table(["pose", "PSNR masked (dB)", "silhouette IoU", "garment vertices inside after de-penetration"],
+              [[r["pose"], f"{r['mean']['psnr_masked']:.2f}", f"{r['mean']['iou']:.3f}",
+                r["penetration"]["inside_after"]] for r in m["poses"]])
+    rep.images([out / "tryon" / "turntable.gif", out / "tryon" / "walk.gif"], out, ["turntable", "walking cycle"],
+               width=240)
+    return {r["pose"]: {**{k: r["mean"][k] for k in ("psnr", "psnr_masked", "ssim_masked", "iou")},
                         "garment_vertices_inside_after": r["penetration"]["inside_after"]} for r in m["poses"]}
 
 

@@ -9,7 +9,8 @@ def test_demo_runs_end_to_end_and_reports(tmp_path):
                      decompose_set=[f"{st}.{k}" for st in ("stage1", "stage2", "stage3") for k in
                                     ("iterations=20", "eval_every=20", "checkpoint_every=20", "surfels=2000",
                                      "eval_views=2", "grid_resolution=48", "guidance.prior=none")],
-                     mesh_resolution=96, repose=["arms_raised"])
+                     mesh_resolution=96, repose=["arms_raised"], tryon=True,
+                     tryon_scene="tiny_female", tryon_resolution=48)
     s = run_demo(tmp_path, cfg, progress=None)
     assert s["validation"]["pass"]
     assert s["fit"]["psnr"][-1] > s["fit"]["psnr"][0] + 3.0, s["fit"]["psnr"]
@@ -25,8 +26,10 @@ def test_demo_runs_end_to_end_and_reports(tmp_path):
     assert 0 < s["decompose"]["layers"]["outer_iou"] <= 1
     assert set(s["repose"]) == {"capture", "arms_raised"} and 0 < s["repose"]["arms_raised"]["iou"] <= 1
     assert "Reposing" in html and "repose/walk.gif" in html
+    assert set(s["tryon"]) == {"capture", "arms_raised"} and 0 < s["tryon"]["capture"]["iou"] <= 1
+    assert "Try-on: the garment of scenes/tiny.yaml on scenes/tiny_female.yaml" in html
     for f in ("views/view_01_labels.png", "fit/curve.png", "humanoid_body.ply", "validation_renderer.json",
               "decompose/stage1/report.html", "decompose/stage1/mesh/posed.ply", "decompose/stage1/mesh/view_0.png",
               "decompose/report.html", "decompose/layers/composite_posed.ply", "repose/turntable.gif",
-              "repose/arms_raised/test_000.png"):
+              "repose/arms_raised/test_000.png", "tryon/report.html", "tryon/walk.gif"):
         assert (tmp_path / f).is_file(), f
