@@ -134,7 +134,7 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("run", help="lgs-mi decompose run folder")
     rp.add_argument("--pose", nargs="+", default=["arms_raised", "seated_bend"], metavar="NAME|FILE",
                     help="named poses (arms_raised, seated_bend, walking, t_pose, random-<seed>, ...) or JSON/YAML "
-                         "files of bone rotations")
+                         "files of bone rotations (a list of them: an animated sequence)")
     rp.add_argument("-o", "--out", required=True, help="output folder")
     rp.add_argument("--views", type=int, default=6, help="held-out test cameras per pose")
     rp.add_argument("--no-gif", action="store_true", help="skip the turntable and walking-cycle GIFs")

@@ -159,6 +159,12 @@ def test_walk_cycle_and_pose_arguments(tmp_path):
         parse_pose("dancing")
     with pytest.raises(ValueError, match="not found"):
         parse_pose(str(tmp_path / "none.json"))
+    q = tmp_path / "wave_seq.json"
+    q.write_text('[{"upperarm01.R": [0, 60, 0]}, {"upperarm01.R": [0, 100, 0]}]')
+    assert parse_pose(str(q)) == ("wave_seq", [{"upperarm01.R": [0, 60, 0]}, {"upperarm01.R": [0, 100, 0]}])
+    q.write_text('[{"upperarm01.R": [0, 60, 0]}, {"upperarm01.Q": [0, 100, 0]}]')
+    with pytest.raises(ValueError, match=r"wave_seq\.json \(frame 1\).*unknown bones"):
+        parse_pose(str(q))
     p.write_text("upperarm01.X: [0, 1, 0]\n")
     with pytest.raises(ValueError, match=r"wave\.yaml.*unknown bones"):
         parse_pose(str(p))

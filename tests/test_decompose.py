@@ -329,7 +329,10 @@ def test_repose_and_tryon_write_scored_poses(decomposed, tmp_path):
     from lgs_mi.pipeline.repose import parse_pose, run_repose, run_tryon
     run, m = decomposed
     out = tmp_path / "repose"
-    r = run_repose(run, [parse_pose("arms_raised")], out, views=2, progress=lambda *a: None)
+    seq = tmp_path / "wave.yaml"
+    seq.write_text("- {upperarm01.R: [0, 60, 0]}\n- {upperarm01.R: [0, 100, 0]}\n")
+    r = run_repose(run, [parse_pose("arms_raised"), parse_pose(str(seq))], out, views=2, progress=lambda *a: None)
+    assert r["sequences"]["wave"]["frames"] == 2 and (out / "wave.gif").is_file()
     for f in ("capture/composite_posed.ply", "arms_raised/outer_mesh.ply", "arms_raised/test_000.png",
               "turntable.gif", "walk.gif", "report.html", "metrics.json"):
         assert (out / f).is_file(), f

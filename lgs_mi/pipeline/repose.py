@@ -16,6 +16,7 @@ OUT/<pose>/{inner,outer,composite}_posed.ply   posed surfels (2DGS layout + laye
 OUT/<pose>/{inner,outer}_mesh.ply              posed layer meshes (the garment after de-penetration)
 OUT/<pose>/test_NNN.png                        GT | ours | 4×|error|
 OUT/turntable.gif  OUT/walk.gif                the first pose from 24 azimuths; a walking cycle
+OUT/<sequence>.gif                             a pose sequence given as a file holding a list of poses
 OUT/metrics.json  OUT/report.html
 ```
 """
@@ -34,7 +35,7 @@ WHITE = (1.0, 1.0, 1.0)
 
 def parse_pose(text: str):
     """A pose argument: a named pose, ``random-<seed>``, ``capture``, or a JSON / YAML file holding a pose dict
-    (``lgs_mi.body.poses``). Returns (label, pose)."""
+    (``lgs_mi.body.poses``) or a list of them (a sequence: animated, not scored). Returns (label, pose or list)."""
     from ..body import body_model
     from ..body.poses import pose_parameters
     p = Path(text)
@@ -47,10 +48,14 @@ def parse_pose(text: str):
             pose = yaml.safe_load(p.read_text())
         except yaml.YAMLError as e:
             raise ValueError(f"{p}: not valid JSON / YAML ({e})") from None
-        try:
-            pose_parameters(pose, labels)
-        except ValueError as e:
-            raise ValueError(f"{p}: {e}") from None
+        frames = pose if isinstance(pose, list) else [pose]
+        if not frames:
+            raise ValueError(f"{p}: an empty pose sequence")
+        for i, f in enumerate(frames):
+            try:
+                pose_parameters(f, labels)
+            except ValueError as e:
+                raise ValueError(f"{p}" + (f" (frame {i})" if isinstance(pose, list) else "") + f": {e}") from None
         return p.stem, pose
     if text != "capture":
         pose_parameters(text, labels)
@@ -183,16 +188,15 @@ def turntable(layers, pose, path: Path, frames: int = 24, res: int = 160, dcfg=D
     imageio.mimsave(path, [(255 * im).astype(np.uint8) for im, _ in imgs], duration=0.12, loop=0)
 
 
-def walk(layers, path: Path, frames: int = 12, res: int = 160, dcfg=DepenetrationConfig()) -> dict:
-    """A walking cycle (``body.poses.walk_cycle``) from the front-left; returns the garment vertices left inside the
-    body per frame."""
+def sequence(layers, poses, path: Path, res: int = 160, dcfg=DepenetrationConfig()) -> dict:
+    """An animated GIF of the layers through ``poses`` from the front-left (the camera framed on the first pose);
+    returns the garment vertices left inside the body per frame."""
     import imageio.v2 as imageio
 
-    from ..body.poses import walk_cycle
     from ..render.camera import Camera
     ims, inside = [], []
     cam, c = None, None
-    for pose in walk_cycle(frames):
+    for pose in poses:
         posed = layers.posed(pose, dcfg)
         inside.append(posed["penetration"]["inside_after"])
         if cam is None:
@@ -203,7 +207,7 @@ def walk(layers, path: Path, frames: int = 12, res: int = 160, dcfg=Depenetratio
                                  width=res, height=res, fov_y_deg=40)
         ims.append(render_clouds([posed["inner"], posed["outer"]], [cam], layers.K, c)[0][0])
     imageio.mimsave(path, [(255 * im).astype(np.uint8) for im in ims], duration=0.1, loop=0)
-    return {"frames": frames, "inside_after_per_frame": inside}
+    return {"frames": len(ims), "inside_after_per_frame": inside}
 
 
 def run_poses(layers, poses, spec: dict, meta: dict, out: Path, views: int = 6, gifs: bool = True,
@@ -213,14 +217,20 @@ def run_poses(layers, poses, spec: dict, meta: dict, out: Path, views: int = 6, 
     out.mkdir(parents=True, exist_ok=True)
     dcfg = DepenetrationConfig()
     results = []
-    for label, pose in [("capture", "capture")] + [p for p in poses if p[0] != "capture"]:
+    from ..body.poses import walk_cycle
+    single = [p for p in poses if not isinstance(p[1], list) and p[0] != "capture"]
+    for label, pose in [("capture", "capture")] + single:
         progress(f"  {label}: pose, de-penetrate, render, ground truth")
         results.append(evaluate_pose(layers, label, pose, spec, meta, views, out, dcfg, dino))
-    metrics = {"subject": layers.name, "poses": results, "transfer": layers.transfer, "baseline": baseline or {}}
+    metrics = {"subject": layers.name, "poses": results, "transfer": layers.transfer, "baseline": baseline or {},
+               "sequences": {}}
+    for label, seq in [p for p in poses if isinstance(p[1], list)]:
+        progress(f"  sequence {label}: {len(seq)} frames")
+        metrics["sequences"][label] = sequence(layers, seq, out / f"{label}.gif", dcfg=dcfg)
     if gifs:
         progress("  turntable and walking cycle")
-        turntable(layers, poses[0][1] if poses else "capture", out / "turntable.gif", dcfg=dcfg)
-        metrics["walk"] = walk(layers, out / "walk.gif", dcfg=dcfg)
+        turntable(layers, single[0][1] if single else "capture", out / "turntable.gif", dcfg=dcfg)
+        metrics["walk"] = sequence(layers, walk_cycle(12), out / "walk.gif", dcfg=dcfg)
     write_json(out / "metrics.json", metrics)
     _report(out, title or f"lgs-mi: {layers.name}", metrics, gifs)
     return metrics
@@ -278,6 +288,9 @@ def _report(out: Path, title: str, m: dict, gifs: bool) -> None:
           "at raised shoulders or a bent hip): there no short move leads out of both sheets.")
     if gifs:
         rep.images([out / "turntable.gif", out / "walk.gif"], out, ["turntable", "walking cycle"], width=240)
+    for label, sq in m.get("sequences", {}).items():
+        rep.images([out / f"{label}.gif"], out, [f"{label}: {sq['frames']} frames, garment vertices left inside "
+                                                  f"the body per frame {sq['inside_after_per_frame']}"], width=240)
     for r in m["poses"]:
         rep.images([out / p for p in r["images"][:3]], out, [f"{r['pose']}: GT | ours | 4×|error|"] * 3, width=360)
     rep.write(out / "report.html")
