@@ -43,10 +43,10 @@ def rig_from_spec(spec: dict, resolution: int | None = None) -> RigConfig:
     return rig
 
 
-def framing(meshes) -> tuple:
-    """(centre, radius) that frame a set of meshes from every azimuth: the bounding box's centre and half of the
-    larger of its height and its horizontal diagonal."""
-    allv = np.concatenate([m.vertices for m in meshes])
+def framing(vertex_arrays) -> tuple:
+    """(centre, radius) that frame a set of meshes (their (V,3) vertex arrays) from every azimuth: the bounding
+    box's centre and half of the larger of its height and its horizontal diagonal."""
+    allv = np.concatenate(list(vertex_arrays))
     lo, hi = allv.min(0), allv.max(0)
     ext = hi - lo
     return 0.5 * (lo + hi), 0.5 * float(max(ext[2], np.hypot(ext[0], ext[1])))

@@ -74,7 +74,7 @@ def write_dataset(scan: LayeredScan, out_dir, rig: RigConfig, *, shading: str = 
     for sub in ("images", "masks", "gt/depth", "gt/normal", "gt/body", "gt/garment", "gt/meshes"):
         (tmp / sub).mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    center, radius = framing(scan.meshes())
+    center, radius = framing([m.vertices for m in scan.meshes()])
     cams = {s: sphere_views(center, radius, rig, s) for s in ("train", "test")}
     full = GTScene(scan.combined_meshes())
     inner = GTScene(scan.layer_meshes("inner"))

@@ -93,7 +93,7 @@ def test_cameras(scan, rig: dict, views: int) -> list:
     from ..dataset.rig import RigConfig, framing, sphere_views
     r = dict(rig)
     r["elevations_deg"] = tuple(r["elevations_deg"])
-    cams = sphere_views(*framing(scan.meshes()), RigConfig(**r), "test")
+    cams = sphere_views(*framing([m.vertices for m in scan.meshes()]), RigConfig(**r), "test")
     return [cams[i] for i in np.linspace(0, len(cams) - 1, min(views, len(cams))).astype(int)]
 
 
@@ -142,6 +142,7 @@ def evaluate_pose(layers, label: str, pose, spec: dict, meta: dict, views: int, 
     """Pose ``layers``, write its PLYs, meshes and comparison images under ``out/label``; the scores."""
     import trimesh
 
+    from ..dino_score import dino_similarity
     from ..report import save_png
     from ..surfels import SurfelCloud
     t0 = time.perf_counter()
@@ -162,9 +163,9 @@ def evaluate_pose(layers, label: str, pose, spec: dict, meta: dict, views: int, 
         rows.append({"view": c.name, **scores(p, g)})
         save_png(d / f"{c.name}.png", np.concatenate([g[0], p[0], 4 * np.abs(g[0] - p[0])], 1))
     mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "view"}
-    from ..dino_score import dino_similarity
-    return {"pose": label, "views": len(rows), "mean": mean,
-            "dino_similarity": dino_similarity([p[0] for p in preds], [g[0] for g in gts], dino), "per_view": rows, "penetration": posed["penetration"],
+    dino_s = dino_similarity([p[0] for p in preds], [g[0] for g in gts], dino)
+    return {"pose": label, "views": len(rows), "mean": mean, "dino_similarity": dino_s, "per_view": rows,
+            "penetration": posed["penetration"],
             "gt_penetration": {k: v for k, v in gt.checks.items() if "penetration" in k},
             "images": [f"{label}/{c.name}.png" for c in cams], "seconds": time.perf_counter() - t0}
 
@@ -173,11 +174,9 @@ def turntable(layers, pose, path: Path, frames: int = 24, res: int = 160, dcfg=D
     import imageio.v2 as imageio
 
     from ..render.camera import Camera
+    from ..dataset.rig import framing
     posed = layers.posed(pose, dcfg)
-    allv = np.concatenate([posed["inner_mesh"][0], posed["outer_mesh"][0]])
-    lo, hi = allv.min(0), allv.max(0)
-    c = 0.5 * (lo + hi)
-    r = 0.5 * float(max(hi[2] - lo[2], np.hypot(*(hi - lo)[:2])))
+    c, r = framing([posed["inner_mesh"][0], posed["outer_mesh"][0]])
     dist = 1.1 * r / np.sin(np.radians(20))
     cams = []
     for i in range(frames):
