@@ -168,3 +168,14 @@ def test_walk_cycle_and_pose_arguments(tmp_path):
     p.write_text("upperarm01.X: [0, 1, 0]\n")
     with pytest.raises(ValueError, match=r"wave\.yaml.*unknown bones"):
         parse_pose(str(p))
+
+
+def test_binding_skips_zero_area_triangles():
+    from lgs_mi.mesh.binding import Binding
+    v, f = _sphere(subdivisions=2)
+    c = _cloud_on(v, f, n=100, seed=5)
+    v2 = np.concatenate([v, v[:1]])                       # a sliver: two corners on one vertex
+    f2 = np.concatenate([f, [[0, len(v), 1]], [[0, 0, 0]]])
+    b = Binding.bind(c, v2, f2)
+    assert b.face.max() < len(f)
+    assert np.abs(b.deform(v2).means.numpy() - c.means.numpy()).max() < 1e-6

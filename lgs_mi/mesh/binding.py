@@ -71,10 +71,12 @@ class Binding:
         v = np.asarray(vertices, np.float32).astype(np.float64)   # the rest mesh as deform() will see it
         p = np.asarray(cloud.means.numpy(), np.float64)
         R = quat_matrix(np.asarray(cloud.quats.numpy(), np.float64))
-        face = nearest_faces(p, v, faces)
-        B = face_bases(v, faces)[face]
-        if (np.abs(np.linalg.det(B)) < 1e-16).any():
-            raise ValueError("Binding.bind: the mesh has degenerate (zero-area) triangles; clean it first")
+        bases = face_bases(v, faces)
+        usable = np.nonzero(np.abs(np.linalg.det(bases)) > 1e-14)[0]   # marching cubes leaves zero-area triangles
+        if len(usable) == 0:
+            raise ValueError("Binding.bind: every triangle of the mesh has zero area")
+        face = usable[nearest_faces(p, v, faces[usable])]
+        B = bases[face]
         rhs = np.stack([p - v[faces[face, 0]], R[:, :, 0], R[:, :, 1]], 2)
         return cls(v, faces, face, np.linalg.solve(B, rhs), cloud)
 
