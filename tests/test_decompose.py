@@ -123,6 +123,11 @@ def test_decompose_writes_layers_and_scores_them(decomposed):
               "layers/inner_mesh.ply", "layers/outer_mesh.ply", "report.html", "metrics.json",
               "stage2/report.html", "stage3/report.html", "stage1/mesh/garment_canonical.ply"):
         assert (run / f).is_file(), f
+    import trimesh
+    mesh = trimesh.load(run / "layers" / "outer_mesh.ply", process=False)
+    skin = np.load(run / "layers" / "outer_mesh_skin.npz")
+    assert skin["weights"].shape == (len(mesh.vertices), 8) and np.allclose(skin["weights"].sum(1), 1, atol=1e-5)
+    assert skin["bones"].max() < len(skin["bone_labels"])
     from lgs_mi.ply import read_surfel_ply
     comp = read_surfel_ply(run / "layers" / "composite_canonical.ply")
     assert set(np.unique(comp["layers"])) == {0, 1}

@@ -8,6 +8,7 @@ RUN/stage1/  (+ mesh/)             stage 1 run and its mesh, garment vote, coars
 RUN/stage2/  RUN/stage3/           the inner and the outer stage (checkpoint, metrics, report each)
 RUN/layers/{inner,outer,composite}_{canonical,posed}.ply   surfels (2DGS layout + layer)
 RUN/layers/{inner,outer}_mesh.ply  canonical meshes: TSDF of the inner surfels; the garment sheet of the composite's TSDF
+RUN/layers/{inner,outer}_mesh_skin.npz   their skinning weights from the canonical body (top 8 bones per vertex)
 RUN/metrics.json  RUN/report.html  RUN/eval/
 ```
 A stage counts as finished when its ``metrics.json`` exists; ``--resume`` skips finished stages and continues the

@@ -82,6 +82,16 @@ def layer_meshes(inner, composite, resolution: int) -> dict:
     return {"inner": (vi, fi), "outer": submesh(vc, fc, keep)}
 
 
+def skin_weights(grid, vertices, bone_labels, top: int = 8) -> dict:
+    """Per mesh vertex the ``top`` largest skinning weights of the canonical body's grid (``bones`` indices into
+    ``bone_labels``, ``weights`` rows summing to 1): what any LBS tool needs to pose the layer mesh."""
+    W = grid.lookup_numpy(vertices, len(bone_labels))
+    bones = np.argsort(-W, axis=1)[:, :top]
+    w = np.take_along_axis(W, bones, 1)
+    return {"bones": bones.astype(np.int32), "weights": (w / np.maximum(w.sum(1, keepdims=True), 1e-12)).astype(
+        np.float32), "bone_labels": np.array(bone_labels)}
+
+
 def write_layers(data, run: Path, cfg, progress=print) -> dict:
     import trimesh
 
@@ -103,6 +113,7 @@ def write_layers(data, run: Path, cfg, progress=print) -> dict:
     meshes = layer_meshes(inner, comp, cfg.mesh_resolution)
     for name, (v, f) in meshes.items():
         trimesh.Trimesh(v, f, process=False).export(out / f"{name}_mesh.ply")
+        np.savez_compressed(out / f"{name}_mesh_skin.npz", **skin_weights(ctx.grid, v, ctx.can.bone_labels))
     progress("  held-out evaluation of the composite and of each layer")
     ev = run / "eval"
     composite = evaluate_composite(ctx, [inner, outer], ev)
