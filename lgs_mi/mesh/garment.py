@@ -69,26 +69,37 @@ def surfels_near(points: np.ndarray, vertices, faces, threshold: float = 0.015, 
     return d < threshold
 
 
-def layer_faces(vertices, faces, means, layers, layer: int = 1, k: int = 8, min_faces: int = 25) -> np.ndarray:
-    """Faces of a composite mesh that belong to ``layer``: most of the ``k`` surfels nearest to the face's centre
-    carry that label; components under ``min_faces`` faces are dropped.
+def layer_faces(vertices, faces, cloud, layer: int = 1, views: int = 24, res: int = 256, resolution: int = 256,
+                min_faces: int = 25) -> np.ndarray:
+    """Faces of a composite mesh that belong to ``layer``, by the garment vote (``vote_garment``) over the cloud's
+    own label renders from a sphere of ``views`` cameras: a pixel votes ``layer`` where that layer's weight is the
+    largest of the layers' and the render is opaque (alpha > 0.5).
 
     This is how the outer layer's mesh is taken: a garment worn over a body is one sheet, seen only from outside.
     The TSDF of the outer surfels alone sees the hollow garment through its openings and closes it into a slab
     whose inner wall lies inside the body (measured on the demo's t-shirt: 45 % of its vertices inside the inner
-    layer's mesh, down to 10 cm); the composite's TSDF has only the outer surface there."""
-    import trimesh
-    from scipy.spatial import cKDTree
-    f = np.asarray(faces, np.int64)
-    _, idx = cKDTree(np.asarray(means, np.float64)).query(np.asarray(vertices, np.float64)[f].mean(1), k=k)
-    mine = (np.asarray(layers)[idx.reshape(len(f), -1)] == layer).mean(1) > 0.5
-    sel = np.nonzero(mine)[0]
-    keep = np.zeros(len(f), bool)
-    if len(sel):
-        comps = trimesh.graph.connected_components(trimesh.graph.face_adjacency(f[sel]), nodes=np.arange(len(sel)))
-        for c in comps:
-            if len(c) >= min_faces:
-                keep[sel[c]] = True
+    layer's mesh, down to 10 cm). A vote by the labels of the 8 nearest surfels was patchy under a tight garment
+    (the MakeHuman sports suit: holes all over the legs), where inner and outer surfels interleave within
+    millimetres; what the renders show in front is what the training's segmentation loss shaped."""
+    from collections import namedtuple
+
+    import drjit as dr
+
+    from ..render import RenderOptions, render
+    from .tsdf import sphere_cameras
+    m = np.asarray(cloud.means.numpy(), np.float64)
+    lo, hi = m.min(0), m.max(0)
+    diag = float(np.linalg.norm(hi - lo))
+    n_labels = int(np.asarray(cloud.layers.numpy()).max()) + 1
+    LabelView = namedtuple("LabelView", "camera labels")
+    shots = []
+    with dr.suspend_grad():
+        for cam in sphere_cameras(0.5 * (lo + hi), 0.5 * diag, views, res):
+            o = render(cloud, cam, RenderOptions(K=32, num_labels=n_labels, lowpass_extent=diag / resolution / 4))
+            L, a = o.numpy("labels"), o.numpy("alpha")[..., 0]
+            mine = (L.argmax(-1) == layer) & (a > 0.5)
+            shots.append(LabelView(cam, np.where(mine, 2, np.where(a > 0.5, 1, 0)).astype(np.uint8)))
+    keep, _ = vote_garment(vertices, faces, shots, garment_label=2, min_faces=min_faces, vote_res=2 * res)
     return keep
 
 

@@ -71,14 +71,14 @@ def outer_distance(means, gt, dense: int = 1000000) -> dict:
 
 
 def layer_meshes(inner, composite, resolution: int) -> dict:
-    """{'inner': the TSDF mesh of the inner surfels, 'outer': the faces of the composite's TSDF mesh that belong to
-    the outer surfels (``mesh.garment.layer_faces``: one sheet, not the hollow slab of the outer surfels alone)}."""
+    """{'inner': the TSDF mesh of the inner surfels, 'outer': the faces of the composite's TSDF mesh that its label
+    renders vote outer (``mesh.garment.layer_faces``: one sheet, not the hollow slab of the outer surfels alone)}."""
     from ..mesh.garment import layer_faces, submesh
     from ..mesh.tsdf import extract_mesh
     from ..train.stages.base import OUTER
     vi, fi, _ = extract_mesh(inner, resolution=resolution)
     vc, fc, _ = extract_mesh(composite, resolution=resolution)
-    keep = layer_faces(vc, fc, composite.means.numpy(), composite.layers.numpy(), OUTER)
+    keep = layer_faces(vc, fc, composite, OUTER, resolution=resolution)
     return {"inner": (vi, fi), "outer": submesh(vc, fc, keep)}
 
 
