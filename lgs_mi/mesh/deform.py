@@ -13,7 +13,8 @@ garment mesh, solve
 
 where C holds every vertex found closer than its clearance g_i to the body (or inside it) and
 t_i = x_i + (g_i − depth_i)·n_i pushes it out to it. The clearance is ``gap``, or per vertex the clearance the
-garment had over its own body where it was reconstructed (``clearance``, at least ``gap``): a layer's surfels sit a
+garment had over its own body where it was reconstructed (``clearance``, clipped to [``gap``,
+``max_clearance``]): a layer's surfels sit a
 few millimetres inside its TSDF mesh (measured: garment surfel centres 4.7 mm, inner ones 7.4 mm, medians), so a
 garment put 3 mm outside another body's mesh shows that body's surfels through it. The Laplacian term keeps the garment's shape (its differential coordinates), the weak
 anchors keep the rest in place. C grows and the targets are refreshed for ``iterations`` rounds (a moved vertex can
@@ -150,7 +151,7 @@ def depenetrate(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray
     L = uniform_laplacian(len(x0), garment_f)
     LtL = (L.T @ L).tocsr()
     rhs_lap = LtL @ x0
-    g = np.full(len(x0), cfg.gap) if clearance is None else np.maximum(np.asarray(clearance, np.float64), cfg.gap)
+    g = np.full(len(x0), cfg.gap) if clearance is None else np.clip(clearance, cfg.gap, cfg.max_clearance)
     C = depth < g
     target = x0.copy()
     x = x0.copy()

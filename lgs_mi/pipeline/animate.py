@@ -34,7 +34,7 @@ class LayerSet:
     outer_mesh: tuple        # canonical, in this body's space (transferred for try-on)
     inner: object            # Binding of the inner surfels to the inner mesh
     outer: object            # Binding of the outer surfels to the outer mesh (as it was bound)
-    clearance: np.ndarray | None = None   # (V_outer,) each garment vertex's clearance over its own inner mesh
+    clearance: np.ndarray | None = None   # (V_outer,) each garment vertex's depth over its own inner mesh
     K: int = 32
     transfer: dict | None = None   # what try-on did to the garment (counts), None for a run's own garment
 
@@ -73,8 +73,7 @@ class LayerSet:
             meshes[n] = (np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64))
         inner = SurfelCloud.load_ply(lay / "inner_canonical.ply").with_layer(INNER)
         outer = SurfelCloud.load_ply(lay / "outer_canonical.ply").with_layer(OUTER)
-        depth, _ = body_depth(meshes["outer"][0], *meshes["inner"])
-        clearance = np.clip(depth, 0.0, DepenetrationConfig().max_clearance)
+        clearance, _ = body_depth(meshes["outer"][0], *meshes["inner"])   # depenetrate clips it
         return cls(run.name, data, body["phenotype"], body["pose"], can, grid, meshes["inner"], meshes["outer"],
                    Binding.bind(inner, *meshes["inner"]), Binding.bind(outer, *meshes["outer"]), clearance,
                    int(cfg["K"]))

@@ -62,9 +62,13 @@ def parse_pose(text: str):
     return text, text
 
 
-def _dataset_meta(data: Path) -> dict:
+def _generated_meta(data: Path) -> dict:
+    """``dataset.json`` of a generated dataset; refused without the scene spec and rig the ground truth needs."""
     meta_p = data / "dataset.json"
     meta = json.loads(meta_p.read_text()) if meta_p.is_file() else {}
+    if "spec" not in meta or "rig" not in meta:
+        raise ValueError(f"{meta_p}: no scene 'spec' / 'rig' (not a generated dataset), so there is no ground truth "
+                         f"to score against")
     return meta
 
 
@@ -138,8 +142,9 @@ def scores(pred, gt) -> dict:
 
 
 def evaluate_pose(layers, label: str, pose, spec: dict, meta: dict, views: int, out: Path,
-                  dcfg: DepenetrationConfig, dino: str = "") -> dict:
-    """Pose ``layers``, write its PLYs, meshes and comparison images under ``out/label``; the scores."""
+                  dcfg: DepenetrationConfig, dino: str = "") -> tuple:
+    """Pose ``layers``, write its PLYs, meshes and comparison images under ``out/label``; (the scores, the posed
+    layers)."""
     import trimesh
 
     from ..dino_score import dino_similarity
@@ -167,15 +172,15 @@ def evaluate_pose(layers, label: str, pose, spec: dict, meta: dict, views: int, 
     return {"pose": label, "views": len(rows), "mean": mean, "dino_similarity": dino_s, "per_view": rows,
             "penetration": posed["penetration"],
             "gt_penetration": {k: v for k, v in gt.checks.items() if "penetration" in k},
-            "images": [f"{label}/{c.name}.png" for c in cams], "seconds": time.perf_counter() - t0}
+            "images": [f"{label}/{c.name}.png" for c in cams], "seconds": time.perf_counter() - t0}, posed
 
 
-def turntable(layers, pose, path: Path, frames: int = 24, res: int = 160, dcfg=DepenetrationConfig()) -> None:
+def turntable(layers, posed: dict, path: Path, frames: int = 24, res: int = 160) -> None:
+    """``posed`` layers (``LayerSet.posed``) from ``frames`` azimuths around them, as an animated GIF."""
     import imageio.v2 as imageio
 
     from ..render.camera import Camera
     from ..dataset.rig import framing
-    posed = layers.posed(pose, dcfg)
     c, r = framing([posed["inner_mesh"][0], posed["outer_mesh"][0]])
     dist = 1.1 * r / np.sin(np.radians(20))
     cams = []
@@ -215,12 +220,14 @@ def run_poses(layers, poses, spec: dict, meta: dict, out: Path, views: int = 6, 
     from ..report import write_json
     out.mkdir(parents=True, exist_ok=True)
     dcfg = DepenetrationConfig()
-    results = []
+    results, posed = [], []
     from ..body.poses import walk_cycle
     single = [p for p in poses if not isinstance(p[1], list) and p[0] != "capture"]
     for label, pose in [("capture", "capture")] + single:
         progress(f"  {label}: pose, de-penetrate, render, ground truth")
-        results.append(evaluate_pose(layers, label, pose, spec, meta, views, out, dcfg, dino))
+        r, p = evaluate_pose(layers, label, pose, spec, meta, views, out, dcfg, dino)
+        results.append(r)
+        posed.append(p)
     metrics = {"subject": layers.name, "poses": results, "transfer": layers.transfer, "baseline": baseline or {},
                "sequences": {}}
     for label, seq in [p for p in poses if isinstance(p[1], list)]:
@@ -228,7 +235,7 @@ def run_poses(layers, poses, spec: dict, meta: dict, out: Path, views: int = 6, 
         metrics["sequences"][label] = sequence(layers, seq, out / f"{label}.gif", dcfg=dcfg)
     if gifs:
         progress("  turntable and walking cycle")
-        turntable(layers, single[0][1] if single else "capture", out / "turntable.gif", dcfg=dcfg)
+        turntable(layers, posed[1 if single else 0], out / "turntable.gif")   # the first pose asked for
         metrics["walk"] = sequence(layers, walk_cycle(12), out / "walk.gif", dcfg=dcfg)
     write_json(out / "metrics.json", metrics)
     _report(out, title or f"lgs-mi: {layers.name}", metrics, gifs)
@@ -239,10 +246,7 @@ def run_repose(run_dir, poses, out_dir, views: int = 6, gifs: bool = True, progr
     from .animate import LayerSet
     run, out = Path(run_dir), Path(out_dir)
     layers = LayerSet.from_run(run)
-    meta = _dataset_meta(layers.data_dir)
-    if "spec" not in meta or "rig" not in meta:
-        raise ValueError(f"{layers.data_dir}/dataset.json: no scene 'spec' / 'rig' (not a generated dataset), so "
-                         f"there is no ground truth to repose against")
+    meta = _generated_meta(layers.data_dir)
     held = json.loads((run / "metrics.json").read_text()).get("composite", {}) if (run / "metrics.json").is_file() else {}
     return run_poses(layers, poses, meta["spec"], meta, out, views, gifs, f"lgs-mi repose: {run.name}",
                      {"heldout_capture_pose": held}, progress, dino)
@@ -252,10 +256,7 @@ def run_tryon(body_run, garment_run, poses, out_dir, views: int = 6, gifs: bool 
               dino: str = "") -> dict:
     from .animate import LayerSet
     body, garment = LayerSet.from_run(body_run), LayerSet.from_run(garment_run)
-    mb, mg = _dataset_meta(body.data_dir), _dataset_meta(garment.data_dir)
-    for m, d in ((mb, body.data_dir), (mg, garment.data_dir)):
-        if "spec" not in m or "rig" not in m:
-            raise ValueError(f"{d}/dataset.json: no scene 'spec' / 'rig' (not a generated dataset); no ground truth")
+    mb, mg = _generated_meta(body.data_dir), _generated_meta(garment.data_dir)
     progress(f"  transferring {garment.name}'s garment onto {body.name}")
     dressed = body.wearing(garment)
     return run_poses(dressed, poses, tryon_spec(mb["spec"], mg["spec"]), mb, Path(out_dir), views, gifs,
