@@ -6,7 +6,12 @@ occasional rebuild is amortised), and ``ratio_iteration_over_bare_cast``: that i
 (``anchors.bare_cast_ms``) of training views on exact proxies of the final cloud. It times the loop body only; the
 stage as the trainer runs it (SDS, evaluations, checkpoints) is ``benchmarks/stage.py``. Not a test.
 
-  .venv/bin/python benchmarks/train.py --data DATASET [--preset quick] [--iters 20] [--json FILE]
+``--backward both`` alternates the order-free fixed-point gradient sums (``fixed``, the default) with Dr.Jit's float
+atomics (``float``, ``RenderOptions.deterministic=False``) iteration by iteration, and reports each one's phases and
+``ratio_fixed_over_float`` (the cost of determinism, measured in one run).
+
+  .venv/bin/python benchmarks/train.py --data DATASET [--preset quick] [--iters 20] [--backward fixed|float|both]
+      [--json FILE]
 """
 from __future__ import annotations
 
@@ -26,6 +31,7 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--set", nargs="*", default=[])
     ap.add_argument("--iters", type=int, default=20)
+    ap.add_argument("--backward", choices=("fixed", "float", "both"), default="fixed")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
@@ -52,15 +58,19 @@ def main(argv=None) -> int:
         dr.sync_thread()
         return time.perf_counter()
 
-    phases = {k: [] for k in ("pose", "proxy_rebuild", "trace", "resort", "composite", "losses", "backward", "optimizer")}
+    names = ("pose", "proxy_rebuild", "trace", "resort", "composite", "losses", "backward", "optimizer")
+    modes = ("fixed", "float") if a.backward == "both" else (a.backward,)
+    by_mode = {m: {k: [] for k in names} for m in modes}
     for k in tr.params.values():
         dr.enable_grad(k)
     CACHE.clear()
     builds = 0
     for it in range(a.iters + 2):
         v = stage.train[it % len(stage.train)]
+        mode = modes[it % len(modes)]
         opts = RenderOptions(K=cfg.K, background=(1.0, 1.0, 1.0), lowpass_extent=stage.ctx.lowpass_extent,
-                             proxy_margin=cfg.proxy_margin, proxy_max_age=cfg.proxy_max_age)
+                             proxy_margin=cfg.proxy_margin, proxy_max_age=cfg.proxy_max_age,
+                             deterministic=mode == "fixed")
         t0 = T()
         posed = stage.ctx.poser.pose_cloud(stage.cloud(tr.params, tr.layers))
         dr.eval(posed.means.array, posed.quats.array)
@@ -94,24 +104,31 @@ def main(argv=None) -> int:
         tr.params = tr.optim.step(tr.params)
         t7 = T()
         if it >= 2:
-            for k, (x, y) in zip(phases, ((t0, t1), (t1, t2), (t2, t2b), (t2b, t3), (t3, t4), (t4, t5), (t5, t6), (t6, t7))):
-                phases[k].append(1e3 * (y - x))
+            for k, (x, y) in zip(by_mode[mode], ((t0, t1), (t1, t2), (t2, t2b), (t2b, t3), (t3, t4), (t4, t5), (t5, t6), (t6, t7))):
+                by_mode[mode][k].append(1e3 * (y - x))
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from anchors import bare_cast_ms
     with dr.suspend_grad():
         posed = stage.ctx.poser.pose_cloud(stage.cloud(tr.params, tr.layers))
     bare = bare_cast_ms(posed, [v.camera for v in stage.train[:4]], cfg.K, stage.ctx.lowpass_extent)
-    med = {k: statistics.mean(v) for k, v in phases.items()}
+    tables = {m: {k: statistics.mean(v) for k, v in ph.items()} for m, ph in by_mode.items()}
+    med = tables[modes[0]]
     total = sum(med.values())
     res = {"data": a.data, "preset": a.preset, "surfels": len(tr.layers), "resolution": [stage.train[0].camera.width,
                                                                                          stage.train[0].camera.height],
            "ms_per_iteration": total, "phases_ms": med, "proxy_builds": builds, "iterations": a.iters + 2,
            "proxy_margin": cfg.proxy_margin, "shares": {k: v / total for k, v in med.items()},
-           "bare_cast_ms": bare, "ratio_iteration_over_bare_cast": total / bare}
+           "bare_cast_ms": bare, "ratio_iteration_over_bare_cast": total / bare, "backward": modes[0]}
+    if len(modes) == 2:
+        res["float"] = {"ms_per_iteration": sum(tables["float"].values()), "phases_ms": tables["float"]}
+        res["ratio_fixed_over_float"] = total / res["float"]["ms_per_iteration"]
     print(f"{len(tr.layers)} surfels at {res['resolution'][0]}x{res['resolution'][1]}: {total:.0f} ms per iteration "
           f"(proxy margin {cfg.proxy_margin}: {builds} builds in {a.iters + 2} iterations)")
     for k, v in med.items():
-        print(f"  {k:14s} {v:7.1f} ms  {100 * v / total:5.1f} %")
+        extra = f"   float atomics {tables['float'][k]:7.1f} ms" if len(modes) == 2 else ""
+        print(f"  {k:14s} {v:7.1f} ms  {100 * v / total:5.1f} %{extra}")
+    if len(modes) == 2:
+        print(f"fixed-point over float-atomic backward, whole iteration: {res['ratio_fixed_over_float']:.3f}")
     print(f"bare {cfg.K}-layer cast {res['bare_cast_ms']:.1f} ms: iteration / bare cast "
           f"{res['ratio_iteration_over_bare_cast']:.2f}")
     if a.json:

@@ -50,7 +50,8 @@ def init(variant: str | None = None, threads: int | None = None) -> str:
         if variant is not None and variant != _state["variant"]:
             raise BackendError(
                 f"variant already set to {_state['variant']!r} in this process; cannot switch to {variant!r}")
-        _apply_threads(threads)
+        if threads is not None:   # LGS_MI_THREADS applies once, at the first init (not again at every render)
+            _apply_threads(threads)
         return _state["variant"]
 
     import drjit as dr

@@ -163,3 +163,28 @@ def test_normal_consistency_value_matches_a_numpy_reference():
     f32 = lambda a: mi.TensorXf(a.astype(np.float32))
     v = float(normal_consistency(f32(nrm), f32(z), f32(alpha), cam)[0])
     assert abs(v - _numpy_normal_consistency(nrm, z, alpha, cam)) < 1e-5
+
+
+def test_depth_normals_backward_is_the_same_bits_at_several_threads():
+    """Each depth pixel is read by four neighbours; the adjoint sums them order-free (``render.gather``), so the
+    gradient is the same at 4 threads run after run (Dr.Jit's float atomics were not)."""
+    from lgs_mi.losses.geometry import normals_from_depth
+    from lgs_mi.render import Camera
+    cam = Camera.look_at([0, -2.8, 0.9], [0, 0, 0.9], width=192, height=192, fov_y_deg=40)
+    rng = np.random.default_rng(0)
+    d0 = (2.5 + 0.3 * rng.random((192, 192, 1))).astype(np.float32)
+    w = mi.TensorXf(rng.random((192, 192, 3)).astype(np.float32))
+
+    def grad():
+        d = mi.TensorXf(d0)
+        dr.enable_grad(d)
+        dr.backward(dr.sum(normals_from_depth(d, cam) * w, axis=None))
+        return np.asarray(dr.grad(d).numpy()).copy()
+    threads = dr.thread_count()
+    dr.set_thread_count(max(4, threads))
+    try:
+        runs = [grad() for _ in range(4)]
+    finally:
+        dr.set_thread_count(threads)
+    for r in runs[1:]:
+        np.testing.assert_array_equal(r, runs[0])

@@ -185,3 +185,56 @@ def test_margin_reuse_resorts_hits_into_depth_order():
     CACHE.clear()
     exact = render(moved, CAM64, RenderOptions())
     np.testing.assert_allclose(fast.numpy("rgb"), exact.numpy("rgb"), atol=2e-6)
+
+
+def _humanoid_grads(**opts):
+    from lgs_mi.shapes import humanoid
+    clouds = [SurfelCloud(mi.TensorXf(c.means), mi.TensorXf(c.quats), mi.TensorXf(c.log_scales),
+                          mi.TensorXf(c.opacity_logits), mi.TensorXf(c.sh), c.layers) for c in humanoid(20000, seed=3)]
+    params = [t for c in clouds for t in c.parameters().values()]
+    for t in params:
+        dr.enable_grad(t)
+    cam = Camera.look_at([0, -2.8, 0.9], [0, 0, 0.9], width=128, height=128, fov_y_deg=40)
+    out = render(clouds, cam, RenderOptions(K=64, **opts))
+    w = mi.TensorXf(np.random.default_rng(5).random(out.rgb.shape).astype(np.float32))
+    dr.backward(dr.sum(out.rgb * w, axis=None) + dr.sum(out.depth, axis=None) + dr.sum(out.distortion, axis=None))
+    return [np.asarray(dr.grad(t).numpy()).copy() for t in params] + [out.surfel_stats()["grad2d"]]
+
+
+def test_backward_pass_is_the_same_bits_at_several_threads():
+    """By default the backward pass sums each surfel's slot gradients in fixed point (``render.gather``):
+    five runs at 8 threads agree to the bit (float atomics differ from run to run in the last bits), and they agree with the float
+    atomics' gradients to float32 rounding."""
+    threads = dr.thread_count()
+    dr.set_thread_count(max(8, threads))     # more threads than cores: float atomics then differed in 12/12 tries
+    try:
+        runs = [_humanoid_grads() for _ in range(5)]          # the default options
+        atomics = _humanoid_grads(deterministic=False)
+    finally:
+        dr.set_thread_count(threads)
+    for r in runs[1:]:
+        for a, b in zip(runs[0], r):
+            np.testing.assert_array_equal(a, b)
+    for a, b in zip(runs[0], atomics):
+        assert np.abs(a - b).max() <= 1e-5 * np.abs(b).max() + 1e-30
+
+
+def test_fixed_point_sum_is_order_free_and_exact_to_float32():
+    from lgs_mi.render.gather import fixed_point_sum
+    rng = np.random.default_rng(0)
+    n, m = 50, 20000
+    ids = rng.integers(0, n, m).astype(np.uint32)
+    vals = (rng.normal(size=m) * np.exp(rng.normal(0, 3, m))).astype(np.float32)
+    valid = rng.random(m) < 0.9
+    ref = np.bincount(ids[valid], weights=vals[valid].astype(np.float64), minlength=n)
+    got = np.asarray(fixed_point_sum([mi.Float(vals)], mi.UInt32(ids), mi.Bool(valid), n)[0].numpy())
+    np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-6 * np.abs(vals).max())
+    perm = rng.permutation(m)
+    again = fixed_point_sum([mi.Float(vals[perm])], mi.UInt32(ids[perm]), mi.Bool(valid[perm]), n)[0]
+    np.testing.assert_array_equal(np.asarray(again.numpy()), got)    # any order: the same bits
+    zero = fixed_point_sum([mi.Float(np.zeros(m, np.float32))], mi.UInt32(ids), mi.Bool(valid), n)[0]
+    assert not np.asarray(zero.numpy()).any()
+    bad = vals.copy()
+    bad[np.flatnonzero(valid & (ids == 7))[0]] = np.nan
+    nan = np.asarray(fixed_point_sum([mi.Float(bad)], mi.UInt32(ids), mi.Bool(valid), n)[0].numpy())
+    assert np.isnan(nan[7]) and np.isfinite(np.delete(nan, 7)).all()   # NaN stays visible to the NaN stop

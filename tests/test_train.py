@@ -66,16 +66,18 @@ def test_stage1_run_writes_its_outputs(tiny_dataset, tmp_path):
 
 
 def test_resume_continues_the_same_run(tiny_dataset, tmp_path):
+    """At the default thread count (at least 2 here): two uninterrupted runs of a seed, and a run interrupted after
+    its checkpoint and resumed, agree to the bit (losses, surfels, densification)."""
     from lgs_mi.train.stages.whole import Stage1
     from lgs_mi.train.trainer import Trainer
     cfg = _cfg(iterations=30, checkpoint_every=15)
-    # one Dr.Jit thread: the backward's float atomics then add in a fixed order, so two runs of a seed agree to
-    # the bit (with several threads they differ by ~1e-7 at first, grown to ~1e-3 by the densification splits)
     threads = dr.thread_count()
-    dr.set_thread_count(1)
+    dr.set_thread_count(max(2, threads))
     try:
         a = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "a", progress=False)
         a.train()
+        a2 = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "a2", progress=False)
+        a2.train()
         b = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "b", progress=False)
         b.train(until=15)  # "interrupted" after its checkpoint at 15
         c = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "b", progress=False)
@@ -84,13 +86,13 @@ def test_resume_continues_the_same_run(tiny_dataset, tmp_path):
         c.train()
     finally:
         dr.set_thread_count(threads)
-    la = [h["loss"] for h in a.history]
-    lc = [h["loss"] for h in c.history]
+    la, la2, lc = ([h["loss"] for h in t.history] for t in (a, a2, c))
     assert len(la) == len(lc) == 30
-    # same views, backgrounds and densification
-    np.testing.assert_allclose(lc, la, rtol=2e-3)
-    np.testing.assert_array_equal(lc, la)
+    assert la == la2 and lc == la
     assert len(c.layers) == len(a.layers)
+    for k, v in a.params.items():
+        np.testing.assert_array_equal(np.asarray(c.params[k].numpy()), np.asarray(v.numpy()))
+        np.testing.assert_array_equal(np.asarray(a2.params[k].numpy()), np.asarray(v.numpy()))
 
 
 def test_a_killed_and_resumed_run_reports_the_uninterrupted_run(tiny_dataset, tmp_path, monkeypatch):
@@ -103,7 +105,7 @@ def test_a_killed_and_resumed_run_reports_the_uninterrupted_run(tiny_dataset, tm
     from lgs_mi.train.stages.whole import Stage1
     cfg = _cfg(iterations=30, checkpoint_every=10, eval_every=10, **{"densify.stop": 20})
     threads = dr.thread_count()
-    dr.set_thread_count(1)   # bit-exact at one thread (the trainer's docstring)
+    dr.set_thread_count(max(2, threads))   # bit-exact at any thread count (render.gather)
     try:
         ma = run_stage(Stage1(tiny_dataset, cfg), cfg, tmp_path / "a", tiny_dataset, progress=False)
         calls, orig = [], Stage1.evaluate
@@ -323,10 +325,8 @@ def test_camera_refinement_trains_aligns_and_resumes(tiny_dataset, tmp_path):
     c = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "b", progress=False)
     c.load()
     c.train()
-    # Adam's first step is ±lr·sign(g): a component whose gradient is ~0 may take either sign from the float
-    # atomics of the backward pass, so a few of the 72 entries may differ; the rest must agree
-    same = np.isclose(c.stage.views_fix.delta, a.stage.views_fix.delta, rtol=1e-3, atol=1e-7)
-    assert same.mean() > 0.9, same.mean()
+    # the corrections' gradients are summed order-free (render.gather), so the resumed run is the same bits
+    np.testing.assert_array_equal(c.stage.views_fix.delta, a.stage.views_fix.delta)
     assert Stage1(tiny_dataset, _cfg()).views_fix is None      # 'auto' is off on a synthetic dataset
 
 

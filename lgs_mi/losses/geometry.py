@@ -11,6 +11,7 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
+from ..render.gather import exact_gather
 from .image import _masked_mean
 
 
@@ -33,7 +34,8 @@ def normals_from_depth(depth, camera):
     def point(dx, dy):
         xx, yy = px + dx, py + dy
         ok = (xx >= 0) & (xx < W) & (yy >= 0) & (yy < H)
-        zz = dr.gather(mi.Float, z, mi.UInt32(dr.select(ok, yy * W + xx, 0)), ok)
+        # the order-free adjoint: each depth pixel is read by four neighbours (render.gather)
+        zz, = exact_gather((z,), mi.UInt32(dr.select(ok, yy * W + xx, 0)), ok)
         return mi.Vector3f((mi.Float(xx) + 0.5 - cx) / fx * zz, (mi.Float(yy) + 0.5 - cy) / fy * zz, zz)
 
     dx = point(1, 0) - point(-1, 0)

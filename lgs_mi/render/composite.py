@@ -17,7 +17,8 @@ from __future__ import annotations
 import drjit as dr
 import mitsuba as mi
 
-from .surfel_math import SurfelFrame, eval_hits
+from .gather import exact_slot_frame
+from .surfel_math import SurfelFrame, eval_hits, slot_frame
 from .tracer import INVALID, KBuffer
 
 
@@ -34,7 +35,8 @@ def composite(S: SurfelFrame, kb: KBuffer, o: mi.Point3f, d: mi.Vector3f, pix: m
     d_s = dr.gather(mi.Vector3f, d, ray)
     pix_s = dr.gather(mi.Point2f, pix, ray)
     o_s = dr.gather(mi.Point3f, o, ray)
-    he = eval_hits(S, ids, valid, o_s, d_s, pix_s, fwd, opts)
+    Sg = (exact_slot_frame if opts.deterministic else slot_frame)(S, ids, valid)
+    he = eval_hits(Sg, valid, o_s, d_s, pix_s, fwd, opts)
     alpha = he.alpha
     log1m = dr.log(1.0 - alpha)
     T_before = dr.exp(dr.block_prefix_sum(log1m, B, exclusive=True))
@@ -42,7 +44,7 @@ def composite(S: SurfelFrame, kb: KBuffer, o: mi.Point3f, d: mi.Vector3f, pix: m
     w = dr.select(include, T_before * alpha, 0.0)
 
     bsum = lambda x: dr.block_sum(x, B)
-    col = dr.gather(type(S.color), S.color, ids, valid)
+    col = Sg.color
     a_sum = bsum(w)
     rgb = mi.Color3f(bsum(w * col.x), bsum(w * col.y), bsum(w * col.z)) + (1.0 - a_sum) * bg
     z = he.z
@@ -66,7 +68,7 @@ def composite(S: SurfelFrame, kb: KBuffer, o: mi.Point3f, d: mi.Vector3f, pix: m
     M2 = dr.block_prefix_sum(w * m * m, B, exclusive=True)
     distortion = bsum(w * (m * m * A + M2 - 2.0 * m * M1))
 
-    layer = dr.gather(mi.UInt32, S.layer, ids, valid)
+    layer = Sg.layer
     labels = [bsum(dr.select(layer == l, w, 0.0)) for l in range(num_labels)]
 
     # per-surfel max blending weight (for pruning / visibility), detached

@@ -30,6 +30,8 @@ class RenderOptions:
         and reused for up to ``proxy_max_age`` renders while the moved surfels stay inside them (``proxies``
         docstring); hits are still evaluated exactly and re-sorted by depth. 0 (default) = exact proxies.
     seed: seed for ``background="random"``.
+    deterministic: the backward pass sums each surfel's gradients in fixed point (``gather``), so gradients are
+        the same bits at any thread count; False keeps Dr.Jit's float atomics (order set by the thread schedule).
     """
 
     K: int = 32
@@ -51,6 +53,7 @@ class RenderOptions:
     seed: int = 0
     proxy_margin: float = 0.0
     proxy_max_age: int = 20
+    deterministic: bool = True
 
     def lowpass_floor(self, distance: float, focal: float) -> float:
         """The low-pass floor ℓ (metres): ``lowpass_sigma_px`` pixels of a camera with focal length ``focal``

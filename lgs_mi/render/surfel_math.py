@@ -113,15 +113,23 @@ class HitEval:
     contrib: mi.Bool
 
 
-def eval_hits(S: SurfelFrame, ids: mi.UInt32, valid: mi.Bool, o: mi.Point3f, d: mi.Vector3f, pix: mi.Point2f,
+def slot_frame(S: SurfelFrame, ids: mi.UInt32, valid: mi.Bool) -> SurfelFrame:
+    """The frame of the surfel in each slot (one lane per (ray, hit)): plain gathers. Their adjoint is a float
+    scatter-add whose order follows the thread schedule; the compositor's differentiable path uses
+    ``gather.exact_slot_frame`` instead, whose adjoint sums in fixed point (same forward values)."""
+    g = lambda a: dr.gather(type(a), a, ids, valid)
+    return SurfelFrame(*[g(getattr(S, f)) for f in S.__dataclass_fields__])
+
+
+def eval_hits(Sg: SurfelFrame, valid: mi.Bool, o: mi.Point3f, d: mi.Vector3f, pix: mi.Point2f,
               fwd: tuple, opts, support_tol: float = 1e-3) -> HitEval:
-    """Exact ray–plane evaluation of hits (one per lane); ``fwd`` is the camera's forward axis (3 floats).
+    """Exact ray–plane evaluation of hits (one per lane); ``Sg`` holds each lane's surfel (``slot_frame``),
+    ``fwd`` is the camera's forward axis (3 floats).
 
     (Python floats rather than a width-1 Dr.Jit vector: such a vector shared between kernels of different
     widths was seen to be broadcast in place by ``dr.select`` in Dr.Jit 1.5.)
     """
-    g = lambda a: dr.gather(type(a), a, ids, valid)
-    p, tu, tv, n, s, op, ext = g(S.p), g(S.tu), g(S.tv), g(S.n), g(S.s), g(S.opacity), g(S.extent)
+    p, tu, tv, n, s, op, ext = Sg.p, Sg.tu, Sg.tv, Sg.n, Sg.s, Sg.opacity, Sg.extent
     denom = dr.dot(d, n)
     ok = valid & (dr.abs(denom) > 1e-12)
     denom = dr.select(ok, denom, 1.0)
@@ -133,7 +141,7 @@ def eval_hits(S: SurfelFrame, ids: mi.UInt32, valid: mi.Bool, o: mi.Point3f, d: 
     s_safe = dr.select(ok, s, 1.0)
     rho = dr.square(xi / s_safe.x) + dr.square(eta / s_safe.y)
     if opts.lowpass:
-        c2d, cz = g(S.c2d), g(S.cz)
+        c2d, cz = Sg.c2d, Sg.cz
         rho2d = 2.0 * dr.squared_norm(pix - c2d)
         rho = dr.minimum(rho, dr.select(cz > 1e-6, rho2d, 1e30))
     alpha = dr.minimum(opts.alpha_max, op * dr.exp(-0.5 * rho))

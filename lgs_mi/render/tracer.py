@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
-from .surfel_math import SurfelFrame, eval_hits
+from .surfel_math import SurfelFrame, eval_hits, slot_frame
 
 INVALID = 0xFFFFFFFF
 BLOCK_STEP = 8
@@ -54,7 +54,7 @@ def record(scene: mi.Scene, S: SurfelFrame, o: mi.Point3f, d: mi.Vector3f, pix: 
             sid = pi.prim_index >> 1
             fresh = hit & (sid != last)          # not a float32 re-hit of the surfel just seen
             # evaluate it exactly; only contributing hits take a slot
-            he = eval_hits(Sd, dr.select(fresh, sid, 0), fresh, o, d, pix, fwd, opts)
+            he = eval_hits(slot_frame(Sd, dr.select(fresh, sid, 0), fresh), fresh, o, d, pix, fwd, opts)
             new = fresh & he.contrib
             dr.scatter(flat, sid, base + count, new)
             T = dr.select(new, T * (1.0 - he.alpha), T)
@@ -103,7 +103,7 @@ def resort(kb: KBuffer, S: SurfelFrame, o: mi.Point3f, d: mi.Vector3f, pix: mi.P
         ray = dr.gather(mi.UInt32, kb.rays, slot // B)
         valid = kb.ids != INVALID
         ids = dr.select(valid, kb.ids, 0)
-        he = eval_hits(Sd, ids, valid, dr.gather(mi.Point3f, o, ray), dr.gather(mi.Vector3f, d, ray),
+        he = eval_hits(slot_frame(Sd, ids, valid), valid, dr.gather(mi.Point3f, o, ray), dr.gather(mi.Vector3f, d, ray),
                        dr.gather(mi.Point2f, pix, ray), fwd, opts)
         z = dr.select(valid, he.z, 1e30)
         dr.eval(z)

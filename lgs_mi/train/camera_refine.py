@@ -47,7 +47,9 @@ def rigid_cloud(cloud, delta, centre):
     from ..body.canonical import frame_to_quat
     from ..render.surfel_math import quat_to_frame
     from ..surfels import SurfelCloud
-    g = lambda i: dr.gather(mi.Float, delta, i)
+    from ..render.gather import exact_gather
+    # one lane per surfel, so the adjoint's sum over surfels is the order-free one (render.gather)
+    g = lambda i: exact_gather((delta,), dr.full(mi.UInt32, i, len(cloud)))[0]
     w, tau = mi.Vector3f(g(0), g(1), g(2)), mi.Vector3f(g(3), g(4), g(5))
     q = mi.Vector4f(1.0, 0.5 * w.x, 0.5 * w.y, 0.5 * w.z)
     rx, ry, rz = quat_to_frame(q)               # columns of R

@@ -6,8 +6,8 @@ into the observed pose (``Poser``), render, sum the stage's loss terms, stop on 
 checkpoint), backward, let the densification strategy read the gradients, Adam step, densify. Checkpoints every
 ``checkpoint_every`` iterations (and after every held-out evaluation) hold the parameters, optimizer moments,
 strategy statistics, RNG state, loss history, the evaluations so far and the seconds spent, so ``--resume``
-continues where the run stopped. Bit-exact at one Dr.Jit thread; at more, the backward pass's float atomics make
-the order of gradient sums, and so the last bits, vary between runs (issue 17).
+continues where the run stopped. Bit-exact at any Dr.Jit thread count: the gradient sums that many lanes add into
+one place (surfel parameters, depth pixels, camera corrections) are fixed-point sums (``render.gather``).
 """
 from __future__ import annotations
 
@@ -47,6 +47,10 @@ class Trainer:
         self.optim = Adam({k: getattr(lr, v) if v != "position" else self.pos_lr(0) for k, v in GROUP_LR.items()})
         self.params, self.layers = stage.init_params(self.rng)
         self._order: list = []
+        # a run starts on fresh proxies, as a new process does: margin proxies left by an earlier run in this
+        # process (or its evaluation) would be reused and change which hits fill K
+        from ..render.proxies import CACHE
+        CACHE.clear()
 
     # ---- checkpoints ----------------------------------------------------------------------------------
     def _ckpt_path(self):
