@@ -168,6 +168,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="known intrinsics for COLMAP, kept fixed")
     pp.add_argument("--test-every", type=int, default=9, help="hold out every n-th image as a test view")
     pp.add_argument("--gt", help="GT dataset or photos folder (evaluation only: camera and body-fit errors)")
+    pp.add_argument("--force", action="store_true", help="replace an existing different lgs-mi capture")
 
     ph = sub.add_parser("photos", help="a dataset's training views as a capture: RGB photos + masks, cameras "
                                        "withheld (gt_transforms.json is kept for evaluation only)")
@@ -175,6 +176,7 @@ def _parser() -> argparse.ArgumentParser:
     ph.add_argument("-o", "--out", required=True)
     ph.add_argument("--background", choices=["room", "white"], default="room",
                     help="static textured room behind the subject (default) or white")
+    ph.add_argument("--force", action="store_true", help="replace an existing different lgs-mi photos folder")
 
     co = sub.add_parser("colmap", help="cameras from photos with COLMAP; COLMAP model import/export")
     cos = co.add_subparsers(dest="what", required=True)
@@ -259,7 +261,7 @@ def _cmd_preprocess(args) -> int:
     sfm = SfMOptions(intrinsics=tuple(args.intrinsics) if args.intrinsics else None, threads=args.threads or 2)
     try:
         rep = preprocess(args.images, args.out, args.masks, args.cameras, args.camera_distance, args.test_every,
-                         sfm)
+                         sfm, force=args.force)
     except SfMError as e:
         print(f"lgs-mi: preprocess: {e}", file=sys.stderr)
         return 4
@@ -284,7 +286,7 @@ def _cmd_preprocess(args) -> int:
 
 def _cmd_photos(args) -> int:
     from .dataset.photos import export_photos
-    s = export_photos(args.dataset, args.out, args.background)
+    s = export_photos(args.dataset, args.out, args.background, force=args.force)
     print(f"wrote {s['images']} photos ({s['background']} background) to {args.out}")
     return 0
 
@@ -301,7 +303,10 @@ def _cmd_colmap(args) -> int:
         C.export_transforms_to_colmap(args.transforms, args.out, binary=not args.text)
         print(f"wrote COLMAP model {args.out}")
         return 0
+    from .outputs import check_target, mark
     out = Path(args.out)
+    check_target(out, "sfm", force=False, same=True)   # an earlier 'colmap sfm' folder is rewritten
+    mark(out, "sfm")
     opts = C.SfMOptions(peak_threshold=args.peak_threshold, intrinsics=tuple(args.intrinsics) if args.intrinsics
                         else None, use_masks=args.use_masks, mapper=args.mapper, threads=args.threads or 2)
     try:
@@ -468,11 +473,12 @@ def _cmd_dataset(args) -> int:
 def _cmd_scan(args) -> int:
     from .scan.layered import build_scan, load_spec
     spec = load_spec(args.scene)
+    from .outputs import check_target, mark
     out = Path(args.out)
-    if out.exists() and any(out.iterdir()) and not args.force:
-        raise ValueError(f"{out}: not empty; use --force to overwrite")
+    check_target(out, "scan", args.force)
     scan = build_scan(spec)
     files = scan.export(out)
+    mark(out, "scan")
     print(f"wrote {out}: {', '.join(files.values())}; checks {scan.checks}")
     return 0
 

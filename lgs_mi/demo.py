@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from . import backend
+from .outputs import check_target, mark, remove_own
 
 REPO_SCENE = Path(__file__).resolve().parents[1] / "scenes" / "demo.yaml"
 
@@ -111,7 +112,8 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     from .shapes import humanoid
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    check_target(out, "demo", force=False, same=True)   # an earlier demo's folder is rewritten, nothing else
+    mark(out, "demo")
     t_start = time.perf_counter()
     variant = backend.init()
     llvm = ".".join(map(str, dr.detail.llvm_version())) if variant.startswith("llvm") else "n/a"
@@ -217,12 +219,9 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
 
 def _demo_decompose(cfg, out: Path, rep, progress):
     import json
-    import shutil
-
     from .pipeline.decompose import run_decompose
     run = out / "decompose"
-    if run.exists():
-        shutil.rmtree(run)      # the demo's own output of an earlier demo run
+    remove_own(run, "decomposition")      # the demo's own output of an earlier demo run
     dc = cfg.decompose_config()
     progress(f"[5/7] decomposition ({cfg.decompose_preset} preset): stage 1 ({dc.stage1.iterations} iterations, "
              f"{dc.stage1.surfels} surfels), mesh + garment vote, stage 2 ({dc.stage2.iterations}), stage 3 "
@@ -302,16 +301,13 @@ def scene_dataset(scene: str, resolution: int, dest: Path):
 
 
 def _demo_tryon(cfg, out: Path, rep, progress) -> dict:
-    import shutil
-
     from .pipeline.decompose import run_decompose
     from .pipeline.repose import parse_pose, run_tryon
     progress(f"[try-on] scenes/{cfg.tryon_scene}.yaml at {cfg.tryon_resolution}², decomposed, dressed in the first "
              f"subject's garment")
     scene_dataset(cfg.tryon_scene, cfg.tryon_resolution, out / "tryon_dataset")
     run = out / "tryon_decompose"
-    if run.exists():
-        shutil.rmtree(run)      # the demo's own output of an earlier demo run
+    remove_own(run, "decomposition")      # the demo's own output of an earlier demo run
     run_decompose(out / "tryon_dataset", run, cfg.decompose_config(), progress=lambda *a: None, bars=False)
     m = run_tryon(run, out / "decompose", [parse_pose(p) for p in cfg.repose], out / "tryon", views=6,
                   progress=lambda *a: None)

@@ -15,6 +15,7 @@ centres at +0.5 too, so principal points carry over unchanged.
 from __future__ import annotations
 
 import shutil
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -191,8 +192,8 @@ def write_colmap_model(cameras: dict, path, binary: bool = True) -> Path:
     for name, c in cameras.items():
         key = (c.width, c.height, round(c.fx, 6), round(c.fy, 6), round(c.cx, 6), round(c.cy, 6))
         cam_ids[name] = intr.setdefault(key, len(intr) + 1)
-    txt = path if not binary else path / "_text"
-    txt.mkdir(parents=True, exist_ok=True)
+    # a binary model is written from a text one built in a private temporary folder (never one of the user's)
+    txt = path if not binary else Path(tempfile.mkdtemp(prefix="lgs_mi_colmap_"))
     with open(txt / "cameras.txt", "w") as f:
         f.write("# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n")
         for (w, h, fx, fy, cx, cy), i in intr.items():

@@ -74,7 +74,7 @@ def room_mesh(center, radius: float = 4.5, half_height: float = 4.5, seed: int =
 
 
 def export_photos(dataset, out_dir, background: str = "room", split: str = "train", seed: int = 0,
-                  progress=None) -> dict:
+                  progress=None, force: bool = False) -> dict:
     """Write ``images/`` (RGB PNG), ``masks/`` (the dataset's label maps), ``gt_transforms.json`` and
     ``gt_body.json`` (the withheld GT cameras and body, for evaluation only) into ``out_dir``; returns a summary."""
     from PIL import Image
@@ -86,9 +86,9 @@ def export_photos(dataset, out_dir, background: str = "room", split: str = "trai
         raise ValueError(f"background must be 'white' or 'room', got {background!r}")
     tf = json.loads((root / "transforms.json").read_text())
     frames = tf["frames"] if split == "train" else tf["test_frames"]
-    tmp = out.with_name(out.name + ".partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    from ..outputs import check_target, commit, staging
+    check_target(out, "photos", force)
+    tmp = staging(out, "photos")
     (tmp / "images").mkdir(parents=True)
     (tmp / "masks").mkdir()
     room = None
@@ -112,9 +112,7 @@ def export_photos(dataset, out_dir, background: str = "room", split: str = "trai
     (tmp / "labels.json").write_text((root / "labels.json").read_text())
     if (root / "body.json").is_file():
         shutil.copy(root / "body.json", tmp / "gt_body.json")     # withheld from preprocess; evaluation only
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
+    commit(tmp, out, "photos")
     return {"images": len(frames), "background": background, "resolution": [tf["w"], tf["h"]]}
 
 

@@ -86,7 +86,8 @@ def to_body_frame(cameras: dict, first: str, camera_distance: float) -> dict:
 
 
 def preprocess(images, out, masks=None, cameras_json=None, camera_distance: float | None = None,
-               test_every: int = 9, sfm: SfMOptions | None = None, fit_cfg=None, progress=print) -> dict:
+               test_every: int = 9, sfm: SfMOptions | None = None, fit_cfg=None, progress=print,
+               force: bool = False) -> dict:
     from PIL import Image
 
     from ..body import body_model
@@ -97,9 +98,9 @@ def preprocess(images, out, masks=None, cameras_json=None, camera_distance: floa
     if cameras_json is None and camera_distance is None:
         raise ValueError("preprocess: COLMAP cannot know metric scale; give --camera-distance (metres from the "
                          "cameras to the subject) or the cameras (--cameras transforms.json)")
-    tmp = out.with_name(out.name + ".partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    from ..outputs import check_target, commit, staging
+    check_target(out, "capture", force)
+    tmp = staging(out, "capture")
     (tmp / "images").mkdir(parents=True)
     (tmp / "masks").mkdir()
     rep: dict = {"images": len(names), "seconds": {}}
@@ -175,9 +176,7 @@ def preprocess(images, out, masks=None, cameras_json=None, camera_distance: floa
             "views": {"train": len(frames), "test": len(test_frames)}}
     (tmp / "dataset.json").write_text(json.dumps(meta, indent=1))
     write_json(tmp / "preprocess.json", rep)
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
+    commit(tmp, out, "capture")
     return rep
 
 

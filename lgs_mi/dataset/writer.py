@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 import time
 from pathlib import Path
 
@@ -26,6 +25,7 @@ import numpy as np
 from ..report import save_png
 from ..scan.layered import LABELS, LAYERS, LayeredScan
 from .mitsuba_gt import GTScene
+from ..outputs import commit, staging
 from .rig import RigConfig, framing, sphere_views
 
 FORMAT_VERSION = 1
@@ -50,16 +50,16 @@ def spec_hash(spec: dict, rig: RigConfig, shading: str) -> str:
 
 
 def prepare_output(out: Path, digest: str, force: bool) -> None:
-    """Refuse to overwrite a different dataset unless ``force``."""
-    if out.exists():
-        meta = out / "dataset.json"
-        if meta.is_file():
-            old = json.loads(meta.read_text()).get("hash")
-            if old != digest and not force:
-                raise ValueError(f"{out}: holds a different dataset (hash {old}, this one {digest}); "
-                                 f"use --force to replace it or choose another folder")
-        elif any(out.iterdir()) and not force:
-            raise ValueError(f"{out}: exists and is not an lgs-mi dataset; use --force or another folder")
+    """Refuse, before any work, to write this dataset into ``out`` (``outputs.check_target``: the same dataset is
+    rewritten, a different lgs-mi dataset only with ``force``, anything else never)."""
+    from ..outputs import check_target, kind_of
+    same = False
+    if out.is_dir() and kind_of(out) == "dataset" and (out / "dataset.json").is_file():
+        try:
+            same = json.loads((out / "dataset.json").read_text()).get("hash") == digest
+        except ValueError:
+            same = False
+    check_target(out, "dataset", force, same=same)
 
 
 def write_dataset(scan: LayeredScan, out_dir, rig: RigConfig, *, shading: str = "lit", force: bool = False,
@@ -68,9 +68,7 @@ def write_dataset(scan: LayeredScan, out_dir, rig: RigConfig, *, shading: str = 
     out = Path(out_dir)
     digest = spec_hash(scan.spec, rig, shading)
     prepare_output(out, digest, force)
-    tmp = out.with_name(out.name + ".partial")
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    tmp = staging(out, "dataset")
     for sub in ("images", "masks", "gt/depth", "gt/normal", "gt/body", "gt/garment", "gt/meshes"):
         (tmp / sub).mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -129,9 +127,7 @@ def write_dataset(scan: LayeredScan, out_dir, rig: RigConfig, *, shading: str = 
             "shading": shading, "spp": spp_side ** 2, "views": {k: len(v) for k, v in frames.items()},
             "checks": scan.checks, "seconds": time.perf_counter() - t0}
     (tmp / "dataset.json").write_text(json.dumps(meta, indent=1, default=str))
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
+    commit(tmp, out, "dataset")
     return meta
 
 

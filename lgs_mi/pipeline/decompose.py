@@ -23,6 +23,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..outputs import mark, require_folder
 from ..train.config import Stage1Config, Stage2Config, Stage3Config, stage_config
 
 STAGES = ("stage1", "stage2", "stage3")
@@ -83,6 +84,7 @@ def run_decompose(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False,
     dataset_id = json.loads(meta_p.read_text()).get("hash") if meta_p.is_file() else None
     saved = {"dataset": dataset_id, "data": str(data.resolve()), "preset": cfg.preset,
              "config": dataclasses.asdict(cfg)}
+    require_folder(run)
     info_p = run / "decompose.json"
     if info_p.is_file():
         old = json.loads(info_p.read_text())
@@ -96,7 +98,7 @@ def run_decompose(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False,
                              f"with the same --preset and --set values, or use a new run folder")
     elif run.exists() and any(run.iterdir()):
         raise ValueError(f"{run}: exists and is not a decomposition; choose a new folder")
-    run.mkdir(parents=True, exist_ok=True)
+    mark(run, "decomposition")
     write_json(info_p, saved)
     t0 = time.perf_counter()
     times = {}

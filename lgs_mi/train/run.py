@@ -12,6 +12,8 @@ import numpy as np
 
 
 def guard_run_dir(run: Path, resume: bool) -> None:
+    from ..outputs import require_folder
+    require_folder(run)
     if run.exists() and (run / "checkpoint.npz").is_file() and not resume:
         raise ValueError(f"{run}: holds a run already; use --resume to continue it or choose a new folder")
 
