@@ -446,7 +446,8 @@ def _cmd_dataset(args) -> int:
         cc, bc = r.get("convention_check"), r.get("body_check")
         print(f"{args.check}: {r['frames']} frames {r['size'][0]}x{r['size'][1]}, labels {r['labels_seen']}"
               + (f"; convention check {cc['fraction']:.4f} of {cc['visible_face_centres']} visible face centres "
-                 f"on their own label" if cc else "")
+                 f"on their own label (worst frame {cc['worst_agreement']:.3f}, worst camera violations "
+                 f"{cc['worst_violations']:.3f})" if cc else "")
               + (f"; capture: {bc['fraction']:.4f} of the fitted body's vertices on the subject" if bc else ""))
         for p in r["problems"]:
             print(f"  problem: {p}")

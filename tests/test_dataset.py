@@ -100,7 +100,7 @@ def test_dataset_write_check_and_refuse_overwrite(tiny_scan, tmp_path):
     a, b = (np.asarray(Image.open(d / "images" / "test_004.png")) for d in (out, again))
     assert np.array_equal(a, b)
     # a different dataset is not written over without force
-    with pytest.raises(ValueError, match="different dataset"):
+    with pytest.raises(ValueError, match="different lgs-mi dataset"):
         write_dataset(tiny_scan, out, RigConfig(resolution=32, elevations_deg=(0.0,), azimuths=2), progress=False)
 
 

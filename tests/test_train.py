@@ -178,7 +178,7 @@ def test_bad_inputs(tiny_dataset, tmp_path):
     with pytest.raises(ValueError, match="body.json"):
         Stage1(bad, _cfg())
     (bad / "transforms.json").write_text("{}")
-    with pytest.raises(ValueError, match="transforms.json: missing"):
+    with pytest.raises(ValueError, match="transforms.json: 'w' must be a positive integer"):
         Stage1(bad, _cfg())
 
 

@@ -51,7 +51,7 @@ def load_dataset(path, scale: float = 1.0, test_limit: int | None = None, check:
     root = Path(path)
     if check:
         from ..dataset.check import check_dataset
-        r = check_dataset(root, views=4)
+        r = check_dataset(root)
         if not r["ok"]:
             raise ValueError(f"{root}: fails 'lgs-mi dataset --check': " + "; ".join(r["problems"][:5]))
     if not (root / "body.json").is_file():
