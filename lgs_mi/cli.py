@@ -459,7 +459,7 @@ def _cmd_dataset(args) -> int:
     from .dataset.writer import write_dataset
     from .scan.layered import build_scan, load_spec
     spec = load_spec(args.scene)
-    rig = rig_from_spec(spec, args.res)
+    rig = rig_from_spec(spec, args.res, where=args.scene)
     from .dataset.writer import prepare_output, spec_hash
     prepare_output(Path(args.out), spec_hash(spec, rig, args.shading), args.force)
     print(f"building scan {spec['name']} ...")
@@ -490,6 +490,7 @@ def _cmd_render_scan(args) -> int:
     from .scan.loaders import load_scan
     scan = load_scan(args.scan, up=args.up)
     rig = RigConfig(resolution=args.res)
+    rig.validate("--res")
     meta = write_dataset(scan, args.out, rig, shading=args.shading, force=args.force)
     print(f"wrote {args.out}: {meta['views']} views at {args.res}², {meta['seconds']:.0f} s")
     return 0

@@ -17,58 +17,58 @@
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from . import backend
 from .outputs import check_target, mark, remove_own
+from .schema import merge, ranged
 
 REPO_SCENE = Path(__file__).resolve().parents[1] / "scenes" / "demo.yaml"
 
 
 @dataclass
 class DemoConfig:
-    subject: str = "humanoid"
-    surfels: int = 30000
-    garment_fraction: float = 0.3
-    views: int = 4
-    resolution: int = 256
-    camera_distance: float = 2.2
-    fov_y_deg: float = 50.0
-    K: int = 32
-    validation_seeds: int = 3
-    fit_surfels: int = 6000
-    fit_views: int = 4
-    fit_resolution: int = 128
-    fit_iterations: int = 60
+    subject: str = ranged("humanoid", choices=("humanoid",))
+    surfels: int = ranged(30000, lo=100)
+    garment_fraction: float = ranged(0.3, hi=1.0, hi_open=True)
+    views: int = ranged(4, lo=1)
+    resolution: int = ranged(256, lo=16, hi=4096)
+    camera_distance: float = ranged(2.2, lo=0.0, lo_open=True)
+    fov_y_deg: float = ranged(50.0, lo=5.0, hi=120.0)
+    K: int = ranged(32, lo=1, hi=1024)
+    validation_seeds: int = ranged(3, lo=1)
+    fit_surfels: int = ranged(6000, lo=100)
+    fit_views: int = ranged(4, lo=1)
+    fit_resolution: int = ranged(128, lo=16, hi=4096)
+    fit_iterations: int = ranged(60, lo=1)
     dataset_scene: str = "male_tshirt_trousers"  # a scenes/*.yaml name rendered as a dataset (empty: skip)
-    dataset_resolution: int = 128
-    decompose_preset: str = "quick"  # the decomposition of that dataset ('' skips it): stage 1, mesh, stages 2, 3
+    dataset_resolution: int = ranged(128, lo=16, hi=4096)
+    decompose_preset: str = ranged("quick", choices=("", "quick", "default", "paper"))  # the decomposition of
+    #                                   that dataset ('' skips it): stage 1, mesh, stages 2, 3
     decompose_set: list = field(default_factory=list)   # stageN.KEY=VALUE overrides (lgs-mi decompose --set)
-    mesh_resolution: int = 192
+    mesh_resolution: int = ranged(192, lo=32, hi=1024)
     repose: list = field(default_factory=lambda: ["arms_raised", "seated_bend"])  # poses of step 7 ([] skips it)
     tryon: bool = False                 # then decompose tryon_scene and dress it in the first subject's garment
     tryon_scene: str = "female_longsleeve_shorts"
-    tryon_resolution: int = 64
+    tryon_resolution: int = ranged(64, lo=16, hi=4096)
 
     @classmethod
     def from_yaml(cls, path) -> "DemoConfig":
-        import yaml
+        from .train.config import read_yaml
         path = Path(path)
-        if not path.is_file():
-            raise ValueError(f"{path}: demo scene file not found")
-        data = yaml.safe_load(path.read_text()) or {}
-        if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a mapping of DemoConfig fields")
-        names = {f.name: f.type for f in fields(cls)}
-        unknown = sorted(set(data) - set(names))
-        if unknown:
-            raise ValueError(f"{path}: unknown keys {unknown}; known: {sorted(names)}")
-        cfg = cls(**data)
-        if cfg.subject != "humanoid":
-            raise ValueError(f"{path}: subject {cfg.subject!r} is not built in (only 'humanoid')")
+        cfg = merge(cls(), read_yaml(path, "a mapping of DemoConfig fields"), str(path))
+        for key in ("dataset_scene", "tryon_scene"):
+            name = getattr(cfg, key)
+            if name and not (REPO_SCENE.parent / f"{name}.yaml").is_file():
+                known = sorted(q.stem for q in REPO_SCENE.parent.glob("*.yaml") if q.stem != "demo")
+                raise ValueError(f"{path}: {key}: no scene {name!r} in scenes/; known: {known}")
+        cfg.decompose_config()          # its --set values, checked now rather than after the first steps
+        from .pipeline.repose import parse_pose
+        for p in cfg.repose:
+            parse_pose(p)
         return cfg
 
     def decompose_config(self):

@@ -58,7 +58,7 @@ def test_demo_scene_file_matches_config():
 
 def test_demo_config_rejects_unknown_keys(tmp_path):
     p = tmp_path / "d.yaml"
-    p.write_text("surfels: 10\nbogus: 1\n")
+    p.write_text("surfels: 1000\nbogus: 1\n")
     with pytest.raises(ValueError, match="bogus"):
         DemoConfig.from_yaml(p)
 
@@ -75,7 +75,8 @@ def test_scan_command_exports_and_refuses_to_overwrite(tmp_path, capsys):
     info = json.loads((out / "scan.json").read_text())
     assert [l["label"] for l in info["layers"]] == [1, 3, 2]
     assert main(["scan", str(root / "scenes" / "tiny.yaml"), "-o", str(out)]) == 2
-    assert "not empty" in capsys.readouterr().err
+    assert "holds a different lgs-mi scan; use --force" in capsys.readouterr().err
+    assert main(["scan", str(root / "scenes" / "tiny.yaml"), "-o", str(out), "--force"]) == 0
 
 
 def test_colmap_export_import_round_trip(tmp_path, capsys):

@@ -42,6 +42,8 @@ def check_phenotype(ph: dict) -> dict:
         raise ValueError(f"phenotype: unknown keys {unknown}; known: {list(PHENOTYPE_LABELS)}")
     out = {k: 0.5 for k in PHENOTYPE_LABELS}
     for k, v in ph.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+            raise ValueError(f"phenotype.{k}: {v!r} is not a number in [0, 1]")
         v = float(v)
         if not np.isfinite(v) or v < 0 or v > 1:
             raise ValueError(f"phenotype.{k}: {v} is outside [0, 1]")

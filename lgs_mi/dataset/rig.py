@@ -6,40 +6,31 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..render.camera import Camera
+from ..schema import check, merge, ranged
 
 
 @dataclass
 class RigConfig:
     """72 training views (4 elevations × 18 azimuths, as in the LayerGS setup) and as many test views offset by
     half a step in both angles. ``distance`` None frames the subject's bounding sphere in the field of view."""
-    resolution: int = 256
-    elevations_deg: tuple = (-15.0, 0.0, 15.0, 30.0)
-    azimuths: int = 18
-    fov_y_deg: float = 40.0
-    distance: float | None = None
-    margin: float = 1.08
+    resolution: int = ranged(256, lo=16, hi=4096)
+    elevations_deg: tuple = ranged((-15.0, 0.0, 15.0, 30.0), lo=-89.0, hi=89.0, length=None)
+    azimuths: int = ranged(18, lo=1, hi=360)
+    fov_y_deg: float = ranged(40.0, lo=5.0, hi=120.0)
+    distance: float | None = ranged(None, lo=0.0, lo_open=True)
+    margin: float = ranged(1.08, lo=1.0, hi=3.0)
 
-    def validate(self):
-        if int(self.resolution) != self.resolution or not 16 <= self.resolution <= 4096:
-            raise ValueError(f"rig.resolution: must be an integer in [16, 4096], got {self.resolution}")
-        if self.azimuths < 1 or not self.elevations_deg:
-            raise ValueError("rig: need at least one azimuth and one elevation")
-        if not 5 <= self.fov_y_deg <= 120:
-            raise ValueError("rig.fov_y_deg: must be in [5, 120]")
+    def validate(self, where: str = "rig"):
+        check(self, where)
 
 
-def rig_from_spec(spec: dict, resolution: int | None = None) -> RigConfig:
-    """The camera rig of a scene spec's optional ``render`` block (unknown keys refused), resolution override."""
-    r = dict(spec.get("render") or {})
-    unknown = sorted(set(r) - {"resolution", "fov_y_deg", "elevations_deg", "azimuths", "distance"})
-    if unknown:
-        raise ValueError(f"scene render: unknown keys {unknown}")
+def rig_from_spec(spec: dict, resolution: int | None = None, where: str = "scene spec") -> RigConfig:
+    """The camera rig of a scene spec's optional ``render`` block (typed, unknown keys refused), resolution
+    override."""
+    r = spec.get("render") or {}
+    rig = merge(RigConfig(), r, where, prefix="render.")
     if resolution:
-        r["resolution"] = resolution
-    if "elevations_deg" in r:
-        r["elevations_deg"] = tuple(r["elevations_deg"])
-    rig = RigConfig(**r)
-    rig.validate()
+        merge(rig, {"resolution": resolution}, "--res")
     return rig
 
 

@@ -10,30 +10,32 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from ..schema import ranged
+
 
 @dataclass
 class ZoomConfig:
     """A close-up SDS camera: used with probability ``prob`` while ``start <= it < stop``. ``height`` is the
     look-at height above the canonical pelvis, in units of the body's height (0.15 ≈ the chest / upper back,
     −0.25 ≈ the thighs); ``azimuth`` the range it is drawn from (degrees, 0 = front)."""
-    prob: float = 0.0
-    distance: tuple = (0.6, 0.8)
-    height: float = 0.0
-    azimuth: tuple = (-180.0, 180.0)
+    prob: float = ranged(0.0, hi=1.0)
+    distance: tuple = ranged((0.6, 0.8), lo=0.0, lo_open=True)
+    height: float = ranged(0.0, lo=-1.0, hi=1.0)
+    azimuth: tuple = ranged((-180.0, 180.0), lo=-360.0, hi=360.0)
     start: int = 0
     stop: int = 1 << 30
 
 
 @dataclass
 class SDSCameraConfig:
-    distance: tuple = (1.5, 2.0)          # metres from the look-at point (recipe: SMPL-X units, ≈ metres)
-    elevation: tuple = (-30.0, 30.0)      # degrees
-    fovy: tuple = (40.0, 70.0)            # degrees
-    resolution: int = 128                 # render size of SDS views; the prior resizes (antialiased) to its input.
+    distance: tuple = ranged((1.5, 2.0), lo=0.0, lo_open=True)  # metres from the look-at point (recipe: SMPL-X units, ≈ metres)
+    elevation: tuple = ranged((-30.0, 30.0), lo=-90.0, hi=90.0)  # degrees
+    fovy: tuple = ranged((40.0, 70.0), lo=1.0, hi=179.0)  # degrees
+    resolution: int = ranged(128, lo=16, hi=4096)  # render size of SDS views; the prior resizes (antialiased) to its input.
                                           # 2× the embedded prior's 64², as the recipe renders 1024² for SD's 512²:
                                           # surfels stay near pixel size, so the low-pass proxies stay small
-    uniform_sphere_prob: float = 0.5      # share of batches whose elevation is uniform on the sphere (arcsin)
-    canonical_prob: float = 0.5           # SDS renders in the canonical pose, else in the SDS pose (arms down)
+    uniform_sphere_prob: float = ranged(0.5, hi=1.0)  # share of batches whose elevation is uniform on the sphere (arcsin)
+    canonical_prob: float = ranged(0.5, hi=1.0)  # SDS renders in the canonical pose, else in the SDS pose (arms down)
     back: ZoomConfig = field(default_factory=lambda: ZoomConfig(prob=0.2, height=0.15, azimuth=(90.0, 270.0),
                                                                 start=1200))
     legs: ZoomConfig = field(default_factory=lambda: ZoomConfig(prob=0.1, height=-0.25))
@@ -41,16 +43,16 @@ class SDSCameraConfig:
 
 @dataclass
 class GuidanceConfig:
-    prior: str = "embedded"               # 'embedded' (ships with the package; the default), 'sd' (local weights)
+    prior: str = ranged("embedded", choices=("embedded", "sd", "none"))  # 'embedded' (ships with the package; the default), 'sd' (local weights)
                                           # or 'none'
     weight: float = 1e-5                  # w_sds: dL/dx0 = weight · w(t) · (ε̂ − ε)
-    batch: int = 1
+    batch: int = ranged(1, lo=1)
     start: int = 300                      # SDS active for start < it < stop (recipe: 300 < it < 30000)
     stop: int = 1 << 30
-    every: int = 1                        # one SDS step every ``every`` iterations (CPU budgets)
+    every: int = ranged(1, lo=1)  # one SDS step every ``every`` iterations (CPU budgets)
     guidance_scale: float = 12.0
-    t_range: tuple = (0.02, 0.98)
-    weighting: str = "sds"                # 'sds': √ᾱ(1 − ᾱ) (recipe); 'uniform': 1
+    t_range: tuple = ranged((0.02, 0.98), lo=0.0, hi=1.0, lo_open=True, hi_open=True, increasing=True)
+    weighting: str = ranged("sds", choices=("sds", "uniform"))  # 'sds': √ᾱ(1 − ᾱ) (recipe); 'uniform': 1
     prompt: str = ""                      # empty: the stage's default prompt for the subject's gender
     negative_prompt: str = ""
     direction_suffix: bool = True         # append ", front view" / ", side view" / ", back view"
@@ -58,7 +60,7 @@ class GuidanceConfig:
     sd_path: str = ""                     # Stable Diffusion 1.5 folder (diffusers layout); or $LGS_MI_SD_PATH
     controlnet_path: str = ""             # ControlNet-OpenPose folder; or $LGS_MI_CONTROLNET_PATH
     taesd_path: str = ""                  # optional TAESD encoder folder; or $LGS_MI_TAESD_PATH
-    sd_resolution: int = 512              # SD input size (recipe: renders resized to 512²)
+    sd_resolution: int = ranged(512, lo=64, hi=2048)  # SD input size (recipe: renders resized to 512²)
     embedded_path: str = ""               # embedded prior weights; empty: the package's own
     cameras: SDSCameraConfig = field(default_factory=SDSCameraConfig)
 

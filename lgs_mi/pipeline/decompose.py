@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..outputs import mark, require_folder
+from ..schema import merge, ranged
 from ..train.config import Stage1Config, Stage2Config, Stage3Config, stage_config
 
 STAGES = ("stage1", "stage2", "stage3")
@@ -32,12 +33,12 @@ MESH_RESOLUTION = {"quick": 192, "default": 256, "paper": 512}
 
 @dataclass
 class DecomposeConfig:
-    preset: str = "default"
+    preset: str = ranged("default", choices=("quick", "default", "paper"))
     stage1: Stage1Config = field(default_factory=Stage1Config)
     stage2: Stage2Config = field(default_factory=Stage2Config)
     stage3: Stage3Config = field(default_factory=Stage3Config)
-    mesh_resolution: int = 256         # TSDF resolution of the stage-1 mesh and the layer meshes
-    garment_threshold: float = 0.015   # coarse garment: stage-1 surfels within this of the garment mesh (m)
+    mesh_resolution: int = ranged(256, lo=32, hi=1024)  # TSDF resolution of the stage-1 mesh and the layer meshes
+    garment_threshold: float = ranged(0.015, lo=0.0, lo_open=True)  # coarse garment: stage-1 surfels within this of the garment mesh (m)
 
 
 def decompose_config(preset: str = "default", overrides=()) -> DecomposeConfig:
@@ -58,8 +59,9 @@ def decompose_config(preset: str = "default", overrides=()) -> DecomposeConfig:
             raise ValueError(f"override {ov!r}: expected stage1.KEY=V, stage2.KEY=V, stage3.KEY=V, "
                              f"mesh_resolution=N or garment_threshold=M")
     cfg = DecomposeConfig(preset=preset, **{s: stage_config(s, preset, overrides=per[s]) for s in STAGES})
-    cfg.mesh_resolution = int(top.get("mesh_resolution", MESH_RESOLUTION.get(preset, 256)))
-    cfg.garment_threshold = float(top.get("garment_threshold", cfg.garment_threshold))
+    cfg.mesh_resolution = MESH_RESOLUTION.get(preset, 256)
+    for k, v in top.items():
+        merge(cfg, {k: v}, f"--set {k}={v}", text=True)
     return cfg
 
 

@@ -5,15 +5,17 @@ decomposition is {1, 3}, the outer {2}. Built from a scene spec (``scenes/*.yaml
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from ..schema import coerce, merge, ranged
 from .garments import LABEL_BODY, LABEL_INNER, LABEL_OUTER, KINDS, build_garment, fix_penetration
 from .mesh import TexturedMesh
-from .textures import skin_colors
+from .textures import PATTERNS, skin_colors
 
 LABELS = {0: "background", LABEL_BODY: "body", LABEL_OUTER: "outer_garment", LABEL_INNER: "inner_garment"}
 LAYERS = {"inner": [LABEL_BODY, LABEL_INNER], "outer": [LABEL_OUTER]}
@@ -121,54 +123,130 @@ def build_scan(spec: dict, texture_size: int = 1024) -> LayeredScan:
     return LayeredScan(spec["name"], body, garments, b, spec, checks, hidden)
 
 
-def validate_spec(spec: dict) -> dict:
-    """Check a scene spec and fill defaults; ValueError names the offending key."""
+HEX = r"#[0-9a-fA-F]{6}"
+
+
+@dataclass
+class TextureSpec:
+    """A garment's ``texture`` block (``scenes/README.md``)."""
+    pattern: str = ranged("solid", choices=PATTERNS)
+    color: str = ranged("#3060a0", lo=None, pattern=HEX, hint="an sRGB hex colour '#rrggbb'")
+    color2: str = ranged("#f0f0f0", lo=None, pattern=HEX, hint="an sRGB hex colour '#rrggbb'")
+    text: str = "LGS-MI"
+    period: float = ranged(0.04, lo=0.0, hi=1.0, lo_open=True)       # metres
+    print_width: float = ranged(0.12, lo=0.0, hi=1.0, lo_open=True)  # metres
+
+
+@dataclass
+class GarmentSpec:
+    """A procedural garment (``kind`` one of ``KINDS``)."""
+    kind: str = ranged("tshirt", choices=tuple(KINDS))
+    texture: TextureSpec = field(default_factory=TextureSpec)
+    looseness: float | None = ranged(None, hi=0.2)                    # metres added at the hem
+    thickness: float | None = ranged(None, lo=0.0, hi=0.05, lo_open=True, hi_open=True)   # shell, metres
+
+
+@dataclass
+class MakeHumanSpec:
+    """A real garment: a MakeHuman ``.mhclo`` file."""
+    kind: str = ranged("makehuman", choices=("makehuman",))
+    path: str = ""
+    layer: str = ranged("outer", choices=("inner", "outer"))
+
+
+@dataclass
+class SubjectSpec:
+    """The ``subject`` block; ``phenotype`` and ``pose`` are a name or a mapping, checked by the body model."""
+    phenotype: object = "male"
+    pose: object = "canonical"
+    skin_tone: float = ranged(0.3, hi=1.0)
+
+
+@dataclass
+class SceneSpec:
+    name: str = ranged("", lo=None, pattern=r"[A-Za-z0-9_-]+", hint="a name of letters, digits, '_' or '-'")
+    description: str = ""
+    seed: int = 0
+    subject: dict = field(default_factory=dict)
+    garments: list = field(default_factory=list)
+    render: dict = field(default_factory=dict)
+
+
+def validate_spec(spec: dict, where: str = "scene spec") -> dict:
+    """Check a scene spec, every key typed and ranged, and fill defaults; ValueError names ``where``, the key,
+    the value and what is allowed."""
     from ..body.phenotype import check_phenotype, phenotype_preset
     from ..body.poses import pose_rotations
-    from .textures import PATTERNS, parse_color
     if not isinstance(spec, dict):
-        raise ValueError("scene spec: expected a mapping")
-    known = {"name", "subject", "garments", "seed", "render", "description"}
+        raise ValueError(f"{where}: expected a mapping (name, subject, garments, ...), got {type(spec).__name__}")
+    known = {f.name for f in dataclasses.fields(SceneSpec)}
     unknown = sorted(set(spec) - known)
     if unknown:
-        raise ValueError(f"scene spec: unknown keys {unknown}; known: {sorted(known)}")
-    if "name" not in spec or not str(spec["name"]).replace("_", "").replace("-", "").isalnum():
-        raise ValueError("scene spec: 'name' is required (letters, digits, '_' or '-')")
+        raise ValueError(f"{where}: unknown keys {unknown}; known: {sorted(known)}")
+    if "name" not in spec:
+        raise ValueError(f"{where}: 'name' is required (letters, digits, '_' or '-')")
     out = dict(spec)
+    for key in ("name", "description", "seed"):
+        if key in spec:
+            f = next(x for x in dataclasses.fields(SceneSpec) if x.name == key)
+            out[key] = coerce(spec[key], {"name": str, "description": str, "seed": int}[key], f.metadata.get("rule"),
+                              f"{where}: {key}")
     out.setdefault("seed", 0)
-    subj = dict(spec.get("subject", {}))
+    subj = spec.get("subject", {})
+    if not isinstance(subj, dict):
+        raise ValueError(f"{where}: subject: expected a mapping (phenotype, pose, skin_tone), got "
+                         f"{type(subj).__name__}")
+    unknown = sorted(set(subj) - {f.name for f in dataclasses.fields(SubjectSpec)})
+    if unknown:
+        raise ValueError(f"{where}: subject: unknown keys {unknown}; known: ['phenotype', 'pose', 'skin_tone']")
+    subj = dict(subj)
     subj.setdefault("phenotype", "male")
     subj.setdefault("pose", "canonical")
-    ph = subj["phenotype"]
-    phenotype_preset(ph) if isinstance(ph, str) else check_phenotype(ph)
-    pose_rotations(subj["pose"])
-    tone = float(subj.get("skin_tone", 0.3))
-    if not 0 <= tone <= 1:
-        raise ValueError(f"subject.skin_tone: {tone} is outside [0, 1]")
+    try:
+        ph = subj["phenotype"]
+        if isinstance(ph, str):
+            phenotype_preset(ph)
+        elif isinstance(ph, dict):
+            check_phenotype(ph)
+        else:
+            raise ValueError(f"expected a preset name or a mapping of values, got {type(ph).__name__}")
+    except ValueError as e:
+        raise ValueError(f"{where}: subject.phenotype: {e}") from None
+    if not isinstance(subj["pose"], (str, dict)):
+        raise ValueError(f"{where}: subject.pose: expected a pose name or a mapping of bone rotations, got "
+                         f"{type(subj['pose']).__name__}")
+    try:
+        pose_rotations(subj["pose"])
+    except ValueError as e:
+        raise ValueError(f"{where}: subject.pose: {e}") from None
+    if "skin_tone" in subj:
+        merge(SubjectSpec(), {"skin_tone": subj["skin_tone"]}, where, prefix="subject.")
     out["subject"] = subj
     gs = spec.get("garments", [])
     if not isinstance(gs, list):
-        raise ValueError("scene spec: 'garments' must be a list")
+        raise ValueError(f"{where}: garments: expected a list of garment mappings, got {type(gs).__name__}")
+    layers = []
     for i, g in enumerate(gs):
+        at = f"garments[{i}]."
+        if not isinstance(g, dict):
+            raise ValueError(f"{where}: garments[{i}]: expected a mapping (kind, texture, ...), got {g!r}; e.g. "
+                             f"{{kind: tshirt}}")
         if g.get("kind") == "makehuman":
-            p = Path(str(g.get("path", "")))
+            m = merge(MakeHumanSpec(), g, where, prefix=at)
+            p = Path(m.path)
             if not p.is_file() or p.suffix != ".mhclo":
-                raise ValueError(f"garments[{i}].path: MakeHuman garment {str(p)!r} not found (a .mhclo file)")
-            if g.get("layer", "outer") not in ("inner", "outer"):
-                raise ValueError(f"garments[{i}].layer: must be 'inner' or 'outer'")
+                raise ValueError(f"{where}: {at}path: MakeHuman garment {m.path!r} not found (a .mhclo file)")
+            layers.append(m.layer)
             continue
-        if "kind" not in g or g["kind"] not in KINDS:
-            raise ValueError(f"garments[{i}].kind: {g.get('kind')!r} is not one of {sorted(KINDS) + ['makehuman']}")
-        t = g.get("texture", {})
-        if t.get("pattern", "solid") not in PATTERNS:
-            raise ValueError(f"garments[{i}].texture.pattern: {t.get('pattern')!r} is not one of {list(PATTERNS)}")
-        for key in ("color", "color2"):
-            if key in t:
-                parse_color(t[key])
-    kinds = [g.get("layer", "outer") if g["kind"] == "makehuman" else KINDS[g["kind"]][0] for g in gs]
-    if kinds.count("outer") > 1:
-        raise ValueError("scene spec: at most one outer garment")
+        if "kind" not in g:
+            raise ValueError(f"{where}: {at}kind: required; one of {sorted(KINDS) + ['makehuman']}")
+        merge(GarmentSpec(), g, where, prefix=at)
+        layers.append(KINDS[g["kind"]][0])
+    if layers.count("outer") > 1:
+        raise ValueError(f"{where}: garments: at most one outer garment, got {layers.count('outer')}")
     out["garments"] = gs
+    if not isinstance(spec.get("render", {}), dict):
+        raise ValueError(f"{where}: render: expected a mapping of camera-rig settings (dataset.rig.RigConfig)")
     return out
 
 
@@ -184,10 +262,7 @@ def load_spec(path) -> dict:
     if isinstance(spec, dict):
         repo = Path(__file__).resolve().parents[2]
         for g in spec.get("garments", []) or []:
-            if isinstance(g, dict) and g.get("kind") == "makehuman" and "path" in g:
+            if isinstance(g, dict) and g.get("kind") == "makehuman" and isinstance(g.get("path"), str):
                 cands = [path.parent / g["path"], repo / g["path"], Path(g["path"])]
                 g["path"] = str(next((c.resolve() for c in cands if c.is_file()), cands[0]))
-    try:
-        return validate_spec(spec)
-    except ValueError as e:
-        raise ValueError(f"{path}: {e}") from None
+    return validate_spec(spec, str(path))

@@ -21,13 +21,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..schema import ranged
+
 
 @dataclass
 class CameraRefineConfig:
-    enabled: str = "auto"            # 'auto': on for capture datasets (estimated cameras), 'on', 'off'
+    enabled: str = ranged("auto", choices=("auto", "on", "off"))  # 'auto': on for capture datasets (estimated cameras), 'on', 'off'
     lr_rotation: float = 3e-4        # rad per step
     lr_translation: float = 5e-4     # m per step
-    lr_final_scale: float = 0.1
+    lr_final_scale: float = ranged(0.1, lo=0.0, hi=1.0, lo_open=True)
     start: int = 0
     align_steps: int = 40            # test-time alignment steps per held-out view
     align_lr_rotation: float = 2e-4

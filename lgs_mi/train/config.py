@@ -10,6 +10,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..schema import check, merge, ranged
+
 from ..guidance.config import GuidanceConfig
 from .camera_refine import CameraRefineConfig
 
@@ -33,12 +35,12 @@ class DensifyConfig:
     """2DGS densification (recipe §3.4, scaled to the iteration count)."""
     start: int = 500
     stop: int = 15000
-    interval: int = 100
+    interval: int = ranged(100, lo=1)
     grad_threshold: float = 2e-4       # on the mean screen-space gradient, in NDC units (3DGS)
-    percent_dense: float = 0.01        # clone below / split above this fraction of the scene extent
-    min_opacity: float = 0.05
-    opacity_reset_interval: int = 3000
-    max_surfels: int = 300000
+    percent_dense: float = ranged(0.01, hi=1.0)  # clone below / split above this fraction of the scene extent
+    min_opacity: float = ranged(0.05, hi=1.0, hi_open=True)
+    opacity_reset_interval: int = 3000  # 0: never
+    max_surfels: int = ranged(300000, lo=1)
 
 
 @dataclass
@@ -55,29 +57,29 @@ class LossConfig:
 class StageConfig:
     """The fields every stage shares: schedule, surfel initialisation, renderer, optimiser, losses, evaluation,
     guidance. Each stage's config adds only its own knobs."""
-    preset: str = "default"
-    iterations: int = 3000
-    surfels: int = 30000
-    init_sigma: float = 0.7            # initial σ in units of the mean spacing sqrt(area / surfels)
-    init_opacity: float = 0.5
-    views_per_step: int = 1
-    resolution_scale: float = 1.0      # train on images downscaled by this factor (1 = dataset resolution)
-    K: int = 32
-    proxy_margin: float = 0.1          # training renders reuse (1 + margin)-sized proxies (lgs_mi.render.proxies)
+    preset: str = ranged("default", choices=("quick", "default", "paper"))
+    iterations: int = ranged(3000, lo=1)
+    surfels: int = ranged(30000, lo=1)
+    init_sigma: float = ranged(0.7, lo=0.0, lo_open=True)  # initial σ in units of the mean spacing sqrt(area / surfels)
+    init_opacity: float = ranged(0.5, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
+    views_per_step: int = ranged(1, lo=1)
+    resolution_scale: float = ranged(1.0, lo=0.0, hi=1.0, lo_open=True)  # train on images downscaled by this factor (1 = dataset resolution)
+    K: int = ranged(32, lo=1, hi=1024)
+    proxy_margin: float = ranged(0.1, hi=1.0)  # training renders reuse (1 + margin)-sized proxies (lgs_mi.render.proxies)
     proxy_max_age: int = 20            # ... for at most this many iterations before a rebuild
-    background: str = "random"         # 'white', 'black' or 'random' (per step)
-    sh_degree: int = 0
+    background: str = ranged("random", choices=("white", "black", "random"))  # 'white', 'black' or 'random' (per step)
+    sh_degree: int = ranged(0, hi=3)
     lr: LearningRates = field(default_factory=LearningRates)
     densify: DensifyConfig = field(default_factory=DensifyConfig)
     loss: LossConfig = field(default_factory=LossConfig)
-    eval_every: int = 1000
-    eval_views: int = 8
-    checkpoint_every: int = 500
-    grid_resolution: int = 96
+    eval_every: int = ranged(1000, lo=1)
+    eval_views: int = ranged(8, lo=1)
+    checkpoint_every: int = ranged(500, lo=1)
+    grid_resolution: int = ranged(96, lo=8, hi=1024)
     seed: int = 0
     # training views only from cameras within ±train_azimuth degrees of the subject's front (180 = all); held-out
     # views outside that range are scored apart as 'uncovered' (what guidance must inpaint)
-    train_azimuth: float = 180.0
+    train_azimuth: float = ranged(180.0, lo=0.0, hi=180.0, lo_open=True)
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     camera_refine: CameraRefineConfig = field(default_factory=CameraRefineConfig)
 
@@ -92,7 +94,7 @@ class Stage2Config(StageConfig):
     """Stage 2, the inner layer (recipe §1.9): new inner surfels on the canonical body, the coarse garment frozen,
     a frozen dummy body guiding the occluded depth."""
     segmentation: float = 1.0          # L1 of the layer label image against the body / garment / background masks
-    init_colour: str = "grey"          # 'grey' (the recipe starts from random colours), or 'nearest': the colour of
+    init_colour: str = ranged("grey", choices=("grey", "nearest"))  # 'grey' (the recipe starts from random colours), or 'nearest': the colour of
                                        # the nearest stage-1 surfel the training views saw as body / inner garment
                                        # (under a t-shirt that is the trousers' navy at the waist: hidden-region
                                        # PSNR 10.6 against 14.4 dB for grey after 300 iterations, docs/decomposition.md)
@@ -113,7 +115,7 @@ class Stage3Config(StageConfig):
     """Stage 3, the outer layer (recipe §1.10): outer surfels re-sampled on the coarse garment mesh, the inner
     layer frozen, frozen dummy garment surfels, the scale constraint and distance pruning to the garment mesh."""
     segmentation: float = 1.0
-    init_colour: str = "nearest"       # as stage 2's, from the coarse garment surfels seen as garment (the garment is
+    init_colour: str = ranged("nearest", choices=("grey", "nearest"))  # as stage 2's, from the coarse garment surfels seen as garment (the garment is
                                        # seen, so its nearest colour is its own)
     warm_start: bool = False           # the stage-1 coarse garment surfels join the new ones, trainable
     dummy: bool = True                 # dummy-garment guidance
@@ -124,8 +126,8 @@ class Stage3Config(StageConfig):
     scale_clip: float = 0.01           # the paper's scaling constraint (m); 0 = none
     prune_distance: float = 0.02       # prune outer surfels farther than this from the garment mesh (m) ...
     prune_distance_late: float = 0.03  # ... and this after ``prune_late_from`` of the iterations
-    prune_late_from: float = 0.6
-    prune_every: int = 1200            # distance pruning every this many iterations, after ``prune_from``
+    prune_late_from: float = ranged(0.6, hi=1.0)
+    prune_every: int = ranged(1200, lo=1)  # distance pruning every this many iterations, after ``prune_from``
     prune_from: int = 2000
 
 
@@ -180,41 +182,6 @@ STAGE3_PRESETS = {
 }
 
 
-def _merge(obj, updates: dict, where: str):
-    names = {f.name: f for f in dataclasses.fields(obj)}
-    for k, v in updates.items():
-        if k not in names:
-            raise ValueError(f"config {where}{k}: unknown key; known: {sorted(names)}")
-        cur = getattr(obj, k)
-        if dataclasses.is_dataclass(cur):
-            if not isinstance(v, dict):
-                raise ValueError(f"config {where}{k}: expected a mapping")
-            _merge(cur, v, f"{where}{k}.")
-        elif isinstance(cur, tuple):
-            try:
-                items = v.split(",") if isinstance(v, str) else list(v)
-                setattr(obj, k, tuple(type(cur[0])(x) if cur else float(x) for x in items))
-            except (TypeError, ValueError):
-                raise ValueError(f"config {where}{k}: cannot read {v!r} as a tuple like {cur}") from None
-        elif isinstance(cur, float) and isinstance(v, str) and v.lower() in ("none", "off"):
-            setattr(obj, k, 0.0)   # a float knob set to 'none' switches its constraint off (e.g. scale_clip)
-        else:
-            try:
-                setattr(obj, k, type(cur)(v) if not isinstance(cur, bool) else _bool(v))
-            except (TypeError, ValueError):
-                raise ValueError(f"config {where}{k}: cannot read {v!r} as {type(cur).__name__}") from None
-
-
-def _bool(v):
-    if isinstance(v, bool):
-        return v
-    if str(v).lower() in ("1", "true", "yes"):
-        return True
-    if str(v).lower() in ("0", "false", "no"):
-        return False
-    raise ValueError(v)
-
-
 STAGES = {"stage1": (Stage1Config, PRESETS), "stage2": (Stage2Config, STAGE2_PRESETS),
           "stage3": (Stage3Config, STAGE3_PRESETS)}
 
@@ -241,19 +208,34 @@ def stage_config(stage: str, preset: str = "default", yaml_path=None, overrides=
     if preset not in presets:
         raise ValueError(f"unknown preset {preset!r}; known: {sorted(presets)}")
     cfg = cls(preset=preset)
-    _merge(cfg, presets[preset], "")
+    merge(cfg, presets[preset], f"preset {preset!r}")
     if yaml_path:
-        import yaml
-        data = yaml.safe_load(Path(yaml_path).read_text()) or {}
-        _merge(cfg, data, "")
+        merge(cfg, read_yaml(yaml_path, "a mapping of stage settings"), str(yaml_path))
     for ov in overrides:
-        _merge(cfg, _override_dict(ov), "")
-    if cfg.background not in ("white", "black", "random"):
-        raise ValueError("config background: must be 'white', 'black' or 'random'")
-    if isinstance(cfg, (Stage2Config, Stage3Config)) and cfg.init_colour not in ("nearest", "grey"):
-        raise ValueError(f"config {stage}.init_colour: {cfg.init_colour!r} is not 'nearest' or 'grey'")
-    cfg.guidance.validate()
+        merge(cfg, _override_dict(ov), f"--set {ov}", text=True)
+    check(cfg, stage)
+    try:
+        cfg.guidance.validate()
+    except ValueError as e:
+        raise ValueError(f"{stage}: {e}") from None
     return cfg
+
+
+def read_yaml(path, what: str):
+    """The mapping in a YAML settings file; a missing file, bad YAML or a non-mapping is named."""
+    import yaml
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not valid YAML ({e})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected {what}, got {type(data).__name__}")
+    return data
 
 
 def stage1_config(preset: str = "default", yaml_path=None, overrides=()) -> Stage1Config:
