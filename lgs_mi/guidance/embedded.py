@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 
+from ..schema import check, merge, ranged
 from .sds import Prior
 
 WEIGHTS = Path(__file__).parent / "weights" / "embedded_prior.safetensors"
@@ -36,17 +37,16 @@ WORD = {w: i for i, w in enumerate(VOCAB)}
 
 @dataclass
 class EmbeddedPriorConfig:
-    resolution: int = 64
-    channels: tuple = (32, 64, 128)
-    text_dim: int = 64
-    max_tokens: int = 20
-    attention_head_dim: int = 8
-    timesteps: int = 1000
-    prediction: str = "epsilon"        # "epsilon" or "v" (what the network outputs)
+    resolution: int = ranged(64, lo=8, hi=1024)
+    channels: tuple = ranged((32, 64, 128), lo=4, length=None)
+    text_dim: int = ranged(64, lo=1)
+    max_tokens: int = ranged(20, lo=1)
+    attention_head_dim: int = ranged(8, lo=1)
+    timesteps: int = ranged(1000, lo=1)
+    prediction: str = ranged("epsilon", choices=("epsilon", "v"))   # what the network outputs
 
     def __post_init__(self):
-        if self.prediction not in ("epsilon", "v"):
-            raise ValueError(f"prediction {self.prediction!r}: use 'epsilon' or 'v'")
+        check(self, "prior config")
 
 
 def tokenize(texts: list, max_tokens: int = 20) -> tuple:
@@ -127,25 +127,47 @@ def save_prior(net, cfg: EmbeddedPriorConfig, path, record: dict) -> Path:
 
 
 def load_prior_net(path=None):
-    """(net fp32 eval, config, training record) from a weights file (default: the package's own)."""
-    from safetensors import safe_open
-    from safetensors.torch import load_file
+    """(net fp32 eval, config, training record) from a weights file (default: the package's own), validated
+    before use: a safetensors header, a config of known keys and types, every tensor the network has with its
+    shape (a file for another architecture is named), and finite values."""
+    from safetensors import SafetensorError, safe_open
     path = Path(path) if path else WEIGHTS
     if not path.is_file():
         raise FileNotFoundError(
             f"{path}: no embedded prior weights. Train them with `lgs-mi prior render-data -o DATA` and "
             f"`lgs-mi prior train DATA -o {path}` (about 2 hours on 2 cores), or use guidance.prior=sd with "
             f"local Stable Diffusion weights")
-    with safe_open(str(path), "pt") as f:
-        meta = f.metadata() or {}
-    d = json.loads(meta.get("config", "{}"))
-    if "channels" in d:
-        d["channels"] = tuple(d["channels"])
-    cfg = EmbeddedPriorConfig(**d)
+    try:
+        with safe_open(str(path), "pt") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise ValueError(f"{path}: not a readable safetensors file (empty, truncated or another format: {e})") \
+            from None
+    try:
+        d = json.loads(meta.get("config", "{}"))
+        record = json.loads(meta.get("record", "{}"))
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: the metadata 'config' / 'record' is not valid JSON ({e})") from None
+    cfg = check(merge(EmbeddedPriorConfig(), d, f"{path} (metadata config)"), f"{path} (metadata config)")
     net = build_net(cfg)
-    net.load_state_dict({k: v.float() for k, v in load_file(str(path)).items()})
+    want = net.state_dict()
+    missing, extra = sorted(set(want) - set(tensors)), sorted(set(tensors) - set(want))
+    wrong = [k for k in want if k in tensors and tuple(tensors[k].shape) != tuple(want[k].shape)]
+    if missing or extra or wrong:
+        raise ValueError(f"{path}: weights of another architecture than its config {asdict(cfg)}: "
+                         + "; ".join(x for x in (
+                             f"{len(missing)} tensors missing (e.g. {missing[0]})" if missing else "",
+                             f"{len(extra)} unknown (e.g. {extra[0]})" if extra else "",
+                             f"{len(wrong)} of another shape (e.g. {wrong[0]}: {tuple(tensors[wrong[0]].shape)}, "
+                             f"expected {tuple(want[wrong[0]].shape)})" if wrong else "") if x))
+    import torch
+    bad = [k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise ValueError(f"{path}: {len(bad)} weight tensors hold NaN/inf (e.g. {bad[0]}): the file is damaged")
+    net.load_state_dict({k: v.float() for k, v in tensors.items()})
     net.eval().requires_grad_(False)
-    return net, cfg, json.loads(meta.get("record", "{}"))
+    return net, cfg, record
 
 
 class EmbeddedPrior(Prior):

@@ -53,6 +53,24 @@ def resolve_paths(sd_path: str = "", controlnet_path: str = "", taesd_path: str 
     return sd, cn, (ta or None)
 
 
+def _load(cls, folder: Path, path: Path, **kw):
+    """``cls.from_pretrained(path, **kw)`` with the failure named (a truncated, empty or foreign weights file, an
+    unknown config key, another architecture) and, for a model, its weights checked finite."""
+    try:
+        obj = cls.from_pretrained(path, **kw)
+    except Exception as e:    # diffusers / transformers raise OSError, ValueError, RuntimeError, safetensors errors
+        raise ValueError(f"{folder}: cannot load the {cls.__name__} ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0] if str(e) else ''}); a truncated or foreign weights file, or "
+                         f"weights of another architecture") from None
+    import torch
+    if isinstance(obj, torch.nn.Module):
+        bad = [n for n, p in obj.named_parameters() if not bool(torch.isfinite(p).all())]
+        if bad:
+            raise ValueError(f"{folder}: the {cls.__name__} weights hold NaN/inf ({len(bad)} tensors, e.g. "
+                             f"{bad[0]}): the file is damaged")
+    return obj
+
+
 class StableDiffusionPrior(Prior):
     name = "stable-diffusion-1.5+controlnet-openpose"
 
@@ -75,18 +93,18 @@ class StableDiffusionPrior(Prior):
         tlog.disable_progress_bar()
         kw = dict(local_files_only=True)
         dk = dict(kw, torch_dtype=self.dtype)
-        self.tokenizer = CLIPTokenizer.from_pretrained(sd, subfolder="tokenizer", **kw)
-        self.text_encoder = CLIPTextModel.from_pretrained(sd, subfolder="text_encoder", **kw).to(self.device).eval()
-        self.unet = UNet2DConditionModel.from_pretrained(sd, subfolder="unet", **dk).to(self.device).eval()
-        self.controlnet = ControlNetModel.from_pretrained(cn, **dk).to(self.device).eval()
+        self.tokenizer = _load(CLIPTokenizer, sd / "tokenizer", subfolder="tokenizer", path=sd, **kw)
+        self.text_encoder = _load(CLIPTextModel, sd / "text_encoder", subfolder="text_encoder", path=sd, **kw)
+        self.unet = _load(UNet2DConditionModel, sd / "unet", subfolder="unet", path=sd, **dk)
+        self.controlnet = _load(ControlNetModel, cn, path=cn, **dk)
         if ta is not None:
-            self.vae, self.taesd = AutoencoderTiny.from_pretrained(ta, **dk).to(self.device).eval(), True
+            self.vae, self.taesd = _load(AutoencoderTiny, ta, path=ta, **dk), True
         else:
-            self.vae = AutoencoderKL.from_pretrained(sd, subfolder="vae", **dk).to(self.device).eval()
+            self.vae = _load(AutoencoderKL, sd / "vae", subfolder="vae", path=sd, **dk)
             self.taesd = False
         for m in (self.text_encoder, self.unet, self.controlnet, self.vae):
-            m.requires_grad_(False)
-        sched = DDPMScheduler.from_pretrained(sd, subfolder="scheduler", **kw)
+            m.to(self.device).eval().requires_grad_(False)
+        sched = _load(DDPMScheduler, sd / "scheduler", subfolder="scheduler", path=sd, **kw)
         self.alphas_cumprod = sched.alphas_cumprod.to(torch.float32)
         self.resolution = int(resolution)
         self.controlnet_input = controlnet_input

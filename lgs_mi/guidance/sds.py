@@ -87,8 +87,9 @@ class SDS:
             x_t = a.sqrt() * x0 + (1 - a).sqrt() * noise
             eu, ec = self.prior.eps(x_t, t, self._cond(prompts), control, x0=x0)
             e_hat = eu + self.scale * (ec - eu)
-            g = self.weight(t).view(-1, 1, 1, 1).to(x0.dtype) * (e_hat - noise)
-            return torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
+            # not cleaned of NaN/inf: a prior that predicts them must stop the run (the trainer's NaN stop names the
+            # term), not silently guide with zeros
+            return self.weight(t).view(-1, 1, 1, 1).to(x0.dtype) * (e_hat - noise)
 
     def loss(self, images, prompts: list, control=None):
         """images (B,3,H,W) in [0,1] (any size: resized to the prior's input, bilinear with antialiasing)."""
@@ -103,4 +104,7 @@ class SDS:
         g = self.grad(x0.detach(), t, noise, prompts, control)
         loss = (g * x0).sum()
         step = SDSStep(t=t.numpy(), w=self.weight(t).numpy(), grad_norm=float(torch.linalg.vector_norm(g)))
+        if step.grad_norm == 0.0:
+            raise ValueError(f"guidance: the {self.prior.describe()} gave an SDS gradient of exactly zero (ε̂ = ε at "
+                             f"t = {t.tolist()}): its weights cannot guide; check them or set guidance.prior=none")
         return loss, step

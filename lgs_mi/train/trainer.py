@@ -125,7 +125,9 @@ class Trainer:
             lv = sum(v for k, v in values.items() if k not in self.stage.surrogate_terms)
             if not all(np.isfinite(v) for v in values.values()):
                 bad = [k for k, v in values.items() if not np.isfinite(v)]
-                raise NaNError(f"non-finite loss at iteration {self.it} (terms {bad or list(terms)}); "
+                why = (" — the diffusion prior's noise prediction was not finite: check its weights"
+                       if "sds" in bad else "")
+                raise NaNError(f"non-finite loss at iteration {self.it} (terms {bad or list(terms)}{why}); "
                                + self._last_good())
             with TIMER.phase("backward"):
                 dr.backward(loss)
