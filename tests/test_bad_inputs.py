@@ -144,3 +144,183 @@ def test_a_broken_dataset_is_named_by_check_and_refused_by_train(case, tiny_data
     rc, msg = _run(["train", "stage1", "--data", d, "-o", tmp_path / "run", "--preset", "quick"], capsys, d)
     assert rc == 2 and str(d) in msg, msg
     assert not (tmp_path / "run" / "checkpoint.npz").exists()
+
+
+# ---- scene specs: `lgs-mi dataset SPEC -o OUT` ---------------------------------------------------------------
+SPEC = ("name: bad\nseed: 1\nsubject: {phenotype: male, pose: canonical}\n"
+        "garments:\n  - kind: tshirt\n    texture: {pattern: solid, color: \"#ff0000\"}\n"
+        "render: {resolution: 32, azimuths: 2, elevations_deg: [0]}\n")
+SPEC_CASES = {
+    "azimuths_a_string": (SPEC.replace("azimuths: 2", "azimuths: \"4\""), r"render.azimuths: '4' is a string"),
+    "elevations_a_number": (SPEC.replace("elevations_deg: [0]", "elevations_deg: 20"), r"render.elevations_deg: 20"),
+    "seed_not_a_number": (SPEC.replace("seed: 1", "seed: abc"), r"seed: 'abc' is a string, not an integer"),
+    "texture_a_word": (SPEC.replace("texture: {pattern: solid, color: \"#ff0000\"}", "texture: red"),
+                       r"garments\[0\].texture: expected a mapping"),
+    "garments_names_only": (SPEC.split("garments:")[0] + "garments: [tshirt]\n", r"garments\[0\]: expected a mapping"),
+    "misspelt_subject_key": (SPEC.replace("phenotype: male", "phenotpye: male"), r"subject: unknown keys \['phenotpye'\]"),
+    "misspelt_garment_key": (SPEC.replace("  - kind: tshirt\n", "  - kind: tshirt\n    loosenes: 0.01\n"),
+                             r"garments\[0\].loosenes: unknown key"),
+    "colour_a_name": (SPEC.replace("\"#ff0000\"", "red"), r"texture.color: 'red' is not an sRGB hex colour"),
+    "resolution_too_small": (SPEC.replace("resolution: 32", "resolution: 4"), r"render.resolution: 4 is out of range"),
+    "fov_out_of_range": (SPEC.replace("azimuths: 2", "azimuths: 2, fov_y_deg: 300"), r"render.fov_y_deg: 300"),
+    "unknown_pose": (SPEC.replace("pose: canonical", "pose: moonwalk"), r"subject.pose: unknown pose 'moonwalk'"),
+    "skin_tone_out_of_range": (SPEC.replace("pose: canonical}", "pose: canonical, skin_tone: 3}"),
+                               r"subject.skin_tone: 3 is out of range"),
+    "not_yaml": ("name: [unclosed\n", r"not valid YAML"),
+    "a_list": ("- name: x\n", r"expected a mapping"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(SPEC_CASES))
+def test_a_broken_scene_spec_is_named_before_work(case, tmp_path, capsys):
+    text, want = SPEC_CASES[case]
+    spec = tmp_path / "in" / "scene.yaml"
+    spec.parent.mkdir()
+    spec.write_text(text)
+    rc, msg = _run(["dataset", spec, "-o", tmp_path / "out"], capsys, spec.parent)
+    assert rc == 2 and str(spec) in msg and __import__("re").search(want, msg), msg
+    assert not (tmp_path / "out").exists()
+
+
+# ---- configs: --set, --config ---------------------------------------------------------------------------
+SET_CASES = {
+    "checkpoint_every=0": r"--set checkpoint_every=0: checkpoint_every: 0 is out of range; allowed: an integer >= 1",
+    "eval_every=0": r"eval_every: 0 is out of range",
+    "surfels=0": r"surfels: 0 is out of range",
+    "iterations=abc": r"cannot read 'abc' as an integer",
+    "background=blue": r"background: 'blue' is not allowed; allowed: one of 'white', 'black', 'random'",
+    "iterationz=3": r"iterationz: unknown key",
+    "guidance.t_range=0.9,0.1": r"guidance.t_range: \[0.9, 0.1\] must be increasing",
+    "lr.sh=-1": r"lr.sh: -1.0 is out of range",
+    "K=nan": r"cannot read 'nan' as an integer",
+}
+
+
+@pytest.mark.parametrize("ov", sorted(SET_CASES))
+def test_a_bad_setting_is_named_before_training(ov, tiny_dataset, tmp_path, capsys):
+    rc, msg = _run(["train", "stage1", "--data", tiny_dataset, "-o", tmp_path / "run", "--preset", "quick",
+                    "--set", ov], capsys, tiny_dataset)
+    assert rc == 2 and __import__("re").search(SET_CASES[ov], msg), msg
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("text,want", [
+    ("iterations: \"10\"\n", r"iterations: '10' is a string, not an integer"),
+    ("loss: 3\n", r"loss: expected a mapping"),
+    ("lr: {sh: [1]}\n", r"lr.sh: \[1\] is a list, not a number"),
+    ("[1, 2]\n", r"expected a mapping of stage settings"),
+    ("iterations: [\n", r"not valid YAML"),
+])
+def test_a_bad_config_file_is_named(text, want, tiny_dataset, tmp_path, capsys):
+    cfg = tmp_path / "in" / "cfg.yaml"
+    cfg.parent.mkdir()
+    cfg.write_text(text)
+    rc, msg = _run(["train", "stage1", "--data", tiny_dataset, "-o", tmp_path / "run", "--config", cfg], capsys,
+                   cfg.parent)
+    assert rc == 2 and str(cfg) in msg and __import__("re").search(want, msg), msg
+
+
+def test_bad_decomposition_and_demo_settings(tiny_dataset, tmp_path, capsys):
+    for ov, want in (("stage2.K=0", r"stage2|K: 0 is out of range"), ("mesh_resolution=abc", r"mesh_resolution"),
+                     ("stage4.K=3", r"expected stage1.KEY=V")):
+        rc, msg = _run(["decompose", tiny_dataset, "-o", tmp_path / "run", "--set", ov], capsys, tiny_dataset)
+        assert rc == 2 and __import__("re").search(want, msg), msg
+    demo = tmp_path / "in" / "demo.yaml"
+    demo.parent.mkdir()
+    for text, want in (("dataset_scene: nosuch\n", r"dataset_scene: no scene 'nosuch'"),
+                       ("surfels: many\n", r"surfels: 'many' is a string"),
+                       ("decompose_set: [stage2.K=0]\n", r"K: 0 is out of range"),
+                       ("repose: [moonwalk]\n", r"moonwalk")):
+        demo.write_text(text)
+        rc, msg = _run(["demo", "-o", tmp_path / "demo", "--config", demo], capsys, demo.parent)
+        assert rc == 2 and __import__("re").search(want, msg), msg
+
+
+# ---- weights ------------------------------------------------------------------------------------------------
+def _weights_cases(tmp):
+    from safetensors.torch import load_file, save_file
+    import torch
+    from lgs_mi.guidance.embedded import WEIGHTS
+    from safetensors import safe_open
+    with safe_open(str(WEIGHTS), "pt") as f:
+        meta = f.metadata()
+    good = load_file(str(WEIGHTS))
+    out = {}
+    (tmp / "empty.safetensors").write_bytes(b"")
+    out["empty"] = (tmp / "empty.safetensors", r"not a readable safetensors file")
+    (tmp / "truncated.safetensors").write_bytes(WEIGHTS.read_bytes()[:100000])
+    out["truncated"] = (tmp / "truncated.safetensors", r"not a readable safetensors file")
+    (tmp / "random.safetensors").write_bytes(np.random.default_rng(0).bytes(5000))
+    out["random"] = (tmp / "random.safetensors", r"not a readable safetensors file")
+    save_file({"encoder.weight": torch.zeros(4, 4)}, str(tmp / "other.safetensors"), metadata=meta)
+    out["another_architecture"] = (tmp / "other.safetensors", r"another architecture .* tensors missing")
+    cfg = json.loads(meta["config"])
+    save_file(good, str(tmp / "key.safetensors"), metadata={**meta, "config": json.dumps({**cfg, "widht": 3})})
+    out["unknown_config_key"] = (tmp / "key.safetensors", r"metadata config\): widht: unknown key")
+    nan = dict(good)
+    k = sorted(nan)[3]
+    nan[k] = nan[k].clone()
+    nan[k].view(-1)[0] = float("nan")
+    save_file(nan, str(tmp / "nan.safetensors"), metadata=meta)
+    out["nan"] = (tmp / "nan.safetensors", r"weight tensors hold NaN/inf")
+    return out
+
+
+def test_broken_prior_weights_are_named_on_load(tmp_path, capsys):
+    tmp = tmp_path / "w"
+    tmp.mkdir()
+    for name, (path, want) in _weights_cases(tmp).items():
+        rc, msg = _run(["prior", "sample", "--prompt", "a man", "--weights", path, "-o", tmp_path / "g.png",
+                        "--steps", "2", "--views", "1", "--per-view", "1"], capsys, tmp)
+        assert rc == 2 and str(path) in msg and __import__("re").search(want, msg), (name, msg)
+        assert not (tmp_path / "g.png").exists()
+
+
+# ---- other files the CLI reads --------------------------------------------------------------------------------
+def test_broken_files_are_named(tiny_dataset, tmp_path, capsys):
+    d = tmp_path / "in"
+    d.mkdir()
+    (d / "bad.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nend_header\n1\n")
+    (d / "junk.ply").write_bytes(b"\x00\x01 not a ply")
+    (d / "pose.yaml").write_text("arms: [1, 2\n")
+    (d / "pose2.yaml").write_text("{not_a_bone: [0, 0, 10]}\n")
+    (d / "cams.json").write_text("{\"frames\": 3}")
+    (d / "model").mkdir()
+    cases = [
+        (["view", d / "bad.ply", "-o", tmp_path / "v.png"], r"bad.ply: not a readable PLY file"),
+        (["view", d / "junk.ply", "-o", tmp_path / "v.png"], r"junk.ply: not a readable PLY file"),
+        (["view", d / "missing.ply", "-o", tmp_path / "v.png"], r"missing.ply: no such surfel PLY file"),
+        (["repose", tmp_path / "norun", "--pose", d / "pose.yaml", "-o", tmp_path / "r"], r"pose.yaml: not valid"),
+        (["repose", tmp_path / "norun", "--pose", d / "pose2.yaml", "-o", tmp_path / "r"], r"pose2.yaml: .*not_a_bone"),
+        (["repose", tmp_path / "norun", "--pose", "moonwalk", "-o", tmp_path / "r"], r"moonwalk"),
+        (["colmap", "import", d / "model", "-o", tmp_path / "t.json"], r"model: not a COLMAP model"),
+        (["render", d / "junk.ply", "-o", tmp_path / "r"], r"junk.ply"),
+        (["export", tmp_path / "norun", "--format", "mesh", "-o", tmp_path / "m.obj"], r"norun"),
+    ]
+    for argv, want in cases:
+        rc, msg = _run(argv, capsys, d)
+        assert rc == 2 and __import__("re").search(want, msg), (argv, msg)
+
+
+def test_a_damaged_checkpoint_is_named_on_resume(tiny_dataset, tmp_path, capsys):
+    run = tmp_path / "run"
+    sets = ["iterations=2", "surfels=500", "eval_every=2", "checkpoint_every=1", "eval_views=1", "grid_resolution=16"]
+    assert main(["train", "stage1", "--data", str(tiny_dataset), "-o", str(run), "--preset", "quick",
+                 "--set", *sets]) == 0
+    capsys.readouterr()
+    ck = run / "checkpoint.npz"
+    for damage in (lambda b: b[: len(b) // 2], lambda b: b"", lambda b: b"PK\x03\x04" + b[4:100]):
+        ck.write_bytes(damage(ck.read_bytes()) if ck.stat().st_size else b"")
+        rc, msg = _run(["train", "stage1", "--data", tiny_dataset, "-o", run, "--preset", "quick", "--set", *sets,
+                        "--resume"], capsys, tiny_dataset)
+        assert rc == 2 and "checkpoint.npz is damaged" in msg, msg
+
+
+def test_a_real_subprocess_exits_non_zero_without_a_traceback(tmp_path):
+    import subprocess
+    import sys
+    spec = tmp_path / "s.yaml"
+    spec.write_text(SPEC.replace("seed: 1", "seed: abc"))
+    r = subprocess.run([sys.executable, "-m", "lgs_mi.cli", "dataset", str(spec), "-o", str(tmp_path / "o")],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "seed: 'abc'" in r.stderr, r.stderr

@@ -308,3 +308,39 @@ def test_shipped_prior_beats_trivial_predictors_on_fresh_renders(tmp_path):
     c = conditioning_losses(net, cfg, x0, sk, caps)
     assert c["right"] < COND_MARGIN * min(c["other_skeleton"], c["none"]), c
     assert c["right"] < c["other_caption"], c
+
+
+class _FixedPrior:
+    """A stand-in prior whose noise prediction is NaN, or exactly the noise that was added (ᾱ = 0: x_t is the
+    noise itself)."""
+    name = "fixed"
+    resolution = 8
+
+    def __init__(self, mode):
+        self.mode = mode
+        self.alphas_cumprod = torch.zeros(1000) if mode == "exact" else torch.linspace(0.999, 0.01, 1000)
+
+    def encode(self, images):
+        return 2 * images - 1
+
+    def text(self, prompts, negative):
+        return None
+
+    def describe(self):
+        return f"test prior ({self.mode})"
+
+    def eps(self, x_t, t, text, control, x0=None):
+        a = self.alphas_cumprod[t].view(-1, 1, 1, 1)
+        e = (x_t - a.sqrt() * x0) / (1 - a).sqrt()          # the very noise that was added
+        if self.mode == "nan":
+            e = e * float("nan")
+        return e, e
+
+
+def test_a_prior_that_cannot_guide_stops_instead_of_guiding_with_zeros():
+    from lgs_mi.guidance.sds import SDS
+    img = torch.rand(1, 3, 8, 8, generator=torch.Generator().manual_seed(0))
+    with pytest.raises(ValueError, match="SDS gradient of exactly zero"):
+        SDS(_FixedPrior("exact"), seed=1).loss(img, ["a man"])
+    loss, step = SDS(_FixedPrior("nan"), seed=1).loss(img, ["a man"])
+    assert not torch.isfinite(loss).all()          # not cleaned to 0: the trainer's NaN stop sees it

@@ -9,8 +9,10 @@ respect to the images is the SDS gradient carried back through ``encode``:
     x_t = √ᾱ_t x₀ + √(1 − ᾱ_t) ε,   ε̂ = ε_u + s (ε_c − ε_u),   g = w(t) (ε̂ − ε)   (no gradient through ε̂),
     loss = Σ g · x₀   so   ∂loss/∂x₀ = g,   ∂loss/∂image = (∂x₀/∂image)ᵀ g.
 
-As in the recipe: t ~ U{⌈t_lo·T⌉, ⌊t_hi·T⌋} per image, w(t) = √ᾱ_t (1 − ᾱ_t), NaN gradients set to 0, a generator
-with a fixed seed for t and ε.
+As in the recipe: t ~ U{⌈t_lo·T⌉, ⌊t_hi·T⌋} per image, w(t) = √ᾱ_t (1 − ᾱ_t), a generator with a fixed seed
+for t and ε. Unlike the recipe, NaN/inf gradients are not set to 0: a prior that predicts them stops the run (the
+trainer's NaN stop names the ``sds`` term), and an SDS gradient of exactly zero stops it too — both mean weights
+that cannot guide, and a run that went on would report guidance it never had.
 """
 from __future__ import annotations
 
