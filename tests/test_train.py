@@ -345,5 +345,47 @@ def test_train_azimuth_keeps_front_views_and_scores_the_rest_apart(tiny_dataset,
     assert ev["mean_covered"]["views"] == n_cov and ev["mean_uncovered"]["views"] == len(ev["views"]) - n_cov
     unc = [r["psnr_masked"] for r in ev["views"] if not r["covered"]]
     assert abs(ev["mean_uncovered"]["psnr_masked"] - np.mean(unc)) < 1e-9
-    with pytest.raises(ValueError, match="no training camera"):
+    with pytest.raises(ValueError, match="train_azimuth: -1.0 is out of range; allowed: a number > 0 and <= 180"):
         Stage1(tiny_dataset, _cfg(train_azimuth=-1.0))
+
+
+def test_a_sigkilled_run_resumes_to_the_same_bits(tiny_dataset, tmp_path):
+    """The real thing, at the default thread count: ``lgs-mi train`` SIGKILLed after a checkpoint, resumed with
+    ``--resume``, gives the uninterrupted run's metrics.json (wall-clock seconds aside), history.json (proxy build
+    times aside), config.json and surfels, to the bit."""
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    sets = ["iterations=24", "surfels=1500", "checkpoint_every=6", "eval_every=12", "eval_views=2",
+            "grid_resolution=24", "densify.start=4", "densify.interval=4", "densify.stop=16"]
+    env = {k: v for k, v in os.environ.items() if k != "LGS_MI_THREADS"}
+
+    def cmd(run, *extra):
+        return [sys.executable, "-m", "lgs_mi.cli", "train", "stage1", "--data", str(tiny_dataset), "-o", str(run),
+                "--preset", "quick", "--set", *sets, *extra]
+    root = Path(__file__).resolve().parents[1]
+    assert subprocess.run(cmd(tmp_path / "a"), env=env, cwd=root, capture_output=True).returncode == 0
+    p = subprocess.Popen(cmd(tmp_path / "b"), env=env, cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.time()
+    while not (tmp_path / "b" / "checkpoint.npz").is_file() and p.poll() is None and time.time() - t0 < 300:
+        time.sleep(0.02)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    assert p.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    assert not (tmp_path / "b" / "metrics.json").is_file()
+    r = subprocess.run(cmd(tmp_path / "b", "--resume"), env=env, cwd=root, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+
+    def clean(x):
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items() if "seconds" not in k and not k.endswith("_ms")}
+        if isinstance(x, list):
+            return [clean(v) for v in x]
+        return x
+    for name in ("metrics.json", "history.json", "config.json"):
+        a, b = (clean(json.loads((tmp_path / r / name).read_text())) for r in "ab")
+        assert a == b, name
+    assert (tmp_path / "a" / "surfels_canonical.ply").read_bytes() == (tmp_path / "b" / "surfels_canonical.ply").read_bytes()

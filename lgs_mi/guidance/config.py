@@ -47,7 +47,7 @@ class GuidanceConfig:
                                           # or 'none'
     weight: float = 1e-5                  # w_sds: dL/dx0 = weight · w(t) · (ε̂ − ε)
     batch: int = ranged(1, lo=1)
-    start: int = 300                      # SDS active for start < it < stop (recipe: 300 < it < 30000)
+    start: int = ranged(300, lo=-1)       # SDS active for start < it < stop (recipe: 300 < it < 30000; -1: from 0)
     stop: int = 1 << 30
     every: int = ranged(1, lo=1)  # one SDS step every ``every`` iterations (CPU budgets)
     guidance_scale: float = 12.0

@@ -58,7 +58,8 @@ def decompose_config(preset: str = "default", overrides=()) -> DecomposeConfig:
         else:
             raise ValueError(f"override {ov!r}: expected stage1.KEY=V, stage2.KEY=V, stage3.KEY=V, "
                              f"mesh_resolution=N or garment_threshold=M")
-    cfg = DecomposeConfig(preset=preset, **{s: stage_config(s, preset, overrides=per[s]) for s in STAGES})
+    cfg = DecomposeConfig(preset=preset, **{s: stage_config(s, preset, overrides=per[s], named=f"{s}.")
+                                            for s in STAGES})
     cfg.mesh_resolution = MESH_RESOLUTION.get(preset, 256)
     for k, v in top.items():
         merge(cfg, {k: v}, f"--set {k}={v}", text=True)

@@ -200,8 +200,9 @@ def _override_dict(ov: str) -> dict:
     return d
 
 
-def stage_config(stage: str, preset: str = "default", yaml_path=None, overrides=()):
-    """``stage``'s config: its preset, then a YAML file, then ``a.b=value`` overrides."""
+def stage_config(stage: str, preset: str = "default", yaml_path=None, overrides=(), named: str = ""):
+    """``stage``'s config: its preset, then a YAML file, then ``a.b=value`` overrides (``named``: the prefix the
+    user wrote them with, e.g. ``stage2.``, for the error messages)."""
     if stage not in STAGES:
         raise ValueError(f"unknown stage {stage!r}; known: {sorted(STAGES)}")
     cls, presets = STAGES[stage]
@@ -212,7 +213,7 @@ def stage_config(stage: str, preset: str = "default", yaml_path=None, overrides=
     if yaml_path:
         merge(cfg, read_yaml(yaml_path, "a mapping of stage settings"), str(yaml_path))
     for ov in overrides:
-        merge(cfg, _override_dict(ov), f"--set {ov}", text=True)
+        merge(cfg, _override_dict(ov), f"--set {named}{ov}", text=True)
     check(cfg, stage)
     try:
         cfg.guidance.validate()
