@@ -225,6 +225,16 @@ def test_prior_training_resumes_and_weights_round_trip(tmp_path, prediction):
     np.testing.assert_allclose(c["loss"], a["loss"], rtol=1e-5)
     with pytest.raises(ValueError, match="--resume"):
         train_prior(data, c_path, cfg, progress=False)
+    # a checkpoint from elsewhere cannot run code: a pickle that would is refused unread
+    import pickle
+
+    class Payload:
+        def __reduce__(self):
+            return (Path.write_text, (tmp_path / "pwned", "x"))
+    c_path.with_suffix(".ckpt").write_bytes(pickle.dumps({"net": Payload()}))
+    with pytest.raises(ValueError, match="damaged or not an lgs-mi prior checkpoint"):
+        train_prior(data, c_path, cfg, resume=True, progress=False)
+    assert not (tmp_path / "pwned").exists()
     net, mcfg, rec = load_prior_net(tmp_path / "a.safetensors")
     assert mcfg == cfg.model and rec["steps"] == 6 and rec["held_out_images"] == 4
     assert set(rec["eval"][-1]) >= {"model", "zero", "mean_image", "x0_high_t"}

@@ -95,7 +95,11 @@ def train_prior(data_dir, out, cfg: PriorTrainConfig, resume: bool = False, prog
     if resume:
         if not ckpt.is_file():
             raise ValueError(f"{ckpt}: no checkpoint to resume from")
-        s = torch.load(ckpt, weights_only=False)
+        try:     # tensors and plain data only: a checkpoint from elsewhere cannot run code
+            s = torch.load(ckpt, weights_only=True)
+        except Exception as e:
+            raise ValueError(f"{ckpt}: damaged or not an lgs-mi prior checkpoint ({type(e).__name__}: "
+                             f"{str(e).splitlines()[0] if str(e) else ''})") from None
         same = lambda d: {k: v for k, v in d.items() if k != "steps"}     # resuming may extend the run
         if same(s["config"]) != same(asdict(cfg)) or s["data"] != meta["settings"]:
             raise ValueError(f"{ckpt}: made with other settings or data; use a new output path")
