@@ -317,7 +317,7 @@ def _cmd_colmap(args) -> int:
     rep = r.summary()
     rep["rig_problems"] = C.check_rig(r.cameras)
     if args.gt:
-        gt = C.transforms_cameras(json.loads(Path(args.gt).read_text()))
+        gt = C.transforms_cameras(C.read_transforms(args.gt))
         e = C.camera_errors(r.cameras, gt)
         rep["gt_errors"] = {k: v for k, v in e.items() if k != "per_image"}
         rep["gt_per_image"] = e["per_image"]

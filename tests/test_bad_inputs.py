@@ -324,3 +324,36 @@ def test_a_real_subprocess_exits_non_zero_without_a_traceback(tmp_path):
     r = subprocess.run([sys.executable, "-m", "lgs_mi.cli", "dataset", str(spec), "-o", str(tmp_path / "o")],
                        capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "seed: 'abc'" in r.stderr, r.stderr
+
+
+def test_broken_photos_and_cameras_are_named_before_work(tiny_dataset, tmp_path, capsys):
+    """``lgs-mi preprocess``: a truncated photo or mask, a mask of another size, a cameras file that is not a
+    transforms.json — named before COLMAP or the body fit start, and no output (nor OUT.partial) is left."""
+    tf = _tf(tiny_dataset)
+    src = tmp_path / "in"
+    for sub in ("images", "masks"):
+        (src / sub).mkdir(parents=True)
+    for f in tf["frames"][:6]:
+        name = Path(f["file_path"]).name
+        Image.open(tiny_dataset / f["file_path"]).convert("RGB").save(src / "images" / name)
+        shutil.copy(tiny_dataset / f["mask_path"], src / "masks" / name)
+    first = sorted((src / "images").iterdir())[0]
+    (src / "cams.json").write_text("{\"frames\": 3}")
+    (src / "cams2.json").write_text("{\"w\": 48, \"h\": 48, \"frames\": [{\"file_path\": \"a.png\"}]}")
+    out = tmp_path / "ds"
+    base = ["preprocess", src / "images", "--masks", src / "masks", "-o", out]
+    for argv, want in ((base + ["--cameras", src / "cams.json"], r"cams.json: needs 'frames'"),
+                       (base + ["--cameras", src / "cams2.json"], r"cams2.json: frames\[0\]: .*transform_matrix"),
+                       (base + ["--cameras", src / "none.json"], r"none.json: file not found")):
+        rc, msg = _run(argv, capsys, src)
+        assert rc == 2 and __import__("re").search(want, msg), msg
+    data = first.read_bytes()
+    first.write_bytes(data[: len(data) // 3])
+    rc, msg = _run(base + ["--camera-distance", "2.5"], capsys, src)
+    assert rc == 2 and first.name in msg and "cannot be decoded" in msg, msg
+    first.write_bytes(data)
+    mask = src / "masks" / first.name
+    Image.fromarray(np.zeros((20, 20), np.uint8)).save(mask)
+    rc, msg = _run(base + ["--camera-distance", "2.5"], capsys, src)
+    assert rc == 2 and "but mask (20, 20)" in msg, msg
+    assert not out.exists() and not out.with_name("ds.partial").exists()

@@ -14,6 +14,7 @@ centres at +0.5 too, so principal points carry over unchanged.
 """
 from __future__ import annotations
 
+import json
 import shutil
 import tempfile
 import time
@@ -338,6 +339,29 @@ def cameras_to_transforms(cameras: dict, image_prefix: str = "images/") -> dict:
             "convention": "transform_matrix is OpenGL camera-to-world (x right, y up, z back); pixel centres at +0.5"}
 
 
+def read_transforms(path) -> dict:
+    """A ``transforms.json`` read and checked (JSON, ``w``/``h`` or per-frame sizes, frames with ``file_path`` and a
+    camera); errors name the file and the frame."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: file not found (a transforms.json of cameras)")
+    try:
+        tf = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(tf, dict) or not isinstance(tf.get("frames"), list) or not tf["frames"]:
+        raise ValueError(f"{path}: needs 'frames', a non-empty list of cameras (NeRF transforms.json)")
+    for split in ("frames", "test_frames"):
+        for i, f in enumerate(tf.get(split) or []):
+            if not isinstance(f, dict) or "file_path" not in f:
+                raise ValueError(f"{path}: {split}[{i}]: needs 'file_path'")
+            try:
+                Camera.from_nerf(f, {"w": tf.get("w"), "h": tf.get("h")}, name=str(f["file_path"]))
+            except (ValueError, TypeError) as e:
+                raise ValueError(f"{path}: {split}[{i}]: {e}") from None
+    return tf
+
+
 def transforms_cameras(tf: dict, split: str = "frames") -> dict:
     """transforms.json dict → {image file name: Camera}."""
     return {Path(f["file_path"]).name: Camera.from_nerf(f, {"w": tf["w"], "h": tf["h"]},
@@ -345,8 +369,7 @@ def transforms_cameras(tf: dict, split: str = "frames") -> dict:
 
 
 def export_transforms_to_colmap(transforms_path, out_dir, binary: bool = True) -> Path:
-    import json
-    tf = json.loads(Path(transforms_path).read_text())
+    tf = read_transforms(transforms_path)
     cams = transforms_cameras(tf)
     if tf.get("test_frames"):
         cams.update(transforms_cameras(tf, "test_frames"))
@@ -354,7 +377,6 @@ def export_transforms_to_colmap(transforms_path, out_dir, binary: bool = True) -
 
 
 def import_colmap_to_transforms(model_dir, out_path, image_prefix: str = "images/") -> dict:
-    import json
     tf = cameras_to_transforms(read_colmap_model(model_dir), image_prefix)
     Path(out_path).write_text(json.dumps(tf, indent=1))
     return tf

@@ -51,6 +51,13 @@ def check_inputs(images: Path, masks: Path | None) -> list:
         if not m.is_file():
             bad.append(f"{n}: no mask {m.name}")
             continue
+        try:
+            with Image.open(images / n) as im, Image.open(m) as mk:
+                im.load()
+                mk.load()
+        except Exception as e:   # PIL raises several kinds for truncated or foreign files
+            bad.append(f"{n} / {m.name}: cannot be decoded ({type(e).__name__}: {e})")
+            continue
         with Image.open(images / n) as im, Image.open(m) as mk:
             if im.size != mk.size:
                 bad.append(f"{n}: image {im.size} but mask {mk.size}")
@@ -99,6 +106,8 @@ def preprocess(images, out, masks=None, cameras_json=None, camera_distance: floa
         raise ValueError("preprocess: COLMAP cannot know metric scale; give --camera-distance (metres from the "
                          "cameras to the subject) or the cameras (--cameras transforms.json)")
     from ..outputs import check_target, commit, staging
+    from .colmap import read_transforms
+    tf = read_transforms(cameras_json) if cameras_json else None     # checked before anything is written
     check_target(out, "capture", force)
     tmp = staging(out, "capture")
     (tmp / "images").mkdir(parents=True)
@@ -106,7 +115,6 @@ def preprocess(images, out, masks=None, cameras_json=None, camera_distance: floa
     rep: dict = {"images": len(names), "seconds": {}}
     t0 = time.perf_counter()
     if cameras_json:
-        tf = json.loads(Path(cameras_json).read_text())
         cams = transforms_cameras(tf)
         if tf.get("test_frames"):
             cams.update(transforms_cameras(tf, "test_frames"))
