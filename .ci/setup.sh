@@ -14,11 +14,14 @@ have_llvm() {
   done
   return 1
 }
-if ! have_llvm; then
-  echo "[setup] installing libllvm19 (Dr.Jit's llvm backend needs LLVM >= 17)"
+NEED=""
+have_llvm || NEED="libllvm19"                      # Dr.Jit's llvm backend needs LLVM >= 17
+command -v chromium >/dev/null || NEED="$NEED chromium"   # the browser tests (report, viewer): Debian's own build
+if [ -n "$NEED" ]; then
+  echo "[setup] installing from Debian:${NEED}"
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
   $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq libllvm19 >/dev/null
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq $NEED >/dev/null
 fi
 
 if [ ! -x .venv/bin/python ]; then

@@ -5,6 +5,7 @@
   lgs-mi validate mitsuba [--scan DIR] [--surfels N] [--res N] [-o DIR] [--json FILE]
   lgs-mi validate guidance [--scene S] [--iterations N] [--weights W] [--clip DIR] [-o DIR]
   lgs-mi export RUN --format 3dgs|2dgs|mesh [--layer inner|outer|composite] [--pose canonical|posed] -o FILE
+  lgs-mi view RUN [--port P] [--host H] [--poses OUT]       (interactive, in the browser)
   lgs-mi view SURFELS.ply [MORE.ply ...] -o OUT.png [--size W H] [--eye X Y Z] [--target X Y Z] [--fov DEG]
   lgs-mi dataset SCENE.yaml -o DIR [--res N] [--shading lit|albedo] [--force]   |   lgs-mi dataset --check DIR
   lgs-mi scan SCENE.yaml -o DIR        lgs-mi render SCAN -o DIR [--res N] [--up z|y]
@@ -79,9 +80,14 @@ def _parser() -> argparse.ArgumentParser:
     ex.add_argument("--pose", default="canonical", choices=["canonical", "posed"])
     ex.add_argument("-o", "--out", required=True, help="output file")
 
-    r = sub.add_parser("view", help="render surfel PLY files (2DGS layout) to PNGs")
-    r.add_argument("ply", nargs="+", help="surfel PLY file(s); several render together as layers")
-    r.add_argument("-o", "--out", required=True, help="output PNG (depth, normal, labels written beside it)")
+    r = sub.add_parser("view", help="a run's layers in an interactive browser viewer; or, with -o, render surfel "
+                                    "PLY files (2DGS layout) to PNGs")
+    r.add_argument("ply", nargs="+", help="a run folder (the viewer), or surfel PLY file(s) with -o (several "
+                                          "render together as layers)")
+    r.add_argument("-o", "--out", help="output PNG (depth, normal, labels written beside it)")
+    r.add_argument("--port", type=int, default=8080, help="viewer: the port to serve on (default 8080)")
+    r.add_argument("--host", default="127.0.0.1", help="viewer: the address to serve on (0.0.0.0: every interface)")
+    r.add_argument("--poses", help="viewer: a 'lgs-mi repose' / 'tryon' output whose poses join the pose list")
     r.add_argument("--size", nargs=2, type=int, default=[512, 512], metavar=("W", "H"))
     r.add_argument("--eye", nargs=3, type=float, help="camera position (default: in front of the cloud, -Y)")
     r.add_argument("--target", nargs=3, type=float, help="look-at point (default: the cloud's centre)")
@@ -360,6 +366,8 @@ def _cmd_demo(args) -> int:
           f"fit PSNR {s['fit']['psnr'][0]:.1f} -> {s['fit']['psnr'][-1]:.1f} dB; "
           f"validation {'PASS' if s['validation']['pass'] else 'FAIL'}"
           + (f"; dataset {ds['scene']} {'OK' if ds['check_ok'] else 'FAILED'}" if ds else "") + ")")
+    if (Path(args.out) / "decompose" / "layers").is_dir():
+        print(f"orbit the layers in the browser: lgs-mi view {Path(args.out) / 'decompose'}")
     return 0 if s["pass"] else 1
 
 
@@ -415,6 +423,20 @@ def _cmd_export(args) -> int:
 def _cmd_view(args) -> int:
     import numpy as np
 
+    if args.out is None:
+        if len(args.ply) != 1 or not Path(args.ply[0]).is_dir():
+            raise ValueError("view: give one run folder (the interactive viewer), or surfel PLY files and -o OUT.png")
+        import time
+
+        from .viewer import open_viewer
+        v = open_viewer(args.ply[0], args.poses, args.host, args.port)
+        print(f"lgs-mi viewer of {args.ply[0]}: open {v.url} in a browser (Ctrl-C stops it)", flush=True)
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            v.stop()
+        return 0
     from .render import Camera, RenderOptions, render
     from .report import output_images
     from .surfels import SurfelCloud

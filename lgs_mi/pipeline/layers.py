@@ -154,6 +154,7 @@ def _fmt(d: dict, k: str, unit: str = "", scale: float = 1.0, nd: int = 2) -> st
 def _report(run: Path, data: Path, m: dict, layers: dict) -> None:
     from ..report import HtmlReport
     rep = HtmlReport(f"lgs-mi decompose: {data.name}")
+    rep.p(f"Orbit the layers in the browser (inner, outer, poses, the GT scan, the cameras): lgs-mi view {run}")
     c, s1, L, cz = m["composite"], m["stage1_composite"], m["layers"], m["stage1_coarse_inner"]
     s2c, s2o = m["stage2_only"]["composite"], m["stage2_only"]["outer"]
     rep.p(f"Held-out views: {m['views']} (layer renders on {m['layer_views']}). Inner layer {m['surfels']['inner']} "

@@ -94,6 +94,7 @@ def run_stage(stage, cfg, run_dir, data_dir, resume: bool = False, progress: boo
               f"(masked {m['psnr_masked']:.2f} dB), SSIM {m['ssim']:.4f} (masked {m['ssim_masked']:.4f})")
         rep.p(f"Guidance (SDS prior): {stage.guidance}" + ("" if stage.guidance != "none" else
                                                            " — no diffusion prior guided this run"))
+        rep.p(f"Orbit it in the browser: lgs-mi view {run}")
         if saturated > 0.1:
             rep.p(f"WARNING: {100 * saturated:.0f} % of the rays that hit the subject filled the K-buffer "
                   f"(K = {cfg.K}) while still transmissive over the last tenth of training; raise K.")

@@ -1,0 +1,149 @@
+"""The browser viewer (``lgs-mi view RUN``) and the run report, in a real headless browser: Debian's chromium,
+driven by playwright (no browser download), WebGL through chromium's software rasteriser (SwiftShader; these
+machines have no GPU)."""
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox"]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tiny_dataset, tmp_path_factory):
+    from lgs_mi.cli import main
+    run = tmp_path_factory.mktemp("viewer") / "run"
+    assert main(["train", "stage1", "--data", str(tiny_dataset), "-o", str(run), "--preset", "quick", "--set",
+                 "iterations=60", "surfels=2500", "eval_every=60", "checkpoint_every=60", "eval_views=2",
+                 "grid_resolution=24"]) == 0
+    return run
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+    assert Path(CHROMIUM).is_file(), "Debian's chromium is missing: run bash .ci/setup.sh"
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield b
+        b.close()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_splats_are_the_surfels_as_flat_gaussians():
+    from lgs_mi.geometry import quat_matrix
+    from lgs_mi.viewer import FLAT, SH_C0, splats
+    rng = np.random.default_rng(0)
+    n = 50
+    d = {"means": rng.normal(size=(n, 3)), "quats": rng.normal(size=(n, 4)), "log_scales": rng.normal(-4, 0.5, (n, 2)),
+         "opacity_logits": rng.normal(size=n), "sh": rng.normal(size=(n, 1, 3))}
+    g = splats(d)
+    R = quat_matrix(d["quats"])
+    s = np.exp(d["log_scales"])
+    for i in range(n):
+        w, v = np.linalg.eigh(g.covariances[i].astype(np.float64))
+        # the flattest axis is the surfel normal with σ = 1 % of the smaller scale; the others its two scales
+        assert abs(abs(v[:, 0] @ R[i][:, 2]) - 1) < 1e-3
+        np.testing.assert_allclose(np.sqrt(w), np.sort([FLAT * s[i].min(), *s[i]]), rtol=1e-2)   # float32
+    np.testing.assert_allclose(g.rgbs, np.clip(SH_C0 * d["sh"][:, 0] + 0.5, 0, 1), rtol=1e-6)
+    np.testing.assert_allclose(g.opacities[:, 0], 1 / (1 + np.exp(-d["opacity_logits"])), rtol=1e-6)
+
+
+def test_the_viewer_shows_the_run_as_the_renderer_does(tiny_run, browser):
+    """``lgs-mi view RUN`` in chromium: the client connects, its picture from a training camera has the subject's
+    silhouette of the Dr.Jit render from that camera (IoU ≥ 0.9), and the layer checkbox changes the picture."""
+    from lgs_mi.geometry import rotmat_to_quat
+    from lgs_mi.render import Camera, RenderOptions, render
+    from lgs_mi.surfels import SurfelCloud
+    from lgs_mi.viewer import open_viewer
+    v = open_viewer(tiny_run, port=_free_port())
+    try:
+        v.pose.value = "captured"
+        v.refresh()
+        page = browser.new_page(viewport={"width": 480, "height": 480})
+        errors = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(v.url)
+        t0 = time.time()
+        while not v.server.get_clients() and time.time() - t0 < 60:
+            time.sleep(0.2)
+        assert v.server.get_clients(), "the browser never connected to the viewer"
+        client = next(iter(v.server.get_clients().values()))
+        fov = 40.0
+        client.camera.fov = float(np.radians(fov))
+        time.sleep(2.0)
+        H = 240
+        W = int(round(H * client.camera.aspect))      # the client renders at its own aspect
+        eye = np.array([0.9, -2.6, 0.6])
+        cam = Camera.look_at(eye, [0, 0, 0.0], width=W, height=H, fov_y_deg=fov)
+        kw = dict(wxyz=tuple(rotmat_to_quat(cam.c2w[:3, :3]).reshape(4)), position=tuple(cam.center),
+                  transport_format="png")
+        shown = client.get_render(H, W, **kw)
+        ref = render([SurfelCloud.load_ply(tiny_run / "surfels_posed.ply")], cam,
+                     RenderOptions(K=64, background=(1, 1, 1)))
+        a = ref.numpy("alpha")[..., 0] > 0.5
+        sil = shown[..., 3] > 127
+        iou = (a & sil).sum() / (a | sil).sum()
+        print(f"viewer silhouette IoU against the Dr.Jit render: {iou:.3f} ({W}x{H})")
+        assert a.sum() > 500 and iou >= 0.9, iou
+        box = next(iter(v.layer_boxes.values()))
+        box.value = False
+        time.sleep(1.5)
+        hidden = client.get_render(H, W, **kw)
+        assert (hidden[..., 3] > 127).sum() < 0.01 * sil.sum()        # the layer is gone
+        box.value = True
+        time.sleep(1.5)
+        again = client.get_render(H, W, **kw)
+        assert ((again[..., 3] > 127) == sil).mean() > 0.99
+        assert not errors, errors
+        page.close()
+    finally:
+        v.stop()
+
+
+def test_the_run_report_opens_with_every_image_and_no_console_error(tiny_run, browser):
+    page = browser.new_page()
+    problems = []
+    page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: problems.append(str(e)))
+    page.goto((tiny_run / "report.html").resolve().as_uri())
+    page.wait_for_load_state("load")
+    imgs = page.eval_on_selector_all("img", "els => els.map(e => [e.getAttribute('src'), e.naturalWidth])")
+    assert len(imgs) >= 3
+    missing = [s for s, w in imgs if not w]
+    assert not missing and not problems, (missing, problems)
+    assert f"lgs-mi view {tiny_run}" in page.content()
+    page.close()
+
+
+def test_the_view_command_serves_until_stopped(tiny_run, tmp_path):
+    """The real command: ``lgs-mi view RUN --port P`` prints the address and serves the viewer's page."""
+    import subprocess
+    import sys
+    import urllib.request
+    port = _free_port()
+    p = subprocess.Popen([sys.executable, "-m", "lgs_mi.cli", "view", str(tiny_run), "--port", str(port)],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    try:
+        lines = []
+        reader = threading.Thread(target=lambda: lines.extend(iter(p.stdout.readline, "")), daemon=True)
+        reader.start()
+        t0 = time.time()
+        while not any(f":{port}" in ln for ln in lines) and time.time() - t0 < 120 and p.poll() is None:
+            time.sleep(0.2)
+        assert any(f"http://127.0.0.1:{port}" in ln for ln in lines), lines
+        page = urllib.request.urlopen(f"http://127.0.0.1:{port}", timeout=30).read().decode()
+        assert "<title>Viser</title>" in page
+    finally:
+        p.terminate()
+        p.wait(timeout=30)
