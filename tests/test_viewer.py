@@ -147,3 +147,30 @@ def test_the_view_command_serves_until_stopped(tiny_run, tmp_path):
     finally:
         p.terminate()
         p.wait(timeout=30)
+
+
+def test_a_3dgs_export_read_back_by_plyfile_is_what_the_viewer_draws(tiny_run, tmp_path):
+    """The 3DGS export, read back with plyfile and decoded by the 3DGS rules alone (exp scales, sigmoid opacity,
+    normalised w x y z quaternion, RGB = SH_C0 · f_dc + 0.5), gives the Gaussians the viewer draws."""
+    from plyfile import PlyData
+
+    from lgs_mi.export import export_run
+    from lgs_mi.ply import read_surfel_ply
+    from lgs_mi.viewer import splats
+    out = export_run(tiny_run, "3dgs", tmp_path / "s.ply", pose="posed")
+    v = PlyData.read(str(out))["vertex"].data
+    q = np.stack([v[f"rot_{i}"] for i in range(4)], 1).astype(np.float64)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    R = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], 1),
+                  np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], 1),
+                  np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], 1)], 1)
+    S = np.exp(np.stack([v[f"scale_{i}"] for i in range(3)], 1).astype(np.float64))
+    cov = np.einsum("nij,nj,nkj->nik", R, S ** 2, R)
+    g = splats(read_surfel_ply(tiny_run / "surfels_posed.ply"))
+    np.testing.assert_allclose(np.stack([v["x"], v["y"], v["z"]], 1), g.centers, rtol=1e-6, atol=1e-7)
+    scale = np.abs(cov).max(axis=(1, 2), keepdims=True)
+    np.testing.assert_allclose(cov / scale, g.covariances / scale, atol=1e-4)
+    np.testing.assert_allclose(1 / (1 + np.exp(-v["opacity"])), g.opacities[:, 0], rtol=1e-5)
+    np.testing.assert_allclose(np.clip(0.28209479177387814 * np.stack([v[f"f_dc_{i}"] for i in range(3)], 1) + 0.5,
+                                       0, 1), g.rgbs, atol=1e-6)
