@@ -58,7 +58,7 @@ def test_stage1_run_writes_its_outputs(tiny_dataset, tmp_path):
     m = run_stage1(tiny_dataset, tmp_path / "run", _cfg(iterations=20, checkpoint_every=10, eval_every=10),
                    progress=False)
     assert len(m["evals"]) == 2 and m["iterations"] == 20
-    for f in ("checkpoint.npz", "metrics.json", "loss.png", "report.html", "surfels_canonical.ply",
+    for f in ("checkpoint.npz", "metrics.json", "loss.png", "views.png", "report.html", "surfels_canonical.ply",
               "surfels_posed.ply", "config.json"):
         assert (tmp_path / "run" / f).is_file(), f
     with pytest.raises(ValueError, match="holds a run already"):

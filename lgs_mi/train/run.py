@@ -102,12 +102,35 @@ def run_stage(stage, cfg, run_dir, data_dir, resume: bool = False, progress: boo
                 print(f"warning: {100 * saturated:.0f} % of hit rays saturated K = {cfg.K}; raise K", file=sys.stderr)
         rep.images([run / "loss.png"], run, ["loss and held-out PSNR"], width=480)
         stage.report(rep, final, run, metrics)
+        plot_views(run / "views.png", final["views"])
+        rep.images([run / "views.png"], run, ["held-out masked PSNR per view (uncovered: outside train_azimuth)"],
+                   width=560)
         rep.table(["view", "PSNR", "SSIM", "PSNR masked", "SSIM masked"],
                   [[r["view"], r["psnr"], r["ssim"], r["psnr_masked"], r["ssim_masked"]] for r in final["views"]])
         shots = sorted((run / "eval").glob("*.png"))
         rep.images(shots, run, [p.stem + ": GT | render | 4×|error|" for p in shots], width=420)
         rep.write(run / "report.html")
     return metrics
+
+
+def plot_views(path, rows):
+    """A bar per held-out view of its masked PSNR; views outside the training azimuths (what guidance inpaints)
+    in another colour."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(max(4.0, 0.22 * len(rows) + 1.5), 2.8), dpi=100)
+    cov = [r.get("covered", True) for r in rows]
+    ax.bar(range(len(rows)), [r["psnr_masked"] for r in rows], color=["tab:blue" if c else "tab:orange" for c in cov])
+    ax.set_xticks(range(len(rows)), [r["view"] for r in rows], rotation=90, fontsize=6)
+    ax.set_ylabel("masked PSNR (dB)")
+    if not all(cov):
+        from matplotlib.patches import Patch
+        ax.legend(handles=[Patch(color="tab:blue", label="covered"), Patch(color="tab:orange", label="uncovered")],
+                  fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
 
 
 def plot_history(path, history, evals):
