@@ -17,6 +17,21 @@ from dataclasses import dataclass, field
 _MISSING = dataclasses.MISSING
 
 
+def yaml_load(text: str):
+    """``yaml.safe_load`` that also reads ``1e-5`` and ``2E3`` as numbers (YAML 1.1, which PyYAML follows, wants a
+    dot in the mantissa: it reads them as strings, which the strict types would then refuse)."""
+    import re
+
+    import yaml
+
+    class _Loader(yaml.SafeLoader):
+        pass
+    _Loader.add_implicit_resolver(
+        "tag:yaml.org,2002:float",
+        re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"), list("-+0123456789."))
+    return yaml.load(text, Loader=_Loader)
+
+
 @dataclass(frozen=True)
 class Rule:
     """The allowed values of one setting: a closed or open numeric interval, or a set of choices."""
@@ -108,7 +123,7 @@ def coerce(value, tp, rule: Rule | None, where: str, text: bool = False, default
         return value
     if kind in ("int", "float"):
         if kind == "float" and text and isinstance(value, str) and value.lower() in ("none", "off"):
-            return 0.0      # a float knob set to 'none' switches its constraint off (e.g. scale_clip)
+            value = 0.0     # a float knob set to 'none' switches its constraint off (e.g. scale_clip), if 0 is allowed
         return _number(value, kind, rule, where, text)
     if kind == "bool":
         if text and isinstance(value, str) and value.lower() in ("1", "true", "yes", "on"):

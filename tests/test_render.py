@@ -220,15 +220,19 @@ def test_backward_pass_is_the_same_bits_at_several_threads():
 
 
 def test_fixed_point_sum_is_order_free_and_exact_to_float32():
+    """Per surfel, to float32 precision relative to that surfel's own gradients (magnitudes spread over 12 decades
+    between surfels, as small and large gradients are); in any order the same bits; NaN kept."""
     from lgs_mi.render.gather import fixed_point_sum
     rng = np.random.default_rng(0)
-    n, m = 50, 20000
+    n, m = 50, 200000
     ids = rng.integers(0, n, m).astype(np.uint32)
-    vals = (rng.normal(size=m) * np.exp(rng.normal(0, 3, m))).astype(np.float32)
+    mag = 10.0 ** rng.uniform(-12, 0, n)
+    vals = (rng.normal(size=m) * mag[ids]).astype(np.float32)
     valid = rng.random(m) < 0.9
     ref = np.bincount(ids[valid], weights=vals[valid].astype(np.float64), minlength=n)
+    size = np.bincount(ids[valid], weights=np.abs(vals[valid]).astype(np.float64), minlength=n)
     got = np.asarray(fixed_point_sum([mi.Float(vals)], mi.UInt32(ids), mi.Bool(valid), n)[0].numpy())
-    np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-6 * np.abs(vals).max())
+    assert (np.abs(got - ref) <= 1e-6 * size).all(), np.max(np.abs(got - ref) / size)
     perm = rng.permutation(m)
     again = fixed_point_sum([mi.Float(vals[perm])], mi.UInt32(ids[perm]), mi.Bool(valid[perm]), n)[0]
     np.testing.assert_array_equal(np.asarray(again.numpy()), got)    # any order: the same bits

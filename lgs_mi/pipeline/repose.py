@@ -44,8 +44,10 @@ def parse_pose(text: str):
         if not p.is_file():
             raise ValueError(f"--pose {text}: file not found")
         import yaml
+
+        from ..schema import yaml_load
         try:
-            pose = yaml.safe_load(p.read_text())
+            pose = yaml_load(p.read_text())
         except yaml.YAMLError as e:
             raise ValueError(f"{p}: not valid JSON / YAML ({e})") from None
         frames = pose if isinstance(pose, list) else [pose]

@@ -4,20 +4,18 @@ The backward pass of a plain ``dr.gather`` is a float ``scatter_add``: every (ra
 its surfel's, and with several Dr.Jit threads the order of those additions follows the thread schedule, so two
 runs of one seed differ in the last bits from the first step (1e-7, grown to 1e-3 over a training run).
 
-``exact_slot_frame`` gathers the same values, and its adjoint sums in fixed point instead: per gradient component,
-every slot's value is scaled by one power of two 2^e (e chosen from the largest |value| and the number of slots,
-so that no partial sum can pass 2^62), rounded to a 64-bit integer and added with integer atomics, which are exact
-and so independent of the order; the sum is scaled back by 2^-e. The result differs from the exact sum by at most
-(slots × max|value|) · 2^-62 per surfel, well below float32's own rounding of the value, and it is the same on
-every run, at any thread count, on either backend. A surfel that gets a NaN/inf gradient gets NaN, so the
-trainer's NaN stop still sees it.
+``exact_slot_frame`` gathers the same values, and its adjoint sums in fixed point instead (:func:`fixed_point_sum`):
+per gradient component and surfel, every slot's value is scaled by a power of two chosen from that surfel's largest
+|value| and its number of slots (so that no partial sum can pass 2^62), rounded to a 64-bit integer and added with
+integer atomics, which are exact and so independent of the order; the sum is scaled back. The result is within
+float32's own rounding of the exact sum, relative to each surfel's own gradients, and it is the same on every run,
+at any thread count, on either backend. A surfel that gets a NaN/inf gradient gets NaN, so the trainer's NaN stop
+still sees it.
 
-Cost: one maximum per component (read back together), and 64-bit atomics in place of 32-bit ones
+Cost: a per-surfel maximum and count, and 64-bit atomics in place of 32-bit ones, all on the device
 (``docs/training.md`` gives the measured ratio; ``RenderOptions.deterministic=False`` keeps the float atomics).
 """
 from __future__ import annotations
-
-import math
 
 import drjit as dr
 import mitsuba as mi
@@ -37,38 +35,48 @@ def _rebuild(like, comps: list):
     return comps[0] if isinstance(like, mi.Float) else type(like)(*comps)
 
 
+def _pow2(e):
+    """2^e as an exact Float64 from its exponent bits (``e`` an Int64 array, -1022 ≤ e ≤ 1023)."""
+    return dr.reinterpret_array(mi.Float64, mi.UInt64(e + 1023) << 52)
+
+
 def fixed_point_sum(values: list, ids: mi.UInt32, valid: mi.Bool, n: int) -> list:
-    """Per component array in ``values`` (slot-length Floats), the per-surfel sums Σ_{slots of i} v, order-free."""
+    """Per component array in ``values`` (slot-length Floats), the per-surfel sums Σ_{slots of i} v, order-free.
+
+    Each surfel i gets its own scale 2^e_i from its own peak |v| and its own number of slots c_i: with
+    peak_i · c_i < 2^E_i (E_i from the float's exponent bits), e_i = 62 − E_i, so no partial sum can pass 2^62. Each
+    slot's value times its surfel's scale is rounded to the nearest 64-bit integer, the integers are added with
+    atomics (exact, so in any order the same), and the sum is scaled back: the error per surfel is at most
+    c_i / 2 · 2^-e_i < peak_i · c_i² · 2^-62, relative to that surfel's own gradients. Everything stays on the
+    device (no read-back): the peaks (a max) and the counts (an integer sum) are order-free too.
+    """
     dr.eval(*values)   # one kernel for every component (else each reduction below recomputes the backward)
-    k = len(values)
-    slots = max(dr.width(ids), 1)        # bounds the number of addends of any one sum
+    count = dr.zeros(mi.UInt32, n)
+    dr.scatter_reduce(dr.ReduceOp.Add, count, mi.UInt32(1), ids, valid)
     finite = [valid & dr.isfinite(v) for v in values]
-    # every component's peak |v| and whether it holds a NaN/inf, in one kernel and one read-back (max and a
-    # plain scatter of the same value are order-free)
-    peak_arr, bad_arr = dr.zeros(mi.Float, k), dr.zeros(mi.UInt32, k)
-    for c, (v, f) in enumerate(zip(values, finite)):
-        dr.scatter_reduce(dr.ReduceOp.Max, peak_arr, dr.abs(v), mi.UInt32(c), f)
-        dr.scatter(bad_arr, mi.UInt32(1), mi.UInt32(c), valid & ~f)
-    dr.eval(peak_arr, bad_arr)
-    peaks, broken = peak_arr.numpy().tolist(), bad_arr.numpy().tolist()
+    peaks = []
+    for v, f in zip(values, finite):
+        pk = dr.zeros(mi.Float, n)
+        dr.scatter_reduce(dr.ReduceOp.Max, pk, dr.abs(v), ids, f)
+        peaks.append(pk)
+    dr.eval(count, *peaks)
     out = []
-    for v, f, m, bad in zip(values, finite, peaks, broken):
-        if m == 0.0:
-            acc = dr.zeros(mi.Float, n)
-        else:
-            e = HEADROOM_BITS - math.ceil(math.log2(m * slots))
-            # the scales are opaque: as literals, each new e would compile a new kernel
-            q = mi.Int64(mi.Float64(v) * dr.opaque(mi.Float64, math.ldexp(1.0, e)))
-            iacc = dr.zeros(mi.Int64, n)
-            dr.scatter_reduce(dr.ReduceOp.Add, iacc, q, ids, f)
-            acc = mi.Float(mi.Float64(iacc) * dr.opaque(mi.Float64, math.ldexp(1.0, -e)))
-        if bad:
-            # NaN where a surfel got a NaN/inf gradient, so the trainer's NaN stop sees it (a float scatter-add
-            # was seen to drop a NaN addend on the llvm backend)
-            hit = dr.zeros(mi.Bool, n)
-            dr.scatter(hit, True, ids, valid & ~f)
-            acc = dr.select(hit, dr.nan, acc)
-        out.append(acc)
+    for v, f, pk in zip(values, finite, peaks):
+        bound = mi.Float64(pk) * mi.Float64(count)                    # > the largest partial sum of |v|
+        bits = dr.reinterpret_array(mi.UInt64, bound)
+        E = mi.Int64((bits >> 52) & 0x7FF) - 1022                      # bound < 2^E
+        e = dr.clip(HEADROOM_BITS - E, -1000, 1000)
+        e = dr.select(pk > 0, e, 0)
+        scale_s = dr.gather(mi.Float64, _pow2(e), ids, f)
+        q = mi.Int64(dr.round(mi.Float64(v) * scale_s))
+        iacc = dr.zeros(mi.Int64, n)
+        dr.scatter_reduce(dr.ReduceOp.Add, iacc, q, ids, f)
+        acc = mi.Float(mi.Float64(iacc) * _pow2(-e))
+        # NaN where a surfel got a NaN/inf gradient, so the trainer's NaN stop sees it (a float scatter-add was
+        # seen to drop a NaN addend on the llvm backend)
+        hit = dr.zeros(mi.Bool, n)
+        dr.scatter(hit, True, ids, valid & ~f)
+        out.append(dr.select(hit, dr.nan, acc))
     return out
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..schema import coerce, merge, ranged
+from ..schema import coerce, merge, ranged, yaml_load
 from .garments import LABEL_BODY, LABEL_INNER, LABEL_OUTER, KINDS, build_garment, fix_penetration
 from .mesh import TexturedMesh
 from .textures import PATTERNS, skin_colors
@@ -256,7 +256,7 @@ def load_spec(path) -> dict:
     if not path.is_file():
         raise ValueError(f"{path}: scene file not found")
     try:
-        spec = yaml.safe_load(path.read_text())
+        spec = yaml_load(path.read_text())
     except yaml.YAMLError as e:
         raise ValueError(f"{path}: not valid YAML ({e})") from None
     if isinstance(spec, dict):

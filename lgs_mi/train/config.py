@@ -10,7 +10,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..schema import check, merge, ranged
+from ..schema import check, merge, ranged, yaml_load
 
 from ..guidance.config import GuidanceConfig
 from .camera_refine import CameraRefineConfig
@@ -229,7 +229,7 @@ def read_yaml(path, what: str):
     if not path.is_file():
         raise ValueError(f"{path}: file not found")
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml_load(path.read_text())
     except (yaml.YAMLError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: not valid YAML ({e})") from None
     if data is None:
