@@ -496,12 +496,13 @@ def _cmd_dataset(args) -> int:
 def _cmd_scan(args) -> int:
     from .scan.layered import build_scan, load_spec
     spec = load_spec(args.scene)
-    from .outputs import check_target, mark
+    from .outputs import check_target, commit, staging
     out = Path(args.out)
     check_target(out, "scan", args.force)
     scan = build_scan(spec)
-    files = scan.export(out)
-    mark(out, "scan")
+    tmp = staging(out, "scan")
+    files = scan.export(tmp)
+    commit(tmp, out, "scan")
     print(f"wrote {out}: {', '.join(files.values())}; checks {scan.checks}")
     return 0
 

@@ -17,7 +17,8 @@ import math
 from pathlib import Path
 
 FORMATS = ("3dgs", "2dgs", "mesh")
-FLAT = math.log(0.01)   # scale_2 = min(scale_0, scale_1) + ln 0.01
+FLAT_FRACTION = 0.01                 # the third scale of a surfel drawn as a 3D Gaussian, × the smaller scale
+FLAT = math.log(FLAT_FRACTION)       # scale_2 = min(scale_0, scale_1) + ln 0.01
 
 
 def _surfel_source(src: Path, layer: str, pose: str) -> Path:

@@ -7,12 +7,14 @@ decides whether ``OUT`` may be written:
 
 - absent, or an empty folder: yes;
 - a folder lgs-mi wrote as the same kind: replaced when it holds the same thing (the same spec and rig) or with
-  ``--force``; otherwise refused, naming ``--force``;
+  ``--force``; otherwise refused, naming ``--force``. The marker lists the entries lgs-mi wrote, so a folder
+  into which the user put files of their own is refused too;
 - anything else — a file, a folder of another kind, a folder holding files lgs-mi did not write — is refused,
   ``--force`` or not, and nothing in it is touched.
 
 Folders written before the marker existed are recognised by their own files (``dataset.json`` of a dataset or a
-capture, ``decompose.json`` of a decomposition, a demo's ``summary.json`` beside its dataset). Run folders (``train``, ``decompose``) are never replaced: they refuse a second run and continue one
+capture, ``decompose.json`` of a decomposition, a demo's ``summary.json`` beside its dataset, ``gt_transforms.json``
+of photos, ``sfm.json`` of a ``colmap sfm`` folder, ``scan.json`` of a scan export). Run folders (``train``, ``decompose``) are never replaced: they refuse a second run and continue one
 with ``--resume``; :func:`require_folder` gives them the same clear error when ``-o`` names a file.
 """
 from __future__ import annotations
@@ -24,20 +26,29 @@ from pathlib import Path
 MARKER = ".lgs-mi.json"
 
 
-def mark(folder: Path, kind: str) -> None:
-    """Mark ``folder`` (created if needed) as written by lgs-mi as ``kind``."""
+def mark(folder: Path, kind: str, entries: list | None = None) -> None:
+    """Mark ``folder`` (created if needed) as written by lgs-mi as ``kind``; ``entries``: its top-level names."""
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / MARKER).write_text(json.dumps({"kind": kind, "written_by": "lgs-mi"}))
+    d = {"kind": kind, "written_by": "lgs-mi"}
+    if entries is not None:
+        d["entries"] = sorted(entries)
+    (folder / MARKER).write_text(json.dumps(d))
+
+
+def _marker(folder: Path) -> dict | None:
+    try:
+        d = json.loads((folder / MARKER).read_text())
+        return d if isinstance(d, dict) and isinstance(d.get("kind"), str) else None
+    except (OSError, ValueError):
+        return None
 
 
 def kind_of(folder: Path) -> str | None:
     """The kind lgs-mi wrote ``folder`` as, or None when lgs-mi did not write it."""
     m = folder / MARKER
     if m.is_file():
-        try:
-            return str(json.loads(m.read_text())["kind"])
-        except (ValueError, KeyError, TypeError):
-            return None
+        d = _marker(folder)
+        return d["kind"] if d else None
     meta = folder / "dataset.json"          # written before the marker existed
     if meta.is_file():
         try:
@@ -50,7 +61,21 @@ def kind_of(folder: Path) -> str | None:
         return "decomposition"
     if (folder / "summary.json").is_file() and (folder / "dataset" / "dataset.json").is_file():
         return "demo"
+    if (folder / "gt_transforms.json").is_file() and (folder / "images").is_dir() and (folder / "masks").is_dir():
+        return "photos"
+    if (folder / "sfm.json").is_file() and (folder / "sparse").is_dir():
+        return "sfm"
+    if (folder / "scan.json").is_file() and (folder / "scan.ply").is_file():
+        return "scan"
     return None
+
+
+def _foreign_entries(folder: Path) -> list:
+    """Top-level entries of an lgs-mi folder that lgs-mi did not put there (its marker lists what it wrote)."""
+    d = _marker(folder)
+    if not d or "entries" not in d:
+        return []
+    return sorted(set(p.name for p in folder.iterdir()) - set(d["entries"]) - {MARKER})
 
 
 def require_folder(out: Path, what: str = "-o") -> None:
@@ -67,6 +92,11 @@ def check_target(out: Path, kind: str, force: bool, same: bool = False) -> None:
         return
     have = kind_of(out)
     if have == kind:
+        extra = _foreign_entries(out)
+        if extra:
+            raise ValueError(f"{out}: an lgs-mi {kind}, but it also holds {len(extra)} entries lgs-mi did not write "
+                             f"(e.g. {extra[0]!r}); lgs-mi never deletes them: move them away or choose another "
+                             f"folder")
         if same or force:
             return
         raise ValueError(f"{out}: holds a different lgs-mi {kind}; use --force to replace it, or choose another "
@@ -92,12 +122,22 @@ def staging(out: Path, kind: str) -> Path:
 
 
 def commit(tmp: Path, out: Path, kind: str) -> None:
-    """Put the finished ``tmp`` in place of ``out`` (which :func:`check_target` allowed)."""
+    """Put the finished ``tmp`` in place of ``out`` (which :func:`check_target` allowed): the old ``out`` is renamed
+    aside first and removed only once the new one is in place, so an interruption never leaves no ``out``."""
+    mark(tmp, kind, [p.name for p in tmp.iterdir() if p.name != MARKER])
+    old = None
     if out.exists():
-        if any(out.iterdir()) and kind_of(out) != kind:    # changed since the check: never delete it
+        if any(out.iterdir()) and (kind_of(out) != kind or _foreign_entries(out)):   # changed since the check
             raise ValueError(f"{out}: changed while lgs-mi was writing; the result is in {tmp}")
-        shutil.rmtree(out)
+        old = out.with_name(out.name + ".old")
+        if old.exists():
+            if kind_of(old) != kind:
+                raise ValueError(f"{old}: exists and is not an lgs-mi {kind}; the result is in {tmp}")
+            shutil.rmtree(old)
+        out.rename(old)
     tmp.rename(out)
+    if old is not None:
+        shutil.rmtree(old)
 
 
 def remove_own(folder: Path, kind: str) -> None:

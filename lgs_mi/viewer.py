@@ -25,10 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .export import FLAT_FRACTION as FLAT
 from .geometry import quat_matrix, rotmat_to_quat
-
-SH_C0 = 0.28209479177387814
-FLAT = 0.01          # the third scale, as a fraction of the smaller in-plane scale (export --format 3dgs)
+from .render.surfel_math import SH_C0
 
 
 @dataclass

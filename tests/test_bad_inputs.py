@@ -341,8 +341,9 @@ def test_broken_photos_and_cameras_are_named_before_work(tiny_dataset, tmp_path,
     (src / "cams.json").write_text("{\"frames\": 3}")
     (src / "cams2.json").write_text("{\"w\": 48, \"h\": 48, \"frames\": [{\"file_path\": \"a.png\"}]}")
     out = tmp_path / "ds"
-    base = ["preprocess", src / "images", "--masks", src / "masks", "-o", out]
-    for argv, want in ((base + ["--cameras", src / "cams.json"], r"cams.json: needs 'frames'"),
+    base = ["preprocess", src / "images", "--masks", src / "masks", "-o", out, "--test-every", "3"]
+    for argv, want in ((base + ["--camera-distance", "2.5", "--test-every", "0"], r"--test-every 0 holds out no image"),
+                       (base + ["--cameras", src / "cams.json"], r"cams.json: needs 'frames'"),
                        (base + ["--cameras", src / "cams2.json"], r"cams2.json: frames\[0\]: .*transform_matrix"),
                        (base + ["--cameras", src / "none.json"], r"none.json: file not found")):
         rc, msg = _run(argv, capsys, src)

@@ -173,5 +173,5 @@ def test_preprocess_colmap_and_body_fit_make_a_dataset_stage1_accepts(room_captu
     b["pose"]["translation"] = (np.array(b["pose"]["translation"]) + [0.15, 0, 0]).tolist()
     (tmp_path / "ds" / "body.json").write_text(json.dumps(b))
     bad = check_dataset(tmp_path / "ds")
-    assert not bad["ok"] and "body check" in bad["problems"][0]
+    assert not bad["ok"] and any("body check" in p for p in bad["problems"])
 

@@ -69,6 +69,17 @@ def test_output_rules(tmp_path):
     (tmp / "done").write_text("1")
     outputs.commit(tmp, tmp_path / "other", "dataset")
     assert (tmp_path / "other" / "done").is_file() and outputs.kind_of(tmp_path / "other") == "dataset"
+    # a file the user put into an lgs-mi folder makes --force refuse it; the swap never leaves no folder
+    outputs.check_target(tmp_path / "other", "dataset", force=True)
+    (tmp_path / "other" / "my_notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="entries lgs-mi did not write .*my_notes.txt"):
+        outputs.check_target(tmp_path / "other", "dataset", force=True)
+    (tmp_path / "other" / "my_notes.txt").unlink()
+    tmp = outputs.staging(tmp_path / "other", "dataset")
+    (tmp / "second").write_text("2")
+    outputs.commit(tmp, tmp_path / "other", "dataset")
+    assert sorted(p.name for p in (tmp_path / "other").iterdir()) == [outputs.MARKER, "second"]
+    assert not (tmp_path / "other.old").exists() and not (tmp_path / "other.partial").exists()
     # the demo clears only its own earlier outputs
     user = _user_folder(tmp_path / "u")
     with pytest.raises(ValueError, match="lgs-mi did not write"):

@@ -33,6 +33,16 @@ def browser():
         b.close()
 
 
+def _until(fn, timeout: float = 60.0):
+    """Poll ``fn`` until it returns something truthy (software WebGL on 2 busy cores can be slow); its last value."""
+    t0 = time.time()
+    while True:
+        r = fn()
+        if r or time.time() - t0 > timeout:
+            return r
+        time.sleep(0.25)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -73,37 +83,36 @@ def test_the_viewer_shows_the_run_as_the_renderer_does(tiny_run, browser):
         errors = []
         page.on("pageerror", lambda e: errors.append(str(e)))
         page.goto(v.url)
-        t0 = time.time()
-        while not v.server.get_clients() and time.time() - t0 < 60:
-            time.sleep(0.2)
-        assert v.server.get_clients(), "the browser never connected to the viewer"
+        assert _until(lambda: v.server.get_clients()), "the browser never connected to the viewer"
         client = next(iter(v.server.get_clients().values()))
         fov = 40.0
         client.camera.fov = float(np.radians(fov))
-        time.sleep(2.0)
+        assert _until(lambda: abs(client.camera.fov - np.radians(fov)) < 1e-6)
         H = 240
         W = int(round(H * client.camera.aspect))      # the client renders at its own aspect
         eye = np.array([0.9, -2.6, 0.6])
         cam = Camera.look_at(eye, [0, 0, 0.0], width=W, height=H, fov_y_deg=fov)
         kw = dict(wxyz=tuple(rotmat_to_quat(cam.c2w[:3, :3]).reshape(4)), position=tuple(cam.center),
                   transport_format="png")
-        shown = client.get_render(H, W, **kw)
         ref = render([SurfelCloud.load_ply(tiny_run / "surfels_posed.ply")], cam,
                      RenderOptions(K=64, background=(1, 1, 1)))
         a = ref.numpy("alpha")[..., 0] > 0.5
-        sil = shown[..., 3] > 127
-        iou = (a & sil).sum() / (a | sil).sum()
+
+        def iou_now():
+            sil = client.get_render(H, W, **kw)[..., 3] > 127
+            return (a & sil).sum() / max((a | sil).sum(), 1), sil
+        # the client draws asynchronously (splats upload, then sort): poll until the picture settles
+        _until(lambda: iou_now()[0] >= 0.9, 60)
+        iou, sil = iou_now()
         print(f"viewer silhouette IoU against the Dr.Jit render: {iou:.3f} ({W}x{H})")
         assert a.sum() > 500 and iou >= 0.9, iou
         box = next(iter(v.layer_boxes.values()))
         box.value = False
-        time.sleep(1.5)
-        hidden = client.get_render(H, W, **kw)
-        assert (hidden[..., 3] > 127).sum() < 0.01 * sil.sum()        # the layer is gone
+        gone = _until(lambda: (client.get_render(H, W, **kw)[..., 3] > 127).sum() < 0.01 * sil.sum(), 30)
+        assert gone, "unticking the layer did not remove it"
         box.value = True
-        time.sleep(1.5)
-        again = client.get_render(H, W, **kw)
-        assert ((again[..., 3] > 127) == sil).mean() > 0.99
+        back = _until(lambda: ((client.get_render(H, W, **kw)[..., 3] > 127) == sil).mean() > 0.99, 30)
+        assert back, "ticking the layer did not bring it back"
         assert not errors, errors
         page.close()
     finally:

@@ -176,33 +176,35 @@ def check_dataset(path) -> dict:
     entries = [("train", i, f) for i, f in enumerate(tf["frames"])] + \
               [("test", i, f) for i, f in enumerate(tf["test_frames"])]
     has_gt = not capture and (root / "gt/meshes/posed/scan.ply").is_file()
+    # the scene test runs frame by frame, so no frame's mask and depth are kept (a 1024² dataset would hold ~1 GB)
+    scene = (_BodyCheck(root) if (root / "body.json").is_file() else None) if capture else \
+        (_ConventionCheck(root, W) if has_gt else None)
     seen = set()
     for split, i, f in entries:
         p, rec = _frame(root, split, i, f, W, H, labels, need_depth=has_gt)
         problems += p
         if rec is not None:
-            records.append(rec)
             if rec["mask"] is not None:
                 seen |= set(np.unique(rec["mask"]).tolist())
+                if scene is not None:
+                    problems += scene.frame(rec)
+            rec["mask"] = rec["depth"] = None
+            records.append(rec)
             if split == "test" and not capture and not (root / "gt" / "body" / Path(f["file_path"]).name).is_file():
                 problems.append(f"{rec['name']}: missing gt/body/{Path(f['file_path']).name}")
     if not capture:
         problems += _shared_camera(records)
     out = {"frames": len(entries), "size": [W, H], "labels_seen": sorted(seen)}
-    if capture:
-        res = _body_check(root, records)
-        if res is None:
-            problems.append("missing body.json (a capture needs the fitted body)")
-        else:
-            problems += res.pop("problems")
-        out["body_check"] = res
-    elif not has_gt:
+    if scene is not None:
+        res = scene.result()
+        problems += res.pop("problems")
+        out["body_check" if capture else "convention_check"] = res
+    elif capture:
+        problems.append("missing body.json (a capture needs the fitted body)")
+        out["body_check"] = None
+    else:
         problems.append("missing gt/meshes/posed/scan.ply (camera convention check not run)")
         out["convention_check"] = None
-    else:
-        res = _convention_check(root, records, W)
-        problems += res.pop("problems")
-        out["convention_check"] = res
     return {"ok": not problems, "problems": problems, **out}
 
 
@@ -218,20 +220,24 @@ def _shared_camera(records) -> list:
             for r, k in zip(records, keys) if k != shared]
 
 
-def _convention_check(root: Path, records, W: int) -> dict:
-    import trimesh
-    mesh = trimesh.load(root / "gt/meshes/posed/scan.ply", process=False)
-    flab = np.load(root / "gt/meshes/posed/scan.labels.npz")["face_labels"]
-    v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    centres = v[f].mean(1)
-    per_frame_min, overall_min = agreement_thresholds(W)
-    problems, rows = [], []
-    good_all = total_all = 0
-    for r in records:
+class _ConventionCheck:
+    """A synthetic dataset's cameras against its GT scan, one frame at a time (module docstring)."""
+
+    def __init__(self, root: Path, W: int):
+        import trimesh
+        mesh = trimesh.load(root / "gt/meshes/posed/scan.ply", process=False)
+        self.flab = np.load(root / "gt/meshes/posed/scan.labels.npz")["face_labels"]
+        v, f = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+        self.centres = v[f].mean(1)
+        self.W = W
+        self.per_frame_min, self.overall_min = agreement_thresholds(W)
+        self.rows, self.good, self.total = [], 0, 0
+
+    def frame(self, r) -> list:
         mask, depth, cam = r["mask"], r["depth"], r["camera"]
-        if mask is None or depth is None:
-            continue
-        uv, z = cam.project(centres)
+        if depth is None:
+            return []
+        uv, z = cam.project(self.centres)
         x, y = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
         inside = (z > 0) & (x >= 0) & (x < cam.width) & (y >= 0) & (y < cam.height)
         xi, yi, zi = x[inside], y[inside], z[inside]
@@ -249,61 +255,67 @@ def _convention_check(root: Path, records, W: int) -> dict:
         # agreement: visible (the depth map agrees within 4 mm) and on a label interior
         vis = (np.abs(d - zi) < DEPTH_TOL) & interior[yi, xi]
         tot = int(vis.sum())
-        good = int((mask[yi, xi][vis] == flab[inside][vis]).sum())
+        good = int((mask[yi, xi][vis] == self.flab[inside][vis]).sum())
         frac = good / max(tot, 1)
-        good_all += good
-        total_all += tot
-        rows.append({"frame": r["name"], "violations": viol, "agreement": frac, "visible_face_centres": tot})
+        self.good += good
+        self.total += tot
+        self.rows.append({"frame": r["name"], "violations": viol, "agreement": frac, "visible_face_centres": tot})
         if viol > MAX_VIOLATIONS:
-            problems.append(f"{r['name']}: camera disagrees with the scene: {viol:.2f} of the GT face centres land "
-                            f"on background or in front of the depth map (at most {MAX_VIOLATIONS}): a wrong pose "
-                            f"or intrinsics")
-        elif tot and frac < per_frame_min:
-            problems.append(f"{r['name']}: only {frac:.3f} of the visible GT face centres land on their own label "
-                            f"(need {per_frame_min:.3f} at {W}²): mask labels swapped or misplaced")
-    fraction = good_all / max(total_all, 1)
-    if rows and fraction < overall_min:
-        problems.append(f"camera convention check: only {fraction:.3f} of visible GT face centres land on their own "
-                        f"label over all frames (need {overall_min:.3f} at {W}²)")
-    return {"views": len(rows), "visible_face_centres": total_all, "fraction": fraction, "problems": problems,
-            "worst_violations": max((x["violations"] for x in rows), default=0.0),
-            "worst_agreement": min((x["agreement"] for x in rows), default=1.0),
-            "thresholds": {"violations": MAX_VIOLATIONS, "agreement_per_frame": per_frame_min,
-                           "agreement_overall": overall_min}}
+            return [f"{r['name']}: camera disagrees with the scene: {viol:.2f} of the GT face centres land on "
+                    f"background or in front of the depth map (at most {MAX_VIOLATIONS}): a wrong pose or intrinsics"]
+        if tot and frac < self.per_frame_min:
+            return [f"{r['name']}: only {frac:.3f} of the visible GT face centres land on their own label (need "
+                    f"{self.per_frame_min:.3f} at {self.W}²): mask labels swapped or misplaced"]
+        return []
+
+    def result(self) -> dict:
+        fraction = self.good / max(self.total, 1)
+        problems = []
+        if self.rows and fraction < self.overall_min:
+            problems.append(f"camera convention check: only {fraction:.3f} of visible GT face centres land on their "
+                            f"own label over all frames (need {self.overall_min:.3f} at {self.W}²)")
+        return {"views": len(self.rows), "visible_face_centres": self.total, "fraction": fraction,
+                "problems": problems, "worst_violations": max((x["violations"] for x in self.rows), default=0.0),
+                "worst_agreement": min((x["agreement"] for x in self.rows), default=1.0),
+                "thresholds": {"violations": MAX_VIOLATIONS, "agreement_per_frame": self.per_frame_min,
+                               "agreement_overall": self.overall_min}}
 
 
-def _body_check(root: Path, records):
-    from scipy.ndimage import binary_dilation
+class _BodyCheck:
+    """A capture's cameras against its fitted body, one frame at a time (module docstring)."""
 
-    from ..body import body_model
-    if not (root / "body.json").is_file():
-        return None
-    body = _json(root, "body.json")
-    try:
-        v = body_model().instance(body["phenotype"], body["pose"]).vertices
-    except (KeyError, TypeError, ValueError) as e:
-        raise ValueError(f"{root}/body.json: needs 'phenotype' and 'pose' of the body model ({e})") from None
-    problems = []
-    good = total = 0
-    views, worst = 0, 1.0
-    for r in records:
-        if r["mask"] is None:
-            continue
-        cam = r["camera"]
+    def __init__(self, root: Path):
+        from ..body import body_model
+        body = _json(root, "body.json")
+        try:
+            self.v = body_model().instance(body["phenotype"], body["pose"]).vertices
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{root}/body.json: needs 'phenotype' and 'pose' of the body model ({e})") from None
+        self.good = self.total = self.views = 0
+        self.worst = 1.0
+
+    def frame(self, r) -> list:
+        from scipy.ndimage import binary_dilation
+        cam, v = r["camera"], self.v
         subject = binary_dilation(r["mask"] > 0, np.ones((5, 5), bool))
         uv, z = cam.project(v)
         x, y = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
         inside = (z > 0) & (x >= 0) & (x < cam.width) & (y >= 0) & (y < cam.height)
         g = int(subject[y[inside], x[inside]].sum())
-        views += 1
-        total += len(v)
-        good += g
-        worst = min(worst, g / len(v))
+        self.views += 1
+        self.total += len(v)
+        self.good += g
+        self.worst = min(self.worst, g / len(v))
         if g / len(v) < 0.8:
-            problems.append(f"{r['name']}: only {g / len(v):.3f} of the fitted body's vertices project onto the "
-                            f"subject (need 0.8 per frame): this frame's camera and the body disagree")
-    fraction = good / max(total, 1)
-    if fraction < 0.95:
-        problems.insert(0, f"body check: only {fraction:.3f} of the fitted body's vertices project onto the subject "
-                        f"(need 0.95): body and cameras disagree")
-    return {"views": views, "vertices": total, "fraction": fraction, "worst_frame": worst, "problems": problems}
+            return [f"{r['name']}: only {g / len(v):.3f} of the fitted body's vertices project onto the subject "
+                    f"(need 0.8 per frame): this frame's camera and the body disagree"]
+        return []
+
+    def result(self) -> dict:
+        fraction = self.good / max(self.total, 1)
+        problems = []
+        if fraction < 0.95:
+            problems.append(f"body check: only {fraction:.3f} of the fitted body's vertices project onto the subject "
+                            f"(need 0.95): body and cameras disagree")
+        return {"views": self.views, "vertices": self.total, "fraction": fraction, "worst_frame": self.worst,
+                "problems": problems}

@@ -105,6 +105,9 @@ def preprocess(images, out, masks=None, cameras_json=None, camera_distance: floa
     if cameras_json is None and camera_distance is None:
         raise ValueError("preprocess: COLMAP cannot know metric scale; give --camera-distance (metres from the "
                          "cameras to the subject) or the cameras (--cameras transforms.json)")
+    if not test_every or test_every < 2 or len(names) < test_every:
+        raise ValueError(f"preprocess: --test-every {test_every} holds out no image of {len(names)} (every n-th image "
+                         f"is a held-out test view; training needs some): use 2 <= n <= {len(names)}")
     from ..outputs import check_target, commit, staging
     from .colmap import read_transforms
     tf = read_transforms(cameras_json) if cameras_json else None     # checked before anything is written

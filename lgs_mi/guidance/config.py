@@ -68,16 +68,9 @@ class GuidanceConfig:
         return self.prior != "none" and self.weight > 0 and self.start < it < self.stop and it % self.every == 0
 
     def validate(self) -> "GuidanceConfig":
-        if self.prior not in ("none", "embedded", "sd"):
-            raise ValueError(f"guidance.prior: {self.prior!r} is not one of 'none', 'embedded', 'sd'")
-        if self.weighting not in ("sds", "uniform"):
-            raise ValueError(f"guidance.weighting: {self.weighting!r} is not 'sds' or 'uniform'")
-        lo, hi = self.t_range
-        if not 0 < lo < hi < 1:
-            raise ValueError(f"guidance.t_range: need 0 < lo < hi < 1, got {self.t_range}")
-        if self.batch < 1 or self.every < 1:
-            raise ValueError("guidance.batch and guidance.every must be >= 1")
-        return self
+        """Every field against its type and range (``lgs_mi.schema``; the rules are the fields' own)."""
+        from ..schema import check
+        return check(self, "guidance")
 
 
 def default_prompt(stage: str, gender: str) -> tuple:

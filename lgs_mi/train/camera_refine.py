@@ -36,8 +36,6 @@ class CameraRefineConfig:
     align_lr_translation: float = 4e-4
 
     def active(self, kind: str) -> bool:
-        if self.enabled not in ("auto", "on", "off"):
-            raise ValueError(f"camera_refine.enabled: {self.enabled!r} is not 'auto', 'on' or 'off'")
         return self.enabled == "on" or (self.enabled == "auto" and kind == "capture")
 
 
