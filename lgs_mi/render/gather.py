@@ -43,40 +43,41 @@ def _pow2(e):
 def fixed_point_sum(values: list, ids: mi.UInt32, valid: mi.Bool, n: int) -> list:
     """Per component array in ``values`` (slot-length Floats), the per-surfel sums Σ_{slots of i} v, order-free.
 
-    Each surfel i gets its own scale 2^e_i from its own peak |v| and its own number of slots c_i: with
-    peak_i · c_i < 2^E_i (E_i from the float's exponent bits), e_i = 62 − E_i, so no partial sum can pass 2^62. Each
-    slot's value times its surfel's scale is rounded to the nearest 64-bit integer, the integers are added with
-    atomics (exact, so in any order the same), and the sum is scaled back: the error per surfel is at most
-    c_i / 2 · 2^-e_i < peak_i · c_i² · 2^-62, relative to that surfel's own gradients. Everything stays on the
-    device (no read-back): the peaks (a max) and the counts (an integer sum) are order-free too.
+    Each surfel i gets its own scale 2^e_i from its own peak |v| over all components and its own number of slots
+    c_i: with peak_i · c_i < 2^E_i (E_i from the floats' exponent bits), e_i = 62 − E_i, so no partial sum can pass
+    2^62. Each slot's value times its surfel's scale is rounded to the nearest 64-bit integer, the integers are added
+    with atomics (exact, so in any order the same), and the sum is scaled back: the error of each of the surfel's
+    sums is at most c_i / 2 · 2^-e_i < peak_i · c_i² · 2^-62 (≈ 2e-13 of its largest gradient for a thousand slots),
+    whatever the other surfels' gradients are. Everything stays on the device (no read-back): the peaks (an integer
+    max of exponents) and the counts (an integer sum) are order-free too.
     """
     dr.eval(*values)   # one kernel for every component (else each reduction below recomputes the backward)
     count = dr.zeros(mi.UInt32, n)
     dr.scatter_reduce(dr.ReduceOp.Add, count, mi.UInt32(1), ids, valid)
     finite = [valid & dr.isfinite(v) for v in values]
-    peaks = []
+    # each surfel's peak exponent over all its components: the float32 exponent bits of |v| (an integer max, so
+    # order-free; one scale per surfel is gathered once per slot for every component); peak < 2^(bits - 126)
+    pk = dr.zeros(mi.UInt32, n)
     for v, f in zip(values, finite):
-        pk = dr.zeros(mi.Float, n)
-        dr.scatter_reduce(dr.ReduceOp.Max, pk, dr.abs(v), ids, f)
-        peaks.append(pk)
-    dr.eval(count, *peaks)
+        dr.scatter_reduce(dr.ReduceOp.Max, pk, dr.reinterpret_array(mi.UInt32, dr.abs(v)) >> 23, ids, f)
+    dr.eval(count, pk)
+    cbits = dr.reinterpret_array(mi.UInt64, mi.Float64(count))
+    E = mi.Int64(pk) - 126 + mi.Int64((cbits >> 52) & 0x7FF) - 1022     # peak · count < 2^E
+    e = dr.select(pk > 0, dr.clip(HEADROOM_BITS - E, -1000, 1000), 0)
+    scale_s = dr.gather(mi.Float64, _pow2(e), ids, valid)
+    unscale = _pow2(-e)
     out = []
-    for v, f, pk in zip(values, finite, peaks):
-        bound = mi.Float64(pk) * mi.Float64(count)                    # > the largest partial sum of |v|
-        bits = dr.reinterpret_array(mi.UInt64, bound)
-        E = mi.Int64((bits >> 52) & 0x7FF) - 1022                      # bound < 2^E
-        e = dr.clip(HEADROOM_BITS - E, -1000, 1000)
-        e = dr.select(pk > 0, e, 0)
-        scale_s = dr.gather(mi.Float64, _pow2(e), ids, f)
+    for v, f in zip(values, finite):
         q = mi.Int64(dr.round(mi.Float64(v) * scale_s))
         iacc = dr.zeros(mi.Int64, n)
         dr.scatter_reduce(dr.ReduceOp.Add, iacc, q, ids, f)
-        acc = mi.Float(mi.Float64(iacc) * _pow2(-e))
+        acc = mi.Float(mi.Float64(iacc) * unscale)
         # NaN where a surfel got a NaN/inf gradient, so the trainer's NaN stop sees it (a float scatter-add was
         # seen to drop a NaN addend on the llvm backend)
         hit = dr.zeros(mi.Bool, n)
         dr.scatter(hit, True, ids, valid & ~f)
         out.append(dr.select(hit, dr.nan, acc))
+    dr.eval(*out)      # together: left lazy, each sum was traced into the later kernels separately (7× slower)
     return out
 
 
