@@ -120,7 +120,7 @@ RENDERER = (
     M("detach_lowpass_centre", "gradient", "render/surfel_math.py", "rho2d = 2.0 * dr.squared_norm(pix - c2d)",
       "rho2d = 2.0 * dr.squared_norm(pix - dr.detach(c2d))"),
     M("fixed_point_sum_scaled_back_by_half", "gradient", "render/gather.py",
-      "acc = mi.Float(mi.Float64(iacc) * _pow2(-e))", "acc = mi.Float(mi.Float64(iacc) * _pow2(1 - e))"),
+      "unscale = _pow2(-e)", "unscale = _pow2(1 - e)"),
     # densification statistics
     M("probe_x_uses_fy", "stats", "render/surfel_math.py", "p + right * (probe.x * czd / fx)",
       "p + right * (probe.x * czd / fy)"),
