@@ -220,6 +220,13 @@ def _shared_camera(records) -> list:
             for r, k in zip(records, keys) if k != shared]
 
 
+def _pixels(cam, points):
+    """(x, y, z, inside) of points projected by ``cam``: integer pixel, camera depth, in front and in the image."""
+    uv, z = cam.project(points)
+    x, y = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    return x, y, z, (z > 0) & (x >= 0) & (x < cam.width) & (y >= 0) & (y < cam.height)
+
+
 class _ConventionCheck:
     """A synthetic dataset's cameras against its GT scan, one frame at a time (module docstring)."""
 
@@ -237,9 +244,7 @@ class _ConventionCheck:
         mask, depth, cam = r["mask"], r["depth"], r["camera"]
         if depth is None:
             return []
-        uv, z = cam.project(self.centres)
-        x, y = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
-        inside = (z > 0) & (x >= 0) & (x < cam.width) & (y >= 0) & (y < cam.height)
+        x, y, z, inside = _pixels(cam, self.centres)
         xi, yi, zi = x[inside], y[inside], z[inside]
         interior = np.ones(mask.shape, bool)
         bg, fg = mask == 0, mask > 0
@@ -298,9 +303,7 @@ class _BodyCheck:
         from scipy.ndimage import binary_dilation
         cam, v = r["camera"], self.v
         subject = binary_dilation(r["mask"] > 0, np.ones((5, 5), bool))
-        uv, z = cam.project(v)
-        x, y = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
-        inside = (z > 0) & (x >= 0) & (x < cam.width) & (y >= 0) & (y < cam.height)
+        x, y, z, inside = _pixels(cam, v)
         g = int(subject[y[inside], x[inside]].sum())
         self.views += 1
         self.total += len(v)
