@@ -53,7 +53,7 @@ def _read_meta(root: Path):
     if not isinstance(tf, dict):
         raise ValueError(f"{root}/transforms.json: expected an object with w, h, frames, test_frames")
     for k in ("w", "h"):
-        if not isinstance(tf.get(k), int) or tf[k] < 1:
+        if isinstance(tf.get(k), bool) or not isinstance(tf.get(k), int) or tf[k] < 1:
             raise ValueError(f"{root}/transforms.json: '{k}' must be a positive integer, got {tf.get(k)!r}")
     for k in ("frames", "test_frames"):
         if not isinstance(tf.get(k), list) or not tf[k]:
