@@ -24,7 +24,7 @@ import numpy as np
 
 from . import backend
 from .outputs import check_target, mark, remove_own
-from .schema import merge, ranged
+from .schema import merge, ranged, read_yaml
 
 REPO_SCENE = Path(__file__).resolve().parents[1] / "scenes" / "demo.yaml"
 
@@ -57,7 +57,6 @@ class DemoConfig:
 
     @classmethod
     def from_yaml(cls, path) -> "DemoConfig":
-        from .train.config import read_yaml
         path = Path(path)
         cfg = merge(cls(), read_yaml(path, "a mapping of DemoConfig fields"), str(path))
         for key in ("dataset_scene", "tryon_scene"):

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 
 _MISSING = dataclasses.MISSING
 
@@ -30,6 +32,23 @@ def yaml_load(text: str):
         "tag:yaml.org,2002:float",
         re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"), list("-+0123456789."))
     return yaml.load(text, Loader=_Loader)
+
+
+def read_yaml(path, what: str):
+    """The mapping in a YAML settings file; a missing file, bad YAML or a non-mapping is named."""
+    import yaml
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: file not found")
+    try:
+        data = yaml_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not valid YAML ({e})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected {what}, got {type(data).__name__}")
+    return data
 
 
 @dataclass(frozen=True)
@@ -72,7 +91,7 @@ def _kind(tp) -> tuple:
     """(kind, optional) of an annotation: kind in int, float, bool, str, tuple, list, dataclass."""
     optional = False
     origin = typing.get_origin(tp)
-    if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
+    if origin is typing.Union or origin is types.UnionType:
         args = [a for a in typing.get_args(tp) if a is not type(None)]
         optional = len(args) < len(typing.get_args(tp))
         tp = args[0]

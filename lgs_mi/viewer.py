@@ -89,9 +89,8 @@ def load_run(run, poses_dir=None, max_cameras: int = 24) -> RunScene:
         for d in found:
             sc.poses[d.name] = {n: splats(read_surfel_ply(d / f"{n}_posed.ply")) for n in ("inner", "outer")
                                 if (d / f"{n}_posed.ply").is_file()}
-    for name in ("metrics.json",):
-        if (run / name).is_file():
-            sc.metrics = json.loads((run / name).read_text())
+    if (run / "metrics.json").is_file():
+        sc.metrics = json.loads((run / "metrics.json").read_text())
     info = next((run / n for n in ("decompose.json", "config.json") if (run / n).is_file()), None)
     data = json.loads(info.read_text()).get("data") if info else None
     if data and Path(data).is_dir():

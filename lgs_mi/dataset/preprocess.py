@@ -55,18 +55,16 @@ def check_inputs(images: Path, masks: Path | None) -> list:
             with Image.open(images / n) as im, Image.open(m) as mk:
                 im.load()
                 mk.load()
+                size, mask_size, vals = im.size, mk.size, np.unique(np.asarray(mk))
         except Exception as e:   # PIL raises several kinds for truncated or foreign files
             bad.append(f"{n} / {m.name}: cannot be decoded ({type(e).__name__}: {e})")
             continue
-        with Image.open(images / n) as im, Image.open(m) as mk:
-            if im.size != mk.size:
-                bad.append(f"{n}: image {im.size} but mask {mk.size}")
-                continue
-            vals = np.unique(np.asarray(mk))
-            if not set(vals.tolist()) <= {0, 1, 2, 3}:
-                bad.append(f"{n}: mask values {vals.tolist()} outside 0..3")
-            elif not (vals > 0).any():
-                bad.append(f"{n}: mask is empty (no subject)")
+        if size != mask_size:
+            bad.append(f"{n}: image {size} but mask {mask_size}")
+        elif not set(vals.tolist()) <= {0, 1, 2, 3}:
+            bad.append(f"{n}: mask values {vals.tolist()} outside 0..3")
+        elif not (vals > 0).any():
+            bad.append(f"{n}: mask is empty (no subject)")
     if bad:
         raise ValueError(f"masks do not match the images ({len(bad)}): " + "; ".join(bad[:6]))
     return names

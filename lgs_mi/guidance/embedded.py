@@ -22,7 +22,6 @@ import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-
 from ..schema import check, merge, ranged
 from .sds import Prior
 
@@ -149,7 +148,7 @@ def load_prior_net(path=None):
         record = json.loads(meta.get("record", "{}"))
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: the metadata 'config' / 'record' is not valid JSON ({e})") from None
-    cfg = check(merge(EmbeddedPriorConfig(), d, f"{path} (metadata config)"), f"{path} (metadata config)")
+    cfg = merge(EmbeddedPriorConfig(), d, f"{path} (metadata config)")
     net = build_net(cfg)
     want = net.state_dict()
     missing, extra = sorted(set(want) - set(tensors)), sorted(set(tensors) - set(want))

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..schema import coerce, merge, ranged, yaml_load
+from ..schema import coerce, merge, ranged, read_yaml
 from .garments import LABEL_BODY, LABEL_INNER, LABEL_OUTER, KINDS, build_garment, fix_penetration
 from .mesh import TexturedMesh
 from .textures import PATTERNS, skin_colors
@@ -251,18 +251,11 @@ def validate_spec(spec: dict, where: str = "scene spec") -> dict:
 
 
 def load_spec(path) -> dict:
-    import yaml
     path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: scene file not found")
-    try:
-        spec = yaml_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise ValueError(f"{path}: not valid YAML ({e})") from None
-    if isinstance(spec, dict):
-        repo = Path(__file__).resolve().parents[2]
-        for g in spec.get("garments", []) or []:
-            if isinstance(g, dict) and g.get("kind") == "makehuman" and isinstance(g.get("path"), str):
-                cands = [path.parent / g["path"], repo / g["path"], Path(g["path"])]
-                g["path"] = str(next((c.resolve() for c in cands if c.is_file()), cands[0]))
+    spec = read_yaml(path, "a mapping (name, subject, garments, ...)")
+    repo = Path(__file__).resolve().parents[2]
+    for g in spec.get("garments", []) or []:
+        if isinstance(g, dict) and g.get("kind") == "makehuman" and isinstance(g.get("path"), str):
+            cands = [path.parent / g["path"], repo / g["path"], Path(g["path"])]
+            g["path"] = str(next((c.resolve() for c in cands if c.is_file()), cands[0]))
     return validate_spec(spec, str(path))

@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from pathlib import Path
 
-from ..schema import check, merge, ranged, yaml_load
+from ..schema import check, merge, ranged, read_yaml
 
 from ..guidance.config import GuidanceConfig
 from .camera_refine import CameraRefineConfig
@@ -220,23 +219,6 @@ def stage_config(stage: str, preset: str = "default", yaml_path=None, overrides=
     except ValueError as e:
         raise ValueError(f"{stage}: {e}") from None
     return cfg
-
-
-def read_yaml(path, what: str):
-    """The mapping in a YAML settings file; a missing file, bad YAML or a non-mapping is named."""
-    import yaml
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: file not found")
-    try:
-        data = yaml_load(path.read_text())
-    except (yaml.YAMLError, UnicodeDecodeError) as e:
-        raise ValueError(f"{path}: not valid YAML ({e})") from None
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected {what}, got {type(data).__name__}")
-    return data
 
 
 def stage1_config(preset: str = "default", yaml_path=None, overrides=()) -> Stage1Config:
