@@ -80,10 +80,10 @@ def _parser() -> argparse.ArgumentParser:
     ex.add_argument("--pose", default="canonical", choices=["canonical", "posed"])
     ex.add_argument("-o", "--out", required=True, help="output file")
 
-    r = sub.add_parser("view", help="a run's layers in an interactive browser viewer; or, with -o, render surfel "
-                                    "PLY files (2DGS layout) to PNGs")
-    r.add_argument("ply", nargs="+", help="a run folder (the viewer), or surfel PLY file(s) with -o (several "
-                                          "render together as layers)")
+    r = sub.add_parser("view", help="a run's layers (or one 3DGS / surfel PLY) in an interactive browser viewer; "
+                                    "or, with -o, render surfel PLY files (2DGS layout) to PNGs")
+    r.add_argument("ply", nargs="+", help="a run folder or one PLY file (the viewer), or surfel PLY file(s) with -o "
+                                          "(several render together as layers)")
     r.add_argument("-o", "--out", help="output PNG (depth, normal, labels written beside it)")
     r.add_argument("--port", type=int, default=8080, help="viewer: the port to serve on (default 8080)")
     r.add_argument("--host", default="127.0.0.1", help="viewer: the address to serve on (0.0.0.0: every interface)")
@@ -424,8 +424,9 @@ def _cmd_view(args) -> int:
     import numpy as np
 
     if args.out is None:
-        if len(args.ply) != 1 or not Path(args.ply[0]).is_dir():
-            raise ValueError("view: give one run folder (the interactive viewer), or surfel PLY files and -o OUT.png")
+        if len(args.ply) != 1 or not (Path(args.ply[0]).is_dir() or Path(args.ply[0]).suffix.lower() == ".ply"):
+            raise ValueError("view: give one run folder or PLY file (the interactive viewer), or surfel PLY files "
+                             "and -o OUT.png")
         import time
 
         from .viewer import open_viewer

@@ -27,7 +27,8 @@ def _surfel_source(src: Path, layer: str, pose: str) -> Path:
     cand = src / "layers" / f"{layer}_{pose}.ply"
     if cand.is_file():
         return cand
-    plys = sorted(p for p in src.glob("*.ply") if pose in p.name) if src.is_dir() else []
+    plys = sorted(p for p in src.glob("*.ply") if pose in p.name and not p.name.startswith("dummy_")) \
+        if src.is_dir() else []     # a stage folder's frozen dummy layer is not one of its results
     if len(plys) == 1:
         return plys[0]
     raise ValueError(f"{src}: no {layer} layer in the {pose} pose (expected {cand}"

@@ -12,7 +12,11 @@ What it shows, from a run folder:
 - the training cameras as frustums with their images, as a toggle;
 - a panel with the run's held-out scores (``metrics.json``).
 
-Not shown: the frozen dummy layers of stages 2 and 3 (they are not saved with the run).
+The frozen dummy layers of stages 2 and 3 (``stageN/dummy_*.ply``: opaque surfels on the canonical body and on the
+garment mesh, random colours, which guided the depth of the hidden parts) have their own checkboxes, off at start.
+
+``lgs-mi view FILE.ply`` shows one PLY file: a 3DGS PLY (``lgs-mi export --format 3dgs``, or another tool's)
+decoded by the 3DGS rules alone, or an lgs-mi surfel PLY.
 
 :func:`open_viewer` returns a :class:`Viewer` (the server runs in its own threads), so tests and notebooks can drive
 it; the command blocks until Ctrl-C.
@@ -28,6 +32,9 @@ import numpy as np
 from .export import FLAT_FRACTION as FLAT
 from .geometry import quat_matrix, rotmat_to_quat
 from .render.surfel_math import SH_C0
+
+
+DUMMIES = {"dummy body": "stage2", "dummy garment": "stage3"}   # viewer layer -> stage folder of a decomposition
 
 
 @dataclass
@@ -61,18 +68,63 @@ class RunScene:
     data: Path | None = None
 
 
+def gaussians_ply(path) -> Splats:
+    """A 3DGS PLY (``lgs-mi export --format 3dgs``, or any 3DGS trainer's) decoded by the 3DGS rules alone: three
+    log scales, the w x y z quaternion normalised, the sigmoid of the opacity logit, RGB = SH_C0 · f_dc + 0.5."""
+    from plyfile import PlyData
+    path = Path(path)
+    try:
+        v = PlyData.read(str(path))["vertex"].data
+    except Exception as e:  # plyfile raises PlyParseError, KeyError, ValueError ... for damaged files
+        raise ValueError(f"{path}: not a readable 3DGS PLY ({type(e).__name__}: {e})") from None
+    need = ["x", "y", "z", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3", "opacity",
+            "f_dc_0", "f_dc_1", "f_dc_2"]
+    missing = [k for k in need if k not in v.dtype.names]
+    if missing:
+        raise ValueError(f"{path}: missing 3DGS properties {missing}")
+    col = lambda *ks: np.stack([v[k] for k in ks], 1).astype(np.float64)
+    q = col("rot_0", "rot_1", "rot_2", "rot_3")
+    R = quat_matrix(q / np.linalg.norm(q, axis=1, keepdims=True))
+    s = np.exp(col("scale_0", "scale_1", "scale_2"))
+    cov = np.einsum("nij,nj,nkj->nik", R, s ** 2, R)
+    rgb = np.clip(SH_C0 * col("f_dc_0", "f_dc_1", "f_dc_2") + 0.5, 0.0, 1.0)
+    op = 1.0 / (1.0 + np.exp(-v["opacity"].astype(np.float64)))
+    if not (np.isfinite(cov).all() and np.isfinite(col("x", "y", "z")).all() and np.isfinite(op).all()):
+        raise ValueError(f"{path}: non-finite positions, scales, rotations or opacities")
+    return Splats(col("x", "y", "z").astype(np.float32), cov.astype(np.float32), rgb.astype(np.float32),
+                  op[:, None].astype(np.float32))
+
+
+def load_ply(path) -> RunScene:
+    """One PLY file for the viewer: a 3DGS PLY (it has ``scale_2``) or an lgs-mi surfel PLY (2DGS layout)."""
+    from plyfile import PlyData
+
+    from .ply import read_surfel_ply
+    path = Path(path)
+    try:
+        names = PlyData.read(str(path))["vertex"].data.dtype.names
+    except Exception as e:
+        raise ValueError(f"{path}: not a readable PLY file ({type(e).__name__}: {e})") from None
+    g = gaussians_ply(path) if "scale_2" in names else splats(read_surfel_ply(path))
+    return RunScene(path.name, poses={"file": {path.stem: g}})
+
+
 def load_run(run, poses_dir=None, max_cameras: int = 24) -> RunScene:
-    """Read a decomposition or stage run folder (and optionally a repose/try-on output) for the viewer."""
+    """Read a decomposition or stage run folder (and optionally a repose/try-on output) for the viewer, or one
+    PLY file (``load_ply``)."""
     from .ply import read_surfel_ply
     run = Path(run)
+    if run.is_file() and run.suffix.lower() == ".ply" and poses_dir is None:
+        return load_ply(run)
     if not run.is_dir():
-        raise ValueError(f"{run}: not a run folder (lgs-mi decompose / train output)")
+        raise ValueError(f"{run}: not a run folder (lgs-mi decompose / train output) or a PLY file")
     sc = RunScene(run.name)
     layers = run / "layers"
     if (layers / "inner_canonical.ply").is_file():
         for pose, tag in (("canonical", "canonical"), ("captured", "posed")):
-            sc.poses[pose] = {n: splats(read_surfel_ply(layers / f"{n}_{tag}.ply")) for n in ("inner", "outer")
-                              if (layers / f"{n}_{tag}.ply").is_file()}
+            files = {n: layers / f"{n}_{tag}.ply" for n in ("inner", "outer")}
+            files.update({n: run / st / f"dummy_{tag}.ply" for n, st in DUMMIES.items()})
+            sc.poses[pose] = {n: splats(read_surfel_ply(f)) for n, f in files.items() if f.is_file()}
     else:
         for pose, tag in (("canonical", "canonical"), ("captured", "posed")):
             files = sorted(run.glob(f"*_{tag}.ply"))
@@ -164,9 +216,9 @@ class Viewer:
                 f"/cameras/{cam.name}", fov=2 * np.arctan(cam.height / (2 * cam.fy)), aspect=cam.width / cam.height,
                 scale=0.12, wxyz=tuple(rotmat_to_quat(R).reshape(4)), position=tuple(cam.center), image=img, visible=False))
         gui = self.server.gui
-        names = sorted({n for layers in scene.poses.values() for n in layers})
+        names = list(dict.fromkeys(n for layers in scene.poses.values() for n in layers))   # inner, outer, dummies
         self.pose = gui.add_dropdown("pose", tuple(scene.poses), initial_value=next(iter(scene.poses)))
-        self.layer_boxes = {n: gui.add_checkbox(f"{n} layer", True) for n in names}
+        self.layer_boxes = {n: gui.add_checkbox(f"{n} layer", not n.startswith("dummy")) for n in names}
         self.gt_box = gui.add_checkbox("ground-truth scan", False, disabled=not scene.gt_meshes)
         self.camera_box = gui.add_checkbox("training cameras", False, disabled=not scene.cameras)
         gui.add_markdown(_metrics_markdown(scene.metrics))

@@ -148,6 +148,45 @@ def test_decompose_writes_layers_and_scores_them(decomposed):
     assert "garment-hidden region" in html and "layers_test_" in html
 
 
+def test_the_viewer_offers_the_layers_and_the_frozen_dummy_layers(decomposed):
+    """Each stage saves its frozen dummy layer (2 × surfels, opaque, layer 2); the viewer shows inner and outer on
+    and the dummy body and dummy garment off, in both poses; the dummy garment lies on the garment mesh."""
+    import trimesh
+
+    from lgs_mi.ply import read_surfel_ply
+    from lgs_mi.viewer import load_run
+    run, _ = decomposed
+    for st in ("stage2", "stage3"):
+        d = read_surfel_ply(run / st / "dummy_canonical.ply")
+        assert len(d["means"]) == 2400 and set(np.unique(d["layers"])) == {2}
+        assert (1 / (1 + np.exp(-d["opacity_logits"])) > 0.98).all()
+    sc = load_run(run)
+    for pose in ("canonical", "captured"):
+        assert list(sc.poses[pose]) == ["inner", "outer", "dummy body", "dummy garment"], pose
+    # the dummy garment lies on the garment mesh it was sampled on
+    from lgs_mi.mesh.binding import nearest_faces
+    g = trimesh.load(run / "stage1" / "mesh" / "garment_canonical.ply", process=False)
+    pts = sc.poses["canonical"]["dummy garment"].centers.astype(np.float64)
+    tri = np.asarray(g.vertices)[g.faces[nearest_faces(pts, g.vertices, g.faces)]]
+    assert np.linalg.norm(trimesh.triangles.closest_point(tri, pts) - pts, axis=1).max() < 1e-5
+    import socket
+
+    from lgs_mi.viewer import Viewer
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    v = Viewer(sc, port=port)
+    try:
+        assert {n: b.value for n, b in v.layer_boxes.items()} == {"inner": True, "outer": True, "dummy body": False,
+                                                                 "dummy garment": False}
+        v.layer_boxes["dummy body"].value = True
+        v.refresh()
+        assert v.layer_nodes[("canonical", "dummy body")].visible
+        assert not v.layer_nodes[("captured", "dummy body")].visible
+    finally:
+        v.stop()
+
+
 def test_decompose_resume_skips_finished_stages_and_refuses_other_inputs(decomposed, tiny_dataset, tmp_path):
     from lgs_mi.pipeline.decompose import decompose_config, run_decompose
     run, _ = decomposed

@@ -68,53 +68,82 @@ def test_splats_are_the_surfels_as_flat_gaussians():
     np.testing.assert_allclose(g.opacities[:, 0], 1 / (1 + np.exp(-d["opacity_logits"])), rtol=1e-6)
 
 
+class _Seen:
+    """The viewer ``v`` in a chromium page, looking from a fixed camera: ``render()`` is the client's RGBA picture,
+    ``ref`` the Dr.Jit alpha > 0.5 of the surfel PLY ``ref_ply`` from the same camera."""
+
+    def __init__(self, v, browser, ref_ply, fov: float = 40.0, H: int = 240):
+        from lgs_mi.geometry import rotmat_to_quat
+        from lgs_mi.render import Camera, RenderOptions, render
+        from lgs_mi.surfels import SurfelCloud
+        self.page = browser.new_page(viewport={"width": 480, "height": 480})
+        self.errors = []
+        self.page.on("pageerror", lambda e: self.errors.append(str(e)))
+        self.page.goto(v.url)
+        assert _until(lambda: v.server.get_clients()), "the browser never connected to the viewer"
+        self.client = next(iter(v.server.get_clients().values()))
+        self.client.camera.fov = float(np.radians(fov))
+        assert _until(lambda: abs(self.client.camera.fov - np.radians(fov)) < 1e-6)
+        self.H, self.W = H, int(round(H * self.client.camera.aspect))     # the client renders at its own aspect
+        cam = Camera.look_at(np.array([0.9, -2.6, 0.6]), [0, 0, 0.0], width=self.W, height=H, fov_y_deg=fov)
+        self.kw = dict(wxyz=tuple(rotmat_to_quat(cam.c2w[:3, :3]).reshape(4)), position=tuple(cam.center),
+                       transport_format="png")
+        out = render([SurfelCloud.load_ply(ref_ply)], cam, RenderOptions(K=64, background=(1, 1, 1)))
+        self.ref = out.numpy("alpha")[..., 0] > 0.5
+
+    def silhouette(self):
+        return self.client.get_render(self.H, self.W, **self.kw)[..., 3] > 127
+
+    def iou(self) -> float:
+        """Polled until it reaches 0.9: the client draws asynchronously (splats upload, then sort)."""
+        def now():
+            sil = self.silhouette()
+            return (self.ref & sil).sum() / max((self.ref | sil).sum(), 1)
+        _until(lambda: now() >= 0.9, 60)
+        return float(now())
+
+
 def test_the_viewer_shows_the_run_as_the_renderer_does(tiny_run, browser):
     """``lgs-mi view RUN`` in chromium: the client connects, its picture from a training camera has the subject's
     silhouette of the Dr.Jit render from that camera (IoU ≥ 0.9), and the layer checkbox changes the picture."""
-    from lgs_mi.geometry import rotmat_to_quat
-    from lgs_mi.render import Camera, RenderOptions, render
-    from lgs_mi.surfels import SurfelCloud
     from lgs_mi.viewer import open_viewer
     v = open_viewer(tiny_run, port=_free_port())
     try:
         v.pose.value = "captured"
         v.refresh()
-        page = browser.new_page(viewport={"width": 480, "height": 480})
-        errors = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(v.url)
-        assert _until(lambda: v.server.get_clients()), "the browser never connected to the viewer"
-        client = next(iter(v.server.get_clients().values()))
-        fov = 40.0
-        client.camera.fov = float(np.radians(fov))
-        assert _until(lambda: abs(client.camera.fov - np.radians(fov)) < 1e-6)
-        H = 240
-        W = int(round(H * client.camera.aspect))      # the client renders at its own aspect
-        eye = np.array([0.9, -2.6, 0.6])
-        cam = Camera.look_at(eye, [0, 0, 0.0], width=W, height=H, fov_y_deg=fov)
-        kw = dict(wxyz=tuple(rotmat_to_quat(cam.c2w[:3, :3]).reshape(4)), position=tuple(cam.center),
-                  transport_format="png")
-        ref = render([SurfelCloud.load_ply(tiny_run / "surfels_posed.ply")], cam,
-                     RenderOptions(K=64, background=(1, 1, 1)))
-        a = ref.numpy("alpha")[..., 0] > 0.5
-
-        def iou_now():
-            sil = client.get_render(H, W, **kw)[..., 3] > 127
-            return (a & sil).sum() / max((a | sil).sum(), 1), sil
-        # the client draws asynchronously (splats upload, then sort): poll until the picture settles
-        _until(lambda: iou_now()[0] >= 0.9, 60)
-        iou, sil = iou_now()
-        print(f"viewer silhouette IoU against the Dr.Jit render: {iou:.3f} ({W}x{H})")
-        assert a.sum() > 500 and iou >= 0.9, iou
+        seen = _Seen(v, browser, tiny_run / "surfels_posed.ply")
+        iou = seen.iou()
+        print(f"viewer silhouette IoU against the Dr.Jit render: {iou:.3f} ({seen.W}x{seen.H})")
+        assert seen.ref.sum() > 500 and iou >= 0.9, iou
+        sil = seen.silhouette()
         box = next(iter(v.layer_boxes.values()))
         box.value = False
-        gone = _until(lambda: (client.get_render(H, W, **kw)[..., 3] > 127).sum() < 0.01 * sil.sum(), 30)
+        gone = _until(lambda: seen.silhouette().sum() < 0.01 * sil.sum(), 30)
         assert gone, "unticking the layer did not remove it"
         box.value = True
-        back = _until(lambda: ((client.get_render(H, W, **kw)[..., 3] > 127) == sil).mean() > 0.99, 30)
+        back = _until(lambda: (seen.silhouette() == sil).mean() > 0.99, 30)
         assert back, "ticking the layer did not bring it back"
-        assert not errors, errors
-        page.close()
+        assert not seen.errors, seen.errors
+        seen.page.close()
+    finally:
+        v.stop()
+
+
+def test_the_viewer_opens_a_3dgs_export_as_the_renderer_draws_the_run(tiny_run, browser, tmp_path):
+    """``lgs-mi view FILE.ply`` on the run's 3DGS export, decoded by the 3DGS rules alone: the same silhouette as
+    the Dr.Jit render of the run's surfels (IoU ≥ 0.9)."""
+    from lgs_mi.export import export_run
+    from lgs_mi.viewer import open_viewer
+    f = export_run(tiny_run, "3dgs", tmp_path / "splats.ply", pose="posed")
+    v = open_viewer(f, port=_free_port())
+    try:
+        assert list(v.scene.poses) == ["file"] and list(v.scene.poses["file"]) == ["splats"]
+        seen = _Seen(v, browser, tiny_run / "surfels_posed.ply")
+        iou = seen.iou()
+        print(f"3DGS export in the viewer, silhouette IoU against the Dr.Jit render: {iou:.3f}")
+        assert seen.ref.sum() > 500 and iou >= 0.9, iou
+        assert not seen.errors, seen.errors
+        seen.page.close()
     finally:
         v.stop()
 
@@ -183,3 +212,9 @@ def test_a_3dgs_export_read_back_by_plyfile_is_what_the_viewer_draws(tiny_run, t
     np.testing.assert_allclose(1 / (1 + np.exp(-v["opacity"])), g.opacities[:, 0], rtol=1e-5)
     np.testing.assert_allclose(np.clip(0.28209479177387814 * np.stack([v[f"f_dc_{i}"] for i in range(3)], 1) + 0.5,
                                        0, 1), g.rgbs, atol=1e-6)
+    from lgs_mi.viewer import gaussians_ply
+    h = gaussians_ply(out)        # what ``lgs-mi view FILE.ply`` draws: the same Gaussians
+    np.testing.assert_allclose(h.centers, g.centers, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(h.covariances / scale, g.covariances / scale, atol=1e-4)
+    np.testing.assert_allclose(h.opacities, g.opacities, rtol=1e-5)
+    np.testing.assert_allclose(h.rgbs, g.rgbs, atol=1e-6)

@@ -147,6 +147,9 @@ class LayerStage(Stage):
         cloud = self.cloud(params, layers)
         cloud.save_ply(run / f"{self.layer_name}_canonical.ply")
         self.ctx.poser.pose_cloud(cloud).save_ply(run / f"{self.layer_name}_posed.ply")
+        if self.dummy is not None:      # frozen, so the viewer can show what guided the depth
+            self.dummy.save_ply(run / "dummy_canonical.ply")
+            self.ctx.poser.pose_cloud(self.dummy).save_ply(run / "dummy_posed.ply")
 
     def extra_metrics(self) -> dict:
         return {"prompt": self.prompt, "dummy_surfels": 0 if self.dummy is None else len(self.dummy),
