@@ -5,13 +5,16 @@
   lgs-mi validate mitsuba [--scan DIR] [--surfels N] [--res N] [-o DIR] [--json FILE]
   lgs-mi validate guidance [--scene S] [--iterations N] [--weights W] [--clip DIR] [-o DIR]
   lgs-mi export RUN --format 3dgs|2dgs|mesh [--layer inner|outer|composite] [--pose canonical|posed] -o FILE
-  lgs-mi view RUN [--port P] [--host H] [--poses OUT]       (interactive, in the browser)
+  lgs-mi view RUN|FILE.ply [--port P] [--host H] [--poses OUT]   (interactive, in the browser)
   lgs-mi view SURFELS.ply [MORE.ply ...] -o OUT.png [--size W H] [--eye X Y Z] [--target X Y Z] [--fov DEG]
   lgs-mi dataset SCENE.yaml -o DIR [--res N] [--shading lit|albedo] [--force]   |   lgs-mi dataset --check DIR
   lgs-mi scan SCENE.yaml -o DIR        lgs-mi render SCAN -o DIR [--res N] [--up z|y]
   lgs-mi train stage1 --data DIR -o RUN [--preset quick|default|paper] [--set k=v ...] [--resume]
   lgs-mi mesh RUN [--resolution N] [--threshold M]
   lgs-mi decompose DATASET -o RUN [--preset quick|default|paper] [--set stage2.KEY=V ...] [--resume]
+  lgs-mi batch render SCENES_OR_SCANS... -o DIR | batch decompose DATASETS... -o DIR [--preset P] [--set ...]
+  lgs-mi batch tryon --bodies RUN... --garments RUN... -o DIR     (each: [--cpus-per-task C] [--gpus-per-task G]
+               [--retries N] [--address ray://HOST:PORT] [--workers N]; a rerun continues DIR)
   lgs-mi preprocess IMAGES -o DATASET --masks DIR [--cameras transforms.json | --camera-distance M]
   lgs-mi photos DATASET -o DIR [--background room|white]
   lgs-mi colmap sfm IMAGES -o DIR [--masks DIR] [--intrinsics FX FY CX CY] [--peak-threshold P] [--gt transforms.json]
@@ -155,6 +158,33 @@ def _parser() -> argparse.ArgumentParser:
     to.add_argument("--views", type=int, default=6, help="held-out test cameras per pose")
     to.add_argument("--no-gif", action="store_true", help="skip the turntable and walking-cycle GIFs")
     to.add_argument("--dino", default="", help="as for repose")
+
+    ba = sub.add_parser("batch", help="many subjects on Ray (local by default): datasets, decompositions, try-on "
+                                      "pairs; one task per subject and step, resumable (DIR/manifest.json)")
+    bas = ba.add_subparsers(dest="batch", required=True)
+    b_r = bas.add_parser("render", help="datasets from scene specs, variation files, scans and scan collections")
+    b_r.add_argument("inputs", nargs="+", help="scene spec / variation YAML, scan file, scan folder, collection")
+    b_r.add_argument("--res", type=int, help="image resolution (default: a spec's own, else 256)")
+    b_r.add_argument("--shading", choices=["lit", "albedo"], default="lit")
+    b_r.add_argument("--up", choices=["z", "y"], default="z", help="up axis of scan files")
+    b_d = bas.add_parser("decompose", help="decompose datasets (stage 1 -> mesh -> stage 2 -> stage 3 -> layers)")
+    b_d.add_argument("inputs", nargs="+", help="dataset folders, or a subjects YAML ({subjects: [{data, name, set}]})")
+    b_d.add_argument("--preset", default="quick", choices=["quick", "default", "paper"])
+    b_d.add_argument("--set", nargs="*", default=[], metavar="stageN.KEY=V", help="for every subject")
+    b_t = bas.add_parser("tryon", help="every body run wearing every other run's garment")
+    b_t.add_argument("--bodies", nargs="+", required=True, help="decompose runs whose bodies are dressed")
+    b_t.add_argument("--garments", nargs="+", required=True, help="decompose runs whose garments are worn")
+    b_t.add_argument("--pose", nargs="*", default=["arms_raised"], metavar="NAME|FILE", help="as for tryon")
+    b_t.add_argument("--views", type=int, default=6)
+    b_t.add_argument("--no-gif", action="store_true")
+    for b in (b_r, b_d, b_t):
+        b.add_argument("-o", "--out", required=True, help="the batch folder (created; a rerun continues it)")
+        b.add_argument("--cpus-per-task", type=float, default=1.0, help="CPUs each task reserves (its Dr.Jit threads)")
+        b.add_argument("--gpus-per-task", type=float, default=0.0, help="GPUs each task reserves (cuda variant)")
+        b.add_argument("--retries", type=int, default=2, help="Ray retries of a task whose worker died")
+        b.add_argument("--address", default="", help="a Ray cluster (ray://HOST:PORT or HOST:PORT); default "
+                                                     "$RAY_ADDRESS, else a local Ray on this machine")
+        b.add_argument("--workers", type=int, default=0, help="CPUs of the local Ray (default: every core)")
 
     me = sub.add_parser("mesh", help="mesh a stage-1 run: TSDF, garment vote, coarse garment layer, evaluation")
     me.add_argument("run", help="stage-1 run folder")
@@ -478,20 +508,13 @@ def _cmd_dataset(args) -> int:
         return 0 if r["ok"] else 1
     if not args.scene or not args.out:
         raise ValueError("dataset: give SCENE.yaml and -o DIR (or --check DIR)")
-    from .dataset.rig import rig_from_spec
-    from .dataset.writer import write_dataset
-    from .scan.layered import build_scan, load_spec
-    spec = load_spec(args.scene)
-    rig = rig_from_spec(spec, args.res, where=args.scene)
-    from .dataset.writer import prepare_output, spec_hash
-    prepare_output(Path(args.out), spec_hash(spec, rig, args.shading), args.force)
-    print(f"building scan {spec['name']} ...")
-    scan = build_scan(spec)
-    meta = write_dataset(scan, args.out, rig, shading=args.shading, force=args.force)
-    print(f"wrote {args.out}: {meta['views']} views at {rig.resolution}², {meta['seconds']:.0f} s; checks {meta['checks']}")
-    r = check_dataset(args.out)
-    print("dataset check:", "OK" if r["ok"] else "FAILED " + "; ".join(r["problems"]))
-    return 0 if r["ok"] else 1
+    from .dataset.build import dataset_from_spec
+    from .scan.layered import load_spec
+    meta = dataset_from_spec(load_spec(args.scene), args.out, args.res, args.shading, args.force, where=args.scene)
+    print(f"wrote {args.out}: {meta['views']} views at {meta['rig']['resolution']}², {meta['seconds']:.0f} s; checks "
+          f"{meta['checks']}")
+    print("dataset check:", "OK" if meta["check_ok"] else "FAILED " + "; ".join(meta["problems"]))
+    return 0 if meta["check_ok"] else 1
 
 
 def _cmd_scan(args) -> int:
@@ -509,13 +532,8 @@ def _cmd_scan(args) -> int:
 
 
 def _cmd_render_scan(args) -> int:
-    from .dataset.rig import RigConfig
-    from .dataset.writer import write_dataset
-    from .scan.loaders import load_scan
-    scan = load_scan(args.scan, up=args.up)
-    rig = RigConfig(resolution=args.res)
-    rig.validate("--res")
-    meta = write_dataset(scan, args.out, rig, shading=args.shading, force=args.force)
+    from .dataset.build import dataset_from_scan
+    meta = dataset_from_scan(args.scan, args.out, args.res, args.up, args.shading, args.force)
     print(f"wrote {args.out}: {meta['views']} views at {args.res}², {meta['seconds']:.0f} s")
     return 0
 
@@ -529,6 +547,24 @@ def _cmd_train(args) -> int:
     print(f"{args.out}: {m['iterations']} iterations, {m['surfels']} surfels, {m['seconds']:.0f} s; held-out PSNR "
           f"{f['psnr']:.2f} dB (masked {f['psnr_masked']:.2f}), SSIM {f['ssim']:.4f}; report {args.out}/report.html")
     return 0
+
+
+def _cmd_batch(args) -> int:
+    from . import backend
+    from .batch import subjects as S
+    from .batch.runner import BatchOptions, run_batch
+    if args.batch == "render":
+        subs = S.render_subjects(args.inputs, args.res, args.shading, args.up)
+    elif args.batch == "decompose":
+        subs = S.decompose_subjects(args.inputs, args.preset, args.set)
+    else:
+        subs = S.tryon_subjects(args.bodies, args.garments, args.pose, args.views, not args.no_gif)
+    opts = BatchOptions(args.cpus_per_task, args.gpus_per_task, args.retries, args.address, args.workers,
+                        backend.variant())
+    s = run_batch(args.batch, subs, args.out, opts)
+    print((Path(args.out) / "summary.txt").read_text(), end="")
+    print(f"summary {s['summary']}")
+    return 0 if s["states"].get("done", 0) == s["subjects"] else 1
 
 
 def _cmd_decompose(args) -> int:
@@ -628,7 +664,7 @@ def _cmd_info(args) -> int:
 
 _COMMANDS = {"demo": _cmd_demo, "validate": _cmd_validate, "export": _cmd_export, "view": _cmd_view, "dataset": _cmd_dataset,
              "scan": _cmd_scan, "render": _cmd_render_scan, "train": _cmd_train, "mesh": _cmd_mesh,
-             "decompose": _cmd_decompose, "repose": _cmd_repose, "tryon": _cmd_tryon,
+             "decompose": _cmd_decompose, "batch": _cmd_batch, "repose": _cmd_repose, "tryon": _cmd_tryon,
              "preprocess": _cmd_preprocess, "photos": _cmd_photos, "colmap": _cmd_colmap, "prior": _cmd_prior,
              "info": _cmd_info}
 

@@ -6,39 +6,8 @@ import json
 import drjit as dr
 import numpy as np
 import pytest
-
-
-
-def _overrides(iterations=16):
-    ov = []
-    for s in ("stage1", "stage2", "stage3"):
-        ov += [f"{s}.iterations={iterations}", f"{s}.eval_every={iterations}", f"{s}.checkpoint_every=8",
-               f"{s}.eval_views=2", f"{s}.grid_resolution=48", f"{s}.guidance.prior=none", f"{s}.surfels=1200",
-               f"{s}.loss.distortion_from=4", f"{s}.loss.normal_from=6"]
-    return ov + ["stage1.lr.sh=0.02", "stage3.prune_every=5", "stage3.prune_from=5", "stage3.dummy_normal_from=4",
-                 "mesh_resolution=64"]
-
-
-@pytest.fixture(scope="module")
-def decomposed(tiny_dataset, tmp_path_factory):
-    from lgs_mi.pipeline.decompose import decompose_config, run_decompose
-    run = tmp_path_factory.mktemp("dec") / "run"
-    with one_thread():
-        m = run_decompose(tiny_dataset, run, decompose_config("quick", _overrides()), progress=lambda *a: None,
-                          bars=False)
-    return run, m
-
-
-class one_thread:
-    """One Dr.Jit thread: the backward's float atomics add in a fixed order, so a resumed run equals the
-    uninterrupted one to the bit (as the stage-1 resume test)."""
-
-    def __enter__(self):
-        self.n = dr.thread_count()
-        dr.set_thread_count(1)
-
-    def __exit__(self, *exc):
-        dr.set_thread_count(self.n)
+from conftest import decompose_overrides as _overrides
+from conftest import one_thread
 
 
 def test_segmentation_matches_a_torch_reference_value_and_gradient():
@@ -199,7 +168,7 @@ def test_decompose_resume_skips_finished_stages_and_refuses_other_inputs(decompo
     said = []
     before = (run / "stage2" / "inner_canonical.ply").read_bytes()
     run_decompose(tiny_dataset, run, cfg, resume=True, progress=said.append, bars=False)
-    assert sum("finished, skipped" in s for s in said) == 3
+    assert sum("finished, skipped" in s for s in said) == 4      # stage1, mesh, stage2, stage3
     assert (run / "stage2" / "inner_canonical.ply").read_bytes() == before
     other = tmp_path / "other"
     import shutil

@@ -9,10 +9,11 @@ RUN/stage2/  RUN/stage3/           the inner and the outer stage (checkpoint, me
 RUN/layers/{inner,outer,composite}_{canonical,posed}.ply   surfels (2DGS layout + layer)
 RUN/layers/{inner,outer}_mesh.ply  canonical meshes: TSDF of the inner surfels; the garment sheet of the composite's TSDF
 RUN/layers/{inner,outer}_mesh_skin.npz   their skinning weights from the canonical body (top 8 bones per vertex)
-RUN/metrics.json  RUN/report.html  RUN/eval/
+RUN/metrics.json  RUN/report.html  RUN/eval/   RUN/timings.json (wall seconds per step)
 ```
-A stage counts as finished when its ``metrics.json`` exists; ``--resume`` skips finished stages and continues the
-interrupted one from its last checkpoint. A RUN made from another dataset, or with another configuration, is
+A stage counts as finished when its ``metrics.json`` exists (``step_done``); ``--resume`` skips finished stages and
+continues the interrupted one from its last checkpoint. ``prepare`` and ``run_step`` are the same steps one at a
+time, for ``lgs-mi batch`` (one task per subject and step). A RUN made from another dataset, or with another configuration, is
 refused.
 """
 from __future__ import annotations
@@ -66,23 +67,30 @@ def decompose_config(preset: str = "default", overrides=()) -> DecomposeConfig:
     return cfg
 
 
+STEPS = ("stage1", "mesh", "stage2", "stage3", "layers")   # what ``run_step`` runs, in order
+
+
 def _finished(d: Path) -> bool:
     return (d / "metrics.json").is_file()
 
 
-def run_decompose(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False, progress=print,
-                  bars: bool = True) -> dict:
-    """Run (or resume) the decomposition; ``progress`` takes one line per step, ``bars`` shows training bars."""
-    from .mesh import run_mesh
+def step_done(run_dir, name: str) -> bool:
+    """Whether step ``name`` of the decomposition in ``run_dir`` has finished (its results are written)."""
+    run = Path(run_dir)
+    if name == "mesh":
+        return (run / "stage1" / "mesh" / "mesh_metrics.json").is_file()
+    if name == "layers":
+        return _finished(run) and (run / "layers" / "composite_canonical.ply").is_file()
+    return _finished(run / name)
+
+
+def prepare(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False) -> None:
+    """Check the dataset and the run folder before any stage starts, and write ``decompose.json``: a RUN made from
+    another dataset or with another configuration is refused; an existing one only with ``resume``."""
     from ..report import write_json
     from ..train.data import load_dataset
-    from ..train.stages.inner import Stage2
-    from ..train.stages.outer import Stage3
-    from ..train.stages.whole import run_stage1
-    from ..train.run import run_stage
     data, run = Path(data_dir), Path(run_dir)
-    # bad input first: the dataset is checked before any stage starts
-    load_dataset(data, test_limit=1)
+    load_dataset(data, test_limit=1)       # bad input first: the dataset is checked before any stage starts
     meta_p = data / "dataset.json"
     dataset_id = json.loads(meta_p.read_text()).get("hash") if meta_p.is_file() else None
     saved = {"dataset": dataset_id, "data": str(data.resolve()), "preset": cfg.preset,
@@ -103,39 +111,70 @@ def run_decompose(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False,
         raise ValueError(f"{run}: exists and is not a decomposition; choose a new folder")
     mark(run, "decomposition")
     write_json(info_p, saved)
-    t0 = time.perf_counter()
-    times = {}
+
+
+def run_step(data_dir, run_dir, cfg: DecomposeConfig, name: str, progress=print, bars: bool = True) -> float:
+    """Run (or resume from its checkpoint) one step of a prepared decomposition; its wall seconds (also kept in
+    ``RUN/timings.json``, which the layers step reports as ``stage_seconds``)."""
+    from ..report import write_json
+    data, run = Path(data_dir), Path(run_dir)
     d1, d2, d3 = run / "stage1", run / "stage2", run / "stage3"
-    steps = [
-        ("stage1", d1, lambda r: run_stage1(data, d1, cfg.stage1, resume=r, progress=bars)),
-        ("mesh", d1 / "mesh", None),
-        ("stage2", d2, lambda r: run_stage(Stage2(data, cfg.stage2, d1), cfg.stage2, d2, data, r, bars,
-                                           f"lgs-mi stage 2 (inner layer): {data.name}")),
-        ("stage3", d3, lambda r: run_stage(Stage3(data, cfg.stage3, d1, d2), cfg.stage3, d3, data, r, bars,
-                                           f"lgs-mi stage 3 (outer layer): {data.name}")),
-    ]
-    for name, d, fn in steps:
-        s0 = time.perf_counter()
-        if name == "mesh":
-            if (d / "mesh_metrics.json").is_file():
-                continue
-            progress(f"[decompose] mesh + garment vote of stage 1 (TSDF {cfg.mesh_resolution})")
-            run_mesh(d1, cfg.mesh_resolution, cfg.garment_threshold, progress=progress)
+    s0 = time.perf_counter()
+    if name == "stage1":
+        from ..train.stages.whole import run_stage1
+        again = (d1 / "checkpoint.npz").is_file()
+        progress("[decompose] stage1" + (" (resumed from its checkpoint)" if again else ""))
+        run_stage1(data, d1, cfg.stage1, resume=again, progress=bars)
+    elif name == "mesh":
+        from .mesh import run_mesh
+        progress(f"[decompose] mesh + garment vote of stage 1 (TSDF {cfg.mesh_resolution})")
+        run_mesh(d1, cfg.mesh_resolution, cfg.garment_threshold, progress=progress)
+    elif name in ("stage2", "stage3"):
+        from ..train.run import run_stage
+        from ..train.stages.inner import Stage2
+        from ..train.stages.outer import Stage3
+        d = run / name
+        again = (d / "checkpoint.npz").is_file()
+        progress(f"[decompose] {name}" + (" (resumed from its checkpoint)" if again else ""))
+        if name == "stage2":
+            run_stage(Stage2(data, cfg.stage2, d1), cfg.stage2, d2, data, again, bars,
+                      f"lgs-mi stage 2 (inner layer): {data.name}")
         else:
-            if _finished(d):
-                progress(f"[decompose] {name}: finished, skipped")
-                continue
-            again = (d / "checkpoint.npz").is_file()
-            progress(f"[decompose] {name}" + (" (resumed from its checkpoint)" if again else ""))
-            fn(again)
-        times[name] = time.perf_counter() - s0
-    progress("[decompose] layers, layer meshes, evaluation against the ground truth")
-    from .layers import write_layers
-    metrics = write_layers(data, run, cfg, progress)
-    old_times = json.loads((run / "metrics.json").read_text()).get("stage_seconds", {}) \
-        if (run / "metrics.json").is_file() else {}
-    metrics["stage_seconds"] = {**old_times, **times}
-    metrics["seconds"] = sum(json.loads((run / s / "metrics.json").read_text())["seconds"] for s in STAGES)
+            run_stage(Stage3(data, cfg.stage3, d1, d2), cfg.stage3, d3, data, again, bars,
+                      f"lgs-mi stage 3 (outer layer): {data.name}")
+    elif name == "layers":
+        from .layers import write_layers
+        progress("[decompose] layers, layer meshes, evaluation against the ground truth")
+        metrics = write_layers(data, run, cfg, progress)
+        metrics["stage_seconds"] = _timings(run)
+        metrics["seconds"] = sum(json.loads((run / s / "metrics.json").read_text())["seconds"] for s in STAGES)
+        write_json(run / "metrics.json", metrics)
+    else:
+        raise ValueError(f"decompose: no step {name!r}; steps: {STEPS}")
+    seconds = time.perf_counter() - s0
+    if name != "layers":
+        write_json(run / "timings.json", {**_timings(run), name: seconds})
+    return seconds
+
+
+def _timings(run: Path) -> dict:
+    p = run / "timings.json"
+    return json.loads(p.read_text()) if p.is_file() else {}
+
+
+def run_decompose(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False, progress=print,
+                  bars: bool = True) -> dict:
+    """Run (or resume) the decomposition; ``progress`` takes one line per step, ``bars`` shows training bars."""
+    from ..report import write_json
+    run = Path(run_dir)
+    prepare(data_dir, run, cfg, resume)
+    t0 = time.perf_counter()
+    for name in STEPS:
+        if name != "layers" and step_done(run, name):       # the layers are written again at every call
+            progress(f"[decompose] {name}: finished, skipped")
+            continue
+        run_step(data_dir, run, cfg, name, progress, bars)
+    metrics = json.loads((run / "metrics.json").read_text())
     metrics["wall_seconds_this_call"] = time.perf_counter() - t0
     write_json(run / "metrics.json", metrics)
     return metrics

@@ -1,0 +1,180 @@
+"""The batch driver: one Ray task per subject and step, the manifest, the progress lines and the summary.
+
+Every step still to run is submitted at once; a subject's steps are chained by handing each task the result of the
+one before (Ray starts a task when its arguments are ready and a worker has its ``num_cpus`` / ``num_gpus``), so
+stage 2 of one subject runs while stage 1 of another does. A worker that dies (killed, out of memory, node lost) is
+retried by Ray up to ``retries`` times, and the retried task resumes from the step's last checkpoint. Ray is local
+(``ray.init()`` on this machine) unless ``address`` or ``RAY_ADDRESS`` names a cluster.
+"""
+from __future__ import annotations
+
+import os
+import statistics
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from .manifest import Manifest, input_hash, settings_hash
+
+
+@dataclass
+class BatchOptions:
+    cpus_per_task: float = 1.0
+    gpus_per_task: float = 0.0
+    retries: int = 2              # Ray retries of a task whose worker died
+    address: str = ""             # ray://HOST:PORT or HOST:PORT of a running cluster; '' = RAY_ADDRESS or local
+    workers: int = 0              # CPUs of the local Ray (0: every core)
+    variant: str | None = None    # Mitsuba variant of the workers (llvm_ad_rgb / cuda_ad_rgb)
+    progress_every: float = 30.0  # seconds between progress lines while nothing finishes
+
+    def validate(self) -> "BatchOptions":
+        if not self.cpus_per_task > 0:
+            raise ValueError(f"--cpus-per-task must be > 0, got {self.cpus_per_task}")
+        if self.gpus_per_task < 0:
+            raise ValueError(f"--gpus-per-task must be ≥ 0, got {self.gpus_per_task}")
+        if self.retries < 0:
+            raise ValueError(f"--retries must be ≥ 0, got {self.retries}")
+        if self.workers < 0:
+            raise ValueError(f"--workers must be ≥ 0, got {self.workers}")
+        return self
+
+
+def _start_ray(opts: BatchOptions):
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")     # nothing leaves the machine
+    # Ray starts its workers at nice 15: beside any other job they got a fraction of a core (a mesh step took 3.6×
+    # as long as the single command's, measured beside a demo); tasks run at the priority the commands run at
+    os.environ.setdefault("RAY_worker_niceness", "0")
+    import ray
+    if ray.is_initialized():
+        return ray, False
+    address = opts.address or os.environ.get("RAY_ADDRESS", "")
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:
+        ray.init(num_cpus=opts.workers or os.cpu_count(), include_dashboard=False, log_to_driver=False)
+    return ray, True
+
+
+def _out_folder(out: Path) -> None:
+    from ..outputs import kind_of, mark
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: exists and is not a folder; -o names the batch folder")
+    if out.is_dir() and any(out.iterdir()) and kind_of(out) != "batch":
+        raise ValueError(f"{out}: exists and is not an lgs-mi batch folder; choose another -o")
+    mark(out, "batch")
+
+
+def _fmt(seconds: float) -> str:
+    s = int(round(seconds))
+    return f"{s // 3600}h{s // 60 % 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+class _Progress:
+    """Counts of steps done / running / failed / waiting and a time estimate: the median seconds of the steps done
+    so far (per step name) for each step left, spread over the slots the cluster has for this batch's tasks."""
+
+    def __init__(self, total: int, slots: int, say):
+        self.total, self.slots, self.say = total, max(1, slots), say
+        self.t0 = time.perf_counter()
+        self.durations: dict = {}
+        self.finished = self.failed = 0
+
+    def done(self, step: str, seconds: float, ok: bool) -> None:
+        self.finished += 1
+        self.failed += 0 if ok else 1
+        if ok:
+            self.durations.setdefault(step, []).append(seconds)
+
+    def line(self, left_steps: list, running: int) -> str:
+        every = [d for ds in self.durations.values() for d in ds]
+        eta = ""
+        if every:
+            med = {s: statistics.median(ds) for s, ds in self.durations.items()}
+            fallback = statistics.median(every)
+            eta = f", ~{_fmt(sum(med.get(s, fallback) for s in left_steps) / self.slots)} left"
+        waiting = self.total - self.finished - running
+        return (f"[batch] {self.finished - self.failed}/{self.total} steps done, {running} running, {self.failed} "
+                f"failed, {waiting} waiting; {_fmt(time.perf_counter() - self.t0)} elapsed{eta}")
+
+
+def run_batch(kind: str, subjects: list, out_dir, opts: BatchOptions, progress=print) -> dict:
+    """Run every step still to do of ``subjects`` (``batch.subjects``) into ``out_dir``; returns the summary."""
+    from .summary import write_summary
+    from .tasks import run_task
+    opts.validate()
+    out = Path(out_dir).resolve()
+    _out_folder(out)
+    manifest = Manifest(out / "manifest.json", kind)
+    todo = {}
+    for s in subjects:
+        todo[s.name] = manifest.register(s.name, s.source, input_hash(s.inputs), settings_hash(s.settings), s.steps)
+    manifest.save()
+    n_steps = sum(len(v) for v in todo.values())
+    skipped = sum(len(s.steps) for s in subjects) - n_steps
+    progress(f"[batch] {kind}: {len(subjects)} subjects, {n_steps} steps to run"
+             + (f" ({skipped} finished before, skipped)" if skipped else "") + f"; manifest {out / 'manifest.json'}")
+    if not n_steps:
+        return write_summary(out, manifest, kind)
+    t_ray = time.perf_counter()
+    ray, started = _start_ray(opts)
+    progress(f"[batch] Ray up in {time.perf_counter() - t_ray:.1f} s: {ray.cluster_resources().get('CPU', 0):.0f} "
+             f"CPUs, {ray.cluster_resources().get('GPU', 0):.0f} GPUs")
+    env = {"variant": opts.variant, "threads": max(1, int(opts.cpus_per_task))}
+    remote = ray.remote(run_task)
+    resources = dict(num_cpus=opts.cpus_per_task, num_gpus=opts.gpus_per_task, max_retries=opts.retries,
+                     retry_exceptions=False)
+    pending = {}          # ObjectRef -> (subject, step)
+    by_name = {s.name: s for s in subjects}
+    for name, steps in todo.items():
+        prev = ()
+        for i, step in enumerate(steps):
+            ref = remote.options(name=f"{name}:{step}", **resources).remote(kind, step, name, by_name[name].job, str(out), i == 0,
+                                                                env, *prev)
+            pending[ref] = (name, step)
+            prev = (ref,)
+    cpus = ray.cluster_resources().get("CPU", 1)
+    slots = int(cpus // opts.cpus_per_task)
+    if opts.gpus_per_task:
+        slots = min(slots, int(ray.cluster_resources().get("GPU", 0) // opts.gpus_per_task))
+    meter = _Progress(n_steps, slots, progress)
+    last_line = time.perf_counter()
+    running_seen = set()
+    try:
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+            for ref in ready:
+                name, step = pending.pop(ref)
+                try:
+                    r = ray.get(ref)
+                except Exception as e:  # noqa: BLE001 — Ray's own failures: the worker died more than retries times
+                    r = {"step": step, "error": f"{type(e).__name__}: {str(e).splitlines()[0]}"}
+                rec = manifest.step(name, step)
+                attempts = rec.get("attempts", 0) + int(r.get("attempt", 1))
+                if "skipped" in r:
+                    manifest.update(name, step, state="skipped", error=r["skipped"])
+                elif "error" in r:
+                    manifest.update(name, step, state="failed", attempts=attempts, error=r["error"],
+                                    seconds=r.get("seconds"))
+                    progress(f"[batch] {name}: {step} FAILED: {r['error']}")
+                else:
+                    manifest.update(name, step, state="done", attempts=attempts, error=None,
+                                    seconds=r["seconds"], metrics=r["metrics"],
+                                    **({"resumed_after_worker_death": r["attempt"] - 1} if r["attempt"] > 1 else {}))
+                    progress(f"[batch] {name}: {step} done in {r['seconds']:.1f} s"
+                             + (f" (attempt {r['attempt']}: resumed after its worker died)" if r["attempt"] > 1 else ""))
+                meter.done(step, r.get("seconds") or 0.0, "error" not in r and "skipped" not in r)
+                running_seen.discard((name, step))
+            running = {(n, s) for n, s in pending.values() if (out / ".tasks" / f"{n}.{s}.json").is_file()}
+            for n, s in running - running_seen:
+                manifest.update(n, s, state="running")
+            running_seen = running
+            if ready or time.perf_counter() - last_line > opts.progress_every:
+                progress(meter.line([s for _, s in pending.values()], len(running)))
+                last_line = time.perf_counter()
+    finally:
+        for n, s in pending.values():          # interrupted driver: what was running is pending again
+            if manifest.step(n, s)["state"] == "running":
+                manifest.update(n, s, state="pending")
+        if started:
+            ray.shutdown()
+    return write_summary(out, manifest, kind)

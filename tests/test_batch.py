@@ -1,0 +1,165 @@
+"""``lgs-mi batch`` on a local Ray with 2 workers: a subject's failure stays its own, a rerun finishes only what is
+missing, a worker killed mid-stage is retried and resumes from its checkpoint, and a batch's outputs are the
+single-subject commands' to the bit."""
+import json
+import os
+import shutil
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from conftest import decompose_overrides
+
+PACKAGE = Path(__file__).resolve().parents[1] / "lgs_mi"
+SAME = ("layers/composite_canonical.ply", "layers/inner_mesh.ply", "layers/outer_mesh.ply",
+        "stage1/surfels_canonical.ply", "stage2/inner_canonical.ply", "stage3/outer_canonical.ply")
+
+
+def _kill_when_checkpointed(out: Path, name: str, step: str, killed: list, timeout: float = 600.0):
+    """SIGKILL the worker running ``step`` of ``name`` once that step has written its first checkpoint."""
+    marker, ckpt = out / ".tasks" / f"{name}.{step}.json", out / name / step / "checkpoint.npz"
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if ckpt.is_file() and marker.is_file():
+            pid = json.loads(marker.read_text())["pid"]
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+            return
+        time.sleep(0.02)
+
+
+@pytest.fixture(scope="module")
+def batch(tiny_dataset, tmp_path_factory):
+    """Three subjects of the tiny dataset: ``a`` (its worker killed in stage 1), ``b``, and ``bad`` whose stage 2
+    prior weights are a damaged file."""
+    from lgs_mi.batch.runner import BatchOptions, run_batch
+    from lgs_mi.batch.subjects import decompose_subjects
+    root = tmp_path_factory.mktemp("batch")
+    weights = root / "prior.safetensors"
+    weights.write_bytes(b"not a safetensors file")
+    (root / "subjects.yaml").write_text(json.dumps({"subjects": [
+        {"data": str(tiny_dataset), "name": "a"}, {"data": str(tiny_dataset), "name": "b"},
+        {"data": str(tiny_dataset), "name": "bad", "set": ["stage2.guidance.prior=embedded",
+                                                           f"stage2.guidance.embedded_path={weights}"]}]}))
+    subs = decompose_subjects([root / "subjects.yaml"], "quick", decompose_overrides())
+    out = root / "out"
+    killed, lines = [], []
+    killer = threading.Thread(target=_kill_when_checkpointed, args=(out, "a", "stage1", killed), daemon=True)
+    killer.start()
+    opts = BatchOptions(workers=2, retries=2, progress_every=5.0)
+    s = run_batch("decompose", subs, out, opts, progress=lines.append)
+    killer.join(timeout=1)
+    return {"root": root, "out": out, "subjects": subs, "opts": opts, "summary": s, "lines": lines,
+            "killed": killed, "weights": weights}
+
+
+def _manifest(out):
+    return json.loads((out / "manifest.json").read_text())["subjects"]
+
+
+def test_a_failing_subject_fails_alone_and_the_manifest_says_why(batch):
+    out, m = batch["out"], _manifest(batch["out"])
+    assert batch["summary"]["states"] == {"done": 2, "failed": 1}, batch["lines"]
+    for name in ("a", "b"):
+        assert all(r["state"] == "done" for r in m[name]["steps"].values()), m[name]
+    bad = m["bad"]["steps"]
+    assert [bad[s]["state"] for s in ("stage1", "mesh", "stage2", "stage3", "layers")] == \
+        ["done", "done", "failed", "skipped", "skipped"]
+    assert str(batch["weights"]) in bad["stage2"]["error"] and "safetensors" in bad["stage2"]["error"]
+    assert "Traceback" in (out / "logs" / "bad.log").read_text()
+    text = (out / "summary.txt").read_text()
+    assert "failed (stage2)" in text and text.count("\n") == 4
+    assert (out / "summary.html").is_file()
+
+
+def test_a_killed_worker_is_retried_and_resumes_from_its_checkpoint(batch):
+    assert batch["killed"], "the killer never saw a's stage-1 checkpoint"
+    rec = _manifest(batch["out"])["a"]["steps"]["stage1"]
+    assert rec["state"] == "done" and rec["attempts"] == 2 and rec["resumed_after_worker_death"] == 1
+    log = (batch["out"] / "logs" / "a.log").read_text()
+    assert f"pid {batch['killed'][0]}" in log and "stage1 (resumed from its checkpoint)" in log
+    assert not list((batch["out"] / ".tasks").iterdir())
+
+
+def test_batch_outputs_are_the_single_commands_to_the_bit(batch, decomposed):
+    """``a`` (killed and resumed) and ``b`` equal ``run_decompose`` of the same dataset and settings."""
+    run, m = decomposed
+    for name in ("a", "b"):
+        for f in SAME:
+            assert (batch["out"] / name / f).read_bytes() == (run / f).read_bytes(), (name, f)
+        mb = json.loads((batch["out"] / name / "metrics.json").read_text())
+        assert mb["composite"] == m["composite"] and mb["layers"] == m["layers"]
+
+
+def test_a_rerun_after_the_fix_runs_only_the_missing_steps(batch):
+    from lgs_mi.batch.runner import run_batch
+    out = batch["out"]
+    before = _manifest(out)
+    shutil.copy(PACKAGE / "guidance" / "weights" / "embedded_prior.safetensors", batch["weights"])
+    lines = []
+    s = run_batch("decompose", batch["subjects"], out, batch["opts"], progress=lines.append)
+    assert "3 steps to run (12 finished before, skipped)" in lines[0], lines[0]
+    assert s["states"] == {"done": 3}
+    after = _manifest(out)
+    for name in ("a", "b"):
+        assert after[name]["steps"] == before[name]["steps"]
+    bad = after["bad"]["steps"]
+    assert bad["stage1"] == before["bad"]["steps"]["stage1"] and bad["mesh"] == before["bad"]["steps"]["mesh"]
+    assert bad["stage2"]["state"] == "done" and bad["stage2"]["attempts"] == 2 and bad["stage2"]["error"] is None
+    # a third call has nothing to do and does not start Ray
+    lines = []
+    run_batch("decompose", batch["subjects"], out, batch["opts"], progress=lines.append)
+    assert lines == [f"[batch] decompose: 3 subjects, 0 steps to run (15 finished before, skipped); manifest "
+                     f"{out / 'manifest.json'}"]
+
+
+def test_changed_input_runs_every_step_again_and_bad_lists_stop_before_ray(batch, tmp_path):
+    from lgs_mi.batch.manifest import Manifest
+    from lgs_mi.batch.subjects import decompose_subjects
+    m = Manifest(tmp_path / "manifest.json", "decompose")
+    steps = ("stage1", "mesh")
+    assert m.register("x", "src", "h1", "s1", steps) == list(steps)
+    m.update("x", "stage1", state="done")
+    assert m.register("x", "src", "h1", "s1", steps) == ["mesh"]
+    assert m.register("x", "src", "h2", "s1", steps) == list(steps)       # the dataset changed
+    with pytest.raises(ValueError, match="a batch of kind 'decompose', not 'render'"):
+        Manifest(tmp_path / "manifest.json", "render")
+    y = tmp_path / "subjects.yaml"
+    y.write_text("subjects:\n  - {data: nowhere, name: x}\n")
+    with pytest.raises(ValueError, match=r"subjects\[0\]: dataset folder .*nowhere does not exist"):
+        decompose_subjects([y], "quick")
+    y.write_text(f"subjects:\n  - {{data: {batch['out'] / 'a'}, name: x, set: [stage2.nonsense=1]}}\n")
+    with pytest.raises(ValueError, match=r"subjects\[0\] \(x\).*nonsense"):
+        decompose_subjects([y], "quick")
+    y.write_text(f"subjects:\n  - {{data: {batch['out'] / 'a'}, name: x}}\n  - {{data: {batch['out'] / 'b'}, name: x}}\n")
+    with pytest.raises(ValueError, match="two subjects are named 'x'"):
+        decompose_subjects([y], "quick")
+
+
+def test_batch_render_makes_the_datasets_the_dataset_command_makes(tmp_path):
+    """Scene specs and a variation file through the CLI; the base scene's dataset equals ``lgs-mi dataset``'s."""
+    from lgs_mi.batch.subjects import render_subjects
+    from lgs_mi.cli import main
+    scenes = Path(__file__).resolve().parents[1] / "scenes"
+    var = tmp_path / "vary.yaml"
+    var.write_text(f"base: {scenes / 'tiny.yaml'}\nvary:\n  subject.skin_tone: [0.2, 0.6]\n")
+    subs = render_subjects([scenes / "tiny.yaml", var], 48, "lit", "z")
+    assert [s.name for s in subs] == ["tiny", "tiny-skin_tone0", "tiny-skin_tone1"]
+    assert subs[2].job["spec"]["subject"]["skin_tone"] == 0.6
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(f"base: {scenes / 'tiny.yaml'}\nvary:\n  subject.skin_tone: [0.2, 7]\n")
+    with pytest.raises(ValueError, match="tiny-skin_tone1.*skin_tone"):
+        render_subjects([bad], 48, "lit", "z")
+    out = tmp_path / "out"
+    assert main(["batch", "render", str(scenes / "tiny.yaml"), str(var), "-o", str(out), "--res", "48",
+                 "--workers", "2"]) == 0
+    assert main(["dataset", str(scenes / "tiny.yaml"), "-o", str(tmp_path / "direct"), "--res", "48"]) == 0
+    ims = sorted((tmp_path / "direct" / "images").glob("*.png"))
+    assert ims and all((out / "tiny" / "images" / p.name).read_bytes() == p.read_bytes() for p in ims)
+    for name in ("tiny-skin_tone0", "tiny-skin_tone1"):
+        assert json.loads((out / name / "dataset.json").read_text())["spec"]["name"] == name
+    m = json.loads((out / "manifest.json").read_text())["subjects"]
+    assert all(s["steps"]["dataset"]["state"] == "done" for s in m.values())
+    assert 'contact_sheet.png' in (out / "summary.html").read_text()
