@@ -115,6 +115,24 @@ def test_a_rerun_after_the_fix_runs_only_the_missing_steps(batch):
                      f"{out / 'manifest.json'}"]
 
 
+def test_batch_tryon_dresses_every_body_in_every_other_garment(batch):
+    from lgs_mi.batch.runner import run_batch
+    from lgs_mi.batch.subjects import tryon_subjects
+    a, b = batch["out"] / "a", batch["out"] / "b"
+    subs = tryon_subjects([a, b], [a, b], [], views=2, gifs=False)
+    assert [s.name for s in subs] == ["a+b", "b+a"]          # not a run with itself
+    with pytest.raises(ValueError, match="not a decomposition run"):
+        tryon_subjects([a], [batch["out"]], [], 2, False)
+    out = batch["root"] / "tryon"
+    s = run_batch("tryon", subs, out, batch["opts"], progress=lambda *x: None)
+    assert s["states"] == {"done": 2}
+    # a and b are the same decomposition, so either way round the dressed layers are the same bits
+    assert (out / "a+b" / "capture" / "composite_posed.ply").read_bytes() == \
+        (out / "b+a" / "capture" / "composite_posed.ply").read_bytes()
+    assert "capture masked PSNR" in (out / "summary.txt").read_text()
+    assert "capture/test_000.png" in (out / "summary.html").read_text()
+
+
 def test_changed_input_runs_every_step_again_and_bad_lists_stop_before_ray(batch, tmp_path):
     from lgs_mi.batch.manifest import Manifest
     from lgs_mi.batch.subjects import decompose_subjects

@@ -139,6 +139,7 @@ def run_batch(kind: str, subjects: list, out_dir, opts: BatchOptions, progress=p
     meter = _Progress(n_steps, slots, progress)
     last_line = time.perf_counter()
     running_seen = set()
+    failed = {}           # subject -> its first failed step in this call
     try:
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
@@ -147,7 +148,11 @@ def run_batch(kind: str, subjects: list, out_dir, opts: BatchOptions, progress=p
                 try:
                     r = ray.get(ref)
                 except Exception as e:  # noqa: BLE001 — Ray's own failures: the worker died more than retries times
-                    r = {"step": step, "error": f"{type(e).__name__}: {str(e).splitlines()[0]}"}
+                    # (the subject's later steps then raise the same error without running)
+                    r = {"step": step, "skipped": f"an earlier step failed ({failed[name]})"} if name in failed else \
+                        {"step": step, "error": f"{type(e).__name__}: {str(e).splitlines()[0]}"}
+                if "error" in r:
+                    failed.setdefault(name, step)
                 rec = manifest.step(name, step)
                 attempts = rec.get("attempts", 0) + int(r.get("attempt", 1))
                 if "skipped" in r:

@@ -19,7 +19,7 @@ COLUMNS = {   # kind -> (column, the step whose metrics hold it, metric key, for
 
 def _thumbnail(kind: str, sub: Path) -> Path | None:
     pats = {"decompose": ["eval/layers_test_*.png", "stage1/eval/test_*.png"], "render": ["contact_sheet.png"],
-            "tryon": ["*/gt_ours_error*.png", "*/*.png"]}[kind]
+            "tryon": ["capture/test_000.png", "*/test_000.png"]}[kind]
     for pat in pats:
         hits = sorted(sub.glob(pat))
         if hits:
