@@ -68,15 +68,21 @@ class RunScene:
     data: Path | None = None
 
 
-def gaussians_ply(path) -> Splats:
-    """A 3DGS PLY (``lgs-mi export --format 3dgs``, or any 3DGS trainer's) decoded by the 3DGS rules alone: three
-    log scales, the w x y z quaternion normalised, the sigmoid of the opacity logit, RGB = SH_C0 · f_dc + 0.5."""
+def _vertices(path: Path):
     from plyfile import PlyData
-    path = Path(path)
     try:
-        v = PlyData.read(str(path))["vertex"].data
+        return PlyData.read(str(path))["vertex"].data
     except Exception as e:  # plyfile raises PlyParseError, KeyError, ValueError ... for damaged files
-        raise ValueError(f"{path}: not a readable 3DGS PLY ({type(e).__name__}: {e})") from None
+        raise ValueError(f"{path}: not a readable PLY file with a 'vertex' element ({type(e).__name__}: {e})") \
+            from None
+
+
+def gaussians_ply(path, v=None) -> Splats:
+    """A 3DGS PLY (``lgs-mi export --format 3dgs``, or any 3DGS trainer's) decoded by the 3DGS rules alone: three
+    log scales, the w x y z quaternion normalised, the sigmoid of the opacity logit, RGB = SH_C0 · f_dc + 0.5.
+    ``v``: its vertex rows, when already read."""
+    path = Path(path)
+    v = _vertices(path) if v is None else v
     need = ["x", "y", "z", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3", "opacity",
             "f_dc_0", "f_dc_1", "f_dc_2"]
     missing = [k for k in need if k not in v.dtype.names]
@@ -97,15 +103,10 @@ def gaussians_ply(path) -> Splats:
 
 def load_ply(path) -> RunScene:
     """One PLY file for the viewer: a 3DGS PLY (it has ``scale_2``) or an lgs-mi surfel PLY (2DGS layout)."""
-    from plyfile import PlyData
-
     from .ply import read_surfel_ply
     path = Path(path)
-    try:
-        names = PlyData.read(str(path))["vertex"].data.dtype.names
-    except Exception as e:
-        raise ValueError(f"{path}: not a readable PLY file ({type(e).__name__}: {e})") from None
-    g = gaussians_ply(path) if "scale_2" in names else splats(read_surfel_ply(path))
+    v = _vertices(path)
+    g = gaussians_ply(path, v) if "scale_2" in v.dtype.names else splats(read_surfel_ply(path))
     return RunScene(path.name, poses={"file": {path.stem: g}})
 
 
@@ -114,7 +115,9 @@ def load_run(run, poses_dir=None, max_cameras: int = 24) -> RunScene:
     PLY file (``load_ply``)."""
     from .ply import read_surfel_ply
     run = Path(run)
-    if run.is_file() and run.suffix.lower() == ".ply" and poses_dir is None:
+    if run.is_file() and run.suffix.lower() == ".ply":
+        if poses_dir is not None:
+            raise ValueError(f"{run}: --poses needs a run folder (the poses join its layers), not a PLY file")
         return load_ply(run)
     if not run.is_dir():
         raise ValueError(f"{run}: not a run folder (lgs-mi decompose / train output) or a PLY file")

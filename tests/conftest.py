@@ -57,3 +57,17 @@ class one_thread:
     def __exit__(self, *exc):
         import drjit as dr
         dr.set_thread_count(self.n)
+
+
+CHROMIUM = "/usr/bin/chromium"      # Debian's, installed by .ci/setup.sh: no browser download
+ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox"]   # software WebGL (no GPU)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+    assert Path(CHROMIUM).is_file(), "Debian's chromium is missing: run bash .ci/setup.sh"
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield b
+        b.close()

@@ -17,11 +17,10 @@ SAME = ("layers/composite_canonical.ply", "layers/inner_mesh.ply", "layers/outer
         "stage1/surfels_canonical.ply", "stage2/inner_canonical.ply", "stage3/outer_canonical.ply")
 
 
-def _kill_when_checkpointed(out: Path, name: str, step: str, killed: list, timeout: float = 600.0):
+def _kill_when_checkpointed(out: Path, name: str, step: str, killed: list, stop: threading.Event):
     """SIGKILL the worker running ``step`` of ``name`` once that step has written its first checkpoint."""
     marker, ckpt = out / ".tasks" / f"{name}.{step}.json", out / name / step / "checkpoint.npz"
-    t0 = time.time()
-    while time.time() - t0 < timeout:
+    while not stop.is_set():
         if ckpt.is_file() and marker.is_file():
             pid = json.loads(marker.read_text())["pid"]
             os.kill(pid, signal.SIGKILL)
@@ -45,14 +44,15 @@ def batch(tiny_dataset, tmp_path_factory):
                                                            f"stage2.guidance.embedded_path={weights}"]}]}))
     subs = decompose_subjects([root / "subjects.yaml"], "quick", decompose_overrides())
     out = root / "out"
-    killed, lines = [], []
-    killer = threading.Thread(target=_kill_when_checkpointed, args=(out, "a", "stage1", killed), daemon=True)
+    killed, lines, stop = [], [], threading.Event()
+    killer = threading.Thread(target=_kill_when_checkpointed, args=(out, "a", "stage1", killed, stop), daemon=True)
     killer.start()
     opts = BatchOptions(workers=2, retries=2, progress_every=5.0)
     s = run_batch("decompose", subs, out, opts, progress=lines.append)
-    killer.join(timeout=1)
+    stop.set()
+    killer.join(timeout=5)
     return {"root": root, "out": out, "subjects": subs, "opts": opts, "summary": s, "lines": lines,
-            "killed": killed, "weights": weights}
+            "killed": killed, "weights": weights, "manifest": _manifest(out)}
 
 
 def _manifest(out):
@@ -60,7 +60,7 @@ def _manifest(out):
 
 
 def test_a_failing_subject_fails_alone_and_the_manifest_says_why(batch):
-    out, m = batch["out"], _manifest(batch["out"])
+    out, m = batch["out"], batch["manifest"]
     assert batch["summary"]["states"] == {"done": 2, "failed": 1}, batch["lines"]
     for name in ("a", "b"):
         assert all(r["state"] == "done" for r in m[name]["steps"].values()), m[name]
@@ -76,11 +76,11 @@ def test_a_failing_subject_fails_alone_and_the_manifest_says_why(batch):
 
 def test_a_killed_worker_is_retried_and_resumes_from_its_checkpoint(batch):
     assert batch["killed"], "the killer never saw a's stage-1 checkpoint"
-    rec = _manifest(batch["out"])["a"]["steps"]["stage1"]
+    rec = batch["manifest"]["a"]["steps"]["stage1"]
     assert rec["state"] == "done" and rec["attempts"] == 2 and rec["resumed_after_worker_death"] == 1
     log = (batch["out"] / "logs" / "a.log").read_text()
     assert f"pid {batch['killed'][0]}" in log and "stage1 (resumed from its checkpoint)" in log
-    assert not list((batch["out"] / ".tasks").iterdir())
+    assert not list((batch["out"] / ".tasks").iterdir()) and not (batch["out"] / ".lock").exists()
 
 
 def test_batch_outputs_are_the_single_commands_to_the_bit(batch, decomposed):
@@ -93,10 +93,28 @@ def test_batch_outputs_are_the_single_commands_to_the_bit(batch, decomposed):
         assert mb["composite"] == m["composite"] and mb["layers"] == m["layers"]
 
 
+def test_the_summary_page_shows_every_thumbnail_and_sorts_by_a_column(batch, browser):
+    page = browser.new_page()
+    problems = []
+    page.on("console", lambda m: problems.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: problems.append(str(e)))
+    page.goto((batch["out"] / "summary.html").resolve().as_uri())
+    page.wait_for_load_state("load")
+    imgs = page.eval_on_selector_all("img", "els => els.map(e => e.naturalWidth)")
+    assert len(imgs) == 3 and all(imgs) and not problems, (imgs, problems)
+    col = lambda: page.eval_on_selector_all("#t tbody tr", "rs => rs.map(r => r.children[1].textContent)")
+    assert col() == ["a", "b", "bad"]
+    page.click("th:has-text('subject')")
+    assert col() == ["bad", "b", "a"]
+    page.click("th:has-text('subject')")
+    assert col() == ["a", "b", "bad"]
+    page.close()
+
+
 def test_a_rerun_after_the_fix_runs_only_the_missing_steps(batch):
     from lgs_mi.batch.runner import run_batch
     out = batch["out"]
-    before = _manifest(out)
+    before = batch["manifest"]
     shutil.copy(PACKAGE / "guidance" / "weights" / "embedded_prior.safetensors", batch["weights"])
     lines = []
     s = run_batch("decompose", batch["subjects"], out, batch["opts"], progress=lines.append)
@@ -108,6 +126,8 @@ def test_a_rerun_after_the_fix_runs_only_the_missing_steps(batch):
     bad = after["bad"]["steps"]
     assert bad["stage1"] == before["bad"]["steps"]["stage1"] and bad["mesh"] == before["bad"]["steps"]["mesh"]
     assert bad["stage2"]["state"] == "done" and bad["stage2"]["attempts"] == 2 and bad["stage2"]["error"] is None
+    assert bad["layers"]["state"] == "done" and before["bad"]["steps"]["layers"]["error"] == \
+        "an earlier step failed (stage2)"
     # a third call has nothing to do and does not start Ray
     lines = []
     run_batch("decompose", batch["subjects"], out, batch["opts"], progress=lines.append)
@@ -133,27 +153,45 @@ def test_batch_tryon_dresses_every_body_in_every_other_garment(batch):
     assert "capture/test_000.png" in (out / "summary.html").read_text()
 
 
-def test_changed_input_runs_every_step_again_and_bad_lists_stop_before_ray(batch, tmp_path):
+def test_the_manifest_reruns_what_changed_or_went_missing_and_bad_lists_stop_before_ray(batch, tmp_path):
     from lgs_mi.batch.manifest import Manifest
     from lgs_mi.batch.subjects import decompose_subjects
     m = Manifest(tmp_path / "manifest.json", "decompose")
-    steps = ("stage1", "mesh")
-    assert m.register("x", "src", "h1", "s1", steps) == list(steps)
-    m.update("x", "stage1", state="done")
-    assert m.register("x", "src", "h1", "s1", steps) == ["mesh"]
-    assert m.register("x", "src", "h2", "s1", steps) == list(steps)       # the dataset changed
+    steps, on_disk = ("stage1", "mesh", "stage2"), {"stage1", "mesh", "stage2"}
+    has = lambda st: st in on_disk
+    assert m.register("x", "src", ("h1", "t1"), "s1", steps, has) == (list(steps), False)
+    for st in steps:
+        m.update("x", st, state="done")
+    assert m.register("x", "src", ("h1", "t1"), "s1", steps, has) == ([], False)
+    on_disk.discard("mesh")                    # its output went missing: it and every later step run again
+    assert m.register("x", "src", ("h1", "t1"), "s1", steps, has) == (["mesh", "stage2"], False)
+    assert m.register("x", "src", ("h2", "t2"), "s1", steps, has) == (list(steps), True)     # another dataset
+    m.save()
     with pytest.raises(ValueError, match="a batch of kind 'decompose', not 'render'"):
         Manifest(tmp_path / "manifest.json", "render")
+    (tmp_path / "manifest.json").write_text("{")
+    with pytest.raises(ValueError, match="manifest.json: not a readable batch manifest"):
+        Manifest(tmp_path / "manifest.json", "decompose")
     y = tmp_path / "subjects.yaml"
     y.write_text("subjects:\n  - {data: nowhere, name: x}\n")
     with pytest.raises(ValueError, match=r"subjects\[0\]: dataset folder .*nowhere does not exist"):
         decompose_subjects([y], "quick")
-    y.write_text(f"subjects:\n  - {{data: {batch['out'] / 'a'}, name: x, set: [stage2.nonsense=1]}}\n")
+    a, b = batch["out"] / "a", batch["out"] / "b"
+    y.write_text(f"subjects:\n  - {{data: {a}, name: x, set: [stage2.nonsense=1]}}\n")
     with pytest.raises(ValueError, match=r"subjects\[0\] \(x\).*nonsense"):
         decompose_subjects([y], "quick")
-    y.write_text(f"subjects:\n  - {{data: {batch['out'] / 'a'}, name: x}}\n  - {{data: {batch['out'] / 'b'}, name: x}}\n")
+    y.write_text(f"subjects:\n  - {{data: {a}, name: x}}\n  - {{data: {b}, name: x}}\n")
     with pytest.raises(ValueError, match="two subjects are named 'x'"):
         decompose_subjects([y], "quick")
+    for bad in ("logs", "summary.html", ".hidden", "..", "x.partial"):
+        y.write_text(f"subjects:\n  - {{data: {a}, name: '{bad}'}}\n")
+        with pytest.raises(ValueError, match="batch folder's own names"):
+            decompose_subjects([y], "quick")
+    # the order of --set values is not a change of settings
+    s1 = decompose_subjects([a], "quick", ["stage1.iterations=9", "stage2.iterations=7"])[0]
+    s2 = decompose_subjects([a], "quick", ["stage2.iterations=7", "stage1.iterations=9"])[0]
+    from lgs_mi.batch.manifest import settings_hash
+    assert settings_hash(s1.settings) == settings_hash(s2.settings)
 
 
 def test_batch_render_makes_the_datasets_the_dataset_command_makes(tmp_path):
@@ -181,3 +219,14 @@ def test_batch_render_makes_the_datasets_the_dataset_command_makes(tmp_path):
     m = json.loads((out / "manifest.json").read_text())["subjects"]
     assert all(s["steps"]["dataset"]["state"] == "done" for s in m.values())
     assert 'contact_sheet.png' in (out / "summary.html").read_text()
+    # the next batch takes this one's folder; a changed setting renders that subject again, its old dataset kept
+    from lgs_mi.batch.subjects import decompose_subjects
+    assert [s.name for s in decompose_subjects([out], "quick")] == ["tiny", "tiny-skin_tone0", "tiny-skin_tone1"]
+    before = (out / "tiny" / "images" / ims[0].name).read_bytes()
+    assert main(["batch", "render", str(scenes / "tiny.yaml"), "-o", str(out), "--res", "48", "--shading", "albedo",
+                 "--workers", "2"]) == 0
+    assert (out / "tiny.old-1" / "images" / ims[0].name).read_bytes() == before
+    assert (out / "tiny" / "images" / ims[0].name).read_bytes() != before
+    assert json.loads((out / "tiny" / "dataset.json").read_text())["shading"] == "albedo"
+    text = (out / "summary.txt").read_text()
+    assert text.count("\n") == 2 and "skin_tone" not in text          # this call's subjects only

@@ -9,10 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox"]
-
-
 @pytest.fixture(scope="module")
 def tiny_run(tiny_dataset, tmp_path_factory):
     from lgs_mi.cli import main
@@ -21,16 +17,6 @@ def tiny_run(tiny_dataset, tmp_path_factory):
                  "iterations=60", "surfels=2500", "eval_every=60", "checkpoint_every=60", "eval_views=2",
                  "grid_resolution=24"]) == 0
     return run
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-    assert Path(CHROMIUM).is_file(), "Debian's chromium is missing: run bash .ci/setup.sh"
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        yield b
-        b.close()
 
 
 def _until(fn, timeout: float = 60.0):

@@ -16,17 +16,31 @@ from pathlib import Path
 FORMAT = 1
 
 
+def _files(paths) -> list:
+    out = []
+    for path in map(Path, paths):
+        files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+        out += [(path, f) for f in files]
+    return out
+
+
+def input_stat(paths) -> str:
+    """A fingerprint of the inputs' file names, sizes and modification times (cheap: no file is read)."""
+    h = hashlib.sha256()
+    for root, f in _files(paths):
+        st = f.stat()
+        h.update(f"{root}\0{f}\0{st.st_size}\0{st.st_mtime_ns}\0".encode())
+    return h.hexdigest()[:16]
+
+
 def input_hash(paths) -> str:
     """sha256 over the relative paths, sizes and contents of every file of the inputs (files or folders)."""
     h = hashlib.sha256()
-    for path in map(Path, paths):
-        files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-        h.update(f"{path.name}\0{len(files)}\0".encode())
-        for f in files:
-            h.update(f"{f.relative_to(path) if f != path else f.name}\0{f.stat().st_size}\0".encode())
-            with open(f, "rb") as fh:
-                for block in iter(lambda: fh.read(1 << 20), b""):
-                    h.update(block)
+    for root, f in _files(paths):
+        h.update(f"{root.name}\0{f.relative_to(root) if f != root else f.name}\0{f.stat().st_size}\0".encode())
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
     return h.hexdigest()[:16]
 
 
@@ -42,30 +56,52 @@ class Manifest:
         self.kind = kind
         self.subjects: dict = {}
         if self.path.is_file():
-            d = json.loads(self.path.read_text())
+            try:
+                d = json.loads(self.path.read_text())
+            except ValueError as e:
+                raise ValueError(f"{self.path}: not a readable batch manifest ({e}); it is this batch's record: "
+                                 f"restore it or choose another -o") from None
             if d.get("kind") != kind:
                 raise ValueError(f"{self.path}: a batch of kind {d.get('kind')!r}, not {kind!r}; choose another -o")
             self.subjects = d.get("subjects", {})
 
-    def register(self, name: str, source: str, digest: str, settings: str, steps) -> list:
-        """Record a subject of this call; the steps still to run (all of them when its input or settings changed)."""
-        old = self.subjects.get(name)
+    def content_hash(self, name: str, paths) -> tuple:
+        """(input hash, stat fingerprint) of a subject's inputs; the files are read again only when a name, size or
+        time changed since the last call (``input_stat``)."""
+        stat = input_stat(paths)
+        old = self.subjects.get(name, {})
+        same = old.get("input_stat") == stat and "input_hash" in old
+        return (old["input_hash"] if same else input_hash(paths)), stat
+
+    def register(self, name: str, source: str, digest: tuple, settings: str, steps, done_on_disk) -> tuple:
+        """Record a subject of this call: (the steps still to run, whether its earlier output is stale). A step is
+        still to run unless its record is ``done`` and ``done_on_disk(step)`` agrees; all of them when the
+        subject's input or settings changed since the last call."""
+        (digest, stat), old = digest, self.subjects.get(name)
         same = old is not None and old.get("input_hash") == digest and old.get("settings_hash") == settings
         recs = old["steps"] if same else {}
-        self.subjects[name] = {"input": source, "input_hash": digest, "settings_hash": settings,
-                               "steps": {s: recs.get(s, {"state": "pending", "attempts": 0}) for s in steps}}
+        steps_now, redo = {}, False
+        for st in steps:       # once a step runs again, every later one does (it reads that step's output)
+            r = dict(recs.get(st, {"state": "pending", "attempts": 0}))
+            if r["state"] == "done" and (redo or not done_on_disk(st)):
+                r.update(state="pending", note="recorded done, but its output is missing or an earlier step runs "
+                                               "again: runs again")
+            redo = redo or r["state"] != "done"
+            steps_now[st] = r
+        self.subjects[name] = {"input": source, "input_hash": digest, "input_stat": stat, "settings_hash": settings,
+                               "steps": steps_now}
         if old is not None and not same:
             self.subjects[name]["note"] = "input or settings changed since the last call: every step runs again"
-        return [s for s in steps if self.subjects[name]["steps"][s]["state"] != "done"]
+        return [s for s in steps if steps_now[s]["state"] != "done"], old is not None and not same
 
     def step(self, name: str, step: str) -> dict:
         return self.subjects[name]["steps"][step]
 
     def update(self, name: str, step: str, **fields) -> None:
+        """Change a step's record (``save`` writes it out)."""
         rec = self.step(name, step)
         rec.update(fields)
         rec["at"] = time.strftime("%Y-%m-%d %H:%M:%S")
-        self.save()
 
     def save(self) -> None:
         tmp = self.path.with_name(self.path.name + ".tmp")

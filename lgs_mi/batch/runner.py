@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from .manifest import Manifest, input_hash, settings_hash
+from .manifest import Manifest, settings_hash
 
 
 @dataclass
@@ -44,14 +44,18 @@ def _start_ray(opts: BatchOptions):
     # Ray starts its workers at nice 15: beside any other job they got a fraction of a core (a mesh step took 3.6×
     # as long as the single command's, measured beside a demo); tasks run at the priority the commands run at
     os.environ.setdefault("RAY_worker_niceness", "0")
-    import ray
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("lgs-mi batch needs Ray: pip install 'lgs-mi[batch]' (ray==2.60.0)") from None
     if ray.is_initialized():
         return ray, False
     address = opts.address or os.environ.get("RAY_ADDRESS", "")
     if address:
         ray.init(address=address, log_to_driver=False)
-    else:
-        ray.init(num_cpus=opts.workers or os.cpu_count(), include_dashboard=False, log_to_driver=False)
+    else:    # 'local': a new Ray of our own, even where a cluster was started on this machine with 'ray start'
+        ray.init(address="local", num_cpus=opts.workers or os.cpu_count(), include_dashboard=False,
+                 log_to_driver=False)
     return ray, True
 
 
@@ -62,6 +66,59 @@ def _out_folder(out: Path) -> None:
     if out.is_dir() and any(out.iterdir()) and kind_of(out) != "batch":
         raise ValueError(f"{out}: exists and is not an lgs-mi batch folder; choose another -o")
     mark(out, "batch")
+
+
+class _Lock:
+    """``DIR/.lock`` (host and pid of the driver) while a batch runs: a second driver on the same folder is refused;
+    a lock left by a driver that died on this host is taken over."""
+
+    def __init__(self, out: Path):
+        import socket
+        self.path, self.me = out / ".lock", {"host": socket.gethostname(), "pid": os.getpid()}
+
+    def __enter__(self):
+        import json
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                try:
+                    other = json.loads(self.path.read_text())
+                except ValueError:
+                    other = {}
+                if other.get("host") == self.me["host"] and not _alive(other.get("pid", -1)):
+                    self.path.unlink(missing_ok=True)
+                    continue
+                raise ValueError(f"{self.path}: another lgs-mi batch runs in this folder ({other}); wait for it, or "
+                                 f"remove the file if that driver is gone") from None
+            with os.fdopen(fd, "w") as f:
+                json.dump(self.me, f)
+            return self
+        raise ValueError(f"{self.path}: could not take the lock")
+
+    def __exit__(self, *exc):
+        self.path.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return pid > 0
+
+
+def _set_aside(folder: Path) -> Path:
+    """Move a subject's stale output (made from another input or settings) to ``<folder>.old-<k>``: lgs-mi's own
+    output, kept, never deleted."""
+    k = 1
+    while folder.with_name(f"{folder.name}.old-{k}").exists():
+        k += 1
+    dest = folder.with_name(f"{folder.name}.old-{k}")
+    folder.rename(dest)
+    return dest
 
 
 def _fmt(seconds: float) -> str:
@@ -98,27 +155,44 @@ class _Progress:
 
 
 def run_batch(kind: str, subjects: list, out_dir, opts: BatchOptions, progress=print) -> dict:
-    """Run every step still to do of ``subjects`` (``batch.subjects``) into ``out_dir``; returns the summary."""
-    from .summary import write_summary
-    from .tasks import run_task
+    """Run every step still to do of ``subjects`` (``batch.subjects``) into ``out_dir``; returns the summary of
+    these subjects."""
     opts.validate()
     out = Path(out_dir).resolve()
     _out_folder(out)
+    with _Lock(out):
+        return _run(kind, subjects, out, opts, progress)
+
+
+def _run(kind, subjects, out: Path, opts: BatchOptions, progress) -> dict:
+    import shutil
+
+    from .summary import write_summary
+    from .tasks import done_on_disk, run_task
     manifest = Manifest(out / "manifest.json", kind)
+    shutil.rmtree(out / ".tasks", ignore_errors=True)      # markers of a driver that died: no task of ours runs
     todo = {}
     for s in subjects:
-        todo[s.name] = manifest.register(s.name, s.source, input_hash(s.inputs), settings_hash(s.settings), s.steps)
+        digest = manifest.content_hash(s.name, s.inputs)
+        todo[s.name], stale = manifest.register(s.name, s.source, digest, settings_hash(s.settings), s.steps,
+                                                lambda st, d=out / s.name: done_on_disk(kind, st, d))
+        if stale and (out / s.name).exists():
+            moved = _set_aside(out / s.name)
+            manifest.subjects[s.name]["note"] += f"; the earlier output is kept in {moved.name}"
+            progress(f"[batch] {s.name}: input or settings changed; its earlier output moved to {moved}")
     manifest.save()
+    names = [s.name for s in subjects]
     n_steps = sum(len(v) for v in todo.values())
     skipped = sum(len(s.steps) for s in subjects) - n_steps
     progress(f"[batch] {kind}: {len(subjects)} subjects, {n_steps} steps to run"
              + (f" ({skipped} finished before, skipped)" if skipped else "") + f"; manifest {out / 'manifest.json'}")
     if not n_steps:
-        return write_summary(out, manifest, kind)
+        return write_summary(out, manifest, kind, names)
     t_ray = time.perf_counter()
     ray, started = _start_ray(opts)
-    progress(f"[batch] Ray up in {time.perf_counter() - t_ray:.1f} s: {ray.cluster_resources().get('CPU', 0):.0f} "
-             f"CPUs, {ray.cluster_resources().get('GPU', 0):.0f} GPUs")
+    res = ray.cluster_resources()
+    progress(f"[batch] Ray up in {time.perf_counter() - t_ray:.1f} s: {res.get('CPU', 0):.0f} CPUs, "
+             f"{res.get('GPU', 0):.0f} GPUs")
     env = {"variant": opts.variant, "threads": max(1, int(opts.cpus_per_task))}
     remote = ray.remote(run_task)
     resources = dict(num_cpus=opts.cpus_per_task, num_gpus=opts.gpus_per_task, max_retries=opts.retries,
@@ -128,21 +202,20 @@ def run_batch(kind: str, subjects: list, out_dir, opts: BatchOptions, progress=p
     for name, steps in todo.items():
         prev = ()
         for i, step in enumerate(steps):
-            ref = remote.options(name=f"{name}:{step}", **resources).remote(kind, step, name, by_name[name].job, str(out), i == 0,
-                                                                env, *prev)
+            ref = remote.options(name=f"{name}:{step}", **resources).remote(kind, step, name, by_name[name].job,
+                                                                             str(out), i == 0, env, *prev)
             pending[ref] = (name, step)
             prev = (ref,)
-    cpus = ray.cluster_resources().get("CPU", 1)
-    slots = int(cpus // opts.cpus_per_task)
+    slots = int(res.get("CPU", 1) // opts.cpus_per_task)
     if opts.gpus_per_task:
-        slots = min(slots, int(ray.cluster_resources().get("GPU", 0) // opts.gpus_per_task))
+        slots = min(slots, int(res.get("GPU", 0) // opts.gpus_per_task))
     meter = _Progress(n_steps, slots, progress)
     last_line = time.perf_counter()
     running_seen = set()
     failed = {}           # subject -> its first failed step in this call
     try:
         while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+            ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=1.0)
             for ref in ready:
                 name, step = pending.pop(ref)
                 try:
@@ -150,28 +223,17 @@ def run_batch(kind: str, subjects: list, out_dir, opts: BatchOptions, progress=p
                 except Exception as e:  # noqa: BLE001 — Ray's own failures: the worker died more than retries times
                     # (the subject's later steps then raise the same error without running)
                     r = {"step": step, "skipped": f"an earlier step failed ({failed[name]})"} if name in failed else \
-                        {"step": step, "error": f"{type(e).__name__}: {str(e).splitlines()[0]}"}
+                        {"step": step, "error": f"{type(e).__name__}: {str(e).splitlines()[0]}",
+                         "attempt": opts.retries + 1}
+                _record(manifest, name, step, r, progress)
                 if "error" in r:
                     failed.setdefault(name, step)
-                rec = manifest.step(name, step)
-                attempts = rec.get("attempts", 0) + int(r.get("attempt", 1))
-                if "skipped" in r:
-                    manifest.update(name, step, state="skipped", error=r["skipped"])
-                elif "error" in r:
-                    manifest.update(name, step, state="failed", attempts=attempts, error=r["error"],
-                                    seconds=r.get("seconds"))
-                    progress(f"[batch] {name}: {step} FAILED: {r['error']}")
-                else:
-                    manifest.update(name, step, state="done", attempts=attempts, error=None,
-                                    seconds=r["seconds"], metrics=r["metrics"],
-                                    **({"resumed_after_worker_death": r["attempt"] - 1} if r["attempt"] > 1 else {}))
-                    progress(f"[batch] {name}: {step} done in {r['seconds']:.1f} s"
-                             + (f" (attempt {r['attempt']}: resumed after its worker died)" if r["attempt"] > 1 else ""))
                 meter.done(step, r.get("seconds") or 0.0, "error" not in r and "skipped" not in r)
-                running_seen.discard((name, step))
             running = {(n, s) for n, s in pending.values() if (out / ".tasks" / f"{n}.{s}.json").is_file()}
             for n, s in running - running_seen:
                 manifest.update(n, s, state="running")
+            if ready or running != running_seen:
+                manifest.save()
             running_seen = running
             if ready or time.perf_counter() - last_line > opts.progress_every:
                 progress(meter.line([s for _, s in pending.values()], len(running)))
@@ -180,6 +242,23 @@ def run_batch(kind: str, subjects: list, out_dir, opts: BatchOptions, progress=p
         for n, s in pending.values():          # interrupted driver: what was running is pending again
             if manifest.step(n, s)["state"] == "running":
                 manifest.update(n, s, state="pending")
+        manifest.save()
         if started:
             ray.shutdown()
-    return write_summary(out, manifest, kind)
+    return write_summary(out, manifest, kind, names)
+
+
+def _record(manifest: Manifest, name: str, step: str, r: dict, progress) -> None:
+    """A finished task's result into its step's record; ``attempts`` counts every attempt of every call."""
+    attempts = manifest.step(name, step).get("attempts", 0) + int(r.get("attempt", 0))
+    if "skipped" in r:
+        manifest.update(name, step, state="skipped", error=r["skipped"])
+    elif "error" in r:
+        manifest.update(name, step, state="failed", attempts=attempts, error=r["error"], seconds=r.get("seconds"))
+        progress(f"[batch] {name}: {step} FAILED: {r['error']}")
+    else:
+        died = r["attempt"] - 1
+        manifest.update(name, step, state="done", attempts=attempts, error=None, seconds=r["seconds"],
+                        metrics=r["metrics"], **({"resumed_after_worker_death": died} if died else {}))
+        progress(f"[batch] {name}: {step} done in {r['seconds']:.1f} s"
+                 + (f" (attempt {r['attempt']}: resumed after its worker died)" if died else ""))

@@ -3,12 +3,14 @@ task starts (a bad argument or list file stops the batch with an error naming it
 subject, in its first task).
 
 - ``decompose``: dataset folders, or a subjects file (YAML) ``subjects: [{data: DIR, name: N, set: [K=V ...]}]``
-  (paths relative to the file; ``set`` after the batch's ``--set``); steps ``stage1 mesh stage2 stage3 layers``.
+  (paths relative to the file; ``set`` after the batch's ``--set``), or a ``batch render`` folder (its finished
+  datasets); steps ``stage1 mesh stage2 stage3 layers``.
 - ``render``: scene specs (``scenes/*.yaml``), variation files (``base: SCENE.yaml`` + ``vary: {key: [values]}``:
   every combination, ``key`` a dotted path into the spec such as ``subject.phenotype``), scan files
   (PLY / OBJ / GLB), ``lgs-mi scan`` folders, and collection folders (every scan file or scan folder inside,
   e.g. THuman2.0's ``0000/0000.obj``); one step ``dataset``.
-- ``tryon``: every body run × garment run (not a run with itself); one step ``tryon``.
+- ``tryon``: every body run × garment run (not a run with itself), each a run folder or a ``batch decompose``
+  folder (its finished runs); one step ``tryon``.
 """
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ from pathlib import Path
 from ..schema import read_yaml
 
 SCAN_SUFFIXES = (".ply", ".obj", ".glb")
-DECOMPOSE_STEPS = ("stage1", "mesh", "stage2", "stage3", "layers")
+RESERVED = {"logs", "manifest.json", "manifest.json.tmp", "summary.txt", "summary.html"}   # the batch folder's own
 
 
 @dataclass
@@ -35,23 +37,42 @@ class Subject:
     inputs: tuple = ()        # the files and folders its input hash covers (absolute)
 
 
-def _unique(subjects: list) -> list:
+def _unique(subjects: list, hint: str) -> list:
     seen = {}
     for s in subjects:
-        if not re.fullmatch(r"[A-Za-z0-9_.+-]+", s.name):
-            raise ValueError(f"subject name {s.name!r} ({s.source}): letters, digits, '_', '.', '+' or '-' only")
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.+-]*", s.name) or s.name in RESERVED or ".old-" in s.name \
+                or s.name.endswith(".partial"):
+            raise ValueError(f"subject name {s.name!r} ({s.source}): letters, digits, '_', '.', '+' or '-', starting "
+                             f"with a letter or digit, and not one of the batch folder's own names {sorted(RESERVED)}")
         if s.name in seen:
-            raise ValueError(f"two subjects are named {s.name!r} ({seen[s.name]} and {s.source}); give them names "
-                             f"in a subjects file")
+            raise ValueError(f"two subjects are named {s.name!r} ({seen[s.name]} and {s.source}); {hint}")
         seen[s.name] = s.source
     if not subjects:
         raise ValueError("batch: no subjects given")
     return subjects
 
 
+def batch_outputs(folder: Path, kind: str):
+    """The subject folders of an earlier batch (``DIR/manifest.json`` of ``kind``) whose every step is done, or None
+    when ``folder`` is not a batch folder: a batch's outputs are the next batch's inputs."""
+    import json
+    m = folder / "manifest.json"
+    if not m.is_file():
+        return None
+    try:
+        d = json.loads(m.read_text())
+    except ValueError as e:
+        raise ValueError(f"{m}: not a readable batch manifest ({e})") from None
+    if d.get("kind") != kind:
+        raise ValueError(f"{folder}: a batch of kind {d.get('kind')!r}; give a '{kind}' batch folder or its "
+                         f"subjects' folders")
+    return [folder / n for n, sub in d.get("subjects", {}).items()
+            if all(r.get("state") == "done" for r in sub["steps"].values())]
+
+
 def decompose_subjects(inputs, preset: str, sets=()) -> list:
     """Dataset folders and subjects files -> Subjects; every subject's settings are resolved (and so checked) now."""
-    from ..pipeline.decompose import decompose_config
+    from ..pipeline.decompose import STEPS, decompose_config
     entries = []
     for inp in inputs:
         p = Path(inp)
@@ -71,10 +92,12 @@ def decompose_subjects(inputs, preset: str, sets=()) -> list:
                     raise ValueError(f"{where}: 'set' must be a list of 'stageN.KEY=VALUE' strings")
                 data = (p.parent / str(e["data"])).resolve()
                 entries.append((str(e.get("name") or data.name), data, list(extra), where))
+        elif p.is_dir() and batch_outputs(p, "render") is not None:
+            entries += [(d.name, d.resolve(), [], str(d)) for d in batch_outputs(p, "render")]
         elif p.is_dir():
             entries.append((p.resolve().name, p.resolve(), [], str(p)))
         else:
-            raise ValueError(f"{p}: not a dataset folder or a subjects file (.yaml)")
+            raise ValueError(f"{p}: not a dataset folder, a 'batch render' folder or a subjects file (.yaml)")
     out = []
     for name, data, extra, where in entries:
         if not data.is_dir():
@@ -83,10 +106,10 @@ def decompose_subjects(inputs, preset: str, sets=()) -> list:
             cfg = decompose_config(preset, list(sets) + extra)
         except ValueError as e:
             raise ValueError(f"{where} ({name}): {e}") from None
-        settings = {"preset": preset, "set": list(sets) + extra}
-        out.append(Subject(name, str(data), DECOMPOSE_STEPS, {"data": str(data), **settings},
-                           {**settings, "config": dataclasses.asdict(cfg)}, (str(data),)))
-    return _unique(out)
+        # the resolved configuration is what counts: the order of --set values does not
+        out.append(Subject(name, str(data), STEPS, {"data": str(data), "preset": preset, "set": list(sets) + extra},
+                           {"config": dataclasses.asdict(cfg)}, (str(data),)))
+    return _unique(out, "give them names in a subjects file")
 
 
 def _set_path(spec: dict, key: str, value) -> None:
@@ -175,15 +198,21 @@ def render_subjects(inputs, res: int | None, shading: str, up: str) -> list:
                 scan_subject(s)
         else:
             raise ValueError(f"{p}: not a scene spec, variation file, scan file or scan folder")
-    return _unique(out)
+    return _unique(out, "rename one (a spec's 'name', a scan's file or folder)")
 
 
 def tryon_subjects(bodies, garments, poses, views: int, gifs: bool) -> list:
     from ..pipeline.repose import parse_pose
     for p in poses:
         parse_pose(p)      # a bad pose stops the batch now, not in every task
+    def runs(paths):
+        found = []
+        for r in map(Path, paths):
+            done = batch_outputs(r, "decompose") if r.is_dir() else None
+            found += done if done is not None else [r]
+        return found
     out = []
-    for b, g in itertools.product(bodies, garments):
+    for b, g in itertools.product(runs(bodies), runs(garments)):
         b, g = Path(b).resolve(), Path(g).resolve()
         for r in (b, g):
             if not (r / "layers" / "inner_canonical.ply").is_file():
@@ -194,4 +223,4 @@ def tryon_subjects(bodies, garments, poses, views: int, gifs: bool) -> list:
         out.append(Subject(f"{b.name}+{g.name}", f"{b} + {g}", ("tryon",),
                            {"body": str(b), "garment": str(g), **settings}, settings,
                            (str(b / "layers"), str(g / "layers"))))
-    return _unique(out)
+    return _unique(out, "two runs of the same name: give their batch folders or rename one")

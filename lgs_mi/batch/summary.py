@@ -27,10 +27,10 @@ def _thumbnail(kind: str, sub: Path) -> Path | None:
     return None
 
 
-def rows(out: Path, manifest, kind: str) -> list:
+def rows(out: Path, manifest, kind: str, names) -> list:
     table = []
-    for name, s in manifest.subjects.items():
-        steps = s["steps"]
+    for name in names:
+        steps = manifest.subjects[name]["steps"]
         metrics = {k: v for r in steps.values() for k, v in (r.get("metrics") or {}).items()} if kind == "tryon" else {}
         row = {"subject": name, "state": manifest.state(name),
                "seconds": sum(r.get("seconds") or 0 for r in steps.values()),
@@ -53,8 +53,9 @@ def _cell(v, fmt="{}"):
     return str(v)
 
 
-def write_summary(out: Path, manifest, kind: str) -> dict:
-    table = rows(out, manifest, kind)
+def write_summary(out: Path, manifest, kind: str, names) -> dict:
+    """The table of the subjects ``names`` (this call's; the manifest may hold others from earlier calls)."""
+    table = rows(out, manifest, kind, names)
     fmts = {c: f for c, _, _, f in COLUMNS[kind]}
     cols = ["subject", "state", "seconds", "attempts"] + [c for c in dict.fromkeys(k for r in table for k in r)
                                                           if c not in ("subject", "state", "seconds", "attempts",

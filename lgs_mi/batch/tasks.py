@@ -62,18 +62,28 @@ def _tryon(step: str, job: dict, out: Path, first: bool, progress) -> dict:
 STEPS = {"decompose": _decompose, "render": _render, "tryon": _tryon}
 
 
+def done_on_disk(kind: str, step: str, folder: Path) -> bool:
+    """Whether the output of ``step`` is in the subject's folder (a manifest record of ``done`` is trusted only
+    with it)."""
+    if kind == "decompose":
+        from ..pipeline.decompose import step_done
+        return step_done(folder, step)
+    return (Path(folder) / ("dataset.json" if kind == "render" else "metrics.json")).is_file()
+
+
 def run_task(kind: str, step: str, name: str, job: dict, batch_dir: str, first: bool, env: dict, *after) -> dict:
     """Run one step in this worker; ``after``: the results of the subject's earlier steps in this call (Ray hands
     them over once they are ready, which is what orders a subject's steps)."""
     failed = next((a for a in after if "error" in a or "skipped" in a), None)
     if failed is not None:
-        return {"skipped": f"an earlier step failed ({failed.get('step')})", "step": step}
+        first = failed.get("failed_step", failed["step"])
+        return {"step": step, "skipped": f"an earlier step failed ({first})", "failed_step": first}
     from .. import backend
     backend.init(env.get("variant"), env.get("threads"))
     root = Path(batch_dir)
     marker = root / ".tasks" / f"{name}.{step}.json"
     attempt = 1
-    if marker.is_file():                    # a previous attempt of this task died without cleaning up
+    if marker.is_file():    # a previous attempt of this task in this call died (the driver clears them at start)
         try:
             attempt = int(json.loads(marker.read_text()).get("attempt", 1)) + 1
         except ValueError:

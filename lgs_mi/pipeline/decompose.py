@@ -158,8 +158,11 @@ def run_step(data_dir, run_dir, cfg: DecomposeConfig, name: str, progress=print,
 
 
 def _timings(run: Path) -> dict:
-    p = run / "timings.json"
-    return json.loads(p.read_text()) if p.is_file() else {}
+    """Wall seconds per step so far: ``timings.json``, or the ``stage_seconds`` of a run made before it existed."""
+    p, m = run / "timings.json", run / "metrics.json"
+    if p.is_file():
+        return json.loads(p.read_text())
+    return json.loads(m.read_text()).get("stage_seconds", {}) if m.is_file() else {}
 
 
 def run_decompose(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False, progress=print,
