@@ -142,7 +142,10 @@ def test_batch_tryon_dresses_every_body_in_every_other_garment(batch):
     subs = tryon_subjects([a, b], [a, b], [], views=2, gifs=False)
     assert [s.name for s in subs] == ["a+b", "b+a"]          # not a run with itself
     with pytest.raises(ValueError, match="not a decomposition run"):
-        tryon_subjects([a], [batch["out"]], [], 2, False)
+        tryon_subjects([a], [batch["root"]], [], 2, False)
+    # a batch folder stands for its finished runs (all three, after the rerun's fix)
+    assert [s.name for s in tryon_subjects([batch["out"]], [batch["out"]], [], 2, False)] == \
+        ["a+b", "a+bad", "b+a", "b+bad", "bad+a", "bad+b"]
     out = batch["root"] / "tryon"
     s = run_batch("tryon", subs, out, batch["opts"], progress=lambda *x: None)
     assert s["states"] == {"done": 2}
