@@ -354,3 +354,27 @@ def test_a_prior_that_cannot_guide_stops_instead_of_guiding_with_zeros():
         SDS(_FixedPrior("exact"), seed=1).loss(img, ["a man"])
     loss, step = SDS(_FixedPrior("nan"), seed=1).loss(img, ["a man"])
     assert not torch.isfinite(loss).all()          # not cleaned to 0: the trainer's NaN stop sees it
+
+
+def test_the_embedded_prior_gives_the_same_bits_at_any_torch_thread_count():
+    """oneDNN blocks its float sums by the thread count: the prior pins its forward to one thread, so a run (and a
+    batch task with one CPU) steers SDS the same way on any machine."""
+    import torch
+
+    from lgs_mi.guidance.embedded import EmbeddedPrior
+    p = EmbeddedPrior()
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 3, p.resolution, p.resolution, generator=g)
+    t = torch.tensor([300, 700])
+    n = torch.get_num_threads()
+    try:
+        outs = []
+        for k in (1, 2, 4):
+            torch.set_num_threads(k)
+            text = p.text(["a photo of a man wearing a red t-shirt"] * 2, "")
+            outs.append(p.eps(x, t, text, None))
+            assert torch.get_num_threads() == k          # the caller's setting is given back
+    finally:
+        torch.set_num_threads(n)
+    for u, c in outs[1:]:
+        assert torch.equal(u, outs[0][0]) and torch.equal(c, outs[0][1])

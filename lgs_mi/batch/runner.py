@@ -41,8 +41,8 @@ class BatchOptions:
 
 def _start_ray(opts: BatchOptions):
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")     # nothing leaves the machine
-    # Ray starts its workers at nice 15: beside any other job they got a fraction of a core (a mesh step took 3.6×
-    # as long as the single command's, measured beside a demo); tasks run at the priority the commands run at
+    # Ray starts its workers at nice 15, where beside any other job they starve (docs/batch.md): tasks run at the
+    # priority the single commands run at
     os.environ.setdefault("RAY_worker_niceness", "0")
     try:
         import ray

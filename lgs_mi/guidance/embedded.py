@@ -169,6 +169,21 @@ def load_prior_net(path=None):
     return net, cfg, record
 
 
+class one_torch_thread:
+    """The prior's forward passes at one torch intra-op thread, whatever the machine's cores or a batch task's CPUs:
+    oneDNN's convolutions block their float sums by the thread count, so at 1 and at 2 threads the same input gave
+    other last bits, and SDS then steered the run elsewhere. Cost on 2 cores: 69 against 59 ms per batch-1 forward."""
+
+    def __enter__(self):
+        import torch
+        self.n = torch.get_num_threads()
+        torch.set_num_threads(1)
+
+    def __exit__(self, *exc):
+        import torch
+        torch.set_num_threads(self.n)
+
+
 class EmbeddedPrior(Prior):
     """The shipped prior behind the :class:`Prior` interface (pixel space: ``encode`` is 2·x − 1)."""
     name = "embedded"
@@ -203,12 +218,12 @@ class EmbeddedPrior(Prior):
         if unk2:   # a negative prompt written for SD (words it never saw): the trained unconditional instead
             self.unknown_words |= {f"(negative) {w}" for w in unk2}
             neg, _ = tokenize([""] * len(prompts), self.cfg.max_tokens)
-        with torch.no_grad():
+        with torch.no_grad(), one_torch_thread():
             return {"cond": self.net.context(ids), "uncond": self.net.context(neg)}
 
     def eps(self, x_t, t, text, control, x0=None):
         import torch
-        with torch.no_grad():
+        with torch.no_grad(), one_torch_thread():
             B = x_t.shape[0]
             sk = control if control is not None else torch.zeros_like(x_t)
             if sk.shape[-1] != x_t.shape[-1]:
