@@ -133,12 +133,12 @@ class _LogLines:
         self.f.flush()
 
 
-def progress_bar(total: int, initial: int = 0, desc: str = "train"):
+def progress_bar(total: int, initial: int = 0, desc: str = "train", unit: str = "it"):
     """A tqdm bar on stderr: live on a terminal; in a log (not a tty) one line about every 30 s."""
     import sys
 
     from tqdm import tqdm
     tty = sys.stderr.isatty()
-    return tqdm(total=total, initial=initial, desc=f"  {desc}", unit="it",
+    return tqdm(total=total, initial=initial, desc=f"  {desc}", unit=unit,
                 file=sys.stderr if tty else _LogLines(sys.stderr), dynamic_ncols=tty,
                 mininterval=0.2 if tty else 30.0, leave=True, ascii=not tty)

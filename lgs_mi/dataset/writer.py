@@ -79,8 +79,8 @@ def write_dataset(scan: LayeredScan, out_dir, rig: RigConfig, *, shading: str = 
     outer_meshes = scan.layer_meshes("outer")
     outer = GTScene(outer_meshes) if outer_meshes else None
     frames = {"train": [], "test": []}
-    total = sum(len(c) for c in cams.values())
-    done = 0
+    from ..report import progress_bar
+    bar = progress_bar(sum(len(c) for c in cams.values()), desc="rendering", unit="view") if progress else None
     sheet = []
     for split, cl in cams.items():
         for cam in cl:
@@ -102,11 +102,10 @@ def write_dataset(scan: LayeredScan, out_dir, rig: RigConfig, *, shading: str = 
             frames[split].append(f)
             if len(frames[split]) % 6 == 1:
                 sheet.append((linear_to_srgb(v.rgb + (1 - v.alpha[..., None])), LABEL_COLOURS[v.labels]))
-            done += 1
-            if progress:
-                _bar(done, total, t0)
-    if progress:
-        print(file=__import__("sys").stderr)
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
     # meshes: posed and canonical
     scan.export(tmp / "gt" / "meshes" / "posed")
     canon = canonical_scan(scan)
@@ -157,16 +156,3 @@ def _contact_sheet(pairs, cols: int = 6) -> np.ndarray:
         r, c = divmod(i, cols)
         sheet[r * h:(r + 1) * h, c * w:(c + 1) * w] = t
     return sheet
-
-
-def _bar(done, total, t0):
-    import sys
-    if not sys.stderr.isatty() and done % max(1, total // 10) and done != total:
-        return
-    frac = done / total
-    el = time.perf_counter() - t0
-    eta = el / frac - el if frac > 0 else 0
-    n = int(30 * frac)
-    end = "" if sys.stderr.isatty() else "\n"
-    sys.stderr.write(f"\r  rendering [{'#' * n}{'.' * (30 - n)}] {done}/{total} views, {el:.0f} s, eta {eta:.0f} s{end}")
-    sys.stderr.flush()

@@ -18,9 +18,7 @@ from .camera_refine import CameraRefineConfig
 @dataclass
 class LearningRates:
     """3DGS/2DGS rates (recipe §3.4); the position rate is scaled as in 3DGS by ``spatial_lr_scale`` (1.1 × the
-    camera rig's radius; it was the subject's half-diagonal, ~4× smaller, which left silhouettes a pixel off after
-    the quick preset's iterations: +1.0 dB held-out masked PSNR with the 3DGS scale, one run) and decayed
-    log-linearly."""
+    camera rig's radius; docs/training.md) and decayed log-linearly."""
     position_init: float = 1.6e-4
     position_final: float = 1.6e-6
     sh: float = 0.0025
@@ -95,8 +93,7 @@ class Stage2Config(StageConfig):
     segmentation: float = 1.0          # L1 of the layer label image against the body / garment / background masks
     init_colour: str = ranged("grey", choices=("grey", "nearest"))  # 'grey' (the recipe starts from random colours), or 'nearest': the colour of
                                        # the nearest stage-1 surfel the training views saw as body / inner garment
-                                       # (under a t-shirt that is the trousers' navy at the waist: hidden-region
-                                       # PSNR 10.6 against 14.4 dB for grey after 300 iterations, docs/decomposition.md)
+                                       # (docs/decomposition.md compares them)
     warm_start: bool = False           # the stage-1 coarse inner surfels join the new ones, trainable (not in the
                                        # recipe: its 15,000 iterations re-learn the seen body from scratch)
     dummy: bool = True                 # dummy-body guidance (the paper's ablation: false)
@@ -131,21 +128,10 @@ class Stage3Config(StageConfig):
 
 
 PRESETS = {
-    # quick (measured on male_tshirt_trousers at 256², one run each): no densification — at 600-1,200
-    # iterations it added surfels faster than they settled (held-out masked PSNR fell from 26.4 to 10.9 dB at
-    # 128²); SH rate 4× 3DGS's for the short schedule; geometric terms late (each costs ~0.5 dB of PSNR);
-    # K = 64: at K = 32 69-73 % of the rays that hit the subject saturated (the demo's 128² dataset: 24.7 dB
-    # masked at K = 32, 29.9 dB at K = 64)
+    # why each preset is what it is, with the runs that chose it: docs/training.md (Presets)
     "quick": dict(iterations=900, surfels=8000, K=64, resolution_scale=1.0, eval_every=300, checkpoint_every=300,
                   eval_views=6, lr=dict(sh=0.01), densify=dict(start=0, stop=0),
                   loss=dict(distortion_from=450, normal_from=600)),
-    # default: the quick recipe with twice the surfels and 2.7x the iterations, no densification, and K = 64. At
-    # K = 32 the run degraded with length (held-out masked PSNR 30.6 / 22.0 / 17.5 dB at 600 / 1,200 / 2,400):
-    # 72 % of the rays that hit the subject filled the K-buffer while still transmissive, so the background showed
-    # through; the fit answered by growing surfels (22 % ended above σ = 3 cm) and fading others (16 % below
-    # opacity 0.05), whose tails filled the slots faster (its final state renders training views at 19.1 dB with
-    # K = 32 and at 27.2 dB with K = 128). K = 64: 31.5 / 32.3 dB at 600 /
-    # 1,200, 4 % saturated. The densified default (16k -> 60k surfels) stood at 25.3 dB at 1,000 and ran 4-6 s/it.
     "default": dict(iterations=2400, surfels=16000, K=64, lr=dict(sh=0.005), eval_every=600, checkpoint_every=600,
                     densify=dict(start=0, stop=0), loss=dict(distortion_from=1200, normal_from=1600)),
     "paper": dict(iterations=10000, surfels=300000, eval_every=2000, checkpoint_every=1000, eval_views=72,
