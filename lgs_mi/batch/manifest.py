@@ -17,6 +17,7 @@ FORMAT = 1
 
 
 def _files(paths) -> list:
+    """(input root, file) for every file of the inputs (files or folders), sorted within each root."""
     out = []
     for path in map(Path, paths):
         files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
@@ -24,24 +25,34 @@ def _files(paths) -> list:
     return out
 
 
-def input_stat(paths) -> str:
-    """A fingerprint of the inputs' file names, sizes and modification times (cheap: no file is read)."""
+def input_stat(files) -> str:
+    """A fingerprint of the files' names, sizes and modification times (cheap: no file is read); ``files`` as
+    ``_files`` lists them."""
     h = hashlib.sha256()
-    for root, f in _files(paths):
+    for root, f in files:
         st = f.stat()
         h.update(f"{root}\0{f}\0{st.st_size}\0{st.st_mtime_ns}\0".encode())
     return h.hexdigest()[:16]
 
 
-def input_hash(paths) -> str:
-    """sha256 over the relative paths, sizes and contents of every file of the inputs (files or folders)."""
+def input_hash(files) -> str:
+    """sha256 over the relative paths, sizes and contents of the files (``_files``)."""
     h = hashlib.sha256()
-    for root, f in _files(paths):
+    for root, f in files:
         h.update(f"{root.name}\0{f.relative_to(root) if f != root else f.name}\0{f.stat().st_size}\0".encode())
         with open(f, "rb") as fh:
             for block in iter(lambda: fh.read(1 << 20), b""):
                 h.update(block)
     return h.hexdigest()[:16]
+
+
+def read_manifest(path: Path) -> dict:
+    """A batch folder's manifest as a dict; a damaged file is an error naming it."""
+    try:
+        return json.loads(Path(path).read_text())
+    except ValueError as e:
+        raise ValueError(f"{path}: not a readable batch manifest ({e}); it is that batch's record: restore it or "
+                         f"choose another batch folder") from None
 
 
 def settings_hash(settings) -> str:
@@ -56,11 +67,7 @@ class Manifest:
         self.kind = kind
         self.subjects: dict = {}
         if self.path.is_file():
-            try:
-                d = json.loads(self.path.read_text())
-            except ValueError as e:
-                raise ValueError(f"{self.path}: not a readable batch manifest ({e}); it is this batch's record: "
-                                 f"restore it or choose another -o") from None
+            d = read_manifest(self.path)
             if d.get("kind") != kind:
                 raise ValueError(f"{self.path}: a batch of kind {d.get('kind')!r}, not {kind!r}; choose another -o")
             self.subjects = d.get("subjects", {})
@@ -68,10 +75,11 @@ class Manifest:
     def content_hash(self, name: str, paths) -> tuple:
         """(input hash, stat fingerprint) of a subject's inputs; the files are read again only when a name, size or
         time changed since the last call (``input_stat``)."""
-        stat = input_stat(paths)
+        files = _files(paths)
+        stat = input_stat(files)
         old = self.subjects.get(name, {})
         same = old.get("input_stat") == stat and "input_hash" in old
-        return (old["input_hash"] if same else input_hash(paths)), stat
+        return (old["input_hash"] if same else input_hash(files)), stat
 
     def register(self, name: str, source: str, digest: tuple, settings: str, steps, done_on_disk) -> tuple:
         """Record a subject of this call: (the steps still to run, whether its earlier output is stale). A step is

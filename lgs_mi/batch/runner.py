@@ -101,13 +101,15 @@ class _Lock:
 
 
 def _alive(pid: int) -> bool:
+    if pid <= 0:            # os.kill(0 or -1, 0) would ask about a whole process group or every process
+        return False
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         return True
-    return pid > 0
+    return True
 
 
 def _set_aside(folder: Path) -> Path:
@@ -130,8 +132,8 @@ class _Progress:
     """Counts of steps done / running / failed / waiting and a time estimate: the median seconds of the steps done
     so far (per step name) for each step left, spread over the slots the cluster has for this batch's tasks."""
 
-    def __init__(self, total: int, slots: int, say):
-        self.total, self.slots, self.say = total, max(1, slots), say
+    def __init__(self, total: int, slots: int):
+        self.total, self.slots = total, max(1, slots)
         self.t0 = time.perf_counter()
         self.durations: dict = {}
         self.finished = self.failed = 0
@@ -209,7 +211,7 @@ def _run(kind, subjects, out: Path, opts: BatchOptions, progress) -> dict:
     slots = int(res.get("CPU", 1) // opts.cpus_per_task)
     if opts.gpus_per_task:
         slots = min(slots, int(res.get("GPU", 0) // opts.gpus_per_task))
-    meter = _Progress(n_steps, slots, progress)
+    meter = _Progress(n_steps, slots)
     last_line = time.perf_counter()
     running_seen = set()
     failed = {}           # subject -> its first failed step in this call

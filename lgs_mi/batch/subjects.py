@@ -55,14 +55,11 @@ def _unique(subjects: list, hint: str) -> list:
 def batch_outputs(folder: Path, kind: str):
     """The subject folders of an earlier batch (``DIR/manifest.json`` of ``kind``) whose every step is done, or None
     when ``folder`` is not a batch folder: a batch's outputs are the next batch's inputs."""
-    import json
+    from .manifest import read_manifest
     m = folder / "manifest.json"
     if not m.is_file():
         return None
-    try:
-        d = json.loads(m.read_text())
-    except ValueError as e:
-        raise ValueError(f"{m}: not a readable batch manifest ({e})") from None
+    d = read_manifest(m)
     if d.get("kind") != kind:
         raise ValueError(f"{folder}: a batch of kind {d.get('kind')!r}; give a '{kind}' batch folder or its "
                          f"subjects' folders")
@@ -92,8 +89,8 @@ def decompose_subjects(inputs, preset: str, sets=()) -> list:
                     raise ValueError(f"{where}: 'set' must be a list of 'stageN.KEY=VALUE' strings")
                 data = (p.parent / str(e["data"])).resolve()
                 entries.append((str(e.get("name") or data.name), data, list(extra), where))
-        elif p.is_dir() and batch_outputs(p, "render") is not None:
-            entries += [(d.name, d.resolve(), [], str(d)) for d in batch_outputs(p, "render")]
+        elif p.is_dir() and (done := batch_outputs(p, "render")) is not None:
+            entries += [(d.name, d.resolve(), [], str(d)) for d in done]
         elif p.is_dir():
             entries.append((p.resolve().name, p.resolve(), [], str(p)))
         else:

@@ -120,28 +120,26 @@ def run_step(data_dir, run_dir, cfg: DecomposeConfig, name: str, progress=print,
     data, run = Path(data_dir), Path(run_dir)
     d1, d2, d3 = run / "stage1", run / "stage2", run / "stage3"
     s0 = time.perf_counter()
+    if name in STAGES:
+        again = (run / name / "checkpoint.npz").is_file()
+        progress(f"[decompose] {name}" + (" (resumed from its checkpoint)" if again else ""))
     if name == "stage1":
         from ..train.stages.whole import run_stage1
-        again = (d1 / "checkpoint.npz").is_file()
-        progress("[decompose] stage1" + (" (resumed from its checkpoint)" if again else ""))
         run_stage1(data, d1, cfg.stage1, resume=again, progress=bars)
     elif name == "mesh":
         from .mesh import run_mesh
         progress(f"[decompose] mesh + garment vote of stage 1 (TSDF {cfg.mesh_resolution})")
         run_mesh(d1, cfg.mesh_resolution, cfg.garment_threshold, progress=progress)
-    elif name in ("stage2", "stage3"):
+    elif name == "stage2":
         from ..train.run import run_stage
         from ..train.stages.inner import Stage2
+        run_stage(Stage2(data, cfg.stage2, d1), cfg.stage2, d2, data, again, bars,
+                  f"lgs-mi stage 2 (inner layer): {data.name}")
+    elif name == "stage3":
+        from ..train.run import run_stage
         from ..train.stages.outer import Stage3
-        d = run / name
-        again = (d / "checkpoint.npz").is_file()
-        progress(f"[decompose] {name}" + (" (resumed from its checkpoint)" if again else ""))
-        if name == "stage2":
-            run_stage(Stage2(data, cfg.stage2, d1), cfg.stage2, d2, data, again, bars,
-                      f"lgs-mi stage 2 (inner layer): {data.name}")
-        else:
-            run_stage(Stage3(data, cfg.stage3, d1, d2), cfg.stage3, d3, data, again, bars,
-                      f"lgs-mi stage 3 (outer layer): {data.name}")
+        run_stage(Stage3(data, cfg.stage3, d1, d2), cfg.stage3, d3, data, again, bars,
+                  f"lgs-mi stage 3 (outer layer): {data.name}")
     elif name == "layers":
         from .layers import write_layers
         progress("[decompose] layers, layer meshes, evaluation against the ground truth")
