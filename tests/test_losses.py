@@ -167,13 +167,15 @@ def test_normal_consistency_value_matches_a_numpy_reference():
 
 def test_depth_normals_backward_is_the_same_bits_at_several_threads():
     """Each depth pixel is read by four neighbours; the adjoint sums them order-free (``render.gather``), so the
-    gradient is the same at 4 threads run after run (Dr.Jit's float atomics were not)."""
+    gradient is the same at 16 threads run after run. Float atomics differed within 12 runs in 10/10 tries at
+    384² and at 2, 4 or 16 threads; at 192², 4 threads and 4 runs in 9/10, and CI once missed them so."""
     from lgs_mi.losses.geometry import normals_from_depth
     from lgs_mi.render import Camera
-    cam = Camera.look_at([0, -2.8, 0.9], [0, 0, 0.9], width=192, height=192, fov_y_deg=40)
+    n = 384
+    cam = Camera.look_at([0, -2.8, 0.9], [0, 0, 0.9], width=n, height=n, fov_y_deg=40)
     rng = np.random.default_rng(0)
-    d0 = (2.5 + 0.3 * rng.random((192, 192, 1))).astype(np.float32)
-    w = mi.TensorXf(rng.random((192, 192, 3)).astype(np.float32))
+    d0 = (2.5 + 0.3 * rng.random((n, n, 1))).astype(np.float32)
+    w = mi.TensorXf(rng.random((n, n, 3)).astype(np.float32))
 
     def grad():
         d = mi.TensorXf(d0)
@@ -181,9 +183,9 @@ def test_depth_normals_backward_is_the_same_bits_at_several_threads():
         dr.backward(dr.sum(normals_from_depth(d, cam) * w, axis=None))
         return np.asarray(dr.grad(d).numpy()).copy()
     threads = dr.thread_count()
-    dr.set_thread_count(max(4, threads))
+    dr.set_thread_count(max(16, threads))
     try:
-        runs = [grad() for _ in range(4)]
+        runs = [grad() for _ in range(12)]
     finally:
         dr.set_thread_count(threads)
     for r in runs[1:]:
