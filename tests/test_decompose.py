@@ -322,6 +322,74 @@ def test_export_writes_splats_a_second_reader_opens_and_layer_meshes(decomposed,
     assert main(["export", str(tmp_path / "nope"), "--format", "3dgs", "-o", str(tmp_path / "x.ply")]) == 2
 
 
+def test_skin_colours_continue_a_seen_garment_a_little_then_are_skin():
+    """init_colour='skin': near a seen inner surface (trousers at the hem) its colour continues; farther under
+    the garment the median of the nearest skin; the median ignores a mislabelled source surfel."""
+    from lgs_mi.train.stages.base import continued_colours
+    rng = np.random.default_rng(0)
+    gx, gz = np.meshgrid(np.linspace(-0.2, 0.2, 11), np.linspace(0.0, 0.9, 19))    # 4 x 5 cm grid, top at z = 0.9
+    arms = np.c_[rng.uniform(0.4, 0.8, 200), np.zeros(200), rng.uniform(1.3, 1.4, 200)]
+    navy, skin, odd = np.array([[-1.0, -0.8, -0.2]]), np.array([[0.9, 0.5, 0.3]]), np.array([[-1.5, 1.5, -1.5]])
+    trousers = np.c_[gx.ravel(), np.zeros(gx.size), gz.ravel()]
+    nt = len(trousers)
+    seen = np.r_[trousers, arms]
+    seen_sh = np.r_[np.repeat(navy, nt, 0), np.repeat(skin, 200, 0)][:, None, :].copy()
+    seen_sh[nt + 50] = odd                              # one arm surfel with a wrong colour
+    skin_means, skin_sh = arms, seen_sh[nt:]
+    x = np.array([[0.0, 0.0, 0.91], [0.0, 0.0, 1.1], arms[50]])   # at the hem, mid torso, on the odd arm surfel
+    got = continued_colours(x, seen, seen_sh, skin_means, skin_sh, k=8, continue_m=0.03)
+    np.testing.assert_allclose(got[0, 0], navy[0])
+    np.testing.assert_allclose(got[1, 0], skin[0])
+    np.testing.assert_allclose(got[2, 0], skin[0])
+    one = continued_colours(x, seen, seen_sh, skin_means, skin_sh, k=1, continue_m=0.03)
+    np.testing.assert_allclose(one[2, 0], odd[0])       # without the median the odd colour is copied
+
+
+def test_detach_rows_stops_the_gradient_of_the_unkept_rows_only():
+    import mitsuba as mi
+
+    from lgs_mi.train.stages.inner import detach_rows
+    rng = np.random.default_rng(5)
+    x0, w = rng.normal(size=(6, 1, 3)).astype(np.float32), rng.normal(size=(6, 1, 3)).astype(np.float32)
+    keep = np.array([1, 0, 1, 1, 0, 0], np.float32).reshape(6, 1, 1)
+    x = mi.TensorXf(x0)
+    dr.enable_grad(x)
+    y = detach_rows(x, mi.TensorXf(keep))
+    dr.backward(dr.sum(y * mi.TensorXf(w), axis=None))
+    np.testing.assert_array_equal(y.numpy(), x0)
+    np.testing.assert_allclose(dr.grad(x).numpy(), w * keep, atol=1e-7)
+
+
+def test_unseen_inner_colours_take_no_photometric_gradient(decomposed, tiny_dataset):
+    """unseen_colour='prior': the main render's terms give no colour gradient to the inner surfels no training
+    view sees as inner (under the garment), and the usual gradient to the seen ones; 'photometric' (the recipe)
+    gives the unseen ones a gradient too."""
+    import mitsuba as mi
+
+    from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.train.stages.base import surfels_seen_as
+    from lgs_mi.train.stages.inner import Stage2
+    run, _ = decomposed
+    grads = {}
+    for mode in ("prior", "photometric"):
+        cfg = decompose_config("quick", _overrides() + [f"stage2.unseen_colour={mode}"]).stage2
+        st = Stage2(tiny_dataset, cfg, run / "stage1")
+        params, layers = st.init_params(np.random.default_rng(0))
+        seen = surfels_seen_as(st.ctx, st.cloud(params, layers), st.ctx.train[::3], st.colour_labels)
+        g = 0
+        for v in st.ctx.train[:6]:
+            dr.enable_grad(params["sh"])
+            _, terms = st.step(100, params, layers, v, (0.5, 0.5, 0.5))
+            dr.backward(sum(terms.values()))
+            g = g + np.abs(np.asarray(dr.grad(params["sh"]).numpy())).reshape(len(layers), -1).sum(1)
+            params["sh"] = mi.TensorXf(params["sh"].numpy())
+        grads[mode] = g
+    assert 0 < (~seen).sum() < len(seen)
+    assert np.all(grads["prior"][~seen] == 0) and grads["prior"][seen].max() > 0
+    np.testing.assert_array_equal(grads["prior"][seen], grads["photometric"][seen])
+    assert grads["photometric"][~seen].max() > 0
+
+
 def test_warm_start_trains_the_stage1_surfels_of_the_layer_too(decomposed, tiny_dataset):
     from lgs_mi.pipeline.decompose import decompose_config
     from lgs_mi.surfels import SurfelCloud

@@ -91,9 +91,10 @@ class Stage2Config(StageConfig):
     """Stage 2, the inner layer (recipe §1.9): new inner surfels on the canonical body, the coarse garment frozen,
     a frozen dummy body guiding the occluded depth."""
     segmentation: float = 1.0          # L1 of the layer label image against the body / garment / background masks
-    init_colour: str = ranged("grey", choices=("grey", "nearest"))  # 'grey' (the recipe starts from random colours), or 'nearest': the colour of
-                                       # the nearest stage-1 surfel the training views saw as body / inner garment
-                                       # (docs/decomposition.md compares them)
+    init_colour: str = ranged("skin", choices=("grey", "nearest", "skin"))  # 'grey' (the recipe starts from random colours), 'nearest': the colour of
+                                       # the nearest stage-1 surfel the training views saw as body / inner garment,
+                                       # 'skin': that within 3 cm of one, else the nearest skin (base.nearest_colours;
+                                       # docs/decomposition.md compares them)
     warm_start: bool = False           # the stage-1 coarse inner surfels join the new ones, trainable (not in the
                                        # recipe: its 15,000 iterations re-learn the seen body from scratch)
     dummy: bool = True                 # dummy-body guidance (the paper's ablation: false)
@@ -102,6 +103,9 @@ class Stage2Config(StageConfig):
     hidden_coverage: float = 1.0       # mean over the garment mask of (1 − inner weight) in the inner ∪ dummy render:
                                        # the inner layer covers the body where the garment hides it (not in the
                                        # recipe; 0 turns it off)
+    fit_background: bool = True        # the photometric term also covers the background pixels
+    unseen_colour: str = ranged("prior", choices=("photometric", "prior"))  # 'prior': colours of surfels no view
+                                       # sees as inner are left to the init and SDS (Stage2.photometric_cloud)
     body_dilation_px: float = 13.0     # garment dilation cut out of the body mask, in pixels at 1024² (scaled)
     scale_clip: float = 0.02           # per-axis scale ceiling (m) after every step; 0 = none
 
@@ -114,6 +118,7 @@ class Stage3Config(StageConfig):
     init_colour: str = ranged("nearest", choices=("grey", "nearest"))  # as stage 2's, from the coarse garment surfels seen as garment (the garment is
                                        # seen, so its nearest colour is its own)
     warm_start: bool = False           # the stage-1 coarse garment surfels join the new ones, trainable
+    fit_background: bool = False       # the photometric term also covers the background pixels
     dummy: bool = True                 # dummy-garment guidance
     dummy_surfels: int = 0             # opaque surfels on the garment mesh; 0 = 2 × surfels
     dummy_distortion: float = 30000.0  # distortion of outer ∪ dummy over the whole image
@@ -144,10 +149,10 @@ PRESETS = {
 STAGE2_PRESETS = {
     "quick": dict(iterations=600, surfels=6000, K=64, eval_every=300, checkpoint_every=300, eval_views=6,
                   lr=dict(sh=0.01), densify=dict(start=0, stop=0), loss=dict(distortion_from=300, normal_from=400),
-                  guidance=dict(weight=1.5e-5, start=0)),
+                  guidance=dict(prior="none", weight=1.5e-5, start=0)),
     "default": dict(iterations=1800, surfels=12000, K=64, lr=dict(sh=0.005), eval_every=600, checkpoint_every=600,
                     densify=dict(start=0, stop=0), loss=dict(distortion_from=900, normal_from=1200),
-                    guidance=dict(weight=1.5e-5, start=0)),
+                    guidance=dict(prior="none", weight=1.5e-5, start=0)),
     "paper": dict(iterations=15000, surfels=50000, dummy_surfels=100000, eval_every=3000, checkpoint_every=1000,
                   eval_views=72, densify=dict(start=300, stop=15000, interval=300, min_opacity=0.005,
                                              percent_dense=0.01, opacity_reset_interval=3000),

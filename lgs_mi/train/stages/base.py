@@ -157,11 +157,21 @@ def surfels_seen_as(ctx, cloud, views, labels, min_weight: float = 0.1) -> np.nd
     return (seen > 0) & (agree >= 0.5 * seen)
 
 
-def nearest_colours(params: dict, ctx, source_ply, labels, mode: str, every: int = 3) -> dict:
-    """``mode='nearest'``: the SH of each surfel ← that of the nearest surfel of ``source_ply`` (an earlier stage's
-    layer, canonical space) that the training images coloured as one of ``labels`` (``surfels_seen_as``, one of
-    every ``every``-th training view), so surfels no camera saw start from the colour of the closest surface of
-    their layer that one did; ``'grey'`` or a missing file: unchanged."""
+SKIN_LABEL = 1          # dataset label of bare skin ("body")
+CONTINUE_M = 0.03       # init_colour='skin': a seen inner surface continues this far under the garment
+
+
+def nearest_colours(params: dict, ctx, source_ply, labels, mode: str, every: int = 3, k: int = 8) -> dict:
+    """Initial colours from an earlier stage's layer ``source_ply`` (canonical space), from its surfels that the
+    training images coloured as one of ``labels`` (``surfels_seen_as``, one of every ``every``-th training view):
+
+    - ``'nearest'``: each surfel takes the SH of the nearest such surfel, so surfels no camera saw start from the
+      colour of the closest surface of their layer that one did;
+    - ``'skin'``: the per-channel median SH of the ``k`` nearest such surfels where the nearest lies within
+      ``CONTINUE_M`` (the seen surface — trousers at a shirt's hem — continues a little under the garment), else of
+      the ``k`` nearest surfels seen as skin (label 1): farther under a garment the inner layer is taken to be skin
+      until SDS says otherwise. The median keeps a few mislabelled source surfels from making patches.
+    - ``'grey'`` or a missing file: unchanged."""
     from pathlib import Path
     if mode == "grey" or not Path(source_ply).is_file():
         return params
@@ -170,16 +180,41 @@ def nearest_colours(params: dict, ctx, source_ply, labels, mode: str, every: int
 
     from ...surfels import SurfelCloud
     src = SurfelCloud.load_ply(source_ply)
-    ok = surfels_seen_as(ctx, src, ctx.train[::every], labels)
+    views = ctx.train[::every]
+    ok = surfels_seen_as(ctx, src, views, labels)
     if not ok.any():
         return params
-    means, sh_src = np.asarray(src.means.numpy(), np.float64)[ok], np.asarray(src.sh.numpy())[ok]
-    _, idx = cKDTree(means).query(np.asarray(params["means"].numpy(), np.float64))
+    means, sh_src = np.asarray(src.means.numpy(), np.float64), np.asarray(src.sh.numpy())
+    x = np.asarray(params["means"].numpy(), np.float64)
     sh = np.asarray(params["sh"].numpy()).copy()
-    k = min(sh.shape[1], sh_src.shape[1])
-    sh[:, :k] = sh_src[idx, :k]
+    c = min(sh.shape[1], sh_src.shape[1])
+    if mode == "nearest":
+        _, idx = cKDTree(means[ok]).query(x)
+        sh[:, :c] = sh_src[ok][idx, :c]
+    else:
+        skin = surfels_seen_as(ctx, src, views, (SKIN_LABEL,))
+        sh[:, :c] = continued_colours(x, means[ok], sh_src[ok, :c], means[skin], sh_src[skin, :c], k)
     out = dict(params)
     out["sh"] = mi.TensorXf(np.ascontiguousarray(sh, np.float32))
+    return out
+
+
+def continued_colours(x, seen_means, seen_sh, skin_means, skin_sh, k: int = 8, continue_m: float = CONTINUE_M):
+    """``init_colour='skin'`` (``nearest_colours``) on arrays: per point of ``x``, the per-channel median of the
+    ``k`` nearest seen surfels' SH where the nearest is within ``continue_m``, else that of the ``k`` nearest
+    skin surfels (or of the seen ones when none was seen as skin)."""
+    from scipy.spatial import cKDTree
+    x = np.asarray(x, np.float64)
+
+    def median_of_nearest(means, sh, pts):
+        kk = min(k, len(means))
+        d, idx = cKDTree(means).query(pts, k=kk)
+        return d.reshape(len(pts), kk)[:, 0], np.median(sh[idx.reshape(len(pts), kk)], axis=1)
+
+    d, out = median_of_nearest(seen_means, seen_sh, x)
+    far = d > continue_m
+    if len(skin_means) and far.any():
+        out[far] = median_of_nearest(skin_means, skin_sh, x[far])[1]
     return out
 
 

@@ -1,30 +1,44 @@
 """Stage 2: the inner layer — the body and inner garments, complete where the outer garment hides them (paper
 Stage 2, recipe §1.9).
 
-- Trainable: ``surfels`` new inner surfels sampled on the canonical body (as stage 1's), layer 0, each with the
-  colour of the nearest stage-1 surfel outside the garment that training views saw as body or inner garment (``init_colour``; the recipe starts from
-  random colours).
+- Trainable: ``surfels`` new inner surfels sampled on the canonical body (as stage 1's), layer 0, coloured from
+  the stage-1 surfels the training views saw as inner (``init_colour='skin'``: a seen inner surface continues
+  3 cm under the garment, farther in the colour is the nearest skin's; the recipe starts from random colours).
+  With ``unseen_colour='prior'`` the colours of the surfels no training view sees as inner take no photometric
+  gradient (``photometric_cloud``), so they keep that colour plus what SDS paints.
 - Frozen partner: the coarse garment, the stage-1 surfels within 0.015 m of the voted garment mesh
   (``<stage 1>/mesh/garment_surfels.ply``), layer 1.
 - Frozen dummy body (``dummy=true``): ``dummy_surfels`` opaque surfels on the canonical body surface, layer 2.
-- Terms (``layered``): masked RGB on body pixels, segmentation, distortion and normal on body pixels; the occluded
-  part of the distortion on inner ∪ dummy inside the garment mask, ``dummy_distortion``·mean(dist·M_garment)
-  (recipe 30000): dummy surfels sit on the body prior, so inner surfels under the garment that float away from it
+- Terms (``layered``): masked RGB on body and background pixels (``fit_background``), segmentation, distortion
+  and normal on body pixels; the occluded part of the distortion on inner ∪ dummy inside the garment mask,
+  ``dummy_distortion``·mean(dist·M_garment) (recipe 30000): dummy surfels sit on the body prior, so inner surfels under the garment that float away from it
   spread the depth and are pulled onto the body; the hidden coverage term (``hidden_coverage``, not in the
   recipe), mean over the garment mask of (1 − l₀) in that render, l₀ the inner layer's weight: the cheapest way to
   lower the distortion, and the segmentation term where the coarse garment is not quite opaque, is to make the
   inner surfels under the garment transparent (measured on male_tshirt_trousers at 128²: without it the inner
   layer's TSDF mesh had holes over the whole torso); SDS on the inner layer alone, with the inner caption built
-  from the dataset's inner garments (e.g. "a photo of a man wearing navy pants").
+  from the dataset's inner garments (e.g. "a photo of a man wearing navy pants"); the quick and default presets
+  turn it off (``guidance.prior=none``): with the embedded prior it lowered the hidden region's PSNR by 2.3 dB
+  at guidance scale 3 and by 4.3 dB at 12 (docs/decomposition.md); ``--set stage2.guidance.prior=sd`` with
+  local Stable Diffusion weights is the recipe.
 - After every step: per-axis scale clip at ``scale_clip`` (0.02 m).
 """
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from ..context import SubjectContext
 from .base import OUTER, clip_scales
 from .layered import LayerStage
+
+
+def detach_rows(x, keep):
+    """``x`` (N, ...) with the rows where ``keep`` (N, 1, ...; 1 or 0) is 0 detached: same values, their gradient
+    stopped."""
+    import drjit as dr
+    return x * keep + dr.detach(x) * (1.0 - keep)
 
 
 class Stage2(LayerStage):
@@ -41,6 +55,7 @@ class Stage2(LayerStage):
         if not garment.is_file():
             raise ValueError(f"{garment}: missing; stage 2 needs the coarse garment of 'lgs-mi mesh {stage1_dir}'")
         self.body_dilation_px = cfg.body_dilation_px
+        self._seen = None       # (surfel count, seen mask (N, 1, 1), seen count) for unseen_colour='prior'
         super().__init__(ctx, cfg, SurfelCloud.load_ply(garment).with_layer(OUTER), (ctx.can.vertices, ctx.can.faces),
                          Path(stage1_dir) / "mesh" / "inner_surfels.ply")
 
@@ -53,6 +68,44 @@ class Stage2(LayerStage):
         if c.hidden_coverage:
             terms["hidden_coverage"] = (c.hidden_coverage * M.garment_fraction) * hidden_coverage(od.labels, M.garment)
         return terms
+
+    def photometric_cloud(self, mine, params, layers):
+        """``unseen_colour='prior'``: the colours of the inner surfels that no training view sees as body or inner
+        garment (under the garment) are detached in the main render. Their photometric gradient leaks in at the
+        garment's edges (measured on the demo scene: about 30× weaker than the others' within 3 cm of the garment
+        mesh), and Adam's normalisation turns it into full-rate colour steps that painted the torso in patches of
+        trouser and garment colours; so their colour stays the initial one plus what SDS paints. The mask is
+        computed on the first step and again when the surfel count changes, and kept in the checkpoint."""
+        if self.cfg.unseen_colour != "prior":
+            return mine
+        import mitsuba as mi
+
+        from ...surfels import SurfelCloud
+        n = len(layers)
+        if self._seen is None or self._seen[0] != n:      # at the start and after a change of surfel count
+            from .base import surfels_seen_as
+            seen = surfels_seen_as(self.ctx, mine, self.ctx.train[::3], self.colour_labels)
+            mask = np.ascontiguousarray(seen.astype(np.float32).reshape(n, 1, 1))
+            self._seen = (n, mi.TensorXf(mask), int(seen.sum()))
+        return SurfelCloud(mine.means, mine.quats, mine.log_scales, mine.opacity_logits,
+                           detach_rows(mine.sh, self._seen[1]), mine.layers)
+
+    def extra_state(self) -> dict:
+        state = super().extra_state()
+        if self._seen is not None:      # kept, so a resumed run uses the mask the first run computed
+            state["seen"] = np.asarray(self._seen[1].numpy(), np.float32).ravel()
+        return state
+
+    def load_extra_state(self, state: dict) -> None:
+        super().load_extra_state(state)
+        if "seen" in state:
+            import mitsuba as mi
+            m = np.asarray(state["seen"], np.float32)
+            self._seen = (len(m), mi.TensorXf(np.ascontiguousarray(m.reshape(-1, 1, 1))), int(m.sum()))
+
+    def extra_metrics(self) -> dict:
+        unseen = None if self._seen is None else self._seen[0] - self._seen[2]
+        return {**super().extra_metrics(), "unseen_colour": self.cfg.unseen_colour, "unseen_surfels": unseen}
 
     def after_step(self, it, params, layers, optim):
         return clip_scales(params, self.cfg.scale_clip), layers, {}

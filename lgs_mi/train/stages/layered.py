@@ -36,6 +36,7 @@ class ViewMasks:
     background: object
     body_fraction: float
     garment_fraction: float
+    background_fraction: float
 
 
 def view_masks(labels: np.ndarray, dilation_px_at_1024: float = 0.0) -> ViewMasks:
@@ -48,7 +49,8 @@ def view_masks(labels: np.ndarray, dilation_px_at_1024: float = 0.0) -> ViewMask
     grown = maximum_filter(garment, size=2 * r + 1) if r > 0 else garment
     body = subject & ~grown
     f = lambda m: mi.TensorXf(np.ascontiguousarray(m[..., None], np.float32))
-    return ViewMasks(f(body), f(garment), f(~subject), float(body.mean()), float(garment.mean()))
+    return ViewMasks(f(body), f(garment), f(~subject), float(body.mean()), float(garment.mean()),
+                     float((~subject).mean()))
 
 
 class LayerStage(Stage):
@@ -119,23 +121,30 @@ class LayerStage(Stage):
     def dummy_terms(self, it, mine, view, bg, M: ViewMasks) -> dict:
         return {}
 
+    def photometric_cloud(self, mine, params, layers):
+        """The trainable layer as the main render (photometric, segmentation, distortion terms) sees it."""
+        return mine
+
     def step(self, it, params, layers, view, bg):
         from ...losses import depth_distortion, dssim, l1, normal_consistency, segmentation
         ctx, L = self.ctx, self.cfg.loss
         mine = self.cloud(params, layers)
-        out = ctx.render([mine, self.partner], view.camera, bg, num_labels=2)
+        out = ctx.render([self.photometric_cloud(mine, params, layers), self.partner], view.camera, bg, num_labels=2)
         target = ctx.composite_target(view, bg)
         M = self.masks(view)
-        fit, frac = (M.body, M.body_fraction) if self.fits == "body" else (M.garment, M.garment_fraction)
-        terms = {"l1": (L.l1 * frac) * l1(out.rgb, target, fit),
+        own, frac = (M.body, M.body_fraction) if self.fits == "body" else (M.garment, M.garment_fraction)
+        fit, ffrac = own, frac
+        if self.cfg.fit_background:
+            fit, ffrac = own + M.background, frac + M.background_fraction
+        terms = {"l1": (L.l1 * ffrac) * l1(out.rgb, target, fit),
                  "dssim": L.dssim * dssim(out.rgb * fit, target * fit)}
         if self.cfg.segmentation:
             terms["segmentation"] = self.cfg.segmentation * segmentation(out.labels, M.body, M.garment, M.background)
         if L.distortion and it >= L.distortion_from:
-            terms["distortion"] = (L.distortion * frac) * depth_distortion(out.distortion, fit)
+            terms["distortion"] = (L.distortion * frac) * depth_distortion(out.distortion, own)
         if L.normal and it >= L.normal_from:
             terms["normal"] = (L.normal * frac) * normal_consistency(out.normal, out.depth, out.alpha, view.camera,
-                                                                      fit)
+                                                                      own)
         if self.dummy is not None:
             terms.update(self.dummy_terms(it, mine, view, bg, M))
         clouds = self.sds_clouds(mine)
