@@ -360,18 +360,21 @@ def test_detach_rows_stops_the_gradient_of_the_unkept_rows_only():
     np.testing.assert_allclose(dr.grad(x).numpy(), w * keep, atol=1e-7)
 
 
-def test_unseen_inner_colours_take_no_photometric_gradient(decomposed, tiny_dataset):
+def test_unseen_inner_colours_take_no_photometric_gradient(decomposed, tiny_dataset, tmp_path, monkeypatch):
     """unseen_colour='prior': the main render's terms give no colour gradient to the inner surfels no training
     view sees as inner (under the garment), and the usual gradient to the seen ones; 'photometric' (the recipe)
-    gives the unseen ones a gradient too."""
+    gives the unseen ones a gradient too. The L1 term with fit_background, and the mask's checkpoint round trip."""
     import mitsuba as mi
 
     from lgs_mi.pipeline.decompose import decompose_config
     from lgs_mi.train.stages.base import surfels_seen_as
     from lgs_mi.train.stages.inner import Stage2
+    from lgs_mi.render.proxies import CACHE
+    from lgs_mi.train.checkpoint import read_checkpoint, write_checkpoint
     run, _ = decomposed
     grads = {}
     for mode in ("prior", "photometric"):
+        CACHE.clear()
         cfg = decompose_config("quick", _overrides() + [f"stage2.unseen_colour={mode}"]).stage2
         st = Stage2(tiny_dataset, cfg, run / "stage1")
         params, layers = st.init_params(np.random.default_rng(0))
@@ -379,7 +382,7 @@ def test_unseen_inner_colours_take_no_photometric_gradient(decomposed, tiny_data
         g = 0
         for v in st.ctx.train[:6]:
             dr.enable_grad(params["sh"])
-            _, terms = st.step(100, params, layers, v, (0.5, 0.5, 0.5))
+            out, terms = st.step(100, params, layers, v, (0.5, 0.5, 0.5))
             dr.backward(sum(terms.values()))
             g = g + np.abs(np.asarray(dr.grad(params["sh"]).numpy())).reshape(len(layers), -1).sum(1)
             params["sh"] = mi.TensorXf(params["sh"].numpy())
@@ -388,6 +391,24 @@ def test_unseen_inner_colours_take_no_photometric_gradient(decomposed, tiny_data
     assert np.all(grads["prior"][~seen] == 0) and grads["prior"][seen].max() > 0
     np.testing.assert_array_equal(grads["prior"][seen], grads["photometric"][seen])
     assert grads["photometric"][~seen].max() > 0
+    # fit_background (the stage-2 default): the L1 term is the image mean over the body and background pixels
+    M = st.masks(v)
+    target = st.ctx.composite_target(v, (0.5, 0.5, 0.5)).numpy()
+    fit = M.body.numpy() + M.background.numpy()
+    ref = cfg.loss.l1 * np.mean(np.abs(out.rgb.numpy() - target) * fit)
+    assert cfg.fit_background and abs(float(terms["l1"][0]) - ref) <= 1e-5 * ref
+    # the mask travels in the checkpoint: a resumed stage uses it and does not compute it again
+    cfg_p = decompose_config("quick", _overrides() + ["stage2.unseen_colour=prior"]).stage2
+    st = Stage2(tiny_dataset, cfg_p, run / "stage1")
+    params, layers = st.init_params(np.random.default_rng(0))
+    st.step(100, params, layers, st.ctx.train[0], (0.5, 0.5, 0.5))
+    write_checkpoint(tmp_path / "c.npz", params, layers, {"extra": st.extra_state()})
+    st2 = Stage2(tiny_dataset, cfg_p, run / "stage1")
+    st2.load_extra_state(read_checkpoint(tmp_path / "c.npz")[2]["extra"])
+    monkeypatch.setattr("lgs_mi.train.stages.base.surfels_seen_as", lambda *a, **k: pytest.fail("recomputed"))
+    st2.step(101, params, layers, st.ctx.train[1], (0.5, 0.5, 0.5))
+    np.testing.assert_array_equal(st2._seen[2].numpy(), st._seen[2].numpy())
+    assert st2.extra_metrics()["unseen_surfels"] == (~seen).sum()
 
 
 def test_warm_start_trains_the_stage1_surfels_of_the_layer_too(decomposed, tiny_dataset):

@@ -203,10 +203,10 @@ def _humanoid_grads(**opts):
 
 def test_backward_pass_is_the_same_bits_at_several_threads():
     """By default the backward pass sums each surfel's slot gradients in fixed point (``render.gather``):
-    five runs at 16 threads agree to the bit (float atomics differ from run to run in the last bits), and they agree with the float
-    atomics' gradients to float32 rounding."""
+    five runs at 16 threads agree to the bit (float atomics differ from run to run in the last bits), and they
+    agree with the float atomics' gradients to float32 rounding."""
     threads = dr.thread_count()
-    dr.set_thread_count(max(16, threads))    # more threads than cores: float atomics differed in 12/12 tries at 8
+    dr.set_thread_count(max(16, threads))    # more threads than cores (float atomics: 12/12 tries differed at 8)
     try:
         runs = [_humanoid_grads() for _ in range(5)]          # the default options
         atomics = _humanoid_grads(deterministic=False)

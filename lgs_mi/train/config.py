@@ -91,10 +91,10 @@ class Stage2Config(StageConfig):
     """Stage 2, the inner layer (recipe §1.9): new inner surfels on the canonical body, the coarse garment frozen,
     a frozen dummy body guiding the occluded depth."""
     segmentation: float = 1.0          # L1 of the layer label image against the body / garment / background masks
-    init_colour: str = ranged("skin", choices=("grey", "nearest", "skin"))  # 'grey' (the recipe starts from random colours), 'nearest': the colour of
-                                       # the nearest stage-1 surfel the training views saw as body / inner garment,
-                                       # 'skin': that within 3 cm of one, else the nearest skin (base.nearest_colours;
-                                       # docs/decomposition.md compares them)
+    # 'grey' (the recipe starts from random colours), 'nearest': the colour of the nearest stage-1 surfel the
+    # training views saw as body / inner garment, 'skin': that within 3 cm of one, else the nearest skin
+    # (base.nearest_colours; docs/decomposition.md compares them)
+    init_colour: str = ranged("skin", choices=("grey", "nearest", "skin"))
     warm_start: bool = False           # the stage-1 coarse inner surfels join the new ones, trainable (not in the
                                        # recipe: its 15,000 iterations re-learn the seen body from scratch)
     dummy: bool = True                 # dummy-body guidance (the paper's ablation: false)

@@ -40,11 +40,16 @@ class DensifyStrategy:
             self.reset_stats(n)
         self.stats.add(out, scale=width / 2.0, rows=n)
 
+    def densifies_at(self, it: int) -> bool:
+        """Whether ``maybe_densify(it, ...)`` (called after step ``it - 1``) clones, splits and prunes."""
+        c = self.cfg
+        return c.start <= it < c.stop and it > 0 and it % c.interval == 0
+
     def maybe_densify(self, it: int, params: dict, layers: np.ndarray, optim, rng) -> tuple[dict, np.ndarray, dict]:
         """Returns (params, layers, info); params are numpy arrays when something changed, else unchanged."""
         c = self.cfg
         info = {}
-        if c.start <= it < c.stop and it > 0 and it % c.interval == 0:
+        if self.densifies_at(it):
             params, layers, info = self._densify(params, layers, optim, rng)
         if c.opacity_reset_interval and it > 0 and it % c.opacity_reset_interval == 0 and it < c.stop:
             import mitsuba as mi

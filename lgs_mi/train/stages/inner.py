@@ -11,11 +11,11 @@ Stage 2, recipe §1.9).
 - Frozen dummy body (``dummy=true``): ``dummy_surfels`` opaque surfels on the canonical body surface, layer 2.
 - Terms (``layered``): masked RGB on body and background pixels (``fit_background``), segmentation, distortion
   and normal on body pixels; the occluded part of the distortion on inner ∪ dummy inside the garment mask,
-  ``dummy_distortion``·mean(dist·M_garment) (recipe 30000): dummy surfels sit on the body prior, so inner surfels under the garment that float away from it
-  spread the depth and are pulled onto the body; the hidden coverage term (``hidden_coverage``, not in the
-  recipe), mean over the garment mask of (1 − l₀) in that render, l₀ the inner layer's weight: the cheapest way to
-  lower the distortion, and the segmentation term where the coarse garment is not quite opaque, is to make the
-  inner surfels under the garment transparent (measured on male_tshirt_trousers at 128²: without it the inner
+  ``dummy_distortion``·mean(dist·M_garment) (recipe 30000): dummy surfels sit on the body prior, so inner surfels
+  under the garment that float away from it spread the depth and are pulled onto the body; the hidden coverage
+  term (``hidden_coverage``, not in the recipe), mean over the garment mask of (1 − l₀) in that render, l₀ the
+  inner layer's weight: the cheapest way to lower the distortion, and the segmentation term where the coarse
+  garment is not quite opaque, is to make the inner surfels under the garment transparent (measured on male_tshirt_trousers at 128²: without it the inner
   layer's TSDF mesh had holes over the whole torso); SDS on the inner layer alone, with the inner caption built
   from the dataset's inner garments (e.g. "a photo of a man wearing navy pants"); the quick and default presets
   turn it off (``guidance.prior=none``): with the embedded prior it lowered the hidden region's PSNR by 2.3 dB
@@ -55,7 +55,7 @@ class Stage2(LayerStage):
         if not garment.is_file():
             raise ValueError(f"{garment}: missing; stage 2 needs the coarse garment of 'lgs-mi mesh {stage1_dir}'")
         self.body_dilation_px = cfg.body_dilation_px
-        self._seen = None       # (surfel count, seen mask (N, 1, 1), seen count) for unseen_colour='prior'
+        self._seen = None       # (iteration, surfel count, seen mask (N, 1, 1), seen count): unseen_colour='prior'
         super().__init__(ctx, cfg, SurfelCloud.load_ply(garment).with_layer(OUTER), (ctx.can.vertices, ctx.can.faces),
                          Path(stage1_dir) / "mesh" / "inner_surfels.ply")
 
@@ -69,31 +69,38 @@ class Stage2(LayerStage):
             terms["hidden_coverage"] = (c.hidden_coverage * M.garment_fraction) * hidden_coverage(od.labels, M.garment)
         return terms
 
-    def photometric_cloud(self, mine, params, layers):
+    def photometric_cloud(self, it, mine, params, layers):
         """``unseen_colour='prior'``: the colours of the inner surfels that no training view sees as body or inner
         garment (under the garment) are detached in the main render. Their photometric gradient leaks in at the
         garment's edges (measured on the demo scene: about 30× weaker than the others' within 3 cm of the garment
         mesh), and Adam's normalisation turns it into full-rate colour steps that painted the torso in patches of
         trouser and garment colours; so their colour stays the initial one plus what SDS paints. The mask is
-        computed on the first step and again when the surfel count changes, and kept in the checkpoint."""
+        computed (at the initial opacity) on the first step and again after each densification, and kept in the
+        checkpoint."""
         if self.cfg.unseen_colour != "prior":
             return mine
         import mitsuba as mi
 
         from ...surfels import SurfelCloud
         n = len(layers)
-        if self._seen is None or self._seen[0] != n:      # at the start and after a change of surfel count
+        if self._seen is None or self._seen[1] != n or any(self.strategy.densifies_at(k)
+                                                             for k in range(self._seen[0] + 1, it + 1)):
             from .base import surfels_seen_as
-            seen = surfels_seen_as(self.ctx, mine, self.ctx.train[::3], self.colour_labels)
-            mask = np.ascontiguousarray(seen.astype(np.float32).reshape(n, 1, 1))
-            self._seen = (n, mi.TensorXf(mask), int(seen.sum()))
+            # seen is a matter of where a surfel is, not of its learnt (or just reset) opacity
+            o = float(np.log(self.cfg.init_opacity / (1.0 - self.cfg.init_opacity)))
+            probe = SurfelCloud(mine.means, mine.quats, mine.log_scales, mi.TensorXf(np.full(n, o, np.float32)),
+                                mine.sh, mine.layers)
+            seen = surfels_seen_as(self.ctx, probe, self.ctx.train[::3], self.colour_labels)
+            self._seen = (it, n, mi.TensorXf(np.ascontiguousarray(seen.astype(np.float32).reshape(n, 1, 1))),
+                          int(seen.sum()))
         return SurfelCloud(mine.means, mine.quats, mine.log_scales, mine.opacity_logits,
-                           detach_rows(mine.sh, self._seen[1]), mine.layers)
+                           detach_rows(mine.sh, self._seen[2]), mine.layers)
 
     def extra_state(self) -> dict:
         state = super().extra_state()
         if self._seen is not None:      # kept, so a resumed run uses the mask the first run computed
-            state["seen"] = np.asarray(self._seen[1].numpy(), np.float32).ravel()
+            state["seen"] = np.asarray(self._seen[2].numpy(), np.float32).ravel()
+            state["seen_at"] = int(self._seen[0])
         return state
 
     def load_extra_state(self, state: dict) -> None:
@@ -101,10 +108,11 @@ class Stage2(LayerStage):
         if "seen" in state:
             import mitsuba as mi
             m = np.asarray(state["seen"], np.float32)
-            self._seen = (len(m), mi.TensorXf(np.ascontiguousarray(m.reshape(-1, 1, 1))), int(m.sum()))
+            self._seen = (int(state["seen_at"]), len(m), mi.TensorXf(np.ascontiguousarray(m.reshape(-1, 1, 1))),
+                          int(m.sum()))
 
     def extra_metrics(self) -> dict:
-        unseen = None if self._seen is None else self._seen[0] - self._seen[2]
+        unseen = None if self._seen is None else self._seen[1] - self._seen[3]
         return {**super().extra_metrics(), "unseen_colour": self.cfg.unseen_colour, "unseen_surfels": unseen}
 
     def after_step(self, it, params, layers, optim):

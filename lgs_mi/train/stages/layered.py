@@ -5,11 +5,11 @@ Per iteration (``LayerStage.step``):
 
 - the main render: trainable ∪ partner, posed, over the step's background (trainable surfels first, so the
   densification statistics read their rows);
-- masked photometric term on the pixels this layer must explain (``fit_mask``: the body for stage 2, the garment
-  for stage 3): 0.8·L1 + 0.2·D-SSIM of the masked images, both as image means (recipe: ``mean()`` of masked
-  images, not normalised by the mask area);
+- masked photometric term on the pixels this layer must explain (``fits``: the body for stage 2, the garment
+  for stage 3, with the background pixels too where ``fit_background``): 0.8·L1 + 0.2·D-SSIM of the masked
+  images, both as image means (recipe: ``mean()`` of masked images, not normalised by the mask area);
 - the segmentation term on the label image (``losses.segmentation``);
-- distortion and normal consistency of the main render inside ``fit_mask`` after their start iterations (image
+- distortion and normal consistency of the main render inside the ``fits`` mask after their start iterations (image
   means, as stage 1's);
 - the dummy terms (``dummy_terms``, each stage's own) on a second render, trainable ∪ dummy;
 - SDS on what the stage's prompt describes (``sds_clouds``).
@@ -56,7 +56,7 @@ def view_masks(labels: np.ndarray, dilation_px_at_1024: float = 0.0) -> ViewMask
 class LayerStage(Stage):
     fits = "body"           # which mask the trainable layer's photometric term covers: 'body' or 'garment'
     layer_name = "inner"    # the trained layer ('inner' or 'outer'): its label, SDS prompt and PLY names
-    colour_labels = (1, 3)  # dataset labels whose seen colours ``init_colour='nearest'`` copies
+    colour_labels = (1, 3)  # dataset labels whose seen colours ``init_colour`` copies (and stage 2's seen mask)
     dummy_seed = 2          # the dummy layer's draw: np.random.default_rng([cfg.seed, dummy_seed])
     body_dilation_px = 0.0
 
@@ -121,7 +121,7 @@ class LayerStage(Stage):
     def dummy_terms(self, it, mine, view, bg, M: ViewMasks) -> dict:
         return {}
 
-    def photometric_cloud(self, mine, params, layers):
+    def photometric_cloud(self, it, mine, params, layers):
         """The trainable layer as the main render (photometric, segmentation, distortion terms) sees it."""
         return mine
 
@@ -129,7 +129,8 @@ class LayerStage(Stage):
         from ...losses import depth_distortion, dssim, l1, normal_consistency, segmentation
         ctx, L = self.ctx, self.cfg.loss
         mine = self.cloud(params, layers)
-        out = ctx.render([self.photometric_cloud(mine, params, layers), self.partner], view.camera, bg, num_labels=2)
+        out = ctx.render([self.photometric_cloud(it, mine, params, layers), self.partner], view.camera, bg,
+                         num_labels=2)
         target = ctx.composite_target(view, bg)
         M = self.masks(view)
         own, frac = (M.body, M.body_fraction) if self.fits == "body" else (M.garment, M.garment_fraction)
