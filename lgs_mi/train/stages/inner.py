@@ -9,18 +9,18 @@ Stage 2, recipe §1.9).
 - Frozen partner: the coarse garment, the stage-1 surfels within 0.015 m of the voted garment mesh
   (``<stage 1>/mesh/garment_surfels.ply``), layer 1.
 - Frozen dummy body (``dummy=true``): ``dummy_surfels`` opaque surfels on the canonical body surface, layer 2.
-- Terms (``layered``): masked RGB on body and background pixels (``fit_background``), segmentation, distortion
-  and normal on body pixels; the occluded part of the distortion on inner ∪ dummy inside the garment mask,
+- Terms (``layered``): masked RGB on body and background pixels (``fit_background``), segmentation, distortion and
+  normal on body pixels; the occluded part of the distortion on inner ∪ dummy inside the garment mask,
   ``dummy_distortion``·mean(dist·M_garment) (recipe 30000): dummy surfels sit on the body prior, so inner surfels
-  under the garment that float away from it spread the depth and are pulled onto the body; the hidden coverage
-  term (``hidden_coverage``, not in the recipe), mean over the garment mask of (1 − l₀) in that render, l₀ the
-  inner layer's weight: the cheapest way to lower the distortion, and the segmentation term where the coarse
-  garment is not quite opaque, is to make the inner surfels under the garment transparent (measured on male_tshirt_trousers at 128²: without it the inner
-  layer's TSDF mesh had holes over the whole torso); SDS on the inner layer alone, with the inner caption built
-  from the dataset's inner garments (e.g. "a photo of a man wearing navy pants"); the quick and default presets
-  turn it off (``guidance.prior=none``): with the embedded prior it lowered the hidden region's PSNR by 2.3 dB
-  at guidance scale 3 and by 4.3 dB at 12 (docs/decomposition.md); ``--set stage2.guidance.prior=sd`` with
-  local Stable Diffusion weights is the recipe.
+  under the garment that float away from it spread the depth and are pulled onto the body; the hidden coverage term
+  (``hidden_coverage``, not in the recipe), mean over the garment mask of (1 − l₀) in that render, l₀ the inner
+  layer's weight: the cheapest way to lower the distortion, and the segmentation term where the coarse garment is
+  not quite opaque, is to make the inner surfels under the garment transparent (measured on male_tshirt_trousers at
+  128²: without it the inner layer's TSDF mesh had holes over the whole torso); SDS on the inner layer alone, with
+  the inner caption built from the dataset's inner garments (e.g. "a photo of a man wearing navy pants"); the quick
+  and default presets turn it off (``guidance.prior=none``): with the embedded prior it lowered the hidden region's
+  PSNR by 2.3 dB at guidance scale 3 and by 4.3 dB at 12 (docs/decomposition.md); ``--set stage2.guidance.prior=sd``
+  with local Stable Diffusion weights is the recipe.
 - After every step: per-axis scale clip at ``scale_clip`` (0.02 m).
 """
 from __future__ import annotations
