@@ -407,7 +407,7 @@ def test_unseen_inner_colours_take_no_photometric_gradient(decomposed, tiny_data
     st2.load_extra_state(read_checkpoint(tmp_path / "c.npz")[2]["extra"])
     monkeypatch.setattr("lgs_mi.train.stages.base.surfels_seen_as", lambda *a, **k: pytest.fail("recomputed"))
     st2.step(101, params, layers, st.ctx.train[1], (0.5, 0.5, 0.5))
-    np.testing.assert_array_equal(st2._seen[2].numpy(), st._seen[2].numpy())
+    np.testing.assert_array_equal(st2._seen.numpy(), st._seen.numpy())
     assert st2.extra_metrics()["unseen_surfels"] == (~seen).sum()
 
 

@@ -138,23 +138,34 @@ def sample_on_mesh(vertices, faces, n: int, rng, init_sigma: float, opacity: flo
             "sh": f32(sh)}
 
 
-def surfels_seen_as(ctx, cloud, views, labels, min_weight: float = 0.1) -> np.ndarray:
-    """Which surfels of a canonical cloud the training images coloured as one of ``labels``: in at least half of the
-    ``views`` where a surfel reaches blending weight ``min_weight`` (exact renders, observed pose), the label mask
-    at its projected centre is in ``labels``."""
+def seen_labels(ctx, cloud, views, min_weight: float = 0.1) -> tuple:
+    """Per surfel of a canonical cloud and per view (exact renders, observed pose): whether it reaches blending
+    weight ``min_weight``, and then the label mask at its projected centre (-1 when it does not, or lies behind
+    the camera). Returns (views seen in (N,), labels (V, N)); ``seen_as`` reads them for any label set."""
     import drjit as dr
 
     x = ctx.poser.pose_numpy(np.asarray(cloud.means.numpy(), np.float64))
-    seen, agree = np.zeros(len(cloud)), np.zeros(len(cloud))
+    seen, labs = np.zeros(len(cloud)), []
     with dr.suspend_grad():
         for v in views:
             vis = ctx.render(cloud, v.camera, (1.0, 1.0, 1.0), exact=True).max_weights() >= min_weight
             uv, z = v.camera.project(x)
             px = np.clip(np.floor(np.nan_to_num(uv)).astype(int), 0, [v.camera.width - 1, v.camera.height - 1])
-            lab = v.labels[px[:, 1], px[:, 0]]
             seen += vis
-            agree += vis & np.isin(lab, labels) & (z > 0)
+            labs.append(np.where(vis & (z > 0), v.labels[px[:, 1], px[:, 0]], -1))
+    return seen, np.array(labs).reshape(len(labs), len(cloud))
+
+
+def seen_as(seen, labels_per_view, labels) -> np.ndarray:
+    """The surfels the training images coloured as one of ``labels`` (from ``seen_labels``): in at least half of
+    the views where they are seen, the label at their projected centre is in ``labels``."""
+    agree = np.isin(labels_per_view, labels).sum(0)
     return (seen > 0) & (agree >= 0.5 * seen)
+
+
+def surfels_seen_as(ctx, cloud, views, labels, min_weight: float = 0.1) -> np.ndarray:
+    """``seen_as`` of one label set, from its own ``seen_labels`` pass."""
+    return seen_as(*seen_labels(ctx, cloud, views, min_weight), labels)
 
 
 SKIN_LABEL = 1          # dataset label of bare skin ("body")
@@ -163,7 +174,7 @@ CONTINUE_M = 0.03       # init_colour='skin': a seen inner surface continues thi
 
 def nearest_colours(params: dict, ctx, source_ply, labels, mode: str, every: int = 3, k: int = 8) -> dict:
     """Initial colours from an earlier stage's layer ``source_ply`` (canonical space), from its surfels that the
-    training images coloured as one of ``labels`` (``surfels_seen_as``, one of every ``every``-th training view):
+    training images coloured as one of ``labels`` (``seen_as``, one of every ``every``-th training view):
 
     - ``'nearest'``: each surfel takes the SH of the nearest such surfel, so surfels no camera saw start from the
       colour of the closest surface of their layer that one did;
@@ -180,8 +191,8 @@ def nearest_colours(params: dict, ctx, source_ply, labels, mode: str, every: int
 
     from ...surfels import SurfelCloud
     src = SurfelCloud.load_ply(source_ply)
-    views = ctx.train[::every]
-    ok = surfels_seen_as(ctx, src, views, labels)
+    votes = seen_labels(ctx, src, ctx.train[::every])       # one render pass for both label sets
+    ok = seen_as(*votes, labels)
     if not ok.any():
         return params
     means, sh_src = np.asarray(src.means.numpy(), np.float64), np.asarray(src.sh.numpy())
@@ -192,7 +203,7 @@ def nearest_colours(params: dict, ctx, source_ply, labels, mode: str, every: int
         _, idx = cKDTree(means[ok]).query(x)
         sh[:, :c] = sh_src[ok][idx, :c]
     else:
-        skin = surfels_seen_as(ctx, src, views, (SKIN_LABEL,))
+        skin = seen_as(*votes, (SKIN_LABEL,))
         sh[:, :c] = continued_colours(x, means[ok], sh_src[ok, :c], means[skin], sh_src[skin, :c], k)
     out = dict(params)
     out["sh"] = mi.TensorXf(np.ascontiguousarray(sh, np.float32))

@@ -55,7 +55,7 @@ class Stage2(LayerStage):
         if not garment.is_file():
             raise ValueError(f"{garment}: missing; stage 2 needs the coarse garment of 'lgs-mi mesh {stage1_dir}'")
         self.body_dilation_px = cfg.body_dilation_px
-        self._seen = None       # (iteration, surfel count, seen mask (N, 1, 1), seen count): unseen_colour='prior'
+        self._seen = None       # unseen_colour='prior': 1 / 0 per surfel seen / unseen as inner, (N, 1, 1)
         super().__init__(ctx, cfg, SurfelCloud.load_ply(garment).with_layer(OUTER), (ctx.can.vertices, ctx.can.faces),
                          Path(stage1_dir) / "mesh" / "inner_surfels.ply")
 
@@ -75,32 +75,27 @@ class Stage2(LayerStage):
         garment's edges (measured on the demo scene: about 30× weaker than the others' within 3 cm of the garment
         mesh), and Adam's normalisation turns it into full-rate colour steps that painted the torso in patches of
         trouser and garment colours; so their colour stays the initial one plus what SDS paints. The mask is
-        computed (at the initial opacity) on the first step and again after each densification, and kept in the
-        checkpoint."""
+        computed (at the initial opacity) on the first step and on the step after each densification
+        (``densifies_at``: the rows changed just before it), and kept in the checkpoint."""
         if self.cfg.unseen_colour != "prior":
             return mine
-        import mitsuba as mi
+        import dataclasses
 
-        from ...surfels import SurfelCloud
+        import mitsuba as mi
         n = len(layers)
-        if self._seen is None or self._seen[1] != n or any(self.strategy.densifies_at(k)
-                                                             for k in range(self._seen[0] + 1, it + 1)):
+        if self._seen is None or self._seen.shape[0] != n or self.strategy.densifies_at(it):
             from .base import surfels_seen_as
             # seen is a matter of where a surfel is, not of its learnt (or just reset) opacity
             o = float(np.log(self.cfg.init_opacity / (1.0 - self.cfg.init_opacity)))
-            probe = SurfelCloud(mine.means, mine.quats, mine.log_scales, mi.TensorXf(np.full(n, o, np.float32)),
-                                mine.sh, mine.layers)
+            probe = dataclasses.replace(mine, opacity_logits=mi.TensorXf(np.full(n, o, np.float32)))
             seen = surfels_seen_as(self.ctx, probe, self.ctx.train[::3], self.colour_labels)
-            self._seen = (it, n, mi.TensorXf(np.ascontiguousarray(seen.astype(np.float32).reshape(n, 1, 1))),
-                          int(seen.sum()))
-        return SurfelCloud(mine.means, mine.quats, mine.log_scales, mine.opacity_logits,
-                           detach_rows(mine.sh, self._seen[2]), mine.layers)
+            self._seen = mi.TensorXf(np.ascontiguousarray(seen.astype(np.float32).reshape(n, 1, 1)))
+        return dataclasses.replace(mine, sh=detach_rows(mine.sh, self._seen))
 
     def extra_state(self) -> dict:
         state = super().extra_state()
         if self._seen is not None:      # kept, so a resumed run uses the mask the first run computed
-            state["seen"] = np.asarray(self._seen[2].numpy(), np.float32).ravel()
-            state["seen_at"] = int(self._seen[0])
+            state["seen"] = np.asarray(self._seen.numpy(), np.float32).ravel()
         return state
 
     def load_extra_state(self, state: dict) -> None:
@@ -108,11 +103,10 @@ class Stage2(LayerStage):
         if "seen" in state:
             import mitsuba as mi
             m = np.asarray(state["seen"], np.float32)
-            self._seen = (int(state["seen_at"]), len(m), mi.TensorXf(np.ascontiguousarray(m.reshape(-1, 1, 1))),
-                          int(m.sum()))
+            self._seen = mi.TensorXf(np.ascontiguousarray(m.reshape(-1, 1, 1)))
 
     def extra_metrics(self) -> dict:
-        unseen = None if self._seen is None else self._seen[1] - self._seen[3]
+        unseen = None if self._seen is None else int((np.asarray(self._seen.numpy()) == 0).sum())
         return {**super().extra_metrics(), "unseen_colour": self.cfg.unseen_colour, "unseen_surfels": unseen}
 
     def after_step(self, it, params, layers, optim):
