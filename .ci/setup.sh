@@ -17,6 +17,7 @@ have_llvm() {
 NEED=""
 have_llvm || NEED="libllvm19"                      # Dr.Jit's llvm backend needs LLVM >= 17
 command -v chromium >/dev/null || NEED="$NEED chromium"   # the browser tests (report, viewer): Debian's own build
+command -v npm >/dev/null || NEED="$NEED npm"              # a second splat reader for the export's browser test
 if [ -n "$NEED" ]; then
   echo "[setup] installing from Debian:${NEED}"
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
@@ -40,4 +41,12 @@ if [ ! -f "$STAMP" ] || [ pyproject.toml -nt "$STAMP" ] || ! [ -x .venv/bin/lgs-
   echo "[setup] installing lgs-mi and its pinned dependencies"
   quiet $VPY -m pip install -q -e ".[test]"
   touch "$STAMP"
+fi
+
+# gsplat.js (npm, MIT): an independent 3DGS PLY reader and renderer, opened in chromium by tests/test_viewer.py
+GSPLAT_VERSION=1.2.9
+if ! grep -qs "\"version\": \"$GSPLAT_VERSION\"" .cache/js/node_modules/gsplat/package.json; then
+  echo "[setup] installing gsplat@$GSPLAT_VERSION (npm) into .cache/js"
+  mkdir -p .cache/js
+  npm install --prefix .cache/js --no-audit --no-fund --loglevel=error "gsplat@$GSPLAT_VERSION" >/dev/null
 fi

@@ -134,6 +134,104 @@ def test_the_viewer_opens_a_3dgs_export_as_the_renderer_draws_the_run(tiny_run, 
         v.stop()
 
 
+GSPLAT_JS = Path(__file__).resolve().parents[1] / ".cache/js/node_modules/gsplat/dist/index.es.js"   # .ci/setup.sh
+
+
+def _gsplat_page(W: int, H: int, fx: float, position, xyzw) -> str:
+    """A page that loads ``/splats.ply`` with gsplat.js (its own PLY reader and WebGL2 splat renderer, no viser, no
+    lgs-mi code) and draws it every frame from an OpenCV camera (x right, y down, z forward: gsplat.js's view
+    matrix is [R^T | -R^T c] with the projection's y flipped); ``window.shot`` is the canvas as a PNG with alpha."""
+    return f"""<!doctype html><html><body style="margin:0">
+<canvas id=c style="width:{W}px;height:{H}px;display:block"></canvas>
+<script type=module>
+import * as SPLAT from "/gsplat.js";
+const canvas = document.getElementById("c");
+const renderer = new SPLAT.WebGLRenderer(canvas, []);     // no fade-in pass
+const scene = new SPLAT.Scene();
+const camera = new SPLAT.Camera();
+camera.data.fx = {fx}; camera.data.fy = {fx};
+camera.position = new SPLAT.Vector3({position[0]}, {position[1]}, {position[2]});
+camera.rotation = new SPLAT.Quaternion({xyzw[0]}, {xyzw[1]}, {xyzw[2]}, {xyzw[3]});
+await SPLAT.PLYLoader.LoadAsync("/splats.ply", scene);
+window.drawn = 0;
+const loop = () => {{
+  renderer.render(scene, camera);
+  window.shot = canvas.toDataURL("image/png"); window.drawn++;
+  requestAnimationFrame(loop);
+}};
+requestAnimationFrame(loop);
+</script></body></html>"""
+
+
+def test_a_3dgs_export_opens_in_gsplat_js_as_the_renderer_draws_the_run(tiny_run, browser, tmp_path):
+    """A second, independent splat reader: gsplat.js (npm) opens the run's 3DGS export in chromium and draws, from
+    a camera, the silhouette of the Dr.Jit render of the run's surfels (IoU ≥ 0.9) in their colours (gsplat.js draws
+    the SH DC term alone, so the reference does too; flat Gaussians with the
+    3DGS screen-space blur and 8-bit colour are not the ray-traced disks: ≥ 24 dB where both cover the pixel)."""
+    import base64
+    import io
+
+    from PIL import Image
+
+    from lgs_mi.export import export_run
+    from lgs_mi.geometry import rotmat_to_quat
+    from lgs_mi.ply import read_surfel_ply, write_surfel_ply
+    from lgs_mi.render import Camera, RenderOptions, render
+    from lgs_mi.surfels import SurfelCloud
+    assert GSPLAT_JS.is_file(), f"{GSPLAT_JS} is missing: run bash .ci/setup.sh"
+    # the run's surfels made opaque (0.98) and 25 % smaller: a rasteriser sorting whole splats by their centres
+    # blends the tiny run's translucent, overlapping surfels in another order than a per-ray sort (18.9 dB),
+    # which says nothing about the file
+    d = read_surfel_ply(tiny_run / "surfels_posed.ply")
+    d.update(opacity_logits=np.full_like(d["opacity_logits"], 4.0), log_scales=d["log_scales"] + np.log(0.75))
+    write_surfel_ply(tmp_path / "opaque.ply", d)
+    ply = export_run(tmp_path / "opaque.ply", "3dgs", tmp_path / "splats.ply")
+    W = H = 240
+    fov = 40.0
+    cam = Camera.look_at(np.array([0.9, -2.6, 0.6]), [0, 0, 0.0], width=W, height=H, fov_y_deg=fov)
+    dc = SurfelCloud.from_numpy(d["means"], d["quats"], d["log_scales"], d["opacity_logits"], d["sh"][:, :1])
+    out = render([dc], cam, RenderOptions(K=64, background=(1, 1, 1)))    # gsplat.js draws the DC term alone
+    ref, ref_rgb = out.numpy("alpha")[..., 0] > 0.5, out.numpy("rgb")
+    w, x, y, z = rotmat_to_quat(cam.c2w[:3, :3]).reshape(4)
+    files = {"/": (_gsplat_page(W, H, 0.5 * H / np.tan(np.radians(fov) / 2), cam.center, (x, y, z, w)).encode(),
+                   "text/html"),
+             "/gsplat.js": (GSPLAT_JS.read_bytes(), "text/javascript"),
+             "/splats.ply": (ply.read_bytes(), "application/octet-stream")}
+    page = browser.new_page(viewport={"width": W, "height": H})
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.route("http://lgs-mi.test/**", lambda r: r.fulfill(
+        status=200, body=files[r.request.url.removeprefix("http://lgs-mi.test")][0],
+        headers={"content-type": files[r.request.url.removeprefix("http://lgs-mi.test")][1]}))
+    page.goto("http://lgs-mi.test/")
+
+    def shot():
+        if page.evaluate("window.drawn || 0") < 3:        # the sort worker's first order arrives after a frame
+            return None
+        data = page.evaluate("window.shot").split(",", 1)[1]
+        return np.asarray(Image.open(io.BytesIO(base64.b64decode(data))).convert("RGBA"), np.float64) / 255
+
+    def iou(img):
+        sil = img[..., 3] > 0.5
+        return (sil & ref).sum() / max((sil | ref).sum(), 1)
+    last = {}
+
+    def good():
+        last["img"] = shot()
+        return last["img"] is not None and iou(last["img"]) >= 0.9
+    _until(good, 90)
+    img = last["img"]
+    assert img is not None and not errors, errors
+    rgb = img[..., :3] + (1 - img[..., 3:])            # premultiplied colour over white, as the Dr.Jit render
+    both = (img[..., 3] > 0.5) & ref
+    psnr = -10 * np.log10(((rgb - ref_rgb)[both] ** 2).mean())
+    print(f"gsplat.js on the 3DGS export: silhouette IoU {iou(img):.3f}, PSNR inside {psnr:.2f} dB")
+    assert ref.sum() > 500 and iou(img) >= 0.9, iou(img)
+    assert psnr >= 24, psnr
+    page.close()
+
+
 def test_the_run_report_opens_with_every_image_and_no_console_error(tiny_run, browser):
     page = browser.new_page()
     problems = []
