@@ -112,7 +112,8 @@ def _parser() -> argparse.ArgumentParser:
     sc.add_argument("--force", action="store_true")
 
     rs = sub.add_parser("render", help="render a scan (file or 'lgs-mi scan' folder) into a dataset")
-    rs.add_argument("scan", help="PLY / OBJ / GLB scan, or a folder written by 'lgs-mi scan'")
+    rs.add_argument("scan", help="PLY / OBJ / GLB scan, a 4D-DRESS frame (Meshes_pkl/mesh-fNNNNN.pkl, Y-up by its "
+                                 "format), or a folder written by 'lgs-mi scan'")
     rs.add_argument("-o", "--out", required=True)
     rs.add_argument("--res", type=int, default=256)
     rs.add_argument("--up", choices=["z", "y"], default="z", help="up axis of the input file (y: converted)")
@@ -163,7 +164,8 @@ def _parser() -> argparse.ArgumentParser:
                                       "pairs; one task per subject and step, resumable (DIR/manifest.json)")
     bas = ba.add_subparsers(dest="batch", required=True)
     b_r = bas.add_parser("render", help="datasets from scene specs, variation files, scans and scan collections")
-    b_r.add_argument("inputs", nargs="+", help="scene spec / variation YAML, scan file, scan folder, collection")
+    b_r.add_argument("inputs", nargs="+", help="scene spec / variation YAML, scan file, scan folder, collection, "
+                                               "4D-DRESS frame, take or any folder above takes")
     b_r.add_argument("--res", type=int, help="image resolution (default: a spec's own, else 256)")
     b_r.add_argument("--shading", choices=["lit", "albedo"], default="lit")
     b_r.add_argument("--up", choices=["z", "y"], default="z", help="up axis of scan files")

@@ -1,6 +1,7 @@
 import os
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 os.environ.setdefault("LGS_MI_VARIANT", "llvm_ad_rgb")
@@ -71,3 +72,38 @@ def browser():
         b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
         yield b
         b.close()
+
+
+def write_4d_dress_take(root: Path, frame: str = "00011", atlas: bool = True) -> Path:
+    """A 4D-DRESS take in the release layout (``SUBJECT/OUTFIT/TAKE``): one frame, a sphere of radius 0.3 m at
+    (0.3, 1.0, 0) Y-up — skin cap on top, outer garment above the equator, lower garment below — with per-vertex uvs
+    (v = height), a 64² atlas (rows 0-31 red, 32-63 blue: row 0 is v = 0), ``basic_info.pkl`` turning the scan by
+    180° about Y, an SMPL body-model PLY that is not a scan; the mesh pickle path."""
+    import pickle
+
+    import trimesh
+    take = root / "00122" / "Outer" / "Take9"
+    for d in ("Meshes_pkl", "Semantic/labels", "SMPL"):
+        (take / d).mkdir(parents=True, exist_ok=True)
+    sph = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    v = sph.vertices + [0.3, 1.0, 0.0]
+    h = sph.vertices[:, 1] / 0.3                          # -1 (bottom) .. 1 (top)
+    mesh = {"vertices": v, "faces": np.asarray(sph.faces), "normals": sph.vertex_normals,
+            "uvs": np.stack([0.5 + 0.5 * np.arctan2(sph.vertices[:, 2], sph.vertices[:, 0]) / np.pi, (h + 1) / 2], 1)}
+    if not atlas:
+        mesh["colors"] = np.tile([[30, 200, 30]], (len(v), 1)).astype(np.uint8)
+    with open(take / "Meshes_pkl" / f"mesh-f{frame}.pkl", "wb") as fh:
+        pickle.dump(mesh, fh)
+    if atlas:
+        img = np.zeros((64, 64, 3), np.uint8)
+        img[:32, :, 0] = 255
+        img[32:, :, 2] = 255
+        with open(take / "Meshes_pkl" / f"atlas-f{frame}.pkl", "wb") as fh:
+            pickle.dump(img, fh)
+    labels = np.where(h > 0.6, 0, np.where(h > 0, 5, 4))
+    with open(take / "Semantic" / "labels" / f"label-f{frame}.pkl", "wb") as fh:
+        pickle.dump({"scan_labels": labels}, fh)
+    with open(take / "basic_info.pkl", "wb") as fh:
+        pickle.dump({"scan_frames": [frame], "rotation": np.diag([-1.0, 1.0, -1.0]), "offset": np.zeros(3)}, fh)
+    sph.export(take / "SMPL" / f"mesh-f{frame}_smpl.ply")
+    return take / "Meshes_pkl" / f"mesh-f{frame}.pkl"

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import decompose_overrides
+from conftest import decompose_overrides, write_4d_dress_take
 
 PACKAGE = Path(__file__).resolve().parents[1] / "lgs_mi"
 SAME = ("layers/composite_canonical.ply", "layers/inner_mesh.ply", "layers/outer_mesh.ply",
@@ -233,3 +233,25 @@ def test_batch_render_makes_the_datasets_the_dataset_command_makes(tmp_path):
     assert json.loads((out / "tiny" / "dataset.json").read_text())["shading"] == "albedo"
     text = (out / "summary.txt").read_text()
     assert text.count("\n") == 2 and "skin_tone" not in text          # this call's subjects only
+
+
+def test_batch_render_finds_every_frame_of_a_4d_dress_collection(tmp_path):
+    """A 4D-DRESS root, a take folder or a frame's pickle: the same subject, named subject-outfit-take-frame, its
+    hash covering the labels, atlas and take rotation; the take's SMPL body-model PLYs are not taken for scans."""
+    import pickle
+
+    import numpy as np
+
+    from lgs_mi.batch.subjects import render_subjects
+    pkl = write_4d_dress_take(tmp_path / "4D-DRESS")
+    take = pkl.parent.parent
+    pickle.dump({"vertices": np.zeros((3, 3)), "faces": np.array([[0, 1, 2]])},
+                open(take / "Meshes_pkl" / "mesh-f00012.pkl", "wb"))       # on disk but not in basic_info's list
+    for inp in (tmp_path / "4D-DRESS", take, pkl):
+        subs = render_subjects([inp], 32, "lit", "z")
+        assert [s.name for s in subs] == ["00122-Outer-Take9-f00011"], inp
+        assert sorted(Path(f).name for f in subs[0].inputs) == ["atlas-f00011.pkl", "basic_info.pkl",
+                                                                  "label-f00011.pkl", "mesh-f00011.pkl"]
+    pickle.dump({"scan_frames": ["00011", "00013"]}, open(take / "basic_info.pkl", "wb"))
+    with pytest.raises(ValueError, match="scan_frames lists 1 frame.*00013"):
+        render_subjects([take], 32, "lit", "z")

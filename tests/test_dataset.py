@@ -12,6 +12,7 @@ from lgs_mi.dataset.writer import write_dataset
 from lgs_mi.render import Camera
 from lgs_mi.scan.layered import build_scan, load_spec, validate_spec
 from lgs_mi.scan.loaders import load_scan
+from conftest import write_4d_dress_take
 from lgs_mi.scan.mesh import TexturedMesh
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -141,6 +142,50 @@ def test_4d_dress_loader_maps_labels_and_axes(tmp_path):
         pickle.dump({"scan_labels": np.array([0, 0, 9, 0, 3, 3, 5, 5])}, fh)
     with pytest.raises(ValueError, match="outside 0..5"):
         load_4d_dress(tmp_path / "Meshes_pkl" / "mesh-f00011.pkl")
+
+
+def test_a_4d_dress_frame_in_the_release_layout_renders_as_a_dataset(tmp_path):
+    """A frame as 4D-DRESS ships it: the texture from the atlas pickle (its row 0 is v = 0), the take's rotation,
+    Y-up to Z-up, the labels mapped; ``lgs-mi render FRAME.pkl`` makes a valid dataset with all three layers."""
+    from lgs_mi.cli import main
+    from lgs_mi.scan.textures import srgb_to_linear
+    pkl = write_4d_dress_take(tmp_path / "4D-DRESS")
+    scan = load_scan(pkl)
+    assert scan.name == "00122-Outer-Take9-f00011"
+    by = {int(m.face_labels[0]): m for m in scan.meshes()}
+    assert sorted(by) == [1, 2, 3]        # skin -> body, outer -> outer garment, lower -> inner garment
+    allv = np.concatenate([m.vertices for m in scan.meshes()])
+    # turned 180° about Y (x -> -x), then (x, y, z) -> (x, -z, y): the centre (0.3, 1, 0) lands at (-0.3, 0, 1)
+    np.testing.assert_allclose([allv[:, 0].mean(), allv[:, 2].min(), allv[:, 2].max()], [-0.3, 0.7, 1.3], atol=0.02)
+    red, blue = srgb_to_linear(np.array([1.0, 0, 0])), srgb_to_linear(np.array([0, 0, 1.0]))
+    low, high = by[3].sample_vertex_colors(), by[2].sample_vertex_colors()   # below / above the equator
+    assert np.allclose(np.median(low, 0), red, atol=1e-6) and np.allclose(np.median(high, 0), blue, atol=1e-6)
+    out = tmp_path / "data"
+    assert main(["render", str(pkl), "-o", str(out), "--res", "32"]) == 0
+    assert check_dataset(out)["ok"]
+    from PIL import Image
+    seen = set()
+    for f in sorted((out / "masks").glob("*.png")):
+        seen |= set(np.unique(np.asarray(Image.open(f))).tolist())
+    assert {1, 2, 3} <= seen, seen
+
+
+def test_4d_dress_bad_files_are_named(tmp_path):
+    from lgs_mi.scan.textures import srgb_to_linear
+    pkl = write_4d_dress_take(tmp_path / "d", atlas=False)      # vertex colours only: read without an atlas
+    assert np.allclose(np.median(load_scan(pkl).body.sample_vertex_colors(), 0),
+                       srgb_to_linear(np.array([30, 200, 30]) / 255))
+    (pkl.parent / "mesh-f00012.pkl").write_bytes(b"\x80\x04truncated")
+    with pytest.raises(ValueError, match="mesh-f00012.pkl: not a readable 4D-DRESS mesh pickle"):
+        load_scan(pkl.parent / "mesh-f00012.pkl")
+    take = pkl.parent.parent
+    with pytest.raises(ValueError, match="a 4D-DRESS take of 1 frames; give one frame"):
+        load_scan(take)
+    import pickle
+    with open(take / "basic_info.pkl", "wb") as fh:
+        pickle.dump({"scan_frames": ["00011"], "rotation": np.eye(2)}, fh)
+    with pytest.raises(ValueError, match="basic_info.pkl: rotation must be a 3×3"):
+        load_scan(pkl)
 
 
 SHARED = ROOT / "scenes" / "assets" / "makehuman_cc0" / "female_sportsuit01"

@@ -7,8 +7,9 @@ subject, in its first task).
   datasets); steps ``stage1 mesh stage2 stage3 layers``.
 - ``render``: scene specs (``scenes/*.yaml``), variation files (``base: SCENE.yaml`` + ``vary: {key: [values]}``:
   every combination, ``key`` a dotted path into the spec such as ``subject.phenotype``), scan files
-  (PLY / OBJ / GLB), ``lgs-mi scan`` folders, and collection folders (every scan file or scan folder inside,
-  e.g. THuman2.0's ``0000/0000.obj``); one step ``dataset``.
+  (PLY / OBJ / GLB, or a 4D-DRESS frame's ``mesh-fNNNNN.pkl``), ``lgs-mi scan`` folders, 4D-DRESS take folders
+  (every frame), and collection folders (every scan file or scan folder inside, e.g. THuman2.0's
+  ``0000/0000.obj``, and every 4D-DRESS take below); one step ``dataset``.
 - ``tryon``: every body run × garment run (not a run with itself), each a run folder or a ``batch decompose``
   folder (its finished runs); one step ``tryon``.
 """
@@ -144,19 +145,41 @@ def variations(path) -> list:
     return out
 
 
+def _is_take(p: Path) -> bool:
+    return p.is_dir() and (p / "Meshes_pkl").is_dir()
+
+
 def _scans_in(folder: Path) -> list:
-    """A collection folder: every scan file or scan folder directly inside it, or in a sub-folder of its own."""
+    """A collection folder: every scan file or scan folder directly inside it, or in a sub-folder of its own; and
+    every frame of every 4D-DRESS take at any depth (``SUBJECT/OUTFIT/TAKE/Meshes_pkl/mesh-f*.pkl``)."""
+    from ..scan.loaders import d4dress_frames
+    if _is_take(folder):                 # its SMPL / SMPLX folders hold body-model PLYs, not scans
+        return d4dress_frames(folder)
     found = []
     for p in sorted(folder.iterdir()):
         if p.is_file() and p.suffix.lower() in SCAN_SUFFIXES:
             found.append(p)
         elif p.is_dir() and (p / "scan.json").is_file():
             found.append(p)
-        elif p.is_dir():
+        elif p.is_dir() and not _is_take(p):
             inner = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in SCAN_SUFFIXES)
             if inner:
                 found.append(next((q for q in inner if q.stem == p.name), inner[0]))
+    for take in sorted({m.parent for m in folder.rglob("Meshes_pkl") if m.is_dir()}):
+        found += d4dress_frames(take)
     return found
+
+
+def _scan_inputs(p: Path) -> tuple:
+    """The files a scan subject's hash covers: the scan (file or folder); for a 4D-DRESS frame also its labels,
+    texture atlas and the take's ``basic_info.pkl``, which change what is rendered."""
+    p = p.resolve()
+    if p.suffix.lower() != ".pkl":
+        return (str(p),)
+    frame, take = p.stem.replace("mesh-", ""), p.parent.parent
+    side = [take / "Semantic" / "labels" / f"label-{frame}.pkl", p.parent / f"atlas-{frame}.pkl",
+            take / "basic_info.pkl"]
+    return (str(p), *[str(q) for q in side if q.is_file()])
 
 
 def render_subjects(inputs, res: int | None, shading: str, up: str) -> list:
@@ -168,9 +191,11 @@ def render_subjects(inputs, res: int | None, shading: str, up: str) -> list:
         out.append(Subject(name, where, ("dataset",), {"spec": spec, **settings}, {**settings, "spec": spec}))
 
     def scan_subject(p: Path):
+        from ..scan.loaders import d4dress_frame_name
         settings = {"res": res or 256, "shading": shading, "up": up}
-        out.append(Subject(p.stem if p.is_file() else p.name, str(p.resolve()), ("dataset",),
-                           {"scan": str(p.resolve()), **settings}, settings, (str(p.resolve()),)))
+        name = d4dress_frame_name(p) if p.suffix.lower() == ".pkl" else p.stem if p.is_file() else p.name
+        out.append(Subject(name, str(p.resolve()), ("dataset",), {"scan": str(p.resolve()), **settings}, settings,
+                           _scan_inputs(p)))
 
     for inp in inputs:
         p = Path(inp)
@@ -182,7 +207,7 @@ def render_subjects(inputs, res: int | None, shading: str, up: str) -> list:
             else:
                 spec = load_spec(p)
                 spec_subject(spec["name"], spec, str(p.resolve()))
-        elif p.is_file() and p.suffix.lower() in SCAN_SUFFIXES:
+        elif p.is_file() and p.suffix.lower() in SCAN_SUFFIXES + (".pkl",):
             scan_subject(p)
         elif p.is_dir() and (p / "scan.json").is_file():
             scan_subject(p)
@@ -190,7 +215,7 @@ def render_subjects(inputs, res: int | None, shading: str, up: str) -> list:
             scans = _scans_in(p)
             if not scans:
                 raise ValueError(f"{p}: a folder with no scans (PLY / OBJ / GLB files, or 'lgs-mi scan' folders, "
-                                 f"directly inside or one level down)")
+                                 f"directly inside or one level down, or 4D-DRESS takes below it)")
             for s in scans:
                 scan_subject(s)
         else:

@@ -24,7 +24,8 @@ def dataset_from_spec(spec: dict, out, res: int | None = None, shading: str = "l
 
 def dataset_from_scan(scan_path, out, res: int = 256, up: str = "z", shading: str = "lit", force: bool = False,
                       bars: bool = True) -> dict:
-    """Render a scan file (PLY / OBJ / GLB) or ``lgs-mi scan`` folder into a dataset in ``out``."""
+    """Render a scan file (PLY / OBJ / GLB, a 4D-DRESS frame's ``mesh-fNNNNN.pkl``) or ``lgs-mi scan`` folder into a
+    dataset in ``out``."""
     from ..scan.loaders import load_scan
     from .rig import RigConfig
     from .writer import write_dataset

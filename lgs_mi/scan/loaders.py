@@ -1,5 +1,6 @@
 """Scans from elsewhere: PLY / OBJ / GLB meshes with a texture or vertex colours, optional per-face or per-vertex
-labels, Y-up conversion; and folders written by ``lgs-mi scan``.
+labels, Y-up conversion; folders written by ``lgs-mi scan``; 4D-DRESS frames (``mesh-fNNNNN.pkl`` with its labels,
+texture atlas and take rotation) and THuman2.0 subject folders.
 
 Labels: a side file ``<mesh>.labels.npz`` (``face_labels`` (F,) or ``vertex_labels`` (V,)), else every face gets
 ``default_label`` (1, body). Y-up inputs (most scans, SMPL-X) are rotated to lgs-mi's Z-up frame with
@@ -112,8 +113,14 @@ def _submesh(name, v, f, sel, label, kw):
 
 
 def load_scan(path, *, up: str = "z") -> LayeredScan:
-    """A scan file, or a folder written by ``lgs-mi scan`` (its ``scan.json`` lists the layer files)."""
+    """A scan file (PLY / OBJ / GLB, or a 4D-DRESS frame's ``mesh-fNNNNN.pkl``), or a folder written by ``lgs-mi
+    scan`` (its ``scan.json`` lists the layer files)."""
     path = Path(path)
+    if path.suffix.lower() == ".pkl":
+        return load_4d_dress(path)          # Y-up by the format: ``up`` is for PLY / OBJ / GLB
+    if path.is_dir() and (path / "Meshes_pkl").is_dir():
+        raise ValueError(f"{path}: a 4D-DRESS take of {len(d4dress_frames(path))} frames; give one frame "
+                         f"(Meshes_pkl/mesh-fNNNNN.pkl), or the folder to 'lgs-mi batch render' for all of them")
     if path.is_dir():
         meta = path / "scan.json"
         if not meta.is_file():
@@ -152,24 +159,66 @@ def d4dress_label_map(present) -> dict:
     return {i: (2 if i == outer else 1 if i in (0, 1, 2) else 3) for i in range(6)}
 
 
-def load_4d_dress(mesh_pkl, label_pkl=None, *, up: str = "y") -> LayeredScan:
-    """A 4D-DRESS frame: ``Meshes_pkl/mesh-fNNNNN.pkl`` (vertices, faces, colors, optional uvs + uv_image) and
-    ``Semantic/labels/label-fNNNNN.pkl`` (``scan_labels`` per vertex); found next to each other by default.
-    4D-DRESS is Y-up, metres."""
+def d4dress_frame_name(mesh_pkl: Path) -> str:
+    """``<subject>-<outfit>-<take>-f<frame>`` for ``SUBJECT/OUTFIT/TAKE/Meshes_pkl/mesh-fNNNNN.pkl`` (4D-DRESS's
+    layout), else the file's stem."""
+    mesh_pkl = Path(mesh_pkl).resolve()
+    frame = mesh_pkl.stem.replace("mesh-", "")
+    parts = mesh_pkl.parts
+    if mesh_pkl.parent.name == "Meshes_pkl" and len(parts) >= 5:
+        return "-".join([*parts[-5:-2], frame])
+    return mesh_pkl.stem
+
+
+def d4dress_frames(take) -> list:
+    """The frames of a 4D-DRESS take folder (``TAKE/Meshes_pkl/mesh-f*.pkl``), in ``basic_info.pkl``'s
+    ``scan_frames`` order when it lists them, else by name."""
+    take = Path(take)
+    frames = sorted((take / "Meshes_pkl").glob("mesh-f*.pkl"))
+    info = take / "basic_info.pkl"
+    if info.is_file():
+        listed = _read_pickle(info, "basic_info").get("scan_frames")
+        if listed is not None:
+            by = {p.stem.replace("mesh-f", ""): p for p in frames}
+            missing = [str(f) for f in listed if str(f) not in by]
+            if missing:
+                raise ValueError(f"{info}: scan_frames lists {len(missing)} frame(s) with no Meshes_pkl/mesh-fNNNNN.pkl"
+                                 f" (first: {missing[0]})")
+            frames = [by[str(f)] for f in listed]
+    return frames
+
+
+def _read_pickle(path: Path, what: str, kind=dict):
+    """A 4D-DRESS pickle (the dataset's own format; open only files you trust, as with any pickle)."""
     import pickle
+    try:
+        with open(path, "rb") as fh:
+            d = pickle.load(fh)
+    except Exception as e:            # a truncated or foreign file: name it
+        raise ValueError(f"{path}: not a readable 4D-DRESS {what} pickle ({type(e).__name__}: {e})") from None
+    if not isinstance(d, kind):
+        raise ValueError(f"{path}: expected a {kind.__name__} in the 4D-DRESS {what} pickle, got {type(d).__name__}")
+    return d
+
+
+def load_4d_dress(mesh_pkl, label_pkl=None, *, up: str = "y") -> LayeredScan:
+    """A 4D-DRESS frame in the release layout (``TAKE/Meshes_pkl/mesh-fNNNNN.pkl``: vertices, faces, normals, uvs
+    per vertex, and ``colors`` 0..255 in some takes; ``TAKE/Meshes_pkl/atlas-fNNNNN.pkl``: the uv texture, uint8
+    (H, W, 3) with row 0 at v = 0; ``TAKE/Semantic/labels/label-fNNNNN.pkl``: ``scan_labels`` per vertex;
+    ``TAKE/basic_info.pkl``: ``rotation``, a 3×3 that turns the scan to face the front, or None). The texture is
+    used when the atlas is there, else the vertex colours, as the dataset's own viewer does. Y-up, metres."""
     mesh_pkl = Path(mesh_pkl)
     if not mesh_pkl.is_file():
         raise ValueError(f"{mesh_pkl}: no such 4D-DRESS mesh pickle")
+    frame = mesh_pkl.stem.replace("mesh-", "")
+    take = mesh_pkl.parent.parent
     if label_pkl is None:
-        frame = mesh_pkl.stem.replace("mesh-", "")
-        label_pkl = mesh_pkl.parent.parent / "Semantic" / "labels" / f"label-{frame}.pkl"
+        label_pkl = take / "Semantic" / "labels" / f"label-{frame}.pkl"
     label_pkl = Path(label_pkl)
+    m = _read_pickle(mesh_pkl, "mesh")
     if not label_pkl.is_file():
         raise ValueError(f"{label_pkl}: labels pickle not found (give it explicitly)")
-    with open(mesh_pkl, "rb") as fh:
-        m = pickle.load(fh)
-    with open(label_pkl, "rb") as fh:
-        lab = pickle.load(fh)
+    lab = _read_pickle(label_pkl, "labels")
     for k in ("vertices", "faces"):
         if k not in m:
             raise ValueError(f"{mesh_pkl}: missing key {k!r}")
@@ -177,24 +226,44 @@ def load_4d_dress(mesh_pkl, label_pkl=None, *, up: str = "y") -> LayeredScan:
         raise ValueError(f"{label_pkl}: missing key 'scan_labels'")
     v = np.asarray(m["vertices"], np.float64)
     f = np.asarray(m["faces"], np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3 or not len(f):
+        raise ValueError(f"{mesh_pkl}: vertices must be (V, 3) and faces (F, 3), got {v.shape} and {f.shape}")
+    if f.min() < 0 or f.max() >= len(v):
+        raise ValueError(f"{mesh_pkl}: faces index vertices outside 0..{len(v) - 1}")
     vl = np.asarray(lab["scan_labels"], np.int64).ravel()
     if len(vl) != len(v):
         raise ValueError(f"{label_pkl}: {len(vl)} labels for {len(v)} vertices")
     if vl.min() < 0 or vl.max() > 5:
         raise ValueError(f"{label_pkl}: labels outside 0..5 ({D4DRESS_LABELS})")
+    info = take / "basic_info.pkl"
+    rot = _read_pickle(info, "basic_info").get("rotation") if info.is_file() else None
+    if rot is not None:
+        rot = np.asarray(rot, np.float64)
+        if rot.shape != (3, 3):
+            raise ValueError(f"{info}: rotation must be a 3×3 matrix, got shape {rot.shape}")
+        v = v @ rot.T
     if up == "y":
         v = v @ Y_UP_TO_Z_UP.T
     lmap = d4dress_label_map(np.unique(vl))
     face_src = np.array([np.bincount(r, minlength=6).argmax() for r in vl[f]])
     face_labels = np.vectorize(lmap.get)(face_src)
-    kw = {}
-    if "uvs" in m and "uv_image" in m:
-        tex = srgb_to_linear(np.asarray(m["uv_image"])[..., :3] / 255.0)
-        kw = {"uv": np.asarray(m["uvs"], np.float64), "face_uv": f.copy(), "texture": tex}
+    atlas = mesh_pkl.parent / f"atlas-{frame}.pkl"
+    if atlas.is_file() and "uvs" in m:
+        uv = np.asarray(m["uvs"], np.float64)
+        if uv.shape != (len(v), 2):
+            raise ValueError(f"{mesh_pkl}: uvs must be one (u, v) per vertex, ({len(v)}, 2), got {uv.shape}")
+        img = _read_pickle(atlas, "atlas", np.ndarray)
+        if img.ndim != 3 or img.shape[2] < 3:
+            raise ValueError(f"{atlas}: expected an (H, W, 3) texture, got shape {img.shape}")
+        # the atlas's row 0 is v = 0; lgs-mi's textures (as OBJ's) put v = 1 on row 0
+        kw = {"uv": uv, "texture": srgb_to_linear(img[::-1, :, :3] / 255.0)}
     elif "colors" in m:
-        kw = {"vertex_colors": srgb_to_linear(np.asarray(m["colors"])[:, :3] / 255.0)}
+        col = np.asarray(m["colors"], np.float64)
+        if col.shape[0] != len(v) or col.ndim != 2 or col.shape[1] < 3:
+            raise ValueError(f"{mesh_pkl}: colors must be (V, 3 or 4) in 0..255, got {col.shape}")
+        kw = {"vertex_colors": srgb_to_linear(col[:, :3] / 255.0)}
     else:
-        raise ValueError(f"{mesh_pkl}: neither 'colors' nor 'uvs' + 'uv_image'")
+        raise ValueError(f"{mesh_pkl}: neither 'colors' nor 'uvs' with an {atlas.name} beside it")
     meshes = []
     for lbl in np.unique(face_labels):
         sub = _submesh({1: "body", 2: "outer", 3: "inner"}[int(lbl)], v, f, face_labels == lbl, int(lbl), kw)
@@ -202,10 +271,10 @@ def load_4d_dress(mesh_pkl, label_pkl=None, *, up: str = "y") -> LayeredScan:
         meshes.append(sub)
     body = [x for x in meshes if x.face_labels[0] == 1]
     first = body[0] if body else meshes[0]
-    scan = LayeredScan(mesh_pkl.stem, first, [x for x in meshes if x is not first], None,
-                       {"name": mesh_pkl.stem, "source": "4d-dress", "label_map": {D4DRESS_LABELS[k]: v2
-                                                                                   for k, v2 in lmap.items()}})
-    return scan
+    name = d4dress_frame_name(mesh_pkl)
+    return LayeredScan(name, first, [x for x in meshes if x is not first], None,
+                       {"name": name, "source": "4d-dress",
+                        "label_map": {D4DRESS_LABELS[k]: v2 for k, v2 in lmap.items()}})
 
 
 def load_thuman2(folder) -> LayeredScan:
