@@ -255,3 +255,14 @@ def test_batch_render_finds_every_frame_of_a_4d_dress_collection(tmp_path):
     pickle.dump({"scan_frames": ["00011", "00013"]}, open(take / "basic_info.pkl", "wb"))
     with pytest.raises(ValueError, match="scan_frames lists 1 frame.*00013"):
         render_subjects([take], 32, "lit", "z")
+
+
+def test_the_progress_line_counts_skipped_steps_apart_from_failures():
+    from lgs_mi.batch.runner import _Progress
+    p = _Progress(total=5, slots=2)
+    p.done("stage1", {"step": "stage1", "seconds": 10.0, "attempt": 1, "metrics": {}})
+    p.done("stage2", {"step": "stage2", "error": "ValueError: bad", "attempt": 3})
+    p.done("stage3", {"step": "stage3", "skipped": "an earlier step failed (stage2)"})
+    line = p.line(["stage1", "stage1"], running=1)
+    assert line.startswith("[batch] 1/5 steps done, 1 running, 1 failed, 1 skipped, 1 waiting;"), line
+    assert line.endswith(", ~0m10s left"), line       # two stage-1 steps of 10 s left over 2 slots

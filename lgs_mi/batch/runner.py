@@ -129,20 +129,25 @@ def _fmt(seconds: float) -> str:
 
 
 class _Progress:
-    """Counts of steps done / running / failed / waiting and a time estimate: the median seconds of the steps done
-    so far (per step name) for each step left, spread over the slots the cluster has for this batch's tasks."""
+    """Counts of steps done / running / failed / skipped / waiting and a time estimate: the median seconds of the
+    steps done so far (per step name) for each step left, spread over the slots the cluster has for this batch's
+    tasks. A skipped step (an earlier step of its subject failed) is not a failure of its own."""
 
     def __init__(self, total: int, slots: int):
         self.total, self.slots = total, max(1, slots)
         self.t0 = time.perf_counter()
         self.durations: dict = {}
-        self.finished = self.failed = 0
+        self.finished = self.failed = self.skipped = 0
 
-    def done(self, step: str, seconds: float, ok: bool) -> None:
+    def done(self, step: str, r: dict) -> None:
+        """A finished task's result (``_record``'s ``r``: with ``error``, ``skipped`` or ``seconds``)."""
         self.finished += 1
-        self.failed += 0 if ok else 1
-        if ok:
-            self.durations.setdefault(step, []).append(seconds)
+        if "error" in r:
+            self.failed += 1
+        elif "skipped" in r:
+            self.skipped += 1
+        else:
+            self.durations.setdefault(step, []).append(r.get("seconds") or 0.0)
 
     def line(self, left_steps: list, running: int) -> str:
         every = [d for ds in self.durations.values() for d in ds]
@@ -152,8 +157,10 @@ class _Progress:
             fallback = statistics.median(every)
             eta = f", ~{_fmt(sum(med.get(s, fallback) for s in left_steps) / self.slots)} left"
         waiting = self.total - self.finished - running
-        return (f"[batch] {self.finished - self.failed}/{self.total} steps done, {running} running, {self.failed} "
-                f"failed, {waiting} waiting; {_fmt(time.perf_counter() - self.t0)} elapsed{eta}")
+        done = self.finished - self.failed - self.skipped
+        skipped = f", {self.skipped} skipped" if self.skipped else ""
+        return (f"[batch] {done}/{self.total} steps done, {running} running, {self.failed} failed{skipped}, "
+                f"{waiting} waiting; {_fmt(time.perf_counter() - self.t0)} elapsed{eta}")
 
 
 def run_batch(kind: str, subjects: list, out_dir, opts: BatchOptions, progress=print) -> dict:
@@ -230,7 +237,7 @@ def _run(kind, subjects, out: Path, opts: BatchOptions, progress) -> dict:
                 _record(manifest, name, step, r, progress)
                 if "error" in r:
                     failed.setdefault(name, step)
-                meter.done(step, r.get("seconds") or 0.0, "error" not in r and "skipped" not in r)
+                meter.done(step, r)
             running = {(n, s) for n, s in pending.values() if (out / ".tasks" / f"{n}.{s}.json").is_file()}
             for n, s in running - running_seen:
                 manifest.update(n, s, state="running")
