@@ -19,6 +19,12 @@ from . import backend
 SH_C0 = 0.28209479177387814
 
 
+def opacity_logit(opacity):
+    """The stored parameter of an opacity in (0, 1): its logit (the renderer applies the sigmoid)."""
+    opacity = np.asarray(opacity, np.float64)
+    return np.log(opacity / (1.0 - opacity))
+
+
 def sh_coeff_count(degree: int) -> int:
     return (degree + 1) ** 2
 

@@ -16,10 +16,7 @@ import numpy as np
 
 from .config import DensifyConfig
 from ..geometry import quat_matrix
-
-
-def _logit(p):
-    return np.log(p / (1 - p))
+from ..surfels import opacity_logit
 
 
 @dataclass
@@ -55,7 +52,7 @@ class DensifyStrategy:
             import mitsuba as mi
             o = np.asarray(params["opacity_logits"].numpy())
             params = dict(params)
-            params["opacity_logits"] = mi.TensorXf(np.minimum(o, _logit(0.01)).astype(np.float32))
+            params["opacity_logits"] = mi.TensorXf(np.minimum(o, opacity_logit(0.01)).astype(np.float32))
             info["opacity_reset"] = True
         return params, layers, info
 

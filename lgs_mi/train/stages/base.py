@@ -123,12 +123,12 @@ def sample_on_mesh(vertices, faces, n: int, rng, init_sigma: float, opacity: flo
     import trimesh
 
     from ...geometry import quats_from_normals
-    from ...surfels import SH_C0
+    from ...surfels import SH_C0, opacity_logit
     m = trimesh.Trimesh(vertices, faces, process=False)
     pts, fid = trimesh.sample.sample_surface(m, int(n), seed=int(rng.integers(1 << 31)))
     nrm = m.face_normals[fid]
     sigma = init_sigma * np.sqrt(m.area / n)
-    logit = np.log(opacity / (1 - opacity))
+    logit = opacity_logit(opacity)
     f32 = lambda a: mi.TensorXf(np.ascontiguousarray(a, np.float32))
     sh = np.zeros((n, (sh_degree + 1) ** 2, 3))
     if rgb is not None:

@@ -84,9 +84,10 @@ class Stage2(LayerStage):
         import mitsuba as mi
         n = len(layers)
         if self._seen is None or self._seen.shape[0] != n or self.strategy.densifies_at(it):
+            from ...surfels import opacity_logit
             from .base import surfels_seen_as
             # seen is a matter of where a surfel is, not of its learnt (or just reset) opacity
-            o = float(np.log(self.cfg.init_opacity / (1.0 - self.cfg.init_opacity)))
+            o = float(opacity_logit(self.cfg.init_opacity))
             probe = dataclasses.replace(mine, opacity_logits=mi.TensorXf(np.full(n, o, np.float32)))
             seen = surfels_seen_as(self.ctx, probe, self.ctx.train[::3], self.colour_labels)
             self._seen = mi.TensorXf(np.ascontiguousarray(seen.astype(np.float32).reshape(n, 1, 1)))
