@@ -175,3 +175,19 @@ def test_preprocess_colmap_and_body_fit_make_a_dataset_stage1_accepts(room_captu
     bad = check_dataset(tmp_path / "ds")
     assert not bad["ok"] and any("body check" in p for p in bad["problems"])
 
+
+
+def test_the_binary_export_leaves_no_temporary_model_when_pycolmap_fails(tmp_path, monkeypatch):
+    import tempfile
+
+    import pycolmap
+    cams = {"a.png": Camera.look_at(np.array([0.0, -2.0, 0.0]), [0, 0, 0.0], width=32, height=32, fov_y_deg=40)}
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+
+    def broken(*a, **k):
+        raise RuntimeError("pycolmap could not read the model")
+    monkeypatch.setattr(pycolmap, "Reconstruction", broken)
+    with pytest.raises(RuntimeError, match="could not read"):
+        write_colmap_model(cams, tmp_path / "model")
+    assert list((tmp_path / "tmp").iterdir()) == []

@@ -193,8 +193,19 @@ def write_colmap_model(cameras: dict, path, binary: bool = True) -> Path:
     for name, c in cameras.items():
         key = (c.width, c.height, round(c.fx, 6), round(c.fy, 6), round(c.cx, 6), round(c.cy, 6))
         cam_ids[name] = intr.setdefault(key, len(intr) + 1)
-    # a binary model is written from a text one built in a private temporary folder (never one of the user's)
-    txt = path if not binary else Path(tempfile.mkdtemp(prefix="lgs_mi_colmap_"))
+    if not binary:
+        _write_text_model(path, intr, cam_ids, cameras)
+        return path
+    # a binary model is written from a text one built in a private temporary folder (never one of the user's),
+    # removed whether or not pycolmap could read it back
+    import pycolmap
+    with tempfile.TemporaryDirectory(prefix="lgs_mi_colmap_") as txt:
+        _write_text_model(Path(txt), intr, cam_ids, cameras)
+        pycolmap.Reconstruction(txt).write_binary(str(path))
+    return path
+
+
+def _write_text_model(txt: Path, intr: dict, cam_ids: dict, cameras: dict) -> None:
     with open(txt / "cameras.txt", "w") as f:
         f.write("# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n")
         for (w, h, fx, fy, cx, cy), i in intr.items():
@@ -207,12 +218,6 @@ def write_colmap_model(cameras: dict, path, binary: bool = True) -> Path:
             t = w2c[:3, 3]
             f.write(f"{k} " + " ".join(_num(v) for v in (*q, *t)) + f" {cam_ids[name]} {name}\n\n")
     (txt / "points3D.txt").write_text("# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[]\n")
-    if binary:
-        import pycolmap
-        rec = pycolmap.Reconstruction(str(txt))
-        rec.write_binary(str(path))
-        shutil.rmtree(txt)
-    return path
 
 
 def _num(v) -> str:
