@@ -202,6 +202,13 @@ def _run(kind, subjects, out: Path, opts: BatchOptions, progress) -> dict:
     res = ray.cluster_resources()
     progress(f"[batch] Ray up in {time.perf_counter() - t_ray:.1f} s: {res.get('CPU', 0):.0f} CPUs, "
              f"{res.get('GPU', 0):.0f} GPUs")
+    # a task that asks more than the whole cluster holds would wait for ever: say so before submitting anything
+    short = [f"--{k.lower()}s-per-task {need:g} but the cluster has {res.get(k, 0):g} {k}s"
+             for k, need in (("CPU", opts.cpus_per_task), ("GPU", opts.gpus_per_task)) if need > res.get(k, 0)]
+    if short:
+        if started:
+            ray.shutdown()
+        raise ValueError("batch: " + "; ".join(short) + " (no task could ever start)")
     env = {"variant": opts.variant, "threads": max(1, int(opts.cpus_per_task))}
     remote = ray.remote(run_task)
     resources = dict(num_cpus=opts.cpus_per_task, num_gpus=opts.gpus_per_task, max_retries=opts.retries,
