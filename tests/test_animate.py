@@ -134,6 +134,33 @@ def test_depenetration_pushes_a_dented_garment_out_and_keeps_the_rest():
     assert c2["body_self_overlap_vertices"] > 50
 
 
+def test_points_in_a_fold_of_the_body_escape_by_the_shortest_confirmed_exit():
+    """Where the body overlaps itself (two interpenetrating spheres, as an LBS fold), a point in the lens is inside
+    both: the ray along its normal leaves one sphere into the other. ``escape`` takes the shortest of 28 exits that
+    the inside test confirms; the normal's own exit does not get the points out."""
+    from lgs_mi.mesh.deform import BodyMesh, escape
+    bv, bf = _sphere(radius=0.3)
+    body = BodyMesh(np.concatenate([bv, bv + [0.4, 0, 0]]), np.concatenate([bf, bf + len(bv)]))
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(0.12, 0.28, 40), rng.uniform(-0.05, 0.05, 40), rng.uniform(0.15, 0.2, 40)]
+    assert body.inside(pts).all()
+    normals = np.tile([1.0, 0, 0], (40, 1))         # into the other sphere, as a garment normal in a crease
+    along = pts + (body.exit_distance(pts, normals) + 0.003)[:, None] * normals
+    assert body.inside(along).mean() > 0.5
+    out, escaped = escape(body, pts, normals, np.full(40, 0.003), max_push=0.2)
+    assert escaped.all() and not body.inside(out).any()
+    moved = np.linalg.norm(out - pts, axis=1)
+    # near the shortest way out of the union (no shorter than out of the ball that holds the point deepest),
+    # not through a whole sphere
+    fine, _ = _sphere(subdivisions=5, radius=0.3)
+    surface = np.concatenate([fine[np.linalg.norm(fine - [0.4, 0, 0], axis=1) >= 0.3],
+                              (fine + [0.4, 0, 0])[np.linalg.norm(fine + [0.4, 0, 0], axis=1) >= 0.3]])
+    way_out = np.linalg.norm(pts[:, None] - surface[None], axis=2).min(1)     # to the union's surface
+    assert (moved <= 1.3 * way_out + 0.004).all(), (moved / way_out).max()
+    none, esc = escape(body, pts, normals, np.full(40, 0.003), max_push=0.001)
+    assert not esc.any() and np.array_equal(none, pts)       # nothing within reach: left where it was
+
+
 def test_garment_transfer_follows_the_body_displacement():
     from lgs_mi.pipeline.animate import transfer_points
     rng = np.random.default_rng(4)

@@ -22,7 +22,11 @@ pull a neighbour in). Vertices still inside after the last round are reported, t
 towards their closest body point, and what is still inside after that (a fold of the posed body, as at raised
 shoulders, where the closest point leads into the other sheet) along the garment's own normal past the point
 where that ray leaves the body (at most ``max_push``: a longer ray went through a whole limb — measured
-moves of up to 0.56 m without the limit); ``project_rounds`` rounds, re-tested in between. Both counts are returned.
+moves of up to 0.56 m without the limit); ``project_rounds`` rounds, re-tested in between. What is still inside
+then sits where the posed body overlaps itself (an LBS fold), where the closest point and the garment normal both
+lead into the other sheet (measured at arms_raised: 69 vertices 0–4 mm deep whose garment-normal exits lay
+10–84 cm away): each escapes along the shortest of 28 directions (the 26 of a 3×3×3 grid and ± the garment normal)
+whose exit, within ``max_push``, the inside test itself confirms (``escape``). The counts are returned.
 """
 from __future__ import annotations
 
@@ -87,6 +91,38 @@ class BodyMesh:
                 break
         return np.where(done, t, 0.0)
 
+    def union_exit(self, points, directions, hits: int = 8) -> np.ndarray:
+        """Distance along each ray to where it leaves the region the mesh encloses even where the mesh overlaps
+        itself: with every crossing along the ray counted (+1 leaving through a face from behind, −1 entering), the
+        point lies inside that many sheets, and the ray is out where its running count of sheets left reaches that
+        number; 0 where the ray is not inside or crosses more than ``hits`` faces."""
+        import drjit as dr
+        import mitsuba as mi
+        f32 = lambda a, i: mi.Float(np.ascontiguousarray(a[:, i], np.float32))
+        d = mi.Vector3f(*[f32(directions, i) for i in range(3)])
+        n = len(points)
+        ts, signs = np.zeros((n, hits)), np.zeros((n, hits), int)
+        t = np.zeros(n)
+        alive = np.ones(n, bool)
+        for k in range(hits):
+            o = np.asarray(points) + (t + 1e-5)[:, None] * directions
+            si = self.scene.ray_intersect(mi.Ray3f(mi.Point3f(*[f32(o, i) for i in range(3)]), d))
+            back = si.is_valid() & (dr.dot(si.n, d) > 0)
+            dr.eval(back, si.t)
+            valid = np.asarray(si.is_valid(), bool) & alive
+            t = np.where(valid, t + np.asarray(si.t, np.float64) + 1e-5, t)
+            ts[:, k] = t
+            signs[:, k] = np.where(valid, np.where(np.asarray(back, bool), 1, -1), 0)
+            alive = valid
+            if not alive.any():
+                break
+        depth = signs.sum(1)                          # sheets the point is inside (rays that left the mesh)
+        left = np.cumsum(signs, 1)
+        out = (left >= depth[:, None]) & (signs != 0)
+        first = out.argmax(1)
+        ok = ~alive & (depth > 0) & out.any(1)
+        return np.where(ok, ts[np.arange(n), first], 0.0)
+
     def depth(self, points: np.ndarray):
         """(signed distance (N,), outward unit direction (N,3)): the distance to the closest point c of the mesh,
         negative inside; the direction from the point towards c for a point inside, away from c for one outside
@@ -127,6 +163,29 @@ def uniform_laplacian(n_vertices: int, faces: np.ndarray):
     return (sp.diags((deg > 0).astype(float)) - sp.diags(inv) @ A).tocsr()
 
 
+def _escape_directions() -> np.ndarray:
+    g = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1) if a or b or c], float)
+    return g / np.linalg.norm(g, axis=1, keepdims=True)
+
+
+def escape(body: BodyMesh, points: np.ndarray, normals: np.ndarray, gap: np.ndarray, max_push: float):
+    """(new points, escaped mask): each point moved ``gap`` past the exit of the shortest ray out of the body among
+    the 26 grid directions and ± its normal, taking only exits within ``max_push`` that ``body.inside`` confirms;
+    points with none stay where they are."""
+    dirs = _escape_directions()
+    n, m = len(points), len(dirs) + 2
+    D = np.concatenate([np.broadcast_to(dirs, (n, len(dirs), 3)), normals[:, None], -normals[:, None]], 1)
+    T = np.stack([body.union_exit(points, np.ascontiguousarray(D[:, j])) for j in range(m)], 1)
+    P = points[:, None, :] + (T + gap[:, None])[..., None] * D
+    ok = (T > 0) & (T <= max_push) & ~body.inside(P.reshape(-1, 3)).reshape(n, m)
+    T = np.where(ok, T, np.inf)
+    j = T.argmin(1)
+    escaped = np.isfinite(T[np.arange(n), j])
+    out = points.copy()
+    out[escaped] = P[np.nonzero(escaped)[0], j[escaped]]
+    return out, escaped
+
+
 @dataclass
 class DepenetrationConfig:
     gap: float = 0.003          # m: garment vertices end at least this far outside the body
@@ -140,8 +199,8 @@ class DepenetrationConfig:
 
 def depenetrate(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray, body_f: np.ndarray,
                 cfg: DepenetrationConfig = DepenetrationConfig(), clearance: np.ndarray | None = None):
-    """(new garment vertices, counts) with counts = {'inside_before', 'inside_after_laplacian', 'inside_after',
-    'constrained', 'max_depth_before_m', 'mean_displacement_m'}."""
+    """(new garment vertices, counts) with counts = {'inside_before', 'inside_after_laplacian', 'escaped',
+    'inside_after', 'constrained', 'max_depth_before_m', 'mean_displacement_m', 'body_self_overlap_vertices'}."""
     import scipy.sparse as sp
     from scipy.sparse.linalg import factorized
     x0 = np.asarray(garment_v, np.float64)
@@ -178,6 +237,13 @@ def depenetrate(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray
             t = body.exit_distance(x[inside], gn)
             t = np.where((t > 0) & (t <= cfg.max_push), t + g[inside], 0.0)  # not through a whole limb
             x[inside] += t[:, None] * gn
+        depth, nrm = body.depth(x)
+    inside = depth < 0
+    counts["escaped"] = 0
+    if inside.any():
+        gn = trimesh.Trimesh(x, garment_f, process=False).vertex_normals[inside]
+        x[inside], escaped = escape(body, x[inside], gn, g[inside], cfg.max_push)
+        counts["escaped"] = int(escaped.sum())
         depth, nrm = body.depth(x)
     counts["inside_after"] = int((depth < 0).sum())
     # where a posed body overlaps itself (LBS folds at raised shoulders, at the hip when seated) "inside" has no
