@@ -59,7 +59,6 @@ class StageConfig:
     surfels: int = ranged(30000, lo=1)
     init_sigma: float = ranged(0.7, lo=0.0, lo_open=True)  # initial σ in units of the mean spacing sqrt(area / surfels)
     init_opacity: float = ranged(0.5, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
-    views_per_step: int = ranged(1, lo=1)
     resolution_scale: float = ranged(1.0, lo=0.0, hi=1.0, lo_open=True)  # train on images downscaled by this factor (1 = dataset resolution)
     K: int = ranged(32, lo=1, hi=1024)
     proxy_margin: float = ranged(0.1, hi=1.0)  # training renders reuse (1 + margin)-sized proxies (lgs_mi.render.proxies)
