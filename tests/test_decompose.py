@@ -322,27 +322,31 @@ def test_export_writes_splats_a_second_reader_opens_and_layer_meshes(decomposed,
     assert main(["export", str(tmp_path / "nope"), "--format", "3dgs", "-o", str(tmp_path / "x.ply")]) == 2
 
 
-def test_skin_colours_continue_a_seen_garment_a_little_then_are_skin():
-    """init_colour='skin': near a seen inner surface (trousers at the hem) its colour continues; farther under
-    the garment the median of the nearest skin; the median ignores a mislabelled source surfel."""
+def test_skin_colours_continue_a_seen_garment_a_little_then_are_the_skin_tone():
+    """init_colour='skin': near a seen inner surface (trousers at the hem) its colour continues, by the median of
+    the nearest (a mislabelled source surfel is outvoted); farther under the garment the subject's one skin tone,
+    the median of all its skin, not the shade of the nearest skin (an arm in shadow)."""
     from lgs_mi.train.stages.base import continued_colours
     rng = np.random.default_rng(0)
     gx, gz = np.meshgrid(np.linspace(-0.2, 0.2, 11), np.linspace(0.0, 0.9, 19))    # 4 x 5 cm grid, top at z = 0.9
-    arms = np.c_[rng.uniform(0.4, 0.8, 200), np.zeros(200), rng.uniform(1.3, 1.4, 200)]
-    navy, skin, odd = np.array([[-1.0, -0.8, -0.2]]), np.array([[0.9, 0.5, 0.3]]), np.array([[-1.5, 1.5, -1.5]])
+    lit = np.c_[rng.uniform(-0.8, -0.4, 200), np.zeros(200), rng.uniform(1.3, 1.4, 200)]   # far arm and neck
+    shade = np.c_[rng.uniform(0.25, 0.35, 40), np.zeros(40), rng.uniform(1.05, 1.15, 40)]  # the arm next to the torso
+    navy, skin, dark, odd = (np.array([v]) for v in ([-1.0, -0.8, -0.2], [0.9, 0.5, 0.3], [0.2, 0.0, -0.1],
+                                                     [-1.5, 1.5, -1.5]))
     trousers = np.c_[gx.ravel(), np.zeros(gx.size), gz.ravel()]
     nt = len(trousers)
-    seen = np.r_[trousers, arms]
-    seen_sh = np.r_[np.repeat(navy, nt, 0), np.repeat(skin, 200, 0)][:, None, :].copy()
-    seen_sh[nt + 50] = odd                              # one arm surfel with a wrong colour
-    skin_means, skin_sh = arms, seen_sh[nt:]
-    x = np.array([[0.0, 0.0, 0.91], [0.0, 0.0, 1.1], arms[50]])   # at the hem, mid torso, on the odd arm surfel
-    got = continued_colours(x, seen, seen_sh, skin_means, skin_sh, k=8, continue_m=0.03)
+    seen = np.r_[trousers, lit, shade]
+    seen_sh = np.r_[np.repeat(navy, nt, 0), np.repeat(skin, 200, 0), np.repeat(dark, 40, 0)][:, None, :].copy()
+    top = int(np.argmax(trousers[:, 2] + (trousers[:, 0] == 0)))         # the hem's middle surfel ...
+    seen_sh[top] = odd                                                   # ... with a wrong colour
+    x = np.array([trousers[top] + [0, 0, 0.01], [0.0, 0.0, 1.1]])        # at the hem; mid torso, beside the arm
+    got = continued_colours(x, seen, seen_sh, seen_sh[nt:], k=8, continue_m=0.03)
     np.testing.assert_allclose(got[0, 0], navy[0])
-    np.testing.assert_allclose(got[1, 0], skin[0])
-    np.testing.assert_allclose(got[2, 0], skin[0])
-    one = continued_colours(x, seen, seen_sh, skin_means, skin_sh, k=1, continue_m=0.03)
-    np.testing.assert_allclose(one[2, 0], odd[0])       # without the median the odd colour is copied
+    np.testing.assert_allclose(got[1, 0], skin[0])                       # not the shaded arm's `dark`
+    one = continued_colours(x, seen, seen_sh, seen_sh[nt:], k=1, continue_m=0.03)
+    np.testing.assert_allclose(one[0, 0], odd[0])       # without the median the odd colour is copied
+    none = continued_colours(x, seen, seen_sh, seen_sh[:0], k=8, continue_m=0.03)
+    assert np.isfinite(none).all()                      # no skin seen: the nearest seen colours
 
 
 def test_detach_rows_stops_the_gradient_of_the_unkept_rows_only():

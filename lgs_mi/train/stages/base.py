@@ -179,9 +179,11 @@ def nearest_colours(params: dict, ctx, source_ply, labels, mode: str, every: int
     - ``'nearest'``: each surfel takes the SH of the nearest such surfel, so surfels no camera saw start from the
       colour of the closest surface of their layer that one did;
     - ``'skin'``: the per-channel median SH of the ``k`` nearest such surfels where the nearest lies within
-      ``CONTINUE_M`` (the seen surface — trousers at a shirt's hem — continues a little under the garment), else of
-      the ``k`` nearest surfels seen as skin (label 1): farther under a garment the inner layer is taken to be skin
-      until SDS says otherwise. The median keeps a few mislabelled source surfels from making patches.
+      ``CONTINUE_M`` (the seen surface — trousers at a shirt's hem — continues a little under the garment), else
+      the subject's skin tone, the per-channel median SH of all the surfels seen as skin (label 1): farther under a
+      garment the inner layer is taken to be skin until SDS says otherwise. The medians keep a few mislabelled
+      source surfels from making patches; one tone rather than the nearest skin's keeps the shading of the arms
+      and neck (and their mislabelled edges) off the torso (docs/decomposition.md: +2.4 dB hidden PSNR).
     - ``'grey'`` or a missing file: unchanged."""
     from pathlib import Path
     if mode == "grey" or not Path(source_ply).is_file():
@@ -204,28 +206,25 @@ def nearest_colours(params: dict, ctx, source_ply, labels, mode: str, every: int
         sh[:, :c] = sh_src[ok][idx, :c]
     else:
         skin = seen_as(*votes, (SKIN_LABEL,))
-        sh[:, :c] = continued_colours(x, means[ok], sh_src[ok, :c], means[skin], sh_src[skin, :c], k)
+        sh[:, :c] = continued_colours(x, means[ok], sh_src[ok, :c], sh_src[skin, :c], k)
     out = dict(params)
     out["sh"] = mi.TensorXf(np.ascontiguousarray(sh, np.float32))
     return out
 
 
-def continued_colours(x, seen_means, seen_sh, skin_means, skin_sh, k: int = 8, continue_m: float = CONTINUE_M):
+def continued_colours(x, seen_means, seen_sh, skin_sh, k: int = 8, continue_m: float = CONTINUE_M):
     """``init_colour='skin'`` (``nearest_colours``) on arrays: per point of ``x``, the per-channel median of the
-    ``k`` nearest seen surfels' SH where the nearest is within ``continue_m``, else that of the ``k`` nearest
-    skin surfels (or of the seen ones when none was seen as skin)."""
+    ``k`` nearest seen surfels' SH where the nearest is within ``continue_m``, else the per-channel median of
+    all the skin surfels' SH (of the nearest seen ones when none was seen as skin)."""
     from scipy.spatial import cKDTree
     x = np.asarray(x, np.float64)
-
-    def median_of_nearest(means, sh, pts):
-        kk = min(k, len(means))
-        d, idx = cKDTree(means).query(pts, k=kk)
-        return d.reshape(len(pts), kk)[:, 0], np.median(sh[idx.reshape(len(pts), kk)], axis=1)
-
-    d, out = median_of_nearest(seen_means, seen_sh, x)
-    far = d > continue_m
-    if len(skin_means) and far.any():
-        out[far] = median_of_nearest(skin_means, skin_sh, x[far])[1]
+    kk = min(k, len(seen_means))
+    d, idx = cKDTree(seen_means).query(x, k=kk)
+    d, idx = d.reshape(len(x), kk), idx.reshape(len(x), kk)
+    out = np.median(seen_sh[idx], axis=1)
+    far = d[:, 0] > continue_m
+    if len(skin_sh) and far.any():
+        out[far] = np.median(skin_sh, axis=0)
     return out
 
 
