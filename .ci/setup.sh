@@ -45,8 +45,11 @@ fi
 
 # gsplat.js (npm, MIT): an independent 3DGS PLY reader and renderer, opened in chromium by tests/test_viewer.py
 GSPLAT_VERSION=1.2.9
-if ! grep -qs "\"version\": \"$GSPLAT_VERSION\"" .cache/js/node_modules/gsplat/package.json; then
+if ! grep -qs "\"version\": \"$GSPLAT_VERSION\"" .cache/js/node_modules/gsplat/package.json \
+   || [ ! -f .cache/js/node_modules/gsplat/dist/index.es.js ]; then
   echo "[setup] installing gsplat@$GSPLAT_VERSION (npm) into .cache/js"
   mkdir -p .cache/js
-  npm install --prefix .cache/js --no-audit --no-fund --loglevel=error "gsplat@$GSPLAT_VERSION" >/dev/null
+  # without it only that browser test fails (naming the missing file), so a failed install does not stop set-up
+  npm install --prefix .cache/js --no-save --no-audit --no-fund --loglevel=error "gsplat@$GSPLAT_VERSION" >/dev/null \
+    || echo "[setup] WARNING: npm could not install gsplat@$GSPLAT_VERSION; tests/test_viewer.py's gsplat.js test will fail"
 fi

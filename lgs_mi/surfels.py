@@ -125,7 +125,7 @@ class SurfelCloud:
             raise ValueError("SurfelCloud.scales: scales must be finite and > 0")
         if not np.all(np.isfinite(opacities)) or (opacities <= 0).any() or (opacities >= 1).any():
             raise ValueError("SurfelCloud.opacities: opacities must lie in the open interval (0, 1)")
-        return cls.from_numpy(means, quats, np.log(scales), np.log(opacities / (1 - opacities)), rgb=rgb,
+        return cls.from_numpy(means, quats, np.log(scales), opacity_logit(opacities), rgb=rgb,
                               layer=layer)
 
     # ---- basic properties -----------------------------------------------------------------------------

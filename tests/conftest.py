@@ -74,11 +74,12 @@ def browser():
         b.close()
 
 
-def write_4d_dress_take(root: Path, frame: str = "00011", atlas: bool = True) -> Path:
+def write_4d_dress_take(root: Path, frame: str = "00011", atlas: bool = True, colors: bool = False) -> Path:
     """A 4D-DRESS take in the release layout (``SUBJECT/OUTFIT/TAKE``): one frame, a sphere of radius 0.3 m at
     (0.3, 1.0, 0) Y-up — skin cap on top, outer garment above the equator, lower garment below — with per-vertex uvs
-    (v = height), a 64² atlas (rows 0-31 red, 32-63 blue: row 0 is v = 0), ``basic_info.pkl`` turning the scan by
-    180° about Y, an SMPL body-model PLY that is not a scan; the mesh pickle path."""
+    (v = height), a 64² atlas (rows 0-31 red, 32-63 blue: row 0 is v = 0) and/or green vertex ``colors``,
+    ``basic_info.pkl`` turning the scan by 90° about Y (x → −z), an SMPL body-model PLY that is not a scan; the
+    mesh pickle path."""
     import pickle
 
     import trimesh
@@ -90,7 +91,7 @@ def write_4d_dress_take(root: Path, frame: str = "00011", atlas: bool = True) ->
     h = sph.vertices[:, 1] / 0.3                          # -1 (bottom) .. 1 (top)
     mesh = {"vertices": v, "faces": np.asarray(sph.faces), "normals": sph.vertex_normals,
             "uvs": np.stack([0.5 + 0.5 * np.arctan2(sph.vertices[:, 2], sph.vertices[:, 0]) / np.pi, (h + 1) / 2], 1)}
-    if not atlas:
+    if colors or not atlas:
         mesh["colors"] = np.tile([[30, 200, 30]], (len(v), 1)).astype(np.uint8)
     with open(take / "Meshes_pkl" / f"mesh-f{frame}.pkl", "wb") as fh:
         pickle.dump(mesh, fh)
@@ -104,6 +105,7 @@ def write_4d_dress_take(root: Path, frame: str = "00011", atlas: bool = True) ->
     with open(take / "Semantic" / "labels" / f"label-f{frame}.pkl", "wb") as fh:
         pickle.dump({"scan_labels": labels}, fh)
     with open(take / "basic_info.pkl", "wb") as fh:
-        pickle.dump({"scan_frames": [frame], "rotation": np.diag([-1.0, 1.0, -1.0]), "offset": np.zeros(3)}, fh)
+        pickle.dump({"scan_frames": [frame], "rotation": np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]]),
+                     "offset": np.zeros(3)}, fh)
     sph.export(take / "SMPL" / f"mesh-f{frame}_smpl.ply")
     return take / "Meshes_pkl" / f"mesh-f{frame}.pkl"

@@ -157,6 +157,10 @@ def test_points_in_a_fold_of_the_body_escape_by_the_shortest_confirmed_exit():
                               (fine + [0.4, 0, 0])[np.linalg.norm(fine + [0.4, 0, 0], axis=1) >= 0.3]])
     way_out = np.linalg.norm(pts[:, None] - surface[None], axis=2).min(1)     # to the union's surface
     assert (moved <= 1.3 * way_out + 0.004).all(), (moved / way_out).max()
+    # from inside sphere A across sphere B: three crossings, counted with hits=3 (not taken for "more than")
+    ray = np.array([[-0.1, 0.0, 0.0]]), np.array([[1.0, 0.0, 0.0]])
+    np.testing.assert_allclose(body.union_exit(*ray, hits=3), [0.8], atol=2e-3)
+    assert body.union_exit(*ray, hits=2)[0] == 0.0
     none, esc = escape(body, pts, normals, np.full(40, 0.003), max_push=0.001)
     assert not esc.any() and np.array_equal(none, pts)       # nothing within reach: left where it was
 

@@ -269,14 +269,15 @@ def test_the_progress_line_counts_skipped_steps_apart_from_failures():
 
 
 def test_a_task_asking_more_than_the_cluster_holds_is_refused_not_left_waiting(tmp_path):
-    """--gpus-per-task 1 on a machine without GPUs (or more CPUs per task than the cluster has) would leave every
-    task pending for ever; the batch stops with the reason as soon as Ray is up."""
+    """--gpus-per-task 1 on a machine without GPUs (or more CPUs per task than a node has) would leave every task
+    pending for ever; the batch stops with the reason as soon as its own Ray is up."""
     from lgs_mi.batch.runner import BatchOptions, run_batch
     from lgs_mi.batch.subjects import render_subjects
     subs = render_subjects([Path(__file__).resolve().parents[1] / "scenes" / "tiny.yaml"], 32, "lit", "z")
-    with pytest.raises(ValueError, match=r"--gpus-per-task 1 but the cluster has 0 GPUs"):
-        run_batch("render", subs, tmp_path / "b", BatchOptions(gpus_per_task=1, workers=2), progress=lambda *a: None)
-    with pytest.raises(ValueError, match=r"--cpus-per-task 3 but the cluster has 2 CPUs"):
+    with pytest.raises(ValueError, match=r"--gpus-per-task 1000 but the largest node has \d+ GPUs"):   # any runner
+        run_batch("render", subs, tmp_path / "b", BatchOptions(gpus_per_task=1000, workers=2),
+                  progress=lambda *a: None)
+    with pytest.raises(ValueError, match=r"--cpus-per-task 3 but the largest node has 2 CPUs"):
         run_batch("render", subs, tmp_path / "b", BatchOptions(cpus_per_task=3, workers=2), progress=lambda *a: None)
     import ray
     assert not ray.is_initialized()

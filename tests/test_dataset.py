@@ -155,8 +155,10 @@ def test_a_4d_dress_frame_in_the_release_layout_renders_as_a_dataset(tmp_path):
     by = {int(m.face_labels[0]): m for m in scan.meshes()}
     assert sorted(by) == [1, 2, 3]        # skin -> body, outer -> outer garment, lower -> inner garment
     allv = np.concatenate([m.vertices for m in scan.meshes()])
-    # turned 180° about Y (x -> -x), then (x, y, z) -> (x, -z, y): the centre (0.3, 1, 0) lands at (-0.3, 0, 1)
-    np.testing.assert_allclose([allv[:, 0].mean(), allv[:, 2].min(), allv[:, 2].max()], [-0.3, 0.7, 1.3], atol=0.02)
+    # rotation @ v (90° about Y: the centre (0.3, 1, 0) -> (0, 1, -0.3); its transpose would give (0, 1, 0.3)),
+    # then (x, y, z) -> (x, -z, y): (0, 0.3, 1)
+    np.testing.assert_allclose([allv[:, 0].mean(), allv[:, 1].mean(), allv[:, 2].min(), allv[:, 2].max()],
+                               [0.0, 0.3, 0.7, 1.3], atol=0.02)
     red, blue = srgb_to_linear(np.array([1.0, 0, 0])), srgb_to_linear(np.array([0, 0, 1.0]))
     low, high = by[3].sample_vertex_colors(), by[2].sample_vertex_colors()   # below / above the equator
     assert np.allclose(np.median(low, 0), red, atol=1e-6) and np.allclose(np.median(high, 0), blue, atol=1e-6)
@@ -172,9 +174,11 @@ def test_a_4d_dress_frame_in_the_release_layout_renders_as_a_dataset(tmp_path):
 
 def test_4d_dress_bad_files_are_named(tmp_path):
     from lgs_mi.scan.textures import srgb_to_linear
+    green = srgb_to_linear(np.array([30, 200, 30]) / 255)
     pkl = write_4d_dress_take(tmp_path / "d", atlas=False)      # vertex colours only: read without an atlas
-    assert np.allclose(np.median(load_scan(pkl).body.sample_vertex_colors(), 0),
-                       srgb_to_linear(np.array([30, 200, 30]) / 255))
+    assert np.allclose(np.median(load_scan(pkl).body.sample_vertex_colors(), 0), green)
+    both = write_4d_dress_take(tmp_path / "both", colors=True)    # colours and an atlas: the atlas is the source
+    assert not np.allclose(np.median(load_scan(both).body.sample_vertex_colors(), 0), green)
     (pkl.parent / "mesh-f00012.pkl").write_bytes(b"\x80\x04truncated")
     with pytest.raises(ValueError, match="mesh-f00012.pkl: not a readable 4D-DRESS mesh pickle"):
         load_scan(pkl.parent / "mesh-f00012.pkl")
@@ -185,6 +189,17 @@ def test_4d_dress_bad_files_are_named(tmp_path):
     with open(take / "basic_info.pkl", "wb") as fh:
         pickle.dump({"scan_frames": ["00011"], "rotation": np.eye(2)}, fh)
     with pytest.raises(ValueError, match="basic_info.pkl: rotation must be a 3×3"):
+        load_scan(pkl)
+    with open(pkl.parent / "atlas-f00011.pkl", "wb") as fh:
+        pickle.dump(np.zeros((8, 8, 3)), fh)                      # floats 0..1, not the release's uint8
+    with open(take / "basic_info.pkl", "wb") as fh:
+        pickle.dump({"scan_frames": [11], "rotation": None}, fh)   # frames as numbers: found all the same
+    from lgs_mi.scan.loaders import d4dress_frames
+    assert d4dress_frames(take) == [pkl]
+    with pytest.raises(ValueError, match=r"atlas-f00011.pkl: expected a uint8 \(H, W, 3\) texture"):
+        load_scan(pkl)
+    (take / "Semantic" / "labels" / "label-f00011.pkl").unlink()
+    with pytest.raises(ValueError, match="label-f00011.pkl: the frame's labels pickle is missing"):
         load_scan(pkl)
 
 

@@ -389,3 +389,23 @@ def test_a_sigkilled_run_resumes_to_the_same_bits(tiny_dataset, tmp_path):
         a, b = (clean(json.loads((tmp_path / r / name).read_text())) for r in "ab")
         assert a == b, name
     assert (tmp_path / "a" / "surfels_canonical.ply").read_bytes() == (tmp_path / "b" / "surfels_canonical.ply").read_bytes()
+
+
+def test_a_run_saved_with_a_retired_setting_still_loads_and_resumes(tmp_path):
+    """``views_per_step`` was a setting no code read; config.json files of older runs still hold it: they load
+    (``restore_config``) and resume (``refuse_changed_config``) as before."""
+    import json
+    from dataclasses import asdict
+
+    from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.train.config import Stage1Config, restore_config
+    from lgs_mi.train.run import refuse_changed_config
+    cfg = decompose_config("quick").stage1
+    old = {**asdict(cfg), "views_per_step": 1}
+    assert restore_config(Stage1Config(), old) == cfg
+    info = {"stage": "stage1", "data": str(tmp_path), "config": asdict(cfg)}
+    (tmp_path / "config.json").write_text(json.dumps({**info, "config": old}))
+    refuse_changed_config(tmp_path, info)
+    (tmp_path / "config.json").write_text(json.dumps({**info, "config": {**old, "iterations": 5}}))
+    with pytest.raises(ValueError, match="iterations: 5 -> 900"):
+        refuse_changed_config(tmp_path, info)

@@ -168,11 +168,6 @@ def test_a_3dgs_export_opens_in_gsplat_js_as_the_renderer_draws_the_run(tiny_run
     a camera, the silhouette of the Dr.Jit render of the run's surfels (IoU ≥ 0.9) in their colours (gsplat.js draws
     the SH DC term alone, so the reference does too; flat Gaussians with the
     3DGS screen-space blur and 8-bit colour are not the ray-traced disks: ≥ 24 dB where both cover the pixel)."""
-    import base64
-    import io
-
-    from PIL import Image
-
     from lgs_mi.export import export_run
     from lgs_mi.geometry import rotmat_to_quat
     from lgs_mi.ply import read_surfel_ply, write_surfel_ply
@@ -196,14 +191,28 @@ def test_a_3dgs_export_opens_in_gsplat_js_as_the_renderer_draws_the_run(tiny_run
     files = {"/": (_gsplat_page(W, H, 0.5 * H / np.tan(np.radians(fov) / 2), cam.center, (x, y, z, w)).encode(),
                    "text/html"),
              "/gsplat.js": (GSPLAT_JS.read_bytes(), "text/javascript"),
-             "/splats.ply": (ply.read_bytes(), "application/octet-stream")}
+             "/splats.ply": (ply.read_bytes(), "application/octet-stream"),
+             "/favicon.ico": (b"", "image/x-icon")}
     page = browser.new_page(viewport={"width": W, "height": H})
     errors = []
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-    page.route("http://lgs-mi.test/**", lambda r: r.fulfill(
-        status=200, body=files[r.request.url.removeprefix("http://lgs-mi.test")][0],
-        headers={"content-type": files[r.request.url.removeprefix("http://lgs-mi.test")][1]}))
+
+    def serve(route):       # the page, gsplat.js and the export; anything else is a 404 (and a console error)
+        body, kind = files.get(route.request.url.removeprefix("http://lgs-mi.test"), (b"", None))
+        route.fulfill(status=200 if kind else 404, body=body, headers={"content-type": kind or "text/plain"})
+    page.route("http://lgs-mi.test/**", serve)
+    try:
+        _gsplat_check(page, errors, ref, ref_rgb)
+    finally:
+        page.close()
+
+
+def _gsplat_check(page, errors, ref, ref_rgb):
+    import base64
+    import io
+
+    from PIL import Image
     page.goto("http://lgs-mi.test/")
 
     def shot():
@@ -229,7 +238,6 @@ def test_a_3dgs_export_opens_in_gsplat_js_as_the_renderer_draws_the_run(tiny_run
     print(f"gsplat.js on the 3DGS export: silhouette IoU {iou(img):.3f}, PSNR inside {psnr:.2f} dB")
     assert ref.sum() > 500 and iou(img) >= 0.9, iou(img)
     assert psnr >= 24, psnr
-    page.close()
 
 
 def test_the_run_report_opens_with_every_image_and_no_console_error(tiny_run, browser):

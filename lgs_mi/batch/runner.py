@@ -202,13 +202,18 @@ def _run(kind, subjects, out: Path, opts: BatchOptions, progress) -> dict:
     res = ray.cluster_resources()
     progress(f"[batch] Ray up in {time.perf_counter() - t_ray:.1f} s: {res.get('CPU', 0):.0f} CPUs, "
              f"{res.get('GPU', 0):.0f} GPUs")
-    # a task that asks more than the whole cluster holds would wait for ever: say so before submitting anything
-    short = [f"--{k.lower()}s-per-task {need:g} but the cluster has {res.get(k, 0):g} {k}s"
-             for k, need in (("CPU", opts.cpus_per_task), ("GPU", opts.gpus_per_task)) if need > res.get(k, 0)]
-    if short:
-        if started:
-            ray.shutdown()
+    # a task must fit on one node: one that asks more than the largest node holds waits for ever. The Ray this
+    # call started will not grow, so that stops the batch before anything is submitted; a cluster given by
+    # --address may scale up (an autoscaler), so there it is a warning
+    nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
+    short = [f"--{k.lower()}s-per-task {need:g} but the largest node has {most:g} {k}s"
+             for k, need in (("CPU", opts.cpus_per_task), ("GPU", opts.gpus_per_task))
+             if need > (most := max((r.get(k, 0) for r in nodes), default=0))]
+    if short and started:
+        ray.shutdown()
         raise ValueError("batch: " + "; ".join(short) + " (no task could ever start)")
+    if short:
+        progress("[batch] warning: " + "; ".join(short) + ": tasks wait until such a node joins")
     env = {"variant": opts.variant, "threads": max(1, int(opts.cpus_per_task))}
     remote = ray.remote(run_task)
     resources = dict(num_cpus=opts.cpus_per_task, num_gpus=opts.gpus_per_task, max_retries=opts.retries,

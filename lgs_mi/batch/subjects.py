@@ -171,15 +171,12 @@ def _scans_in(folder: Path) -> list:
 
 
 def _scan_inputs(p: Path) -> tuple:
-    """The files a scan subject's hash covers: the scan (file or folder); for a 4D-DRESS frame also its labels,
-    texture atlas and the take's ``basic_info.pkl``, which change what is rendered."""
-    p = p.resolve()
-    if p.suffix.lower() != ".pkl":
-        return (str(p),)
-    frame, take = p.stem.replace("mesh-", ""), p.parent.parent
-    side = [take / "Semantic" / "labels" / f"label-{frame}.pkl", p.parent / f"atlas-{frame}.pkl",
-            take / "basic_info.pkl"]
-    return (str(p), *[str(q) for q in side if q.is_file()])
+    """The files a scan subject's hash covers: the scan (file or folder); for a 4D-DRESS frame every file that
+    makes its scan (``D4DressFrame.files``: labels, texture atlas and the take's ``basic_info.pkl`` too)."""
+    from ..scan.loaders import D4DressFrame
+    if p.suffix.lower() == ".pkl":
+        return tuple(str(f) for f in D4DressFrame.of(p).files())
+    return (str(p.resolve()),)
 
 
 def render_subjects(inputs, res: int | None, shading: str, up: str) -> list:
@@ -191,9 +188,9 @@ def render_subjects(inputs, res: int | None, shading: str, up: str) -> list:
         out.append(Subject(name, where, ("dataset",), {"spec": spec, **settings}, {**settings, "spec": spec}))
 
     def scan_subject(p: Path):
-        from ..scan.loaders import d4dress_frame_name
+        from ..scan.loaders import D4DressFrame
         settings = {"res": res or 256, "shading": shading, "up": up}
-        name = d4dress_frame_name(p) if p.suffix.lower() == ".pkl" else p.stem if p.is_file() else p.name
+        name = D4DressFrame.of(p).name if p.suffix.lower() == ".pkl" else p.stem if p.is_file() else p.name
         out.append(Subject(name, str(p.resolve()), ("dataset",), {"scan": str(p.resolve()), **settings}, settings,
                            _scan_inputs(p)))
 

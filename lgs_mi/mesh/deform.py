@@ -104,18 +104,18 @@ class BodyMesh:
         ts, signs = np.zeros((n, hits)), np.zeros((n, hits), int)
         t = np.zeros(n)
         alive = np.ones(n, bool)
-        for k in range(hits):
+        for k in range(hits + 1):      # the last cast only asks whether a ray crosses more than ``hits`` faces
             o = np.asarray(points) + (t + 1e-5)[:, None] * directions
             si = self.scene.ray_intersect(mi.Ray3f(mi.Point3f(*[f32(o, i) for i in range(3)]), d))
             back = si.is_valid() & (dr.dot(si.n, d) > 0)
             dr.eval(back, si.t)
             valid = np.asarray(si.is_valid(), bool) & alive
+            alive = valid
+            if k == hits or not alive.any():
+                break
             t = np.where(valid, t + np.asarray(si.t, np.float64) + 1e-5, t)
             ts[:, k] = t
             signs[:, k] = np.where(valid, np.where(np.asarray(back, bool), 1, -1), 0)
-            alive = valid
-            if not alive.any():
-                break
         depth = signs.sum(1)                          # sheets the point is inside (rays that left the mesh)
         left = np.cumsum(signs, 1)
         out = (left >= depth[:, None]) & (signs != 0)

@@ -9,6 +9,7 @@ Labels: a side file ``<mesh>.labels.npz`` (``face_labels`` (F,) or ``vertex_labe
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -159,20 +160,32 @@ def d4dress_label_map(present) -> dict:
     return {i: (2 if i == outer else 1 if i in (0, 1, 2) else 3) for i in range(6)}
 
 
-def d4dress_frame_name(mesh_pkl: Path) -> str:
-    """``<subject>-<outfit>-<take>-f<frame>`` for ``SUBJECT/OUTFIT/TAKE/Meshes_pkl/mesh-fNNNNN.pkl`` (4D-DRESS's
-    layout), else the file's stem."""
-    mesh_pkl = Path(mesh_pkl).resolve()
-    frame = mesh_pkl.stem.replace("mesh-", "")
-    parts = mesh_pkl.parts
-    if mesh_pkl.parent.name == "Meshes_pkl" and len(parts) >= 5:
-        return "-".join([*parts[-5:-2], frame])
-    return mesh_pkl.stem
+@dataclass(frozen=True)
+class D4DressFrame:
+    """Where one 4D-DRESS frame's files are, by the release layout, from its mesh pickle's resolved path."""
+    mesh: Path
+    labels: Path        # TAKE/Semantic/labels/label-fNNNNN.pkl
+    atlas: Path         # TAKE/Meshes_pkl/atlas-fNNNNN.pkl (the uv texture; some takes have vertex colours only)
+    basic_info: Path    # TAKE/basic_info.pkl (scan_frames, rotation)
+    name: str           # <subject>-<outfit>-<take>-f<frame>, or the file's stem outside the layout
+
+    @classmethod
+    def of(cls, mesh_pkl) -> "D4DressFrame":
+        mesh = Path(mesh_pkl).resolve()
+        frame = mesh.stem.replace("mesh-", "")
+        take = mesh.parent.parent
+        in_layout = mesh.parent.name == "Meshes_pkl" and len(mesh.parts) >= 6
+        return cls(mesh, take / "Semantic" / "labels" / f"label-{frame}.pkl", mesh.parent / f"atlas-{frame}.pkl",
+                   take / "basic_info.pkl", "-".join([*mesh.parts[-5:-2], frame]) if in_layout else mesh.stem)
+
+    def files(self) -> tuple:
+        """The files that make the frame's scan (those present): what a batch's input hash covers."""
+        return tuple(p for p in (self.mesh, self.labels, self.atlas, self.basic_info) if p.is_file())
 
 
 def d4dress_frames(take) -> list:
     """The frames of a 4D-DRESS take folder (``TAKE/Meshes_pkl/mesh-f*.pkl``), in ``basic_info.pkl``'s
-    ``scan_frames`` order when it lists them, else by name."""
+    ``scan_frames`` order when it lists them (names or numbers of frames), else by name."""
     take = Path(take)
     frames = sorted((take / "Meshes_pkl").glob("mesh-f*.pkl"))
     info = take / "basic_info.pkl"
@@ -180,11 +193,12 @@ def d4dress_frames(take) -> list:
         listed = _read_pickle(info, "basic_info").get("scan_frames")
         if listed is not None:
             by = {p.stem.replace("mesh-f", ""): p for p in frames}
-            missing = [str(f) for f in listed if str(f) not in by]
+            key = lambda f: str(f).zfill(5)
+            missing = [key(f) for f in listed if key(f) not in by]
             if missing:
                 raise ValueError(f"{info}: scan_frames lists {len(missing)} frame(s) with no Meshes_pkl/mesh-fNNNNN.pkl"
                                  f" (first: {missing[0]})")
-            frames = [by[str(f)] for f in listed]
+            frames = [by[key(f)] for f in listed]
     return frames
 
 
@@ -205,19 +219,18 @@ def load_4d_dress(mesh_pkl, label_pkl=None, *, up: str = "y") -> LayeredScan:
     """A 4D-DRESS frame in the release layout (``TAKE/Meshes_pkl/mesh-fNNNNN.pkl``: vertices, faces, normals, uvs
     per vertex, and ``colors`` 0..255 in some takes; ``TAKE/Meshes_pkl/atlas-fNNNNN.pkl``: the uv texture, uint8
     (H, W, 3) with row 0 at v = 0; ``TAKE/Semantic/labels/label-fNNNNN.pkl``: ``scan_labels`` per vertex;
-    ``TAKE/basic_info.pkl``: ``rotation``, a 3×3 that turns the scan to face the front, or None). The texture is
-    used when the atlas is there, else the vertex colours, as the dataset's own viewer does. Y-up, metres."""
-    mesh_pkl = Path(mesh_pkl)
-    if not mesh_pkl.is_file():
+    ``TAKE/basic_info.pkl``: ``rotation``, a 3×3 that turns the scan to face the front, or None). The atlas is
+    used when it is there (it is the source: the dataset's own viewer draws the vertex colours when a take has
+    them, for speed), else the vertex colours. Y-up, metres."""
+    if not Path(mesh_pkl).is_file():
         raise ValueError(f"{mesh_pkl}: no such 4D-DRESS mesh pickle")
-    frame = mesh_pkl.stem.replace("mesh-", "")
-    take = mesh_pkl.parent.parent
-    if label_pkl is None:
-        label_pkl = take / "Semantic" / "labels" / f"label-{frame}.pkl"
-    label_pkl = Path(label_pkl)
+    fr = D4DressFrame.of(mesh_pkl)
+    mesh_pkl = fr.mesh
+    label_pkl = fr.labels if label_pkl is None else Path(label_pkl)
     m = _read_pickle(mesh_pkl, "mesh")
     if not label_pkl.is_file():
-        raise ValueError(f"{label_pkl}: labels pickle not found (give it explicitly)")
+        raise ValueError(f"{label_pkl}: the frame's labels pickle is missing (4D-DRESS's layout puts it at "
+                         f"TAKE/Semantic/labels/label-fNNNNN.pkl)")
     lab = _read_pickle(label_pkl, "labels")
     for k in ("vertices", "faces"):
         if k not in m:
@@ -235,7 +248,7 @@ def load_4d_dress(mesh_pkl, label_pkl=None, *, up: str = "y") -> LayeredScan:
         raise ValueError(f"{label_pkl}: {len(vl)} labels for {len(v)} vertices")
     if vl.min() < 0 or vl.max() > 5:
         raise ValueError(f"{label_pkl}: labels outside 0..5 ({D4DRESS_LABELS})")
-    info = take / "basic_info.pkl"
+    info = fr.basic_info
     rot = _read_pickle(info, "basic_info").get("rotation") if info.is_file() else None
     if rot is not None:
         rot = np.asarray(rot, np.float64)
@@ -247,14 +260,12 @@ def load_4d_dress(mesh_pkl, label_pkl=None, *, up: str = "y") -> LayeredScan:
     lmap = d4dress_label_map(np.unique(vl))
     face_src = np.array([np.bincount(r, minlength=6).argmax() for r in vl[f]])
     face_labels = np.vectorize(lmap.get)(face_src)
-    atlas = mesh_pkl.parent / f"atlas-{frame}.pkl"
-    if atlas.is_file() and "uvs" in m:
-        uv = np.asarray(m["uvs"], np.float64)
-        if uv.shape != (len(v), 2):
-            raise ValueError(f"{mesh_pkl}: uvs must be one (u, v) per vertex, ({len(v)}, 2), got {uv.shape}")
+    atlas = fr.atlas
+    uv = np.asarray(m["uvs"], np.float64) if "uvs" in m else None
+    if atlas.is_file() and uv is not None and uv.shape == (len(v), 2):
         img = _read_pickle(atlas, "atlas", np.ndarray)
-        if img.ndim != 3 or img.shape[2] < 3:
-            raise ValueError(f"{atlas}: expected an (H, W, 3) texture, got shape {img.shape}")
+        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] < 3:
+            raise ValueError(f"{atlas}: expected a uint8 (H, W, 3) texture, got {img.dtype} {img.shape}")
         # the atlas's row 0 is v = 0; lgs-mi's textures (as OBJ's) put v = 1 on row 0
         kw = {"uv": uv, "texture": srgb_to_linear(img[::-1, :, :3] / 255.0)}
     elif "colors" in m:
@@ -262,6 +273,9 @@ def load_4d_dress(mesh_pkl, label_pkl=None, *, up: str = "y") -> LayeredScan:
         if col.shape[0] != len(v) or col.ndim != 2 or col.shape[1] < 3:
             raise ValueError(f"{mesh_pkl}: colors must be (V, 3 or 4) in 0..255, got {col.shape}")
         kw = {"vertex_colors": srgb_to_linear(col[:, :3] / 255.0)}
+    elif atlas.is_file():
+        raise ValueError(f"{mesh_pkl}: uvs must be one (u, v) per vertex, ({len(v)}, 2), for {atlas.name}; got "
+                         f"{None if uv is None else uv.shape}")
     else:
         raise ValueError(f"{mesh_pkl}: neither 'colors' nor 'uvs' with an {atlas.name} beside it")
     meshes = []
@@ -271,7 +285,7 @@ def load_4d_dress(mesh_pkl, label_pkl=None, *, up: str = "y") -> LayeredScan:
         meshes.append(sub)
     body = [x for x in meshes if x.face_labels[0] == 1]
     first = body[0] if body else meshes[0]
-    name = d4dress_frame_name(mesh_pkl)
+    name = fr.name
     return LayeredScan(name, first, [x for x in meshes if x is not first], None,
                        {"name": name, "source": "4d-dress",
                         "label_map": {D4DRESS_LABELS[k]: v2 for k, v2 in lmap.items()}})

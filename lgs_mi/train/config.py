@@ -216,9 +216,15 @@ def stage1_config(preset: str = "default", yaml_path=None, overrides=()) -> Stag
     return stage_config("stage1", preset, yaml_path, overrides)
 
 
+RETIRED = {"views_per_step"}     # settings older runs saved that no code reads any more (they did nothing)
+
+
 def restore_config(cfg, saved: dict):
-    """Copy a saved config (``dataclasses.asdict`` of one, from a run's config.json) back into ``cfg``."""
+    """Copy a saved config (``dataclasses.asdict`` of one, from a run's config.json) back into ``cfg``; retired
+    keys (``RETIRED``) are skipped."""
     for k, v in saved.items():
+        if k in RETIRED:
+            continue
         cur = getattr(cfg, k)
         if dataclasses.is_dataclass(cur):
             restore_config(cur, v)

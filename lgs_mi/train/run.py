@@ -35,9 +35,10 @@ def refuse_changed_config(run: Path, info: dict) -> None:
 
 
 def _diff(a, b, prefix=""):
+    from .config import RETIRED
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
-        for k in sorted(set(a) | set(b)):
+        for k in sorted((set(a) | set(b)) - RETIRED):
             out += _diff(a.get(k), b.get(k), f"{prefix}{k}.")
         return out
     return [] if a == b else [(prefix.rstrip("."), a, b)]
