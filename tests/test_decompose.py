@@ -415,6 +415,35 @@ def test_unseen_inner_colours_take_no_photometric_gradient(decomposed, tiny_data
     assert st2.extra_metrics()["unseen_surfels"] == (~seen).sum()
 
 
+def test_after_the_last_step_unseen_inner_surfels_take_the_prior_colour(decomposed, tiny_dataset):
+    """Without SDS, after stage 2's last step the surfels no training view sees as inner where they ended take the
+    init_colour rule's colour for where they are; the seen ones keep what they learnt; only at the last step; not
+    with SDS on (its painting stays)."""
+    import mitsuba as mi
+
+    from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.train.stages.base import nearest_colours, surfels_seen_as
+    from lgs_mi.train.stages.inner import Stage2
+    run, _ = decomposed
+    cfg = decompose_config("quick", _overrides()).stage2
+    st = Stage2(tiny_dataset, cfg, run / "stage1")
+    params, layers = st.init_params(np.random.default_rng(0))
+    learnt = np.random.default_rng(1).normal(size=params["sh"].shape).astype(np.float32)   # "trained" colours
+    params["sh"] = mi.TensorXf(learnt)
+    seen = surfels_seen_as(st.ctx, st._probe(st.cloud(params, layers)), st.ctx.train[::3], st.colour_labels)
+    assert 0 < (~seen).sum() < len(seen)
+    rule = np.asarray(nearest_colours(params, st.ctx, st.colour_source, st.colour_labels, "skin")["sh"].numpy())
+    assert st.recolours_at_end()
+    before_last, _, _ = st.after_step(cfg.iterations - 2, dict(params), layers, None)
+    np.testing.assert_array_equal(before_last["sh"].numpy(), learnt)          # not before the last step
+    last, _, _ = st.after_step(cfg.iterations - 1, dict(params), layers, None)
+    got = np.asarray(last["sh"].numpy())
+    np.testing.assert_array_equal(got[seen], learnt[seen])
+    np.testing.assert_array_equal(got[~seen], rule[~seen])
+    sds = decompose_config("quick", _overrides() + ["stage2.guidance.prior=embedded"]).stage2
+    assert not Stage2.recolours_at_end(type("S", (), {"cfg": sds})())
+
+
 def test_warm_start_trains_the_stage1_surfels_of_the_layer_too(decomposed, tiny_dataset):
     from lgs_mi.pipeline.decompose import decompose_config
     from lgs_mi.surfels import SurfelCloud

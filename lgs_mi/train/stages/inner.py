@@ -3,9 +3,10 @@ Stage 2, recipe §1.9).
 
 - Trainable: ``surfels`` new inner surfels sampled on the canonical body (as stage 1's), layer 0, coloured from
   the stage-1 surfels the training views saw as inner (``init_colour='skin'``: a seen inner surface continues
-  3 cm under the garment, farther in the colour is the nearest skin's; the recipe starts from random colours).
+  3 cm under the garment, farther in it is the subject's skin tone; the recipe starts from random colours).
   With ``unseen_colour='prior'`` the colours of the surfels no training view sees as inner take no photometric
-  gradient (``photometric_cloud``), so they keep that colour plus what SDS paints.
+  gradient (``photometric_cloud``), so they keep that colour plus what SDS paints; without SDS, those no view
+  sees where they end take the rule's colour there after the last step (``recolour_unseen``).
 - Frozen partner: the coarse garment, the stage-1 surfels within 0.015 m of the voted garment mesh
   (``<stage 1>/mesh/garment_surfels.ply``), layer 1.
 - Frozen dummy body (``dummy=true``): ``dummy_surfels`` opaque surfels on the canonical body surface, layer 2.
@@ -84,14 +85,46 @@ class Stage2(LayerStage):
         import mitsuba as mi
         n = len(layers)
         if self._seen is None or self._seen.shape[0] != n or self.strategy.densifies_at(it):
-            from ...surfels import opacity_logit
-            from .base import surfels_seen_as
-            # seen is a matter of where a surfel is, not of its learnt (or just reset) opacity
-            o = float(opacity_logit(self.cfg.init_opacity))
-            probe = dataclasses.replace(mine, opacity_logits=mi.TensorXf(np.full(n, o, np.float32)))
-            seen = surfels_seen_as(self.ctx, probe, self.ctx.train[::3], self.colour_labels)
+            seen = self._seen_now(mine)
             self._seen = mi.TensorXf(np.ascontiguousarray(seen.astype(np.float32).reshape(n, 1, 1)))
         return dataclasses.replace(mine, sh=detach_rows(mine.sh, self._seen))
+
+    def _probe(self, mine):
+        """``mine`` at the initial opacity: seen is a matter of where a surfel is, not of its learnt (or just
+        reset) opacity."""
+        import dataclasses
+
+        import mitsuba as mi
+
+        from ...surfels import opacity_logit
+        o = float(opacity_logit(self.cfg.init_opacity))
+        return dataclasses.replace(mine, opacity_logits=mi.TensorXf(np.full(len(mine), o, np.float32)))
+
+    def _seen_now(self, mine) -> np.ndarray:
+        """Which surfels of ``mine`` the training views (every third) see as inner where they are now."""
+        from .base import surfels_seen_as
+        return surfels_seen_as(self.ctx, self._probe(mine), self.ctx.train[::3], self.colour_labels)
+
+    def recolours_at_end(self) -> bool:
+        """``unseen_colour='prior'`` with no SDS prior: after the last step the surfels that no training view sees
+        as inner where they ended take the ``init_colour`` rule's colour for where they are. The mask of the
+        first step went with where they started; some moved under the garment after it and kept colours learnt
+        elsewhere or leaked in at the garment's edges (on the demo: hidden PSNR 19.26 -> 20.19 dB, recoloured
+        after training). With SDS on, the prior's painting stays."""
+        c = self.cfg
+        return c.unseen_colour == "prior" and c.init_colour != "grey" and c.guidance.validate().prior == "none"
+
+    def recolour_unseen(self, params, layers) -> dict:
+        import mitsuba as mi
+
+        from .base import nearest_colours
+        unseen = ~self._seen_now(self.cloud(params, layers))
+        if not unseen.any():
+            return params
+        fresh = nearest_colours(params, self.ctx, self.colour_source, self.colour_labels, self.cfg.init_colour)
+        sh = np.asarray(params["sh"].numpy()).copy()
+        sh[unseen] = np.asarray(fresh["sh"].numpy())[unseen]
+        return {**params, "sh": mi.TensorXf(np.ascontiguousarray(sh, np.float32))}
 
     def extra_state(self) -> dict:
         state = super().extra_state()
@@ -111,7 +144,10 @@ class Stage2(LayerStage):
         return {**super().extra_metrics(), "unseen_colour": self.cfg.unseen_colour, "unseen_surfels": unseen}
 
     def after_step(self, it, params, layers, optim):
-        return clip_scales(params, self.cfg.scale_clip), layers, {}
+        params = clip_scales(params, self.cfg.scale_clip)
+        if it == self.cfg.iterations - 1 and self.recolours_at_end():
+            params = self.recolour_unseen(params, layers)
+        return params, layers, {}
 
     def report(self, rep, final, run, metrics) -> None:
         rep.p(f"Inner layer over the frozen coarse garment ({metrics['partner_surfels']} surfels); dummy body: "
