@@ -409,3 +409,11 @@ def test_a_run_saved_with_a_retired_setting_still_loads_and_resumes(tmp_path):
     (tmp_path / "config.json").write_text(json.dumps({**info, "config": {**old, "iterations": 5}}))
     with pytest.raises(ValueError, match="iterations: 5 -> 900"):
         refuse_changed_config(tmp_path, info)
+    # the decomposition's own guard (decompose.json: every stage's settings) reads them the same way
+    from lgs_mi.train.run import config_changes
+    whole = asdict(decompose_config("quick"))
+    older = json.loads(json.dumps(whole))
+    older["stage2"]["views_per_step"] = 1
+    assert config_changes(older, whole) == []
+    older["stage2"]["iterations"] = 7
+    assert config_changes(older, whole) == [("stage2.iterations", 7, whole["stage2"]["iterations"])]

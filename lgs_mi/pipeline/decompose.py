@@ -104,9 +104,12 @@ def prepare(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False) -> No
         if old.get("dataset") != dataset_id:
             raise ValueError(f"{run}: was made from another dataset ({old.get('dataset')}, this one {dataset_id}); "
                              f"use a new run folder")
-        if json.loads(json.dumps(old["config"])) != json.loads(json.dumps(saved["config"])):
-            raise ValueError(f"{run}: was made with another configuration (preset {old.get('preset')}); resume it "
-                             f"with the same --preset and --set values, or use a new run folder")
+        from ..train.run import config_changes
+        diff = config_changes(json.loads(json.dumps(old["config"])), json.loads(json.dumps(saved["config"])))
+        if diff:
+            raise ValueError(f"{run}: was made with another configuration (preset {old.get('preset')}: "
+                             + ", ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in diff[:6])
+                             + "); resume it with the same --preset and --set values, or use a new run folder")
     elif run.exists() and any(run.iterdir()):
         raise ValueError(f"{run}: exists and is not a decomposition; choose a new folder")
     mark(run, "decomposition")

@@ -27,19 +27,21 @@ def refuse_changed_config(run: Path, info: dict) -> None:
     now = json.loads(json.dumps(info, default=str))
     if saved.get("data") != now["data"]:
         raise ValueError(f"{run}: the run was made from {saved.get('data')}, not {now['data']}; use a new run folder")
-    diff = _diff(saved.get("config", {}), now["config"])
+    diff = config_changes(saved.get("config", {}), now["config"])
     if diff:
         raise ValueError(f"{run}: --resume continues a run with its own settings, but this command changes "
                          + ", ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in diff[:8])
                          + "; drop the change or start a new run folder")
 
 
-def _diff(a, b, prefix=""):
+def config_changes(a, b, prefix="") -> list:
+    """(dotted key, saved, now) for every setting that differs between two saved configs (dicts), retired keys
+    (``config.RETIRED``) left out."""
     from .config import RETIRED
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
         for k in sorted((set(a) | set(b)) - RETIRED):
-            out += _diff(a.get(k), b.get(k), f"{prefix}{k}.")
+            out += config_changes(a.get(k), b.get(k), f"{prefix}{k}.")
         return out
     return [] if a == b else [(prefix.rstrip("."), a, b)]
 
