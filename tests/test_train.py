@@ -411,7 +411,7 @@ def test_a_run_saved_with_a_retired_setting_still_loads_and_resumes(tmp_path):
         refuse_changed_config(tmp_path, info)
     # the decomposition's own guard (decompose.json: every stage's settings) reads them the same way
     from lgs_mi.train.run import config_changes
-    whole = asdict(decompose_config("quick"))
+    whole = json.loads(json.dumps(asdict(decompose_config("quick"))))
     older = json.loads(json.dumps(whole))
     older["stage2"]["views_per_step"] = 1
     assert config_changes(older, whole) == []
