@@ -109,8 +109,8 @@ class Stage2(LayerStage):
         """``unseen_colour='prior'`` with no SDS prior: after the last step the surfels that no training view sees
         as inner where they ended take the ``init_colour`` rule's colour for where they are. The mask of the
         first step went with where they started; some moved under the garment after it and kept colours learnt
-        elsewhere or leaked in at the garment's edges (on the demo: hidden PSNR 19.26 -> 20.19 dB, recoloured
-        after training). With SDS on, the prior's painting stays."""
+        elsewhere or leaked in at the garment's edges (on the demo: hidden PSNR 19.26 -> 20.23 dB,
+        docs/decomposition.md). With SDS on, the prior's painting stays."""
         c = self.cfg
         return c.unseen_colour == "prior" and c.init_colour != "grey" and c.guidance.validate().prior == "none"
 
