@@ -91,6 +91,14 @@ def prepare(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False) -> No
     from ..train.data import load_dataset
     data, run = Path(data_dir), Path(run_dir)
     load_dataset(data, test_limit=1)       # bad input first: the dataset is checked before any stage starts
+    from ..guidance.hook import check_prior
+    for name, stage in (("stage1", cfg.stage1), ("stage2", cfg.stage2), ("stage3", cfg.stage3)):
+        g = stage.guidance                 # and every stage's prior weights (stage 2's would fail after stage 1)
+        if g.prior != "none":
+            try:
+                check_prior(g)
+            except FileNotFoundError as e:
+                raise ValueError(f"{name}.guidance.prior={g.prior}: {e}") from None
     meta_p = data / "dataset.json"
     dataset_id = json.loads(meta_p.read_text()).get("hash") if meta_p.is_file() else None
     saved = {"dataset": dataset_id, "data": str(data.resolve()), "preset": cfg.preset,
