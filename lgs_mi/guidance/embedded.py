@@ -125,17 +125,24 @@ def save_prior(net, cfg: EmbeddedPriorConfig, path, record: dict) -> Path:
     return path
 
 
+def weights_file(path=None) -> Path:
+    """The embedded prior's weights file (default: the package's own); a FileNotFoundError saying how to make it
+    when it is missing."""
+    path = Path(path) if path else WEIGHTS
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path}: no embedded prior weights file. Train them with `lgs-mi prior render-data -o DATA` and "
+            f"`lgs-mi prior train DATA -o {path}` (about 2 hours on 2 cores), or use guidance.prior=sd with "
+            f"local Stable Diffusion weights")
+    return path
+
+
 def load_prior_net(path=None):
     """(net fp32 eval, config, training record) from a weights file (default: the package's own), validated
     before use: a safetensors header, a config of known keys and types, every tensor the network has with its
     shape (a file for another architecture is named), and finite values."""
     from safetensors import SafetensorError, safe_open
-    path = Path(path) if path else WEIGHTS
-    if not path.is_file():
-        raise FileNotFoundError(
-            f"{path}: no embedded prior weights. Train them with `lgs-mi prior render-data -o DATA` and "
-            f"`lgs-mi prior train DATA -o {path}` (about 2 hours on 2 cores), or use guidance.prior=sd with "
-            f"local Stable Diffusion weights")
+    path = weights_file(path)
     try:
         with safe_open(str(path), "pt") as f:
             meta = f.metadata() or {}

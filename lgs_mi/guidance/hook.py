@@ -10,8 +10,6 @@ The hook's random state is part of the trainer checkpoint, so ``--resume`` repea
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from ..timing import TIMER
@@ -24,10 +22,8 @@ def check_prior(cfg: GuidanceConfig) -> None:
     """The weights ``make_prior`` would load are where they should be (paths and folder layouts only, nothing is
     loaded): the decomposition checks every stage's before stage 1 starts, not when stage 2 reaches its prior."""
     if cfg.prior == "embedded":
-        from .embedded import WEIGHTS
-        path = Path(cfg.embedded_path) if cfg.embedded_path else WEIGHTS
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: no embedded prior weights file")
+        from .embedded import weights_file
+        weights_file(cfg.embedded_path or None)
     elif cfg.prior == "sd":
         from .sd import resolve_paths
         resolve_paths(cfg.sd_path, cfg.controlnet_path, cfg.taesd_path)
