@@ -145,15 +145,11 @@ def variations(path) -> list:
     return out
 
 
-def _is_take(p: Path) -> bool:
-    return p.is_dir() and (p / "Meshes_pkl").is_dir()
-
-
 def _scans_in(folder: Path) -> list:
     """A collection folder: every scan file or scan folder directly inside it, or in a sub-folder of its own; and
     every frame of every 4D-DRESS take at any depth (``SUBJECT/OUTFIT/TAKE/Meshes_pkl/mesh-f*.pkl``)."""
-    from ..scan.loaders import d4dress_frames
-    if _is_take(folder):                 # its SMPL / SMPLX folders hold body-model PLYs, not scans
+    from ..scan.loaders import d4dress_frames, d4dress_takes_below, is_d4dress_take
+    if is_d4dress_take(folder):          # its SMPL / SMPLX folders hold body-model PLYs, not scans
         return d4dress_frames(folder)
     found = []
     for p in sorted(folder.iterdir()):
@@ -161,11 +157,11 @@ def _scans_in(folder: Path) -> list:
             found.append(p)
         elif p.is_dir() and (p / "scan.json").is_file():
             found.append(p)
-        elif p.is_dir() and not _is_take(p):
+        elif p.is_dir() and not is_d4dress_take(p):
             inner = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in SCAN_SUFFIXES)
             if inner:
                 found.append(next((q for q in inner if q.stem == p.name), inner[0]))
-    for take in sorted({m.parent for m in folder.rglob("Meshes_pkl") if m.is_dir()}):
+    for take in d4dress_takes_below(folder):
         found += d4dress_frames(take)
     return found
 

@@ -119,7 +119,7 @@ def load_scan(path, *, up: str = "z") -> LayeredScan:
     path = Path(path)
     if path.suffix.lower() == ".pkl":
         return load_4d_dress(path)          # Y-up by the format: ``up`` is for PLY / OBJ / GLB
-    if path.is_dir() and (path / "Meshes_pkl").is_dir():
+    if is_d4dress_take(path):
         raise ValueError(f"{path}: a 4D-DRESS take of {len(d4dress_frames(path))} frames; give one frame "
                          f"(Meshes_pkl/mesh-fNNNNN.pkl), or the folder to 'lgs-mi batch render' for all of them")
     if path.is_dir():
@@ -181,6 +181,25 @@ class D4DressFrame:
     def files(self) -> tuple:
         """The files that make the frame's scan (those present): what a batch's input hash covers."""
         return tuple(p for p in (self.mesh, self.labels, self.atlas, self.basic_info) if p.is_file())
+
+
+def is_d4dress_take(p: Path) -> bool:
+    """A 4D-DRESS take folder: one holding ``Meshes_pkl/``."""
+    return p.is_dir() and (p / "Meshes_pkl").is_dir()
+
+
+def d4dress_takes_below(folder: Path) -> list:
+    """Every 4D-DRESS take at any depth below ``folder``, sorted; a take's own sub-folders (its camera images) are
+    not walked."""
+    import os
+    takes = []
+    for root, dirs, _ in os.walk(folder):
+        if "Meshes_pkl" in dirs:
+            takes.append(Path(root))
+            dirs.clear()
+        else:
+            dirs.sort()
+    return sorted(takes)
 
 
 def d4dress_frames(take) -> list:
