@@ -210,3 +210,18 @@ def test_binding_skips_zero_area_triangles():
     b = Binding.bind(c, v2, f2)
     assert b.face.max() < len(f)
     assert np.abs(b.deform(v2).means.numpy() - c.means.numpy()).max() < 1e-6
+
+
+def test_exit_distance_is_the_back_face_exit_and_zero_without_one():
+    """Inside a ball the exit is the distance to the sphere along the ray; a ray that crosses an open sheet from
+    its front and then leaves every surface has no exit (0), not the distance to the sheet."""
+    from lgs_mi.mesh.deform import BodyMesh
+    bv, bf = _sphere(subdivisions=5, radius=0.3)
+    sheet_v = np.array([[-1.0, -1.0, 1.0], [1.0, -1.0, 1.0], [0.0, 1.0, 1.0]])   # z = 1, normal -z (faces the ray)
+    body = BodyMesh(np.concatenate([bv, sheet_v]), np.concatenate([bf, [[len(bv), len(bv) + 2, len(bv) + 1]]]))
+    assert body.face_normals[-1][2] < -0.99
+    pts = np.array([[0.0, 0.0, 0.1], [0.05, 0.0, 0.0], [0.0, 0.0, 0.5]])
+    dirs = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    t = body.exit_distance(pts, dirs)
+    assert abs(t[0] - 0.2) < 2e-3 and abs(t[1] - 0.25) < 2e-3
+    assert t[2] == 0.0          # from z = 0.5 the ray meets only the sheet's front (at 0.5) and then nothing

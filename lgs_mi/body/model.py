@@ -82,7 +82,7 @@ class BodyModel:
         cache.mkdir(parents=True, exist_ok=True)
         os.environ["ANNY_CACHE_DIR"] = str(cache)
         import anny
-        anny.paths.set_anny_cache_path(str(cache)) if hasattr(anny.paths, "set_anny_cache_path") else None
+        anny.paths.set_anny_cache_path(str(cache))          # anny==0.6.2 (pyproject) has it
         self.cache_dir = cache
         self.model = anny.Anny(topology=TOPOLOGY, skinning_method="lbs").to(dtype=torch.float32)
         _prune_cache(cache)

@@ -75,7 +75,8 @@ class BodyMesh:
         f32 = lambda a, i: mi.Float(np.ascontiguousarray(a[:, i], np.float32))
         d = mi.Vector3f(*[f32(directions, i) for i in range(3)])
         t = np.zeros(len(points))
-        done = np.zeros(len(points), bool)
+        found = np.zeros(len(points), bool)     # met a face from behind
+        done = np.zeros(len(points), bool)      # found, or left every surface without
         for _ in range(hits):
             o = np.asarray(points) + (t + 1e-5)[:, None] * directions
             si = self.scene.ray_intersect(mi.Ray3f(mi.Point3f(*[f32(o, i) for i in range(3)]), d))
@@ -83,13 +84,13 @@ class BodyMesh:
             dr.eval(back, si.t)
             valid, back, ti = np.asarray(si.is_valid(), bool), np.asarray(back, bool), np.asarray(si.t, np.float64)
             new = ~done & back
-            t[new] += ti[new] + 1e-5
+            found |= new
             done |= new | ~valid
-            step = ~done & valid
+            step = ~done | new
             t[step] += ti[step] + 1e-5
             if done.all():
                 break
-        return np.where(done, t, 0.0)
+        return np.where(found, t, 0.0)
 
     def union_exit(self, points, directions, hits: int = 8) -> np.ndarray:
         """Distance along each ray to where it leaves the region the mesh encloses even where the mesh overlaps
