@@ -242,3 +242,38 @@ def test_fixed_point_sum_is_order_free_and_exact_to_float32():
     bad[np.flatnonzero(valid & (ids == 7))[0]] = np.nan
     nan = np.asarray(fixed_point_sum([mi.Float(bad)], mi.UInt32(ids), mi.Bool(valid), n)[0].numpy())
     assert np.isnan(nan[7]) and np.isfinite(np.delete(nan, 7)).all()   # NaN stays visible to the NaN stop
+
+
+def test_a_pixel_mask_traces_those_pixels_to_the_same_bits_and_misses_the_rest():
+    """``render(..., pixels=M)``: inside M every channel has the bits of the full render and a loss that reads only M
+    has the same gradients; outside M the image is a miss (background, zero alpha / depth / labels) and no ray was
+    cast there."""
+    cloud = _cloud(n=60, seed=4)
+    rng = np.random.default_rng(1)
+    M = np.zeros((24, 32), bool)
+    M[5:17, 8:27] = rng.random((12, 19)) < 0.7
+    opts = RenderOptions(background=(0.2, 0.4, 0.6))
+    W = mi.TensorXf(np.where(M, rng.random((24, 32)), 0).astype(np.float32)[..., None])
+    grads, outs = [], []
+    for pixels in (None, M):
+        params = cloud.parameters()
+        for t in params.values():
+            dr.enable_grad(t)
+        out = render(cloud, CAM, opts, pixels=pixels)
+        dr.backward(dr.sum((out.distortion * W).array) + dr.sum((out.alpha * W).array)
+                    + dr.sum((out.rgb * W).array))
+        grads.append({k: np.asarray(dr.grad(t).numpy()) for k, t in params.items()})
+        outs.append(out)
+        for t in params.values():
+            dr.disable_grad(t)
+    full, part = outs
+    assert full.stats["rays_hit"] > part.stats["rays_hit"] > 50 and full.stats["casts_per_ray"] > part.stats["casts_per_ray"]
+    for k in ("rgb", "alpha", "depth", "median_depth", "normal", "distortion", "labels"):
+        a, b = full.numpy(k), part.numpy(k)
+        np.testing.assert_array_equal(a[M], b[M], err_msg=k)
+        assert (b[~M] == (np.asarray([0.2, 0.4, 0.6], np.float32) if k == "rgb" else 0)).all(), k
+    for k in grads[0]:
+        np.testing.assert_array_equal(grads[0][k], grads[1][k], err_msg=k)
+    assert all(np.abs(g).max() > 0 for g in grads[1].values())
+    with pytest.raises(ValueError, match="pixels"):
+        render(cloud, CAM, opts, pixels=M[:10])

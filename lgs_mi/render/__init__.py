@@ -144,12 +144,16 @@ def _lowpass_floor(cloud, camera: Camera, opts: RenderOptions) -> float:
     return opts.lowpass_floor(dist, 0.5 * (camera.fx + camera.fy))
 
 
-def render(clouds, camera: Camera, options: RenderOptions | None = None) -> RenderOutput:
+def render(clouds, camera: Camera, options: RenderOptions | None = None, pixels=None) -> RenderOutput:
     """Render one or several surfel clouds (layers) from ``camera``.
 
     clouds: a SurfelCloud or a sequence of them (concatenated; each keeps its ``layers`` labels).
     camera: pinhole ``Camera`` (OpenCV, pixel centres at +0.5).
     options: ``RenderOptions`` (K, background, thresholds, low-pass). Returns a :class:`RenderOutput`.
+    pixels: optional mask of the pixels to trace (``mi.Bool`` of H·W, row-major, or a boolean (H, W) array);
+        the others cast no ray and read as a miss (background colour, zero alpha, depth, normal, distortion and
+        labels). Every traced pixel gets the same bits as in a full render, so a loss that only reads those
+        pixels has the same value and gradients.
 
     Gradients flow to every parameter tensor that has gradients enabled. After ``dr.backward(loss)``,
     ``out.surfel_stats()`` gives the per-surfel screen-space gradient, max weight and visibility.
@@ -196,7 +200,7 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None) -> Rend
     with TIMER.phase("trace"):
         o, d, pix = camera.rays()
         fwd = tuple(dr.opaque(mi.Float, float(v)) for v in camera.forward)
-        kb = record(proxy.scene, S, o, d, pix, fwd, opts)
+        kb = record(proxy.scene, S, o, d, pix, fwd, opts, _pixel_mask(pixels, camera))
         resorted = 0
         if proxy.margin > 0 and not built:
             kb, resorted = resort(kb, S, o, d, pix, fwd, opts)
@@ -259,6 +263,24 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None) -> Rend
         return RenderOutput(tensor(rgb, 3), tensor(fields["alpha"], 1), tensor(fields["depth"], 1),
                             tensor(fields["median_depth"], 1), tensor(normal, 3), tensor(fields["distortion"], 1),
                             lab, bg, stats, probe, max_w)
+
+
+def _pixel_mask(pixels, camera):
+    """``render``'s ``pixels`` as an mi.Bool of H·W (None: every pixel)."""
+    if pixels is None:
+        return None
+    import drjit as dr
+    import mitsuba as mi
+    R = camera.width * camera.height
+    if isinstance(pixels, mi.Bool):
+        if dr.width(pixels) != R:
+            raise ValueError(f"render: pixels has {dr.width(pixels)} entries, the camera {R}")
+        return pixels
+    a = np.asarray(pixels)
+    if a.dtype != bool or a.size != R or a.shape not in ((R,), (camera.height, camera.width)):
+        raise ValueError(f"render: pixels must be a boolean ({camera.height}, {camera.width}) array or an "
+                         f"mi.Bool of {R}; got {a.dtype} {a.shape}")
+    return mi.Bool(np.ascontiguousarray(a.ravel()))
 
 
 def _stack_channels(chans, H, W):

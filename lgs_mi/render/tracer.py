@@ -34,7 +34,8 @@ class KBuffer:
 
 
 def record(scene: mi.Scene, S: SurfelFrame, o: mi.Point3f, d: mi.Vector3f, pix: mi.Point2f, fwd: tuple,
-           opts) -> KBuffer:
+           opts, traced=None) -> KBuffer:
+    """The K-buffer of every ray (of the rays where ``traced``, an mi.Bool of R, is set: the others cast none)."""
     R = dr.width(d)
     K = int(opts.K)
     steps = int(opts.max_steps or 4 * K)
@@ -67,7 +68,8 @@ def record(scene: mi.Scene, S: SurfelFrame, o: mi.Point3f, d: mi.Vector3f, pix: 
             return t_acc, T, count, last, go_on & (it < steps), cut, it
 
         state = (t_near, dr.full(mi.Float, 1.0, R), dr.zeros(mi.UInt32, R), dr.full(mi.UInt32, INVALID, R),
-                 dr.full(mi.Bool, True, R), dr.full(mi.Bool, False, R), dr.zeros(mi.UInt32, R))
+                 dr.full(mi.Bool, True, R) if traced is None else mi.Bool(traced), dr.full(mi.Bool, False, R),
+                 dr.zeros(mi.UInt32, R))
         _, T, count, _, _, cut, it = dr.while_loop(state, cond, body, label="lgs_mi_kbuffer")
         saturated = (count >= K) & (T >= opts.T_min)
         dr.eval(flat, count, saturated, cut, it)

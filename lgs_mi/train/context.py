@@ -108,8 +108,10 @@ class SubjectContext:
             return cloud
         raise ValueError(f"pose {pose!r}: expected one of {POSES}")
 
-    def render(self, clouds, camera, bg, pose: str = "observed", exact: bool = False, delta=None, num_labels=None):
-        """Pose the canonical ``clouds`` (a SurfelCloud or a list) and render them from ``camera`` over ``bg``."""
+    def render(self, clouds, camera, bg, pose: str = "observed", exact: bool = False, delta=None, num_labels=None,
+               pixels=None):
+        """Pose the canonical ``clouds`` (a SurfelCloud or a list) and render them from ``camera`` over ``bg``
+        (only the ``pixels`` of ``lgs_mi.render.render`` when given)."""
         from ..render import RenderOptions, render
         from ..surfels import SurfelCloud
         cloud = SurfelCloud.concat([clouds] if isinstance(clouds, SurfelCloud) else clouds)
@@ -121,7 +123,8 @@ class SubjectContext:
         ell = self.lowpass_extent if pose == "observed" else self.sds_lowpass_extent
         return render(posed, camera, RenderOptions(K=c.K, background=bg, lowpass_extent=ell,
                                                    proxy_margin=0.0 if exact else c.proxy_margin,
-                                                   proxy_max_age=c.proxy_max_age, num_labels=num_labels))
+                                                   proxy_max_age=c.proxy_max_age, num_labels=num_labels),
+                      pixels=pixels)
 
     # ---- captions --------------------------------------------------------------------------------------
     @property
