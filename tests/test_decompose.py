@@ -422,7 +422,7 @@ def test_after_the_last_step_unseen_inner_surfels_take_the_prior_colour(decompos
     import mitsuba as mi
 
     from lgs_mi.pipeline.decompose import decompose_config
-    from lgs_mi.train.stages.base import nearest_colours, surfels_seen_as
+    from lgs_mi.train.stages.base import nearest_colours, read_colour_source, surfels_seen_as
     from lgs_mi.train.stages.inner import Stage2
     run, _ = decomposed
     cfg = decompose_config("quick", _overrides()).stage2
@@ -432,7 +432,8 @@ def test_after_the_last_step_unseen_inner_surfels_take_the_prior_colour(decompos
     params["sh"] = mi.TensorXf(learnt)
     seen = surfels_seen_as(st.ctx, st._probe(st.cloud(params, layers)), st.ctx.train[::3], st.colour_labels)
     assert 0 < (~seen).sum() < len(seen)
-    rule = np.asarray(nearest_colours(params, st.ctx, st.colour_source, st.colour_labels, "skin")["sh"].numpy())
+    rule = np.asarray(nearest_colours(params, read_colour_source(st.ctx, st.colour_source), st.colour_labels,
+                                      "skin")["sh"].numpy())
     assert st.recolours_at_end()
     before_last, _, _ = st.after_step(cfg.iterations - 2, dict(params), layers, None)
     np.testing.assert_array_equal(before_last["sh"].numpy(), learnt)          # not before the last step

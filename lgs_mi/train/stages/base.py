@@ -17,6 +17,8 @@ Layer labels: 0 inner (body and inner garments), 1 outer garment, 2 dummy (guida
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..strategy import DensifyStrategy
@@ -172,9 +174,30 @@ SKIN_LABEL = 1          # dataset label of bare skin ("body")
 CONTINUE_M = 0.03       # init_colour='skin': a seen inner surface continues this far under the garment
 
 
-def nearest_colours(params: dict, ctx, source_ply, labels, mode: str, every: int = 3, k: int = 8) -> dict:
-    """Initial colours from an earlier stage's layer ``source_ply`` (canonical space), from its surfels that the
-    training images coloured as one of ``labels`` (``seen_as``, one of every ``every``-th training view):
+@dataclass
+class ColourSource:
+    """An earlier stage's layer (canonical space) with what the training images said of its surfels
+    (``seen_labels`` over one of every ``every``-th training view): one render pass, read by every later
+    ``nearest_colours`` call of a stage (its initial colours and, in stage 2, the recolouring after the last step)."""
+    means: np.ndarray       # (N, 3)
+    sh: np.ndarray          # (N, C, 3)
+    votes: tuple            # seen_labels(...)
+
+
+def read_colour_source(ctx, source_ply, every: int = 3):
+    """The ``ColourSource`` of a surfel PLY, or None when the file is missing."""
+    from pathlib import Path
+    if not Path(source_ply).is_file():
+        return None
+    from ...surfels import SurfelCloud
+    src = SurfelCloud.load_ply(source_ply)
+    return ColourSource(np.asarray(src.means.numpy(), np.float64), np.asarray(src.sh.numpy()),
+                        seen_labels(ctx, src, ctx.train[::every]))      # one render pass for every label set
+
+
+def nearest_colours(params: dict, source, labels, mode: str, k: int = 8) -> dict:
+    """Colours from an earlier stage's layer (a ``ColourSource``), from its surfels that the training images
+    coloured as one of ``labels`` (``seen_as``):
 
     - ``'nearest'``: each surfel takes the SH of the nearest such surfel, so surfels no camera saw start from the
       colour of the closest surface of their layer that one did;
@@ -184,20 +207,16 @@ def nearest_colours(params: dict, ctx, source_ply, labels, mode: str, every: int
       garment the inner layer is taken to be skin until SDS says otherwise. The medians keep a few mislabelled
       source surfels from making patches; one tone rather than the nearest skin's keeps the shading of the arms
       and neck (and their mislabelled edges) off the torso (docs/decomposition.md: +2.4 dB hidden PSNR).
-    - ``'grey'`` or a missing file: unchanged."""
-    from pathlib import Path
-    if mode == "grey" or not Path(source_ply).is_file():
+    - ``'grey'`` or no source (None): unchanged."""
+    if mode == "grey" or source is None:
         return params
     import mitsuba as mi
     from scipy.spatial import cKDTree
 
-    from ...surfels import SurfelCloud
-    src = SurfelCloud.load_ply(source_ply)
-    votes = seen_labels(ctx, src, ctx.train[::every])       # one render pass for both label sets
-    ok = seen_as(*votes, labels)
+    ok = seen_as(*source.votes, labels)
     if not ok.any():
         return params
-    means, sh_src = np.asarray(src.means.numpy(), np.float64), np.asarray(src.sh.numpy())
+    means, sh_src = source.means, source.sh
     x = np.asarray(params["means"].numpy(), np.float64)
     sh = np.asarray(params["sh"].numpy()).copy()
     c = min(sh.shape[1], sh_src.shape[1])
@@ -205,7 +224,7 @@ def nearest_colours(params: dict, ctx, source_ply, labels, mode: str, every: int
         _, idx = cKDTree(means[ok]).query(x)
         sh[:, :c] = sh_src[ok][idx, :c]
     else:
-        skin = seen_as(*votes, (SKIN_LABEL,))
+        skin = seen_as(*source.votes, (SKIN_LABEL,))
         sh[:, :c] = continued_colours(x, means[ok], sh_src[ok, :c], sh_src[skin, :c], k)
     out = dict(params)
     out["sh"] = mi.TensorXf(np.ascontiguousarray(sh, np.float32))

@@ -117,12 +117,10 @@ class Stage2(LayerStage):
 
     def recolour_unseen(self, params, layers) -> dict:
         import mitsuba as mi
-
-        from .base import nearest_colours
         unseen = ~self._seen_now(self.cloud(params, layers))
         if not unseen.any():
             return params
-        fresh = nearest_colours(params, self.ctx, self.colour_source, self.colour_labels, self.cfg.init_colour)
+        fresh = self.source_colours(params, self.cfg.init_colour)
         sh = np.asarray(params["sh"].numpy()).copy()
         sh[unseen] = np.asarray(fresh["sh"].numpy())[unseen]
         return {**params, "sh": mi.TensorXf(np.ascontiguousarray(sh, np.float32))}

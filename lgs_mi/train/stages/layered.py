@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .base import INNER, OUTER, Stage, dummy_cloud, nearest_colours, sample_on_mesh
+from .base import INNER, OUTER, Stage, dummy_cloud, nearest_colours, read_colour_source, sample_on_mesh
 
 LABEL_OUTER = 2
 
@@ -68,6 +68,7 @@ class LayerStage(Stage):
         self.partner = partner
         self.surface = surface
         self.colour_source = colour_source
+        self._source, self._source_read = None, False   # its ColourSource (None: no file), read once
         self.layer = INNER if self.layer_name == "inner" else OUTER
         self.dummy = None       # frozen dummy SurfelCloud, or None (ablation)
         if cfg.dummy:
@@ -83,12 +84,20 @@ class LayerStage(Stage):
     def init_params(self, rng):
         n = int(self.cfg.surfels)
         params = sample_on_mesh(*self.surface, n, rng, self.cfg.init_sigma, self.cfg.init_opacity, self.cfg.sh_degree)
-        params = nearest_colours(params, self.ctx, self.colour_source, self.colour_labels, self.cfg.init_colour)
+        params = self.source_colours(params, self.cfg.init_colour)
         if self.cfg.warm_start:
             params = self._with_stage1_surfels(params)
             n = int(params["means"].shape[0])
         self.strategy.reset_stats(n)
         return params, np.full(n, self.layer, np.int64)
+
+    def source_colours(self, params: dict, mode: str) -> dict:
+        """``nearest_colours`` from ``colour_source``, whose training-view votes are rendered once per stage."""
+        if mode == "grey":
+            return params
+        if not self._source_read:
+            self._source, self._source_read = read_colour_source(self.ctx, self.colour_source), True
+        return nearest_colours(params, self._source, self.colour_labels, mode)
 
     def _with_stage1_surfels(self, params: dict) -> dict:
         """``warm_start``: stage 1's surfels of this layer (``colour_source``) first, then the new ones; their SH
