@@ -2,8 +2,9 @@
 dummy-body guidance (``stage2.dummy=false``), without the scale constraint (``stage3.scale_clip=none``), stages 2
 and 3 warm-started from stage 1's surfels of their layer (``warm_start``, not in the paper), and stage 2
 alone (the inner layer with the coarse garment; every decomposition's metrics.json has it as ``stage2_only``).
-Every variant shares the base run's stage 1 and mesh (copied), so the stages that differ are all that differ; all
-use the same seeds. Prints one table and writes it as JSON. Not a test.
+Every variant shares the base run's stage 1 and mesh (copied), and its stage 2 too where only stage 3's settings
+differ (stages are deterministic: the same config and inputs give the same bits), so the stages that differ are
+all that differ; all use the same seeds. Prints one table and writes it as JSON. Not a test.
 
   .venv/bin/python benchmarks/decompose_ablation.py DATASET -o OUT [--preset quick] [--set stageN.K=V ...]
 """
@@ -43,7 +44,8 @@ def main(argv=None) -> int:
     from lgs_mi.report import write_json
     out = Path(a.out)
     base = out / "full"
-    m_full = run_decompose(a.data, base, decompose_config(a.preset, a.set), resume=base.exists())
+    base_cfg = decompose_config(a.preset, a.set)
+    m_full = run_decompose(a.data, base, base_cfg, resume=base.exists())
     rows = []
     for name in a.variants:
         run = out / name
@@ -51,6 +53,8 @@ def main(argv=None) -> int:
         if name != "full" and not run.exists():
             run.mkdir(parents=True)
             shutil.copytree(base / "stage1", run / "stage1")
+            if cfg.stage2 == base_cfg.stage2 and (base / "stage2" / "metrics.json").is_file():
+                shutil.copytree(base / "stage2", run / "stage2")
             info = json.loads((base / "decompose.json").read_text())
             info["config"] = dataclasses.asdict(cfg)
             write_json(run / "decompose.json", info)
