@@ -45,6 +45,15 @@ run)
     }
     command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv \
         | tee "$out/gpu.txt"
+    # Dr.Jit loads libcuda and (for Mitsuba's ray tracing) OptiX's libnvoptix from the driver; point it at them
+    # when they are not on the loader path (e.g. a driver folder mounted under /usr/local/nvidia)
+    for pair in DRJIT_LIBCUDA_PATH:libcuda.so.1 DRJIT_LIBOPTIX_PATH:libnvoptix.so.1; do
+        var=${pair%%:*} lib=${pair#*:}
+        if [ -z "${!var:-}" ] && ! ldconfig -p 2>/dev/null | grep -q "$lib"; then
+            f=$(find /usr/local/nvidia /usr/lib /usr/lib64 -name "$lib" 2>/dev/null | head -1)
+            [ -n "$f" ] && export "$var=$f" && echo "$var=$f" | tee -a "$out/gpu.txt"
+        fi
+    done
     step info "$PY" -m lgs_mi.cli info
     step validate "$PY" -m lgs_mi.cli validate renderer --seeds 1 --json "$out/validate.json"
     step check "$PY" benchmarks/gpu.py check .gpu/llvm.npz --json "$out/check.json"
