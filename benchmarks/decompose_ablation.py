@@ -53,7 +53,10 @@ def main(argv=None) -> int:
         if name != "full" and not run.exists():
             run.mkdir(parents=True)
             shutil.copytree(base / "stage1", run / "stage1")
-            if cfg.stage2 == base_cfg.stage2 and (base / "stage2" / "metrics.json").is_file():
+            # everything but stage 3 as the base (stage 2 reads stage 1's mesh too): the base's finished stage 2
+            # is this variant's (its seconds then count in the variant's total, not in its stage_seconds)
+            if dataclasses.replace(cfg, stage3=base_cfg.stage3) == base_cfg \
+                    and (base / "stage2" / "metrics.json").is_file():
                 shutil.copytree(base / "stage2", run / "stage2")
             info = json.loads((base / "decompose.json").read_text())
             info["config"] = dataclasses.asdict(cfg)

@@ -34,10 +34,12 @@ ROOT = Path(__file__).resolve().parents[1]
 MITSUBA, DRJIT = "mitsuba==3.9.1", "drjit==1.5.0"      # pyproject.toml's pins
 KEEP_VARIANTS = ("cuda_ad_rgb", "llvm_ad_rgb", "scalar_rgb")
 VARIANT_MODULE = re.compile(r"^(scalar|llvm|cuda)_\w+$")   # mitsuba/<variant>.cpython-*.so
-# Mitsuba loads plugins on first use: these are the ones the renderer, its cross-check, the smoke fit and the
-# volprim anchor loaded (read from /proc/self/maps on llvm), plus the few a dataset render or a mesh scene asks for.
+# Mitsuba loads plugins on first use: the first eight are the ones the renderer, its cross-check, the smoke fit and
+# the volprim anchor loaded (read from /proc/self/maps on llvm); then those the dataset's ground-truth scene names
+# (bitmap / mesh_attribute textures, dataset/mitsuba_gt.py) and a few common scene plugins.
 KEEP_PLUGINS = ("box", "diffuse", "ellipsoids", "hdrfilm", "independent", "merge", "perspective", "uniform",
-                "path", "direct", "constant", "envmap", "point", "gaussian", "ply", "obj", "bitmap", "twosided")
+                "bitmap", "mesh_attribute", "srgb", "path", "direct", "constant", "envmap", "point", "gaussian",
+                "ply", "obj", "twosided")
 CHANNELS = ("rgb", "alpha", "depth", "normal", "distortion", "labels")
 SCENES = {"opaque": 0.98, "translucent": 0.5}          # humanoid opacity
 TOL = {"rgb_psnr_db": 50.0, "p999_abs": 2e-3, "grad_rel_l2": 2e-2, "hits_rel": 1e-2, "fit_psnr_db": 0.5}

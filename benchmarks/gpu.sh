@@ -22,16 +22,25 @@ prepare)
     PY=${PYTHON:-.venv/bin/python}
     "$PY" benchmarks/gpu.py wheels .whl --python "${GPU_PYTHON:-3.12}"
     "$PY" benchmarks/gpu.py reference .gpu/llvm.npz
-    tree=$(git ls-files -z | xargs -0 du -cb 2>/dev/null | tail -1 | cut -f1)
+    # what a copy of the working tree carries: tracked and untracked-but-not-ignored files, plus the two folders
+    tree=$( { git ls-files -z --cached --others --exclude-standard | du -cb --files0-from=- 2>/dev/null || true; } \
+           | tail -1 | cut -f1)
     extra=$(du -cb .whl .gpu | tail -1 | cut -f1)
-    echo "to travel: tracked files $((tree / 1048576)) MiB + .whl/ and .gpu/ $((extra / 1048576)) MiB" \
+    echo "to travel: the working tree $((tree / 1048576)) MiB + .whl/ and .gpu/ $((extra / 1048576)) MiB" \
          "= $(((tree + extra) / 1048576)) MiB"
     ;;
 run)
     PY=${PYTHON:-python3}
     out=${2:-${OUT:-gpu_out}}
     mkdir -p "$out"
+    tag=$("$PY" -c 'import sys; print(f"cp{sys.version_info[0]}{sys.version_info[1]}")')
+    if ! ls .whl/mitsuba-*-"$tag"-*.whl >/dev/null 2>&1; then
+        echo "gpu.sh: .whl/ holds no mitsuba wheel for this Python ($tag): $(ls .whl 2>/dev/null | tr '\n' ' ')" >&2
+        echo "        run 'GPU_PYTHON=${tag:2:1}.${tag:3} bash benchmarks/gpu.sh prepare' on the machine with PyPI" >&2
+        exit 1
+    fi
     site=$(mktemp -d)
+    trap 'rm -rf "$site"' EXIT
     "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$site" .whl/*.whl || exit 1
     ln -s "$PWD/validation" "$site/lgs_mi_validation"
     export PYTHONPATH="$site:$PWD${PYTHONPATH:+:$PYTHONPATH}" LGS_MI_VARIANT=${GPU_VARIANT:-cuda_ad_rgb} \
@@ -49,7 +58,7 @@ run)
     # when they are not on the loader path (e.g. a driver folder mounted under /usr/local/nvidia)
     for pair in DRJIT_LIBCUDA_PATH:libcuda.so.1 DRJIT_LIBOPTIX_PATH:libnvoptix.so.1; do
         var=${pair%%:*} lib=${pair#*:}
-        if [ -z "${!var:-}" ] && ! ldconfig -p 2>/dev/null | grep -q "$lib"; then
+        if [ -z "${!var:-}" ] && [ "$(ldconfig -p 2>/dev/null | grep -c "$lib")" = 0 ]; then
             f=$(find /usr/local/nvidia /usr/lib /usr/lib64 -name "$lib" 2>/dev/null | head -1)
             [ -n "$f" ] && export "$var=$f" && echo "$var=$f" | tee -a "$out/gpu.txt"
         fi

@@ -371,7 +371,7 @@ def test_unseen_inner_colours_take_no_photometric_gradient(decomposed, tiny_data
     import mitsuba as mi
 
     from lgs_mi.pipeline.decompose import decompose_config
-    from lgs_mi.train.stages.base import surfels_seen_as
+    from lgs_mi.train.stages.base import SEEN_EVERY, surfels_seen_as
     from lgs_mi.train.stages.inner import Stage2
     from lgs_mi.render.proxies import CACHE
     from lgs_mi.train.checkpoint import read_checkpoint, write_checkpoint
@@ -382,7 +382,7 @@ def test_unseen_inner_colours_take_no_photometric_gradient(decomposed, tiny_data
         cfg = decompose_config("quick", _overrides() + [f"stage2.unseen_colour={mode}"]).stage2
         st = Stage2(tiny_dataset, cfg, run / "stage1")
         params, layers = st.init_params(np.random.default_rng(0))
-        seen = surfels_seen_as(st.ctx, st.cloud(params, layers), st.ctx.train[::3], st.colour_labels)
+        seen = surfels_seen_as(st.ctx, st.cloud(params, layers), st.ctx.train[::SEEN_EVERY], st.colour_labels)
         g = 0
         for v in st.ctx.train[:6]:
             dr.enable_grad(params["sh"])
@@ -422,7 +422,7 @@ def test_after_the_last_step_unseen_inner_surfels_take_the_prior_colour(decompos
     import mitsuba as mi
 
     from lgs_mi.pipeline.decompose import decompose_config
-    from lgs_mi.train.stages.base import nearest_colours, read_colour_source, surfels_seen_as
+    from lgs_mi.train.stages.base import SEEN_EVERY, nearest_colours, read_colour_source, surfels_seen_as
     from lgs_mi.train.stages.inner import Stage2
     run, _ = decomposed
     cfg = decompose_config("quick", _overrides()).stage2
@@ -430,7 +430,8 @@ def test_after_the_last_step_unseen_inner_surfels_take_the_prior_colour(decompos
     params, layers = st.init_params(np.random.default_rng(0))
     learnt = np.random.default_rng(1).normal(size=params["sh"].shape).astype(np.float32)   # "trained" colours
     params["sh"] = mi.TensorXf(learnt)
-    seen = surfels_seen_as(st.ctx, st._probe(st.cloud(params, layers)), st.ctx.train[::3], st.colour_labels)
+    seen = surfels_seen_as(st.ctx, st._probe(st.cloud(params, layers)), st.ctx.train[::SEEN_EVERY],
+                           st.colour_labels)
     assert 0 < (~seen).sum() < len(seen)
     rule = np.asarray(nearest_colours(params, read_colour_source(st.ctx, st.colour_source), st.colour_labels,
                                       "skin")["sh"].numpy())

@@ -48,7 +48,10 @@ def test_compare_passes_equal_and_fails_on_each_kind_of_difference():
     ref = _results(np.random.default_rng(0))
     rows, ok = gpu.compare(ref, {k: v.copy() for k, v in ref.items()})
     assert ok and all(r["ok"] for r in rows)
+    big_spot = np.zeros((32, 32, 3), np.float32)
+    big_spot[0, 0] = 0.9                       # 3 of 3,072 values far off: only the rgb PSNR rule sees it
     for key, change in [("opaque/view0/rgb", lambda a: a + np.where(np.arange(32)[:, None, None] < 2, 0.01, 0)),
+                        ("translucent/view0/rgb", lambda a: a + big_spot),
                         ("translucent/view0/depth", lambda a: a + 0.003),
                         ("opaque/grad/means", lambda a: a * 1.05),
                         ("translucent/hits_per_ray", lambda a: a * 1.02),

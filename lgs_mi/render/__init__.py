@@ -153,7 +153,7 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None, pixels=
     pixels: optional mask of the pixels to trace (``mi.Bool`` of H·W, row-major, or a boolean (H, W) array);
         the others cast no ray and read as a miss (background colour, zero alpha, depth, normal, distortion and
         labels). Every traced pixel gets the same bits as in a full render, so a loss that only reads those
-        pixels has the same value and gradients.
+        pixels has the same value and gradients. ``stats`` still divide by every pixel of the camera.
 
     Gradients flow to every parameter tensor that has gradients enabled. After ``dr.backward(loss)``,
     ``out.surfel_stats()`` gives the per-surfel screen-space gradient, max weight and visibility.

@@ -184,7 +184,10 @@ class ColourSource:
     votes: tuple            # seen_labels(...)
 
 
-def read_colour_source(ctx, source_ply, every: int = 3):
+SEEN_EVERY = 3          # the seen / colour votes read one of every third training view
+
+
+def read_colour_source(ctx, source_ply, every: int = SEEN_EVERY):
     """The ``ColourSource`` of a surfel PLY, or None when the file is missing."""
     from pathlib import Path
     if not Path(source_ply).is_file():

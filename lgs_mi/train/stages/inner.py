@@ -103,8 +103,8 @@ class Stage2(LayerStage):
 
     def _seen_now(self, mine) -> np.ndarray:
         """Which surfels of ``mine`` the training views (every third) see as inner where they are now."""
-        from .base import surfels_seen_as
-        return surfels_seen_as(self.ctx, self._probe(mine), self.ctx.train[::3], self.colour_labels)
+        from .base import SEEN_EVERY, surfels_seen_as
+        return surfels_seen_as(self.ctx, self._probe(mine), self.ctx.train[::SEEN_EVERY], self.colour_labels)
 
     def recolours_at_end(self) -> bool:
         """``unseen_colour='prior'`` with no SDS prior: after the last step the surfels that no training view sees
