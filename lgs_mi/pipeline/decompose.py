@@ -94,11 +94,10 @@ def prepare(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False) -> No
     from ..guidance.hook import check_prior
     for name, stage in (("stage1", cfg.stage1), ("stage2", cfg.stage2), ("stage3", cfg.stage3)):
         g = stage.guidance                 # and every stage's prior weights (stage 2's would fail after stage 1)
-        if g.prior != "none":
-            try:
-                check_prior(g)
-            except FileNotFoundError as e:
-                raise ValueError(f"{name}.guidance.prior={g.prior}: {e}") from None
+        try:
+            check_prior(g)                 # nothing to check for prior=none
+        except FileNotFoundError as e:
+            raise ValueError(f"{name}.guidance.prior={g.prior}: {e}") from None
     meta_p = data / "dataset.json"
     dataset_id = json.loads(meta_p.read_text()).get("hash") if meta_p.is_file() else None
     saved = {"dataset": dataset_id, "data": str(data.resolve()), "preset": cfg.preset,

@@ -64,7 +64,7 @@ class Stage2(LayerStage):
         from ...losses import depth_distortion, hidden_coverage
         c = self.cfg
         # both terms read the garment pixels alone: only those are traced (the same bits there, the same gradients)
-        od = self.ctx.render([mine, self.dummy], view.camera, bg, num_labels=3, pixels=M.garment.array > 0.5)
+        od = self.ctx.render([mine, self.dummy], view.camera, bg, num_labels=3, pixels=M.garment_pixels)
         terms = {"dummy_distortion": (c.dummy_distortion * M.garment_fraction)
                  * depth_distortion(od.distortion, M.garment)}
         if c.hidden_coverage:

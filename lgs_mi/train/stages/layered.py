@@ -21,6 +21,7 @@ scaled with the resolution; stage 3 does not dilate); background = label 0. The 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -37,6 +38,7 @@ class ViewMasks:
     body_fraction: float
     garment_fraction: float
     background_fraction: float
+    garment_pixels: object  # mi.Bool (H·W): the garment mask as render's ``pixels``
 
 
 def view_masks(labels: np.ndarray, dilation_px_at_1024: float = 0.0) -> ViewMasks:
@@ -50,7 +52,7 @@ def view_masks(labels: np.ndarray, dilation_px_at_1024: float = 0.0) -> ViewMask
     body = subject & ~grown
     f = lambda m: mi.TensorXf(np.ascontiguousarray(m[..., None], np.float32))
     return ViewMasks(f(body), f(garment), f(~subject), float(body.mean()), float(garment.mean()),
-                     float((~subject).mean()))
+                     float((~subject).mean()), mi.Bool(np.ascontiguousarray(garment.ravel())))
 
 
 class LayerStage(Stage):
@@ -68,7 +70,6 @@ class LayerStage(Stage):
         self.partner = partner
         self.surface = surface
         self.colour_source = colour_source
-        self._source, self._source_read = None, False   # its ColourSource (None: no file), read once
         self.layer = INNER if self.layer_name == "inner" else OUTER
         self.dummy = None       # frozen dummy SurfelCloud, or None (ablation)
         if cfg.dummy:
@@ -95,9 +96,12 @@ class LayerStage(Stage):
         """``nearest_colours`` from ``colour_source``, whose training-view votes are rendered once per stage."""
         if mode == "grey":
             return params
-        if not self._source_read:
-            self._source, self._source_read = read_colour_source(self.ctx, self.colour_source), True
-        return nearest_colours(params, self._source, self.colour_labels, mode)
+        return nearest_colours(params, self._colour_votes, self.colour_labels, mode)
+
+    @cached_property
+    def _colour_votes(self):
+        """``colour_source``'s ColourSource (None: no file), read at the first use."""
+        return read_colour_source(self.ctx, self.colour_source)
 
     def _with_stage1_surfels(self, params: dict) -> dict:
         """``warm_start``: stage 1's surfels of this layer (``colour_source``) first, then the new ones; their SH
