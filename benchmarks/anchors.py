@@ -51,7 +51,7 @@ def bare_cast_ms(cloud, cameras, K: int, lowpass_extent: float, reps: int = 2) -
     times = []
     with dr.suspend_grad():
         for cam in cameras:
-            S = surfel_frame(cloud, cam, lowpass_extent, opts.support_sigmas, None)
+            S = surfel_frame(cloud, cam, lowpass_extent, opts, None)
             px = ProxyScene(proxy_vertices(S), len(cloud))
             o, d, _ = cam.rays()
             dr.eval(o, d)

@@ -71,7 +71,7 @@ def run_one(n: int, res: int, reps: int, K: int = 32) -> dict:
             fwd.append(1e3 * (t1 - t0))
             bwd.append(1e3 * (t2 - t1))
     with dr.suspend_grad():
-        S = surfel_frame(cloud, cam, 0.002, opts.support_sigmas)
+        S = surfel_frame(cloud, cam, 0.002, opts)
         verts = proxy_vertices(S)
         dr.eval(verts)
         o, d, _ = cam.rays()

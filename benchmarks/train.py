@@ -75,7 +75,7 @@ def main(argv=None) -> int:
         posed = stage.ctx.poser.pose_cloud(stage.cloud(tr.params, tr.layers))
         dr.eval(posed.means.array, posed.quats.array)
         t1 = T()
-        S = surfel_frame(posed, v.camera, stage.ctx.lowpass_extent, opts.support_sigmas, None)
+        S = surfel_frame(posed, v.camera, stage.ctx.lowpass_extent, opts, None)
         px, built = CACHE.get(S, opts.proxy_margin, opts.proxy_max_age)
         builds += built
         t2 = T()

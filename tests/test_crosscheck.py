@@ -29,6 +29,7 @@ def test_render_options_defaults_are_the_reference_contract():
                                                            contract.NEAR)
     assert o.lowpass_sigma_px == pytest.approx(contract.LOWPASS_SIGMA_PX, abs=0)
     assert o.support_sigmas == pytest.approx(contract.SUPPORT_SIGMAS, abs=0)
+    assert o.support_rule == contract.SUPPORT_RULE
     assert (o.dist_near, o.dist_far) == (contract.DIST_NEAR, contract.DIST_FAR)
     assert o.lowpass and o.proxy_margin == 0
 

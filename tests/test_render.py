@@ -108,7 +108,8 @@ def test_random_background_is_reported_and_seeded():
 
 
 @pytest.mark.parametrize("kw", [dict(K=0), dict(alpha_min=0.995), dict(T_min=0), dict(background="white"),
-                                dict(background=(1, 1)), dict(near=-1), dict(max_steps=2)])
+                                dict(background=(1, 1)), dict(near=-1), dict(max_steps=2),
+                                dict(support_rule="exact")])
 def test_bad_options(kw):
     with pytest.raises(ValueError, match="RenderOptions"):
         render(_cloud(), CAM, RenderOptions(**kw))
@@ -277,3 +278,20 @@ def test_a_pixel_mask_traces_those_pixels_to_the_same_bits_and_misses_the_rest()
     assert all(np.abs(g).max() > 0 for g in grads[1].values())
     with pytest.raises(ValueError, match="pixels"):
         render(cloud, CAM, opts, pixels=M[:10])
+
+
+def test_opacity_sized_proxies_cast_less_and_render_the_same_bits():
+    """``support_rule="opacity"`` sizes a surfel's proxy by where o·exp(−ρ/2) falls below α_min; on surfels much
+    larger than a pixel (the low-pass blob inside the proxy either way) it must change no image, only the casts."""
+    rng = np.random.default_rng(5)
+    n = 80
+    axis = rng.normal(size=(n, 3)) * [0.3, 0.05, 0.3]
+    quats = np.tile([np.cos(np.pi / 4), -np.sin(np.pi / 4), 0, 0], (n, 1)) + rng.normal(0, 0.1, (n, 4))
+    opac = np.concatenate([rng.uniform(0.02, 0.95, n - 2), [0.003, 0.999]])   # one below α_min, one near 1
+    cloud = SurfelCloud.from_numpy(axis, quats, np.log(rng.uniform(0.08, 0.15, (n, 2))),
+                                   np.log(opac / (1 - opac)), rgb=rng.random((n, 3)))
+    outs = [render(cloud, CAM, RenderOptions(support_rule=r, background=(0.3, 0.3, 0.3))) for r in ("fixed", "opacity")]
+    for k in ("rgb", "alpha", "depth", "distortion", "labels"):
+        np.testing.assert_array_equal(outs[0].numpy(k), outs[1].numpy(k), err_msg=k)
+    assert outs[1].stats["casts_per_ray"] < 0.9 * outs[0].stats["casts_per_ray"]
+    assert outs[0].stats["hits_per_ray"] == outs[1].stats["hits_per_ray"] > 2

@@ -8,7 +8,8 @@ or a pixel convention with the renderer it checks, or a wrong value would change
 - T_MIN = 1e-4 (stop once T·(1 − α) < 1e-4), ALPHA_MAX = 0.99, ALPHA_MIN = 1/255, NEAR = 0.2 (``near_n``);
 - the object-space low-pass ρ2D = FILTER_INV_SQUARE·‖c − pixel‖² with FILTER_INV_SQUARE = 2 (σ = 1/√2 px);
 - the distortion's NDC-like depth m = f/(f − n)·(1 − n/z) with n = 0.2, f = 100;
-- the support of a surfel in σ units, SUPPORT_SIGMAS = sqrt(2 ln 255) (beyond it o·G < 1/255 for o ≤ 1);
+- the support of a surfel in σ units: k(o) = sqrt(2 ln(o / ALPHA_MIN)) (beyond it o·G < ALPHA_MIN), at most
+  SUPPORT_SIGMAS = sqrt(2 ln 255), 0 for o ≤ ALPHA_MIN (SUPPORT_RULE "opacity"; "fixed": SUPPORT_SIGMAS always);
 - the low-pass floor ℓ of the support: σ_lp pixels at the distance from the eye to the centre of the cloud's
   bounding box, with the mean of the two focal lengths, and at least NEAR.
 
@@ -30,6 +31,7 @@ NEAR = 0.2
 FILTER_INV_SQUARE = 2.0
 LOWPASS_SIGMA_PX = 1.0 / math.sqrt(FILTER_INV_SQUARE)
 SUPPORT_SIGMAS = math.sqrt(2.0 * math.log(255.0))
+SUPPORT_RULE = "opacity"
 DIST_NEAR = 0.2
 DIST_FAR = 100.0
 

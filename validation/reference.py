@@ -8,7 +8,7 @@ h_y = y·H₃ − H₂ (rows of H), whose intersection h_x × h_y gives (u, v) i
 
 The reference carries its own contract (``contract.py``: the 2DGS constants, ℓ from the raw intrinsics, cameras
 as raw K / R / t) and imports nothing from ``lgs_mi``. Rules: ρ = min(u² + v², 2‖c − pixel‖²) with c the projected centre,
-α = min(α_max, o·exp(−ρ/2)); a surfel is in a pixel's list when |u·s_u| ≤ E_u, |v·s_v| ≤ E_v (E = 3.33·max(s, ℓ))
+α = min(α_max, o·exp(−ρ/2)); a surfel is in a pixel's list when |u·s_u| ≤ E_u, |v·s_v| ≤ E_v (E = k(o)·max(s, ℓ), k(o) = min(3.33, sqrt(2 ln(o/α_min))))
 and z ≥ near and α ≥ α_min; the list is sorted by z and cut to its first K entries; the
 walk stops, excluding the entry, once T·(1 − α) < T_min. Outputs are composited with a sequential loop, as a
 rasteriser does (no prefix sums), so the two implementations share no code path.
@@ -61,7 +61,8 @@ def sh_to_rgb(sh: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
 def render_reference(params: dict, layers, camera: RefCamera, *, K: int = 32, background=(0.0, 0.0, 0.0),
                      near: float = contract.NEAR, alpha_max: float = contract.ALPHA_MAX, alpha_min: float = contract.ALPHA_MIN,
                      T_min: float = contract.T_MIN, lowpass: bool = True, lowpass_extent: float | None = None,
-                     support_sigmas: float = contract.SUPPORT_SIGMAS, dist_near: float = contract.DIST_NEAR,
+                     support_sigmas: float = contract.SUPPORT_SIGMAS, support_rule: str = contract.SUPPORT_RULE,
+                     dist_near: float = contract.DIST_NEAR,
                      dist_far: float = contract.DIST_FAR, num_labels: int | None = None, return_active: bool = False) -> dict:
     """Render with torch. ``params``: tensors means (N,3), quats (N,4), log_scales (N,2), opacity_logits (N,),
     sh (N,C,3) (any dtype/requires_grad), optionally probe (N,2): a displacement of each centre by that many
@@ -121,7 +122,14 @@ def render_reference(params: dict, layers, camera: RefCamera, *, K: int = 32, ba
         rho = torch.minimum(rho, rho2d)
     raw_alpha = opac[None] * torch.exp(-0.5 * rho)
     alpha = torch.clamp(raw_alpha, max=alpha_max)
-    ext = support_sigmas * torch.clamp(s.detach(), min=lowpass_extent)
+    if support_rule == "fixed":
+        ext = support_sigmas * torch.clamp(s.detach(), min=lowpass_extent)
+    elif support_rule == "opacity":
+        # the largest ρ3D at which o·exp(−ρ/2) still reaches α_min, in σ units, at most support_sigmas
+        k_o = torch.sqrt(torch.clamp(2.0 * torch.log(opac.detach() / alpha_min), min=0.0)).clamp(max=support_sigmas)
+        ext = k_o[:, None] * torch.clamp(s.detach(), min=lowpass_extent)
+    else:
+        raise ValueError(f"render_reference: support_rule {support_rule!r}: 'opacity' or 'fixed'")
     listed = ok & ((u * s[None, :, 0]).detach().abs() <= ext[None, :, 0]) \
         & ((v * s[None, :, 1]).detach().abs() <= ext[None, :, 1]) & (z.detach() >= near)
 

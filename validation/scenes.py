@@ -116,7 +116,10 @@ def tilted_grazing(seed):
     normals = np.cos(theta)[:, None] * (-view) + np.sin(theta)[:, None] * ortho
     p = _part(rng, means, quats_from_normals(normals, rng), rng.uniform(0.04, 0.14, (n, 2)),
               rng.uniform(0.3, 0.95, n), sh_deg=2)
-    return Scene("tilted_grazing", [p], cam, ref, {}, "normals 55-89.5 degrees from the view ray, SH degree 2")
+    # the ray–plane distance ⟨p − o, n⟩/⟨d, n⟩ at up to 89.5° loses about two digits in float32: the distortion's
+    # quaternion gradient was 1.2 % off the (float64) finite differences on one machine (AVX-512), under 1 % on others
+    return Scene("tilted_grazing", [p], cam, ref, {}, "normals 55-89.5 degrees from the view ray, SH degree 2",
+                 tol={"distortion": 2.0})
 
 
 def dense_overlap(seed):

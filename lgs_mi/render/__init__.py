@@ -11,10 +11,12 @@ offsets from the centre, metres), and ρ2D = 2‖π(p) − pixel‖², the squar
 pixel and the projected centre, i.e. a screen-space Gaussian of σ = 1/√2 px (2DGS FilterInvSquare = 2). So a
 sub-pixel or steeply tilted surfel still answers with at least a σ = 0.7 px blob around its centre, and its
 position gets gradients through ρ2D. The ray must find the surfel: the proxy half-extents are
-E = 3.33·max(s, ℓ) (3.33 = sqrt(2 ln 255): beyond it α < 1/255 in the ρ3D branch for o ≤ 1), with the
-world-space floor ℓ = ``lowpass_extent`` (default: σ_lp pixels at the distance from the camera to the cloud's
-centre), so a face-on sub-pixel surfel's whole blob is inside its proxy. A hit counts only inside the proxy
-rectangle |ξ| ≤ E_u, |η| ≤ E_v; the torch reference applies the same rule. What stays out of reach: a surfel seen
+E = k(o)·max(s, ℓ) with k(o) = sqrt(2 ln(o/α_min)), at most ``support_sigmas`` = sqrt(2 ln 255) = 3.33 (beyond
+k(o) σ, o·exp(−ρ/2) < α_min: the hit could not contribute), and 0 for o ≤ α_min; ``support_rule="fixed"`` keeps
+3.33 for every opacity (more casts, same image). ℓ = ``lowpass_extent`` is a world-space floor (default: σ_lp
+pixels at the distance from the camera to the cloud's centre), so a face-on sub-pixel surfel's whole blob is
+inside its proxy. A hit counts only inside the proxy rectangle |ξ| ≤ E_u, |η| ≤ E_v; the torch reference applies
+the same rule. What stays out of reach: a surfel seen
 exactly edge-on has no area and is not hit at all (a rasteriser would still show its 0.7 px blob), and at
 grazing angles the blob is cut to the pixels whose ray meets the plane inside the proxy.
 
@@ -194,7 +196,7 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None, pixels=
     dr.enable_grad(probe)
     with TIMER.phase("proxies"):
         floor = _lowpass_floor(cloud, camera, opts)
-        S = surfel_frame(cloud, camera, floor, opts.support_sigmas, probe)
+        S = surfel_frame(cloud, camera, floor, opts, probe)
         proxy, built = CACHE.get(S, opts.proxy_margin, opts.proxy_max_age, key=opts.lowpass_extent)
 
     with TIMER.phase("trace"):

@@ -18,9 +18,13 @@ class RenderOptions:
     alpha_max / alpha_min / T_min: α clamp (0.99), skip below 1/255, stop when T·(1−α) < 1e-4 (2DGS).
     lowpass: apply the screen-space low-pass (see ``lgs_mi.render`` docstring).
     lowpass_sigma_px: σ of the screen-space low-pass Gaussian in pixels (2DGS: 1/√2, FilterInvSquare = 2).
-    lowpass_extent: world-space floor ℓ (metres) of the proxy half-extents, ``3.33·max(s, ℓ)``; ``None`` takes
+    lowpass_extent: world-space floor ℓ (metres) of the proxy half-extents, ``k·max(s, ℓ)``; ``None`` takes
         ``lowpass_sigma_px`` pixels at the distance from the camera to the cloud's bounding-box centre.
-    support_sigmas: proxy half-extent in units of σ: sqrt(2 ln 255) ≈ 3.33 (beyond it α < 1/255 for o ≤ 1).
+    support_sigmas: the largest proxy half-extent in units of σ: sqrt(2 ln 255) ≈ 3.33 (beyond it α < 1/255 for
+        o ≤ 1).
+    support_rule: ``"opacity"``: k = min(support_sigmas, sqrt(2 ln(o/alpha_min))), the σ at which a surfel of
+        opacity o falls below alpha_min (0 when o ≤ alpha_min), so faint surfels get small proxies and cost fewer
+        casts; ``"fixed"``: k = support_sigmas for every surfel.
     advance_eps: distance (metres) a ray is moved past each hit; two hits closer than this along a ray count
         as one (float32 resolves ~2.5e-7 m at 3 m).
     dist_near / dist_far: the NDC-like depth mapping of the 2DGS distortion, m = f/(f−n)·(1 − n/z).
@@ -45,6 +49,7 @@ class RenderOptions:
     lowpass_sigma_px: float = 1.0 / math.sqrt(2.0)
     lowpass_extent: Optional[float] = None
     support_sigmas: float = math.sqrt(2.0 * math.log(255.0))
+    support_rule: str = "opacity"
     advance_eps: float = 1e-6
     dist_near: float = 0.2
     dist_far: float = 100.0
@@ -77,6 +82,8 @@ class RenderOptions:
             raise ValueError("RenderOptions.lowpass_sigma_px: must be > 0")
         if self.lowpass_extent is not None and not (self.lowpass_extent >= 0 and math.isfinite(self.lowpass_extent)):
             raise ValueError("RenderOptions.lowpass_extent: must be None or a finite value >= 0")
+        if self.support_rule not in ("opacity", "fixed"):
+            raise ValueError(f"RenderOptions.support_rule: 'opacity' or 'fixed', got {self.support_rule!r}")
         if self.support_sigmas <= 0:
             raise ValueError("RenderOptions.support_sigmas: must be > 0")
         if self.advance_eps <= 0:

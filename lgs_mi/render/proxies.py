@@ -1,7 +1,7 @@
 """Proxy geometry for ray traversal: one Mitsuba mesh with a quad (faces 2k, 2k+1) per surfel k.
 
 The quad of surfel k lies in its plane, centred at p, with half-extents E_u, E_v along t_u, t_v
-(E = support_sigmas · max(s, ℓ), see ``lgs_mi.render``). A hit on the quad lies exactly on the surfel plane, so
+(E = k(o)·max(s, ℓ), see ``lgs_mi.render``). A hit on the quad lies exactly on the surfel plane, so
 the BVH returns hits in exact depth order along each ray. The proxies carry no derivatives: the compositor
 recomputes every intersection from the parameters.
 

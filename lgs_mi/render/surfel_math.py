@@ -71,8 +71,7 @@ def eval_sh(sh_flat: mi.Float, coeffs: int, dirs: mi.Vector3f, count: int) -> mi
     return dr.maximum(res + 0.5, 0.0)
 
 
-def surfel_frame(cloud, camera, extent_floor: float, support_sigmas: float, probe: mi.Vector2f | None = None
-                 ) -> SurfelFrame:
+def surfel_frame(cloud, camera, extent_floor: float, opts, probe: mi.Vector2f | None = None) -> SurfelFrame:
     """Activate the cloud's parameters for ``camera``.
 
     ``probe`` (N×2, zero-valued, grad-enabled) displaces each centre by one pixel per unit in the image plane
@@ -101,7 +100,11 @@ def surfel_frame(cloud, camera, extent_floor: float, support_sigmas: float, prob
     dirs = dr.normalize(rel)
     color = eval_sh(cloud.sh.array, int(cloud.sh.shape[1]), dirs, n_s)
     sd = dr.detach(s)
-    extent = support_sigmas * dr.maximum(sd, op(extent_floor))
+    k = opts.support_sigmas
+    if opts.support_rule == "opacity":
+        # α = o·exp(−ρ/2) ≥ α_min needs ρ ≤ 2 ln(o/α_min): the support in σ units of a surfel of opacity o
+        k = dr.minimum(k, dr.sqrt(dr.maximum(2.0 * dr.log(dr.detach(opacity) / opts.alpha_min), 0.0)))
+    extent = k * dr.maximum(sd, op(extent_floor))
     return SurfelFrame(p, tu, tv, n, s, opacity, color, c2d, cz, extent, cloud.layers)
 
 
