@@ -9,6 +9,7 @@ with a message naming the fix when it is older.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 
 SUPPORTED_VARIANTS = ("llvm_ad_rgb", "cuda_ad_rgb")
@@ -100,3 +101,19 @@ def variant() -> str:
 
 def is_cuda() -> bool:
     return variant().startswith("cuda")
+
+
+@contextlib.contextmanager
+def one_torch_thread():
+    """Run torch on one intra-op thread, whatever the machine's cores or a batch task's CPUs, so that results do
+    not depend on the thread count: oneDNN's convolutions (the embedded prior) block their float sums by it, and
+    at 1 and at 2 threads the same input gave other last bits (SDS then steered the run elsewhere; 69 against
+    59 ms per batch-1 forward on 2 cores); Anny's float32 body vertices differed in the last bit the same way on an
+    AVX-512 machine (a scan, its dataset and every run on it then depended on it; a body takes about 60 ms)."""
+    import torch
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)

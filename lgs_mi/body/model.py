@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..backend import one_torch_thread
 from .phenotype import PHENOTYPE_LABELS, check_phenotype, phenotype_preset
 from .poses import pose_parameters
 
@@ -140,7 +141,7 @@ class BodyModel:
         import torch
         ph = phenotype_preset(phenotype) if isinstance(phenotype, str) else check_phenotype(dict(phenotype))
         P = torch.tensor(pose_parameters(pose, self.bone_labels), dtype=torch.float32)[None]
-        with torch.no_grad():
+        with torch.no_grad(), one_torch_thread():
             out = self.model(pose_parameters=P, phenotype_kwargs={k: torch.tensor([ph[k]]) for k in PHENOTYPE_LABELS})
             T, _ = self.model.get_bone_transforms(P, out["rest_bone_poses"])
         verts = out["vertices"][0].double().numpy()
@@ -173,7 +174,7 @@ class BaseMeshModel:
         """(posed, rest) base-mesh vertices (19158,3) for a phenotype dict and pose."""
         import torch
         P = torch.tensor(pose_parameters(pose, self.bone_labels), dtype=torch.float32)[None]
-        with torch.no_grad():
+        with torch.no_grad(), one_torch_thread():
             out = self.model(pose_parameters=P, phenotype_kwargs={k: torch.tensor([phenotype[k]])
                                                                  for k in PHENOTYPE_LABELS})
         return (out["vertices"][0].double().numpy()[self.inverse], out["rest_vertices"][0].double().numpy()[self.inverse])

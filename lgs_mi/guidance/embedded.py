@@ -22,6 +22,7 @@ import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from ..backend import one_torch_thread
 from ..schema import check, merge, ranged
 from .sds import Prior
 
@@ -174,21 +175,6 @@ def load_prior_net(path=None):
     net.load_state_dict({k: v.float() for k, v in tensors.items()})
     net.eval().requires_grad_(False)
     return net, cfg, record
-
-
-class one_torch_thread:
-    """The prior's forward passes at one torch intra-op thread, whatever the machine's cores or a batch task's CPUs:
-    oneDNN's convolutions block their float sums by the thread count, so at 1 and at 2 threads the same input gave
-    other last bits, and SDS then steered the run elsewhere. Cost on 2 cores: 69 against 59 ms per batch-1 forward."""
-
-    def __enter__(self):
-        import torch
-        self.n = torch.get_num_threads()
-        torch.set_num_threads(1)
-
-    def __exit__(self, *exc):
-        import torch
-        torch.set_num_threads(self.n)
 
 
 class EmbeddedPrior(Prior):
