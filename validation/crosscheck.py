@@ -22,13 +22,13 @@ background, max_steps, proxy margin) are given to both sides. Each check's margi
 """
 from __future__ import annotations
 
-import contextlib
 import json
 import time
 
 import numpy as np
 import torch
 
+from lgs_mi.backend import one_torch_thread
 from lgs_mi.render.options import RenderOptions
 
 from .reference import render_reference
@@ -68,17 +68,6 @@ def _tol(check: str, output: str | None = None, scale: dict | None = None) -> fl
     return t[output] * (1.0 if check == "reference_vs_fd" else (scale or {}).get(output, 1.0))
 
 
-@contextlib.contextmanager
-def _one_torch_thread():
-    """The reference's tensors are small: one thread is 2-3x faster than two, and far faster beside other jobs."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
-
-
 def _clouds(parts, grad: bool):
     import drjit as dr
 
@@ -93,7 +82,8 @@ def _clouds(parts, grad: bool):
 
 
 def run_scene(scene, fd_coords: int = 6, fd_h: float = 1e-6, seed: int = 0) -> dict:
-    with _one_torch_thread():
+    # the reference's tensors are small: one torch thread is 2-3x faster than two, and far faster beside other jobs
+    with one_torch_thread():
         return _run_scene(scene, fd_coords, fd_h, seed)
 
 
