@@ -295,3 +295,22 @@ def test_opacity_sized_proxies_cast_less_and_render_the_same_bits():
         np.testing.assert_array_equal(outs[0].numpy(k), outs[1].numpy(k), err_msg=k)
     assert outs[1].stats["casts_per_ray"] < 0.9 * outs[0].stats["casts_per_ray"]
     assert outs[0].stats["hits_per_ray"] == outs[1].stats["hits_per_ray"] > 2
+
+
+def test_margin_proxies_keep_their_slack_for_faint_surfels():
+    """With opacity-sized proxies a surfel below α_min has a zero quad; the margin's slack is the opaque support's,
+    so a small move of such a surfel (or a faint one whose opacity rises) reuses the proxies instead of
+    rebuilding at every step."""
+    base = _cloud(n=60, seed=9)
+    logits = base.opacity_logits.numpy().copy()
+    logits[:10] = np.log(0.002 / 0.998)      # below 1/255: a zero quad
+    logits[10:20] = np.log(0.02 / 0.98)      # faint: k(o) ≈ 1.6 σ
+    mk = lambda dx, dl: SurfelCloud.from_numpy(base.means.numpy() + dx, base.quats.numpy(), base.log_scales.numpy(),
+                                               logits + dl, rgb=None, sh=base.sh.numpy(), layer=0)
+    m = RenderOptions(proxy_margin=0.1, proxy_max_age=5)
+    CACHE.clear()
+    assert render(mk(0.0, 0.0), CAM, m).stats["proxy_built"]
+    rise = np.zeros(60)
+    rise[10:20] = 0.1                        # the faint ones brighten: k(o) grows by about 3 %
+    out = render(mk(2e-4, rise), CAM, m)
+    assert out.stats["proxy_reused"] and not out.stats["proxy_built"]

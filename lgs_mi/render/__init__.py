@@ -13,10 +13,11 @@ sub-pixel or steeply tilted surfel still answers with at least a σ = 0.7 px blo
 position gets gradients through ρ2D. The ray must find the surfel: the proxy half-extents are
 E = k(o)·max(s, ℓ) with k(o) = sqrt(2 ln(o/α_min)), at most ``support_sigmas`` = sqrt(2 ln 255) = 3.33 (beyond
 k(o) σ, o·exp(−ρ/2) < α_min: the hit could not contribute), and 0 for o ≤ α_min; ``support_rule="fixed"`` keeps
-3.33 for every opacity (more casts, same image). ℓ = ``lowpass_extent`` is a world-space floor (default: σ_lp
-pixels at the distance from the camera to the cloud's centre), so a face-on sub-pixel surfel's whole blob is
-inside its proxy. A hit counts only inside the proxy rectangle |ξ| ≤ E_u, |η| ≤ E_v; the torch reference applies
-the same rule. What stays out of reach: a surfel seen
+3.33 for every opacity (more casts; the image differs only where a low-pass blob reaches past the k(o) quad: the
+rims of steeply tilted surfels and of sub-pixel ones behind the cloud's centre, see ``docs/speed.md``).
+ℓ = ``lowpass_extent`` is a world-space floor (default: σ_lp pixels at the distance from the camera to the cloud's
+centre), so a face-on sub-pixel surfel's whole blob is inside its proxy. A hit counts only inside the proxy
+rectangle |ξ| ≤ E_u, |η| ≤ E_v; the torch reference applies the same rule. What stays out of reach: a surfel seen
 exactly edge-on has no area and is not hit at all (a rasteriser would still show its 0.7 px blob), and at
 grazing angles the blob is cut to the pixels whose ray meets the plane inside the proxy.
 
@@ -167,7 +168,7 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None, pixels=
     from ..surfels import SurfelCloud
     from .composite import composite
     from .proxies import CACHE
-    from .surfel_math import surfel_frame
+    from .surfel_math import proxy_extent, surfel_frame
     from .tracer import record, resort
 
     opts = options or RenderOptions()
@@ -197,7 +198,9 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None, pixels=
     with TIMER.phase("proxies"):
         floor = _lowpass_floor(cloud, camera, opts)
         S = surfel_frame(cloud, camera, floor, opts, probe)
-        proxy, built = CACHE.get(S, opts.proxy_margin, opts.proxy_max_age, key=opts.lowpass_extent)
+        slack = proxy_extent(dr.detach(S.s), dr.opaque(mi.Float, floor), opts) if opts.proxy_margin > 0 else None
+        proxy, built = CACHE.get(S, opts.proxy_margin, opts.proxy_max_age, key=(opts.lowpass_extent, opts.support_rule),
+                                 slack=slack)
 
     with TIMER.phase("trace"):
         o, d, pix = camera.rays()

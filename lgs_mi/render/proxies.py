@@ -11,9 +11,10 @@ whenever the proxy vertices it would build are bit-identical (parameters unchang
 unchanged cloud — evaluation, validation, several cameras per step — pay for one build only.
 
 **Margin reuse** (training; ``RenderOptions.proxy_margin`` m > 0, DESIGN cost model). Proxies are then built with
-half-extents (1 + m)·E and reused while the cloud moves, as long as (i) the surfel count is unchanged, (ii) the
-entry is younger than ``proxy_max_age`` renders and (iii) every corner c of every surfel's *current* quad stays
-inside its stale quad's slab: |⟨c − p₀, t_u0⟩| + 2|⟨c − p₀, n₀⟩| ≤ (1 + m)·E_u0 (same for v). The factor 2 keeps
+half-extents E + m·E₁ (E₁ the support of an opaque surfel, so the slack does not vanish with the opacity) and
+reused while the cloud moves, as long as (i) the surfel count is unchanged, (ii) the entry is younger than
+``proxy_max_age`` renders and (iii) every corner c of every surfel's *current* quad stays inside its stale quad's
+slab: |⟨c − p₀, t_u0⟩| + 2|⟨c − p₀, n₀⟩| ≤ E_u0 + m·E₁u0 (same for v). The factor 2 keeps
 the current support reachable for rays up to 63° from the stale normal; beyond that a surfel near its support edge
 can be missed until the next rebuild (its α there is small). The proxies only nominate candidates: every hit is
 evaluated exactly from the current parameters, and the recorded hits are re-sorted by their exact depth per ray
@@ -30,8 +31,8 @@ import mitsuba as mi
 from .surfel_math import SurfelFrame
 
 
-def proxy_vertices(S: SurfelFrame, scale: float = 1.0) -> mi.Float:
-    """Flat (4N·3) vertex positions of the proxy quads (half-extents ``scale``·E), detached."""
+def proxy_vertices(S: SurfelFrame, extent: mi.Vector2f | None = None) -> mi.Float:
+    """Flat (4N·3) vertex positions of the proxy quads (half-extents ``extent``, default E), detached."""
     n = dr.width(S.p)
     j = dr.arange(mi.UInt32, 4 * n)
     k = j // 4
@@ -39,7 +40,7 @@ def proxy_vertices(S: SurfelFrame, scale: float = 1.0) -> mi.Float:
     su = dr.select((c == 1) | (c == 2), 1.0, -1.0)
     sv = dr.select(c >= 2, 1.0, -1.0)
     g = lambda a: dr.gather(type(a), dr.detach(a), k)
-    p, tu, tv, e = g(S.p), g(S.tu), g(S.tv), g(S.extent) * scale
+    p, tu, tv, e = g(S.p), g(S.tu), g(S.tv), g(S.extent if extent is None else extent)
     v = p + tu * (su * e.x) + tv * (sv * e.y)
     return dr.ravel(v)
 
@@ -56,7 +57,8 @@ def proxy_faces(n: int) -> mi.UInt32:
 class ProxyScene:
     """A Mitsuba scene holding the proxy mesh of one set of surfels."""
 
-    def __init__(self, vertices: mi.Float, n: int, frame: SurfelFrame | None = None, margin: float = 0.0):
+    def __init__(self, vertices: mi.Float, n: int, frame: SurfelFrame | None = None, margin: float = 0.0,
+                 extent: mi.Vector2f | None = None):
         t0 = time.perf_counter()
         mesh = mi.Mesh("surfels", 4 * n, 2 * n, has_vertex_normals=False, has_vertex_texcoords=False)
         params = mi.traverse(mesh)
@@ -69,8 +71,9 @@ class ProxyScene:
         self.margin = margin
         self.key = None
         self.age = 0
-        # the frame the quads were built from (margin entries only): p, t_u, t_v, n, (1 + m)·E
-        self.frame = None if frame is None else (frame.p, frame.tu, frame.tv, frame.n, frame.extent * (1 + margin))
+        # the frame the quads were built from (margin entries only): p, t_u, t_v, n and their half-extents
+        self.frame = None if frame is None else (frame.p, frame.tu, frame.tv, frame.n,
+                                                 frame.extent * (1 + margin) if extent is None else extent)
         dr.sync_thread()
         self.build_ms = 1e3 * (time.perf_counter() - t0)
 
@@ -85,11 +88,14 @@ class ProxyCache:
         self.hits = 0
         self.reuses = 0
 
-    def get(self, S: SurfelFrame, margin: float = 0.0, max_age: int = 0, key=None) -> tuple[ProxyScene, bool]:
+    def get(self, S: SurfelFrame, margin: float = 0.0, max_age: int = 0, key=None, slack: mi.Vector2f | None = None
+            ) -> tuple[ProxyScene, bool]:
         """(proxy scene, built now). Exact match first; with ``margin`` > 0 a moved cloud may reuse the newest
         margin entry with the same ``key`` that still contains it (module docstring). The renderer passes its
         low-pass extent as the key: proxies sized for a coarser camera contain the current ones too, but would
-        cost far more casts per ray (and run rays out of steps)."""
+        cost far more casts per ray (and run rays out of steps). Margin quads have half-extents E + m·``slack``
+        (default slack E): the renderer passes the opacity-free support, so a faint surfel's quad keeps room to
+        move and to grow as its opacity rises."""
         n = dr.width(S.p)
         verts = proxy_vertices(S)
         dr.eval(verts)
@@ -109,7 +115,8 @@ class ProxyCache:
                     self.entries.insert(0, self.entries.pop(i))
                     self.reuses += 1
                     return e, False
-            e = ProxyScene(proxy_vertices(S, 1 + margin), n, S.detached(), margin)
+            ext = S.extent + margin * (S.extent if slack is None else slack)
+            e = ProxyScene(proxy_vertices(S, ext), n, S.detached(), margin, ext)
             e.key = key
             self.builds += 1
             # margin entries share the LRU with exact ones: a stage that renders several poses (SDS renders the

@@ -99,13 +99,18 @@ def surfel_frame(cloud, camera, extent_floor: float, opts, probe: mi.Vector2f | 
     opacity = dr.rcp(1 + dr.exp(-cloud.opacity_logits.array))
     dirs = dr.normalize(rel)
     color = eval_sh(cloud.sh.array, int(cloud.sh.shape[1]), dirs, n_s)
-    sd = dr.detach(s)
-    k = opts.support_sigmas
-    if opts.support_rule == "opacity":
-        # α = o·exp(−ρ/2) ≥ α_min needs ρ ≤ 2 ln(o/α_min): the support in σ units of a surfel of opacity o
-        k = dr.minimum(k, dr.sqrt(dr.maximum(2.0 * dr.log(dr.detach(opacity) / opts.alpha_min), 0.0)))
-    extent = k * dr.maximum(sd, op(extent_floor))
+    extent = proxy_extent(dr.detach(s), op(extent_floor), opts, dr.detach(opacity))
     return SurfelFrame(p, tu, tv, n, s, opacity, color, c2d, cz, extent, cloud.layers)
+
+
+def proxy_extent(sd: mi.Vector2f, floor, opts, opacity: mi.Float | None = None) -> mi.Vector2f:
+    """Proxy half-extents k·max(s, ℓ) (detached inputs): k = ``support_sigmas``, or with ``opacity`` and
+    ``support_rule="opacity"`` k(o) = min(support_sigmas, sqrt(2 ln(o/α_min))) — α = o·exp(−ρ/2) ≥ α_min needs
+    ρ ≤ 2 ln(o/α_min), so beyond k(o) σ a hit could not contribute (0 for o ≤ α_min)."""
+    k = opts.support_sigmas
+    if opacity is not None and opts.support_rule == "opacity":
+        k = dr.minimum(k, dr.sqrt(dr.maximum(2.0 * dr.log(opacity / opts.alpha_min), 0.0)))
+    return k * dr.maximum(sd, floor)
 
 
 @dataclass
