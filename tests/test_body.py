@@ -80,8 +80,9 @@ def test_openpose_skeleton_image():
 
 
 def test_a_body_has_the_same_bits_at_any_torch_thread_count():
-    """Anny's float32 forward pass summed differently at 1 and 2 torch threads (AVX-512 machine): a scan, its
-    dataset and a batch worker's run (one thread) then differed from the same command run directly."""
+    """Anny's float32 forward pass summed differently at 1 and 2 torch threads on an AVX-512 machine (other machines
+    give the same bits with or without the pin, so there this test cannot tell): a scan, its dataset and a batch
+    worker's run (one thread) then differed from the same command run directly."""
     import torch
     bm = body_model()
     n = torch.get_num_threads()
@@ -90,10 +91,10 @@ def test_a_body_has_the_same_bits_at_any_torch_thread_count():
         for k in (1, 2, 4):
             torch.set_num_threads(k)
             b = bm.instance("female", "a_pose")
+            assert torch.get_num_threads() == k      # the pin gives the caller's thread count back
             got.append((b.vertices, b.bone_transforms))
     finally:
         torch.set_num_threads(n)
     for v, T in got[1:]:
         np.testing.assert_array_equal(v, got[0][0])
         np.testing.assert_array_equal(T, got[0][1])
-    assert torch.get_num_threads() == n
