@@ -41,7 +41,7 @@ def main(argv=None) -> int:
     from lgs_mi import backend
     backend.init()
     from lgs_mi.losses import dssim, l1
-    from lgs_mi.render import RenderOptions
+    from lgs_mi.render import RenderOptions, proxies_for
     from lgs_mi.render.composite import composite
     from lgs_mi.render.proxies import CACHE
     from lgs_mi.render.surfel_math import surfel_frame
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
         dr.eval(posed.means.array, posed.quats.array)
         t1 = T()
         S = surfel_frame(posed, v.camera, stage.ctx.lowpass_extent, opts, None)
-        px, built = CACHE.get(S, opts.proxy_margin, opts.proxy_max_age)
+        px, built = proxies_for(S, stage.ctx.lowpass_extent, opts)
         builds += built
         t2 = T()
         o, d, pix = v.camera.rays()

@@ -147,6 +147,19 @@ def _lowpass_floor(cloud, camera: Camera, opts: RenderOptions) -> float:
     return opts.lowpass_floor(dist, 0.5 * (camera.fx + camera.fy))
 
 
+def proxies_for(S, floor: float, opts: RenderOptions):
+    """(proxy scene, built now) for the surfel frame ``S`` (``surfel_frame`` with low-pass floor ``floor``): exact
+    proxies, or with ``opts.proxy_margin`` > 0 margin proxies whose slack is the opaque support (``proxies``)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from .proxies import CACHE
+    from .surfel_math import proxy_extent
+    slack = proxy_extent(dr.detach(S.s), dr.opaque(mi.Float, floor), opts) if opts.proxy_margin > 0 else None
+    return CACHE.get(S, opts.proxy_margin, opts.proxy_max_age, key=(opts.lowpass_extent, opts.support_rule),
+                     slack=slack)
+
+
 def render(clouds, camera: Camera, options: RenderOptions | None = None, pixels=None) -> RenderOutput:
     """Render one or several surfel clouds (layers) from ``camera``.
 
@@ -167,8 +180,7 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None, pixels=
 
     from ..surfels import SurfelCloud
     from .composite import composite
-    from .proxies import CACHE
-    from .surfel_math import proxy_extent, surfel_frame
+    from .surfel_math import surfel_frame
     from .tracer import record, resort
 
     opts = options or RenderOptions()
@@ -198,9 +210,7 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None, pixels=
     with TIMER.phase("proxies"):
         floor = _lowpass_floor(cloud, camera, opts)
         S = surfel_frame(cloud, camera, floor, opts, probe)
-        slack = proxy_extent(dr.detach(S.s), dr.opaque(mi.Float, floor), opts) if opts.proxy_margin > 0 else None
-        proxy, built = CACHE.get(S, opts.proxy_margin, opts.proxy_max_age, key=(opts.lowpass_extent, opts.support_rule),
-                                 slack=slack)
+        proxy, built = proxies_for(S, floor, opts)
 
     with TIMER.phase("trace"):
         o, d, pix = camera.rays()

@@ -59,6 +59,7 @@ class ProxyScene:
 
     def __init__(self, vertices: mi.Float, n: int, frame: SurfelFrame | None = None, margin: float = 0.0,
                  extent: mi.Vector2f | None = None):
+        """``frame`` and ``extent`` (margin entries only): the surfels and the half-extents the quads were built with."""
         t0 = time.perf_counter()
         mesh = mi.Mesh("surfels", 4 * n, 2 * n, has_vertex_normals=False, has_vertex_texcoords=False)
         params = mi.traverse(mesh)
@@ -72,8 +73,7 @@ class ProxyScene:
         self.key = None
         self.age = 0
         # the frame the quads were built from (margin entries only): p, t_u, t_v, n and their half-extents
-        self.frame = None if frame is None else (frame.p, frame.tu, frame.tv, frame.n,
-                                                 frame.extent * (1 + margin) if extent is None else extent)
+        self.frame = None if frame is None else (frame.p, frame.tu, frame.tv, frame.n, extent)
         dr.sync_thread()
         self.build_ms = 1e3 * (time.perf_counter() - t0)
 
@@ -94,8 +94,8 @@ class ProxyCache:
         margin entry with the same ``key`` that still contains it (module docstring). The renderer passes its
         low-pass extent as the key: proxies sized for a coarser camera contain the current ones too, but would
         cost far more casts per ray (and run rays out of steps). Margin quads have half-extents E + m·``slack``
-        (default slack E): the renderer passes the opacity-free support, so a faint surfel's quad keeps room to
-        move and to grow as its opacity rises."""
+        (required with a margin): the renderer passes the opacity-free support, so a faint surfel's quad keeps room
+        to move and to grow as its opacity rises."""
         n = dr.width(S.p)
         verts = proxy_vertices(S)
         dr.eval(verts)
@@ -115,7 +115,9 @@ class ProxyCache:
                     self.entries.insert(0, self.entries.pop(i))
                     self.reuses += 1
                     return e, False
-            ext = S.extent + margin * (S.extent if slack is None else slack)
+            if slack is None:
+                raise ValueError("ProxyCache.get: a margin request needs its slack (lgs_mi.render.proxies_for)")
+            ext = S.extent + margin * slack
             e = ProxyScene(proxy_vertices(S, ext), n, S.detached(), margin, ext)
             e.key = key
             self.builds += 1
