@@ -255,6 +255,63 @@ def test_stage3_prunes_surfels_far_from_the_garment_mesh(decomposed, tiny_datase
     assert not info                        # within 0.03 m: nothing pruned after 60 % of the run
 
 
+def test_push_under_moves_points_over_the_surface_to_the_depth_under_it_only():
+    from lgs_mi.mesh.garment import SurfaceSamples
+    # the unit square in z = 0, its normal +z (out)
+    S = SurfaceSamples(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float), np.array([[0, 1, 2], [0, 2, 3]]),
+                       samples=40000)
+    assert np.allclose(S.normals, [0, 0, 1])
+    x = np.array([[0.5, 0.5, 0.01],     # over it: moved to 5 mm under
+                  [0.3, 0.6, -0.002],   # under it, but less than 5 mm: moved to 5 mm under
+                  [0.5, 0.5, -0.01],    # deep enough: kept
+                  [0.5, 0.5, 0.05],     # beyond the reach: kept
+                  [1.02, 0.5, 0.0]])    # past the boundary (offset not along the normal): kept
+    y, moved = S.push_under(x, depth=0.005, reach=0.03, foot=0.005)
+    np.testing.assert_array_equal(moved, [True, True, False, False, False])
+    np.testing.assert_allclose(y[:2], [[0.5, 0.5, -0.005], [0.3, 0.6, -0.005]], atol=1e-12)
+    np.testing.assert_array_equal(y[2:], x[2:])
+    np.testing.assert_allclose(S.distance(x[[2, 4]]), [0.01, 0.02], atol=0.004)
+
+
+def test_stage2_keeps_inner_surfels_under_the_garment_mesh(decomposed, tiny_dataset):
+    import mitsuba as mi
+
+    from lgs_mi.mesh.garment import SurfaceSamples
+    from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.train.optim import Adam
+    from lgs_mi.train.stages.inner import UNDER_FOOT, UNDER_REACH, Stage2
+    from lgs_mi.train.stages.layered import load_garment_mesh
+    run, _ = decomposed
+    depth = 0.005
+    S = SurfaceSamples(*load_garment_mesh(run / "stage1", "the test"))
+
+    def over(x):            # which points lie over the garment mesh, less than ``depth`` under it
+        return S.push_under(x, depth - 1e-5, UNDER_REACH, UNDER_FOOT)[1]
+
+    cfg = decompose_config("quick", _overrides()).stage2
+    free = Stage2(tiny_dataset, cfg, run / "stage1").init_params(np.random.default_rng(0))[0]
+    assert over(np.asarray(free["means"].numpy())).sum() > 20      # the body samples: some lie over the garment
+    cfg.under_garment = depth
+    st = Stage2(tiny_dataset, cfg, run / "stage1")
+    params, layers = st.init_params(np.random.default_rng(0))
+    x = np.asarray(params["means"].numpy())
+    assert not over(x).any()
+    x0 = np.asarray(free["means"].numpy())
+    kept = np.all(x == x0, 1)
+    assert kept.sum() > len(x) // 2                               # the others keep their bits
+    # surfels pushed out along the normal after a step come back under it
+    d, i = S.tree.query(x)
+    out = np.nonzero(~kept)[0][:10]
+    x = x.copy()
+    x[out] += 0.01 * S.normals[i[out]]
+    params["means"] = mi.TensorXf(np.ascontiguousarray(x, np.float32))
+    for v in params.values():
+        dr.enable_grad(v)
+    params, _, info = st.after_step(0, params, layers, Adam({}))
+    assert info["under_garment_moved"] >= len(out)
+    assert not over(np.asarray(params["means"].numpy())).any()
+
+
 def test_decompose_interrupted_in_stage2_resumes_to_the_same_layers(decomposed, tiny_dataset, tmp_path,
                                                                     monkeypatch):
     from lgs_mi.pipeline.decompose import decompose_config, run_decompose

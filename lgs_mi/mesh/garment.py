@@ -58,15 +58,56 @@ def vote_garment(vertices, faces, views, garment_label: int = 2, min_faces: int 
     return garment, seen
 
 
+class SurfaceSamples:
+    """Dense area samples of a mesh with their faces' normals: the nearest sample stands for the nearest surface
+    point (as LayerGS measures distance to the garment mesh). ``samples`` fixes the spacing, sqrt(area / samples):
+    about 2 mm for a garment of 1 m² and 200,000 samples."""
+
+    def __init__(self, vertices, faces, samples: int = 200000, seed: int = 0):
+        import trimesh
+        from scipy.spatial import cKDTree
+        if len(faces) == 0:
+            raise ValueError("SurfaceSamples: the mesh has no face")
+        m = trimesh.Trimesh(vertices, faces, process=False)
+        self.points, fid = trimesh.sample.sample_surface(m, samples, seed=seed)
+        self.normals = np.asarray(m.face_normals)[fid]
+        self.tree = cKDTree(self.points)
+
+    def distance(self, x: np.ndarray) -> np.ndarray:
+        return self.tree.query(np.asarray(x, np.float64))[0]
+
+    def push_under(self, x: np.ndarray, depth: float, reach: float, foot: float, passes: int = 8) -> tuple:
+        """Points within ``reach`` of the surface whose offset from the nearest sample is along its normal (the
+        rest, ``foot``, under that: the point lies over the surface, not beyond its boundary) and that are less
+        than ``depth`` under it (signed along the normal, which points out) are moved along the normal to
+        ``depth`` under it. A moved point can lie over another sample then (a curved or folded surface), so the
+        moved ones are tested again, ``passes`` times in all. Returns (moved points, which moved)."""
+        out = np.array(x, np.float64)
+        moved = np.zeros(len(out), bool)
+        todo = np.arange(len(out))
+        for _ in range(passes):
+            # the bounded search is 3x faster: points farther than ``reach`` get d = inf
+            d, i = self.tree.query(out[todo], distance_upper_bound=reach)
+            near = d < reach
+            todo, i = todo[near], i[near]
+            n = self.normals[i]
+            v = out[todo] - self.points[i]
+            s = np.einsum("ij,ij->i", v, n)
+            t = np.linalg.norm(v - s[:, None] * n, axis=1)
+            sel = (t < foot) & (s > -depth)
+            todo, n, s = todo[sel], n[sel], s[sel]
+            if not len(todo):
+                break
+            out[todo] -= (s + depth)[:, None] * n
+            moved[todo] = True
+        return out, moved
+
+
 def surfels_near(points: np.ndarray, vertices, faces, threshold: float = 0.015, samples: int = 500000):
     """Which points lie within ``threshold`` of the mesh (nearest of ``samples`` area samples, as LayerGS)."""
-    import trimesh
-    from scipy.spatial import cKDTree
     if len(faces) == 0:
         return np.zeros(len(points), bool)
-    s, _ = trimesh.sample.sample_surface(trimesh.Trimesh(vertices, faces, process=False), samples, seed=0)
-    d, _ = cKDTree(s).query(points)
-    return d < threshold
+    return SurfaceSamples(vertices, faces, samples).distance(points) < threshold
 
 
 def layer_faces(vertices, faces, cloud, layer: int = 1, views: int = 24, res: int = 256, resolution: int = 256,

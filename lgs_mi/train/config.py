@@ -107,6 +107,8 @@ class Stage2Config(StageConfig):
                                        # sees as inner are left to the init and SDS (Stage2.photometric_cloud)
     body_dilation_px: float = 13.0     # garment dilation cut out of the body mask, in pixels at 1024² (scaled)
     scale_clip: float = 0.02           # per-axis scale ceiling (m) after every step; 0 = none
+    under_garment: float = ranged(0.0, lo=0.0, hi=0.05)  # after every step, inner surfels over the voted garment
+                                       # mesh lie at least this far (m) under it (Stage2.keep_under; 0 = off, the recipe)
 
 
 @dataclass

@@ -22,7 +22,12 @@ Stage 2, recipe §1.9).
   and default presets turn it off (``guidance.prior=none``): with the embedded prior it lowered the hidden region's
   PSNR by 2.3 dB at guidance scale 3 and by 4.3 dB at 12 (docs/decomposition.md); ``--set stage2.guidance.prior=sd``
   with local Stable Diffusion weights is the recipe.
-- After every step: per-axis scale clip at ``scale_clip`` (0.02 m).
+- After every step: per-axis scale clip at ``scale_clip`` (0.02 m); with ``under_garment`` > 0 (not in the recipe),
+  inner surfels over the voted garment mesh (within ``UNDER_REACH`` of it, offset along its normal) that lie less
+  than ``under_garment`` under it are moved along the normal to that depth (``keep_under``; also at the start).
+  Where the garment is skin-tight the inner surfels sampled on the body lie millimetres from the frozen coarse
+  garment, and those poking through it show as body in garment pixels: the segmentation term then pushes them out
+  of sight, and the inner layer loses the legs and hips (docs/decomposition.md, the MakeHuman scene).
 """
 from __future__ import annotations
 
@@ -32,7 +37,10 @@ import numpy as np
 
 from ..context import SubjectContext
 from .base import OUTER, clip_scales
-from .layered import LayerStage
+from .layered import LayerStage, load_garment_mesh
+
+UNDER_REACH = 0.03      # keep_under: surfels within this of the garment mesh ...
+UNDER_FOOT = 0.005      # ... whose offset from the nearest sample is along its normal but for this (m)
 
 
 def detach_rows(x, keep):
@@ -57,8 +65,33 @@ class Stage2(LayerStage):
             raise ValueError(f"{garment}: missing; stage 2 needs the coarse garment of 'lgs-mi mesh {stage1_dir}'")
         self.body_dilation_px = cfg.body_dilation_px
         self._seen = None       # unseen_colour='prior': 1 / 0 per surfel seen / unseen as inner, (N, 1, 1)
+        self._garment = None    # under_garment > 0: SurfaceSamples of the voted garment mesh
+        if cfg.under_garment > 0:
+            from ...mesh.garment import SurfaceSamples
+            self._garment = SurfaceSamples(*load_garment_mesh(stage1_dir, "stage 2's under_garment"))
         super().__init__(ctx, cfg, SurfelCloud.load_ply(garment).with_layer(OUTER), (ctx.can.vertices, ctx.can.faces),
                          Path(stage1_dir) / "mesh" / "inner_surfels.ply")
+
+    def init_params(self, rng):
+        params, layers = super().init_params(rng)
+        return self.keep_under(params)[0], layers
+
+    def keep_under(self, params) -> tuple:
+        """(params, how many surfels moved) with the means over the garment mesh at least ``under_garment`` under it
+        (module docstring); the others' bits unchanged."""
+        if self._garment is None:
+            return params, 0
+        import drjit as dr
+        import mitsuba as mi
+        x = np.asarray(params["means"].numpy())
+        moved, m = self._garment.push_under(x, self.cfg.under_garment, UNDER_REACH, UNDER_FOOT)
+        if not m.any():
+            return params, 0
+        x = x.copy()
+        x[m] = moved[m]
+        means = mi.TensorXf(np.ascontiguousarray(x, np.float32))
+        dr.enable_grad(means)
+        return {**params, "means": means}, int(m.sum())
 
     def dummy_terms(self, it, mine, view, bg, M) -> dict:
         from ...losses import depth_distortion, hidden_coverage
@@ -144,9 +177,10 @@ class Stage2(LayerStage):
 
     def after_step(self, it, params, layers, optim):
         params = clip_scales(params, self.cfg.scale_clip)
+        params, moved = self.keep_under(params)
         if it == self.cfg.iterations - 1 and self.recolours_at_end():
             params = self.recolour_unseen(params, layers)
-        return params, layers, {}
+        return params, layers, ({"under_garment_moved": moved} if self._garment is not None else {})
 
     def report(self, rep, final, run, metrics) -> None:
         rep.p(f"Inner layer over the frozen coarse garment ({metrics['partner_surfels']} surfels); dummy body: "

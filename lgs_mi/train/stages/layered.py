@@ -22,12 +22,25 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from pathlib import Path
 
 import numpy as np
 
 from .base import INNER, OUTER, Stage, dummy_cloud, nearest_colours, read_colour_source, sample_on_mesh
 
 LABEL_OUTER = 2
+
+
+def load_garment_mesh(stage1_dir, needed_by: str):
+    """(vertices, faces) of ``<stage1_dir>/mesh/garment_canonical.ply``, the voted garment mesh."""
+    import trimesh
+    p = Path(stage1_dir) / "mesh" / "garment_canonical.ply"
+    if not p.is_file():
+        raise ValueError(f"{p}: missing; {needed_by} needs the garment mesh of 'lgs-mi mesh {stage1_dir}'")
+    m = trimesh.load(p, process=False)
+    if len(m.faces) == 0:
+        raise ValueError(f"{p}: the garment vote kept no face; is there an outer garment (label 2) in the masks?")
+    return np.asarray(m.vertices), np.asarray(m.faces)
 
 
 @dataclass

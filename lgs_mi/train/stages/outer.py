@@ -17,22 +17,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from ..context import SubjectContext
 from .base import INNER, clip_scales, select_rows
-from .layered import LayerStage
-
-
-def load_garment_mesh(stage1_dir):
-    import trimesh
-    p = Path(stage1_dir) / "mesh" / "garment_canonical.ply"
-    if not p.is_file():
-        raise ValueError(f"{p}: missing; stage 3 needs the garment mesh of 'lgs-mi mesh {stage1_dir}'")
-    m = trimesh.load(p, process=False)
-    if len(m.faces) == 0:
-        raise ValueError(f"{p}: the garment vote kept no face; is there an outer garment (label 2) in the masks?")
-    return np.asarray(m.vertices), np.asarray(m.faces)
+from .layered import LayerStage, load_garment_mesh
 
 
 class Stage3(LayerStage):
@@ -43,20 +30,16 @@ class Stage3(LayerStage):
     dummy_seed = 3
 
     def __init__(self, data_dir, cfg, stage1_dir, stage2_dir):
-        from scipy.spatial import cKDTree
-        import trimesh
-
+        from ...mesh.garment import SurfaceSamples
         from ...surfels import SurfelCloud
         ctx = SubjectContext(data_dir, cfg)
         inner_p = Path(stage2_dir) / "inner_canonical.ply"
         if not inner_p.is_file():
             raise ValueError(f"{inner_p}: missing; stage 3 needs a finished stage 2")
-        gv, gf = load_garment_mesh(stage1_dir)
+        gv, gf = load_garment_mesh(stage1_dir, "stage 3")
         super().__init__(ctx, cfg, SurfelCloud.load_ply(inner_p).with_layer(INNER), (gv, gf),
                          Path(stage1_dir) / "mesh" / "garment_surfels.ply")
-        # distance to the garment mesh: nearest of dense area samples (as LayerGS's garment extraction)
-        s, _ = trimesh.sample.sample_surface(trimesh.Trimesh(gv, gf, process=False), 200000, seed=0)
-        self._tree = cKDTree(s)
+        self._garment = SurfaceSamples(gv, gf)     # distance to the garment mesh (as LayerGS's garment extraction)
 
     def sds_clouds(self, mine) -> list:
         return [mine, self.partner]
@@ -79,8 +62,7 @@ class Stage3(LayerStage):
         params = clip_scales(params, c.scale_clip)
         k = it + 1
         if c.prune_distance > 0 and c.prune_every > 0 and k >= c.prune_from and k % c.prune_every == 0:
-            d, _ = self._tree.query(np.asarray(params["means"].numpy(), np.float64))
-            keep = d <= self.prune_threshold(it)
+            keep = self._garment.distance(params["means"].numpy()) <= self.prune_threshold(it)
             if keep.any() and not keep.all():
                 return select_rows(params, layers, keep, optim, self.strategy)
         return params, layers, {}
