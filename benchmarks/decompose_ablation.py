@@ -20,7 +20,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = {"full": [], "no_dummy": ["stage2.dummy=false"], "no_scale_clip": ["stage3.scale_clip=none"],
             "warm_start": ["stage2.warm_start=true", "stage3.warm_start=true"],
-            "under_garment": ["stage2.under_garment=0.005"]}
+            "under_garment": ["stage2.under_garment=0.005"], "unseen_opacity": ["stage2.unseen_opacity=dummy"]}
 
 
 def _row(name, m):

@@ -472,6 +472,41 @@ def test_unseen_inner_colours_take_no_photometric_gradient(decomposed, tiny_data
     assert st2.extra_metrics()["unseen_surfels"] == (~seen).sum()
 
 
+def test_unseen_inner_opacities_take_gradient_from_the_dummy_render_alone(decomposed, tiny_dataset):
+    """unseen_opacity='dummy': the main render's terms give no opacity gradient to the inner surfels no training view
+    sees as inner, the usual one to the seen ones; the dummy render's terms (hidden coverage, dummy distortion) still
+    reach them; 'main' (the recipe) gives them the main render's gradient too."""
+    import mitsuba as mi
+
+    from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.render.proxies import CACHE
+    from lgs_mi.train.stages.base import SEEN_EVERY, surfels_seen_as
+    from lgs_mi.train.stages.inner import Stage2
+    run, _ = decomposed
+    grads = {}
+    for mode in ("dummy", "main"):
+        for dummy in ("false", "true"):
+            CACHE.clear()
+            cfg = decompose_config("quick", _overrides() + [f"stage2.unseen_opacity={mode}",
+                                                           f"stage2.dummy={dummy}"]).stage2
+            st = Stage2(tiny_dataset, cfg, run / "stage1")
+            params, layers = st.init_params(np.random.default_rng(0))
+            seen = surfels_seen_as(st.ctx, st.cloud(params, layers), st.ctx.train[::SEEN_EVERY], st.colour_labels)
+            g = 0
+            for v in st.ctx.train[:6]:
+                dr.enable_grad(params["opacity_logits"])
+                _, terms = st.step(100, params, layers, v, (0.5, 0.5, 0.5))
+                dr.backward(sum(terms.values()))
+                g = g + np.abs(np.asarray(dr.grad(params["opacity_logits"]).numpy()))
+                params["opacity_logits"] = mi.TensorXf(params["opacity_logits"].numpy())
+            grads[mode, dummy] = g
+    assert 0 < (~seen).sum() < len(seen)
+    assert np.all(grads["dummy", "false"][~seen] == 0) and grads["dummy", "false"][seen].max() > 0
+    np.testing.assert_array_equal(grads["dummy", "false"][seen], grads["main", "false"][seen])
+    assert grads["main", "false"][~seen].max() > 0
+    assert (grads["dummy", "true"][~seen] > 0).sum() > 0.5 * (~seen).sum()
+
+
 def test_after_the_last_step_unseen_inner_surfels_take_the_prior_colour(decomposed, tiny_dataset):
     """Without SDS, after stage 2's last step the surfels no training view sees as inner where they ended take the
     init_colour rule's colour for where they are; the seen ones keep what they learnt; only at the last step; not

@@ -5,8 +5,9 @@ Stage 2, recipe §1.9).
   the stage-1 surfels the training views saw as inner (``init_colour='skin'``: a seen inner surface continues
   3 cm under the garment, farther in it is the subject's skin tone; the recipe starts from random colours).
   With ``unseen_colour='prior'`` the colours of the surfels no training view sees as inner take no photometric
-  gradient (``photometric_cloud``), so they keep that colour plus what SDS paints; without SDS, those no view
-  sees where they end take the rule's colour there after the last step (``recolour_unseen``).
+  gradient (``photometric_cloud``; with ``unseen_opacity='dummy'`` their opacities neither), so they keep that
+  colour plus what SDS paints; without SDS, those no view sees where they end take the rule's colour there after
+  the last step (``recolour_unseen``).
 - Frozen partner: the coarse garment, the stage-1 surfels within 0.015 m of the voted garment mesh
   (``<stage 1>/mesh/garment_surfels.ply``), layer 1.
 - Frozen dummy body (``dummy=true``): ``dummy_surfels`` opaque surfels on the canonical body surface, layer 2.
@@ -64,7 +65,7 @@ class Stage2(LayerStage):
         if not garment.is_file():
             raise ValueError(f"{garment}: missing; stage 2 needs the coarse garment of 'lgs-mi mesh {stage1_dir}'")
         self.body_dilation_px = cfg.body_dilation_px
-        self._seen = None       # unseen_colour='prior': 1 / 0 per surfel seen / unseen as inner, (N, 1, 1)
+        self._seen = None       # photometric_cloud's mask: 1 / 0 per surfel seen / unseen as inner, (N, 1, 1)
         self._garment = None    # under_garment > 0: SurfaceSamples of the voted garment mesh
         if cfg.under_garment > 0:
             from ...mesh.garment import SurfaceSamples
@@ -105,14 +106,22 @@ class Stage2(LayerStage):
         return terms
 
     def photometric_cloud(self, it, mine, params, layers):
-        """``unseen_colour='prior'``: the colours of the inner surfels that no training view sees as body or inner
-        garment (under the garment) are detached in the main render. Their photometric gradient leaks in at the
-        garment's edges (measured on the demo scene: about 30× weaker than the others' within 3 cm of the garment
-        mesh), and Adam's normalisation turns it into full-rate colour steps that painted the torso in patches of
-        trouser and garment colours; so their colour stays the initial one plus what SDS paints. The mask is
-        computed (at the initial opacity) on the first step and on the step after each densification
+        """The inner surfels that no training view sees as body or inner garment (under the garment) take no
+        gradient from the main render in their colours (``unseen_colour='prior'``) and in their opacities
+        (``unseen_opacity='dummy'``); the dummy render's terms still reach them.
+
+        Colours: their photometric gradient leaks in at the garment's edges (measured on the demo scene: about 30×
+        weaker than the others' within 3 cm of the garment mesh), and Adam's normalisation turns it into full-rate
+        colour steps that painted the torso in patches of trouser and garment colours; so their colour stays the
+        initial one plus what SDS paints. Opacities, the same way: through a coarse garment that is not quite opaque
+        (on the MakeHuman suit 98 % on average) the segmentation term's pull on them is weak but steady, Adam makes
+        it a full-rate step, and under a skin-tight garment, where the inner surfels lie behind the dummy body and
+        the hidden coverage term cannot reach them, they turn transparent (docs/decomposition.md).
+
+        The mask is computed (at the initial opacity) on the first step and on the step after each densification
         (``densifies_at``: the rows changed just before it), and kept in the checkpoint."""
-        if self.cfg.unseen_colour != "prior":
+        c = self.cfg
+        if c.unseen_colour != "prior" and c.unseen_opacity != "dummy":
             return mine
         import dataclasses
 
@@ -121,7 +130,12 @@ class Stage2(LayerStage):
         if self._seen is None or self._seen.shape[0] != n or self.strategy.densifies_at(it):
             seen = self._seen_now(mine)
             self._seen = mi.TensorXf(np.ascontiguousarray(seen.astype(np.float32).reshape(n, 1, 1)))
-        return dataclasses.replace(mine, sh=detach_rows(mine.sh, self._seen))
+        held = {}
+        if c.unseen_colour == "prior":
+            held["sh"] = detach_rows(mine.sh, self._seen)
+        if c.unseen_opacity == "dummy":
+            held["opacity_logits"] = detach_rows(mine.opacity_logits, mi.TensorXf(self._seen.array, (n,)))
+        return dataclasses.replace(mine, **held)
 
     def _probe(self, mine):
         """``mine`` at the initial opacity: seen is a matter of where a surfel is, not of its learnt (or just
