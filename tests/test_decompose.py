@@ -421,33 +421,42 @@ def test_detach_rows_stops_the_gradient_of_the_unkept_rows_only():
     np.testing.assert_allclose(dr.grad(x).numpy(), w * keep, atol=1e-7)
 
 
+def _stage2_gradient(tiny_dataset, stage1, sets, key):
+    """A fresh Stage2 with ``sets``: per surfel, |gradient| of parameter ``key`` summed over six training steps,
+    and which surfels the training views see as inner (the stage's own mask rule)."""
+    import mitsuba as mi
+
+    from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.render.proxies import CACHE
+    from lgs_mi.train.stages.base import SEEN_EVERY, surfels_seen_as
+    from lgs_mi.train.stages.inner import Stage2
+    CACHE.clear()
+    cfg = decompose_config("quick", _overrides() + sets).stage2
+    st = Stage2(tiny_dataset, cfg, stage1)
+    params, layers = st.init_params(np.random.default_rng(0))
+    seen = surfels_seen_as(st.ctx, st.cloud(params, layers), st.ctx.train[::SEEN_EVERY], st.colour_labels)
+    g = 0
+    for v in st.ctx.train[:6]:
+        dr.enable_grad(params[key])
+        out, terms = st.step(100, params, layers, v, (0.5, 0.5, 0.5))
+        dr.backward(sum(terms.values()))
+        g = g + np.abs(np.asarray(dr.grad(params[key]).numpy())).reshape(len(layers), -1).sum(1)
+        params[key] = mi.TensorXf(params[key].numpy())
+    return g, seen, (st, cfg, v, out, terms)
+
+
 def test_unseen_inner_colours_take_no_photometric_gradient(decomposed, tiny_dataset, tmp_path, monkeypatch):
     """unseen_colour='prior': the main render's terms give no colour gradient to the inner surfels no training
     view sees as inner (under the garment), and the usual gradient to the seen ones; 'photometric' (the recipe)
     gives the unseen ones a gradient too. The L1 term with fit_background, and the mask's checkpoint round trip."""
-    import mitsuba as mi
-
     from lgs_mi.pipeline.decompose import decompose_config
-    from lgs_mi.train.stages.base import SEEN_EVERY, surfels_seen_as
     from lgs_mi.train.stages.inner import Stage2
-    from lgs_mi.render.proxies import CACHE
     from lgs_mi.train.checkpoint import read_checkpoint, write_checkpoint
     run, _ = decomposed
     grads = {}
     for mode in ("prior", "photometric"):
-        CACHE.clear()
-        cfg = decompose_config("quick", _overrides() + [f"stage2.unseen_colour={mode}"]).stage2
-        st = Stage2(tiny_dataset, cfg, run / "stage1")
-        params, layers = st.init_params(np.random.default_rng(0))
-        seen = surfels_seen_as(st.ctx, st.cloud(params, layers), st.ctx.train[::SEEN_EVERY], st.colour_labels)
-        g = 0
-        for v in st.ctx.train[:6]:
-            dr.enable_grad(params["sh"])
-            out, terms = st.step(100, params, layers, v, (0.5, 0.5, 0.5))
-            dr.backward(sum(terms.values()))
-            g = g + np.abs(np.asarray(dr.grad(params["sh"]).numpy())).reshape(len(layers), -1).sum(1)
-            params["sh"] = mi.TensorXf(params["sh"].numpy())
-        grads[mode] = g
+        grads[mode], seen, (st, cfg, v, out, terms) = _stage2_gradient(
+            tiny_dataset, run / "stage1", [f"stage2.unseen_colour={mode}"], "sh")
     assert 0 < (~seen).sum() < len(seen)
     assert np.all(grads["prior"][~seen] == 0) and grads["prior"][seen].max() > 0
     np.testing.assert_array_equal(grads["prior"][seen], grads["photometric"][seen])
@@ -476,30 +485,13 @@ def test_unseen_inner_opacities_take_gradient_from_the_dummy_render_alone(decomp
     """unseen_opacity='dummy': the main render's terms give no opacity gradient to the inner surfels no training view
     sees as inner, the usual one to the seen ones; the dummy render's terms (hidden coverage, dummy distortion) still
     reach them; 'main' (the recipe) gives them the main render's gradient too."""
-    import mitsuba as mi
-
-    from lgs_mi.pipeline.decompose import decompose_config
-    from lgs_mi.render.proxies import CACHE
-    from lgs_mi.train.stages.base import SEEN_EVERY, surfels_seen_as
-    from lgs_mi.train.stages.inner import Stage2
     run, _ = decomposed
     grads = {}
     for mode in ("dummy", "main"):
         for dummy in ("false", "true"):
-            CACHE.clear()
-            cfg = decompose_config("quick", _overrides() + [f"stage2.unseen_opacity={mode}",
-                                                           f"stage2.dummy={dummy}"]).stage2
-            st = Stage2(tiny_dataset, cfg, run / "stage1")
-            params, layers = st.init_params(np.random.default_rng(0))
-            seen = surfels_seen_as(st.ctx, st.cloud(params, layers), st.ctx.train[::SEEN_EVERY], st.colour_labels)
-            g = 0
-            for v in st.ctx.train[:6]:
-                dr.enable_grad(params["opacity_logits"])
-                _, terms = st.step(100, params, layers, v, (0.5, 0.5, 0.5))
-                dr.backward(sum(terms.values()))
-                g = g + np.abs(np.asarray(dr.grad(params["opacity_logits"]).numpy()))
-                params["opacity_logits"] = mi.TensorXf(params["opacity_logits"].numpy())
-            grads[mode, dummy] = g
+            grads[mode, dummy], seen, _ = _stage2_gradient(
+                tiny_dataset, run / "stage1", [f"stage2.unseen_opacity={mode}", f"stage2.dummy={dummy}"],
+                "opacity_logits")
     assert 0 < (~seen).sum() < len(seen)
     assert np.all(grads["dummy", "false"][~seen] == 0) and grads["dummy", "false"][seen].max() > 0
     np.testing.assert_array_equal(grads["dummy", "false"][seen], grads["main", "false"][seen])
