@@ -299,6 +299,9 @@ def test_stage2_keeps_inner_surfels_under_the_garment_mesh(decomposed, tiny_data
     x0 = np.asarray(free["means"].numpy())
     kept = np.all(x == x0, 1)
     assert kept.sum() > len(x) // 2                               # the others keep their bits
+    # inwards: against the garment's normal where they were (an inward-wound mesh would send them out)
+    n0 = S.normals[S.tree.query(x0[~kept])[1]]
+    assert np.all(np.einsum("ij,ij->i", x[~kept] - x0[~kept], n0) < 0)
     # surfels pushed out along the normal after a step come back under it
     d, i = S.tree.query(x)
     out = np.nonzero(~kept)[0][:10]

@@ -58,6 +58,9 @@ def vote_garment(vertices, faces, views, garment_label: int = 2, min_faces: int 
     return garment, seen
 
 
+PUSH_EPS = 1e-6         # SurfaceSamples.push_under: a point this close to the depth is at it (m)
+
+
 class SurfaceSamples:
     """Dense area samples of a mesh with their faces' normals: the nearest sample stands for the nearest surface
     point (as LayerGS measures distance to the garment mesh). ``samples`` fixes the spacing, sqrt(area / samples):
@@ -81,7 +84,8 @@ class SurfaceSamples:
         rest, ``foot``, under that: the point lies over the surface, not beyond its boundary) and that are less
         than ``depth`` under it (signed along the normal, which points out) are moved along the normal to
         ``depth`` under it. A moved point can lie over another sample then (a curved or folded surface), so the
-        moved ones are tested again, ``passes`` times in all. Returns (moved points, which moved)."""
+        moved ones are tested again, ``passes`` times in all; one within ``PUSH_EPS`` of the depth counts as there
+        (float rounding). Returns (moved points, which moved)."""
         out = np.array(x, np.float64)
         moved = np.zeros(len(out), bool)
         todo = np.arange(len(out))
@@ -94,7 +98,7 @@ class SurfaceSamples:
             v = out[todo] - self.points[i]
             s = np.einsum("ij,ij->i", v, n)
             t = np.linalg.norm(v - s[:, None] * n, axis=1)
-            sel = (t < foot) & (s > -depth)
+            sel = (t < foot) & (s > PUSH_EPS - depth)
             todo, n, s = todo[sel], n[sel], s[sel]
             if not len(todo):
                 break

@@ -105,8 +105,8 @@ class Stage2Config(StageConfig):
     fit_background: bool = True        # the photometric term also covers the background pixels
     unseen_colour: str = ranged("prior", choices=("photometric", "prior"))  # 'prior': colours of surfels no view
                                        # sees as inner are left to the init and SDS (Stage2.photometric_cloud)
-    unseen_opacity: str = ranged("main", choices=("main", "dummy"))  # 'dummy': their opacities take gradient from
-                                       # the dummy render's terms alone, not the main render's (the recipe: 'main')
+    unseen_opacity: str = ranged("main", choices=("main", "dummy"))  # 'dummy': their opacities take no gradient
+                                       # from the main render, only from the dummy render's terms and SDS (the recipe: 'main')
     body_dilation_px: float = 13.0     # garment dilation cut out of the body mask, in pixels at 1024² (scaled)
     scale_clip: float = 0.02           # per-axis scale ceiling (m) after every step; 0 = none
     under_garment: float = ranged(0.0, lo=0.0, hi=0.05)  # after every step, inner surfels over the voted garment

@@ -25,7 +25,8 @@ Stage 2, recipe §1.9).
   with local Stable Diffusion weights is the recipe.
 - After every step: per-axis scale clip at ``scale_clip`` (0.02 m); with ``under_garment`` > 0 (not in the recipe),
   inner surfels over the voted garment mesh (within ``UNDER_REACH`` of it, offset along its normal) that lie less
-  than ``under_garment`` under it are moved along the normal to that depth (``keep_under``; also at the start).
+  than ``under_garment`` under it are moved along the normal to that depth (``keep_under``; also at the start,
+  before the new surfels are coloured).
   Where the garment is skin-tight the inner surfels sampled on the body lie millimetres from the frozen coarse
   garment, and those poking through it show as body in garment pixels: the segmentation term then pushes them out
   of sight, and the inner layer loses the legs and hips (docs/decomposition.md, the MakeHuman scene).
@@ -45,8 +46,8 @@ UNDER_FOOT = 0.005      # ... whose offset from the nearest sample is along its 
 
 
 def detach_rows(x, keep):
-    """``x`` (N, ...) with the rows where ``keep`` (N, 1, ...; 1 or 0) is 0 detached: same values, their gradient
-    stopped."""
+    """``x`` (N, ...) with the rows where ``keep`` (1 or 0; (N,) for x (N,), else (N, 1, ...)) is 0 detached: same
+    values, their gradient stopped."""
     import drjit as dr
     return x * keep + dr.detach(x) * (1.0 - keep)
 
@@ -73,9 +74,8 @@ class Stage2(LayerStage):
         super().__init__(ctx, cfg, SurfelCloud.load_ply(garment).with_layer(OUTER), (ctx.can.vertices, ctx.can.faces),
                          Path(stage1_dir) / "mesh" / "inner_surfels.ply")
 
-    def init_params(self, rng):
-        params, layers = super().init_params(rng)
-        return self.keep_under(params)[0], layers
+    def place(self, params):
+        return self.keep_under(params)[0]
 
     def keep_under(self, params) -> tuple:
         """(params, how many surfels moved) with the means over the garment mesh at least ``under_garment`` under it
@@ -85,7 +85,8 @@ class Stage2(LayerStage):
         import drjit as dr
         import mitsuba as mi
         x = np.asarray(params["means"].numpy())
-        moved, m = self._garment.push_under(x, self.cfg.under_garment, UNDER_REACH, UNDER_FOOT)
+        depth = self.cfg.under_garment
+        moved, m = self._garment.push_under(x, depth, max(UNDER_REACH, depth + UNDER_FOOT), UNDER_FOOT)
         if not m.any():
             return params, 0
         x = x.copy()
@@ -108,15 +109,15 @@ class Stage2(LayerStage):
     def photometric_cloud(self, it, mine, params, layers):
         """The inner surfels that no training view sees as body or inner garment (under the garment) take no
         gradient from the main render in their colours (``unseen_colour='prior'``) and in their opacities
-        (``unseen_opacity='dummy'``); the dummy render's terms still reach them.
+        (``unseen_opacity='dummy'``); the dummy render's terms (and SDS, when a prior is on) still reach them.
 
         Colours: their photometric gradient leaks in at the garment's edges (measured on the demo scene: about 30×
         weaker than the others' within 3 cm of the garment mesh), and Adam's normalisation turns it into full-rate
         colour steps that painted the torso in patches of trouser and garment colours; so their colour stays the
         initial one plus what SDS paints. Opacities, the same way: through a coarse garment that is not quite opaque
-        (on the MakeHuman suit 98 % on average) the segmentation term's pull on them is weak but steady, Adam makes
-        it a full-rate step, and under a skin-tight garment, where the inner surfels lie behind the dummy body and
-        the hidden coverage term cannot reach them, they turn transparent (docs/decomposition.md).
+        (the MakeHuman suit's: alpha 0.98 on its pixels on average) the segmentation term's pull on them is weak
+        but steady, Adam makes it a full-rate step, and under that skin-tight garment they turned transparent: the
+        inner layer lost its legs (docs/decomposition.md, "Holding the unseen inner surfels").
 
         The mask is computed (at the initial opacity) on the first step and on the step after each densification
         (``densifies_at``: the rows changed just before it), and kept in the checkpoint."""
@@ -187,7 +188,8 @@ class Stage2(LayerStage):
 
     def extra_metrics(self) -> dict:
         unseen = None if self._seen is None else int((np.asarray(self._seen.numpy()) == 0).sum())
-        return {**super().extra_metrics(), "unseen_colour": self.cfg.unseen_colour, "unseen_surfels": unseen}
+        return {**super().extra_metrics(), "unseen_colour": self.cfg.unseen_colour,
+                "unseen_opacity": self.cfg.unseen_opacity, "unseen_surfels": unseen}
 
     def after_step(self, it, params, layers, optim):
         params = clip_scales(params, self.cfg.scale_clip)

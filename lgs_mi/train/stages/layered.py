@@ -28,7 +28,7 @@ import numpy as np
 
 from .base import INNER, OUTER, Stage, dummy_cloud, nearest_colours, read_colour_source, sample_on_mesh
 
-LABEL_OUTER = 2
+LABEL_OUTER = 2          # the dataset's outer-garment label
 
 
 def load_garment_mesh(stage1_dir, needed_by: str):
@@ -39,7 +39,7 @@ def load_garment_mesh(stage1_dir, needed_by: str):
         raise ValueError(f"{p}: missing; {needed_by} needs the garment mesh of 'lgs-mi mesh {stage1_dir}'")
     m = trimesh.load(p, process=False)
     if len(m.faces) == 0:
-        raise ValueError(f"{p}: the garment vote kept no face; is there an outer garment (label 2) in the masks?")
+        raise ValueError(f"{p}: the garment vote kept no face; is there an outer garment (label {LABEL_OUTER}) in the masks?")
     return np.asarray(m.vertices), np.asarray(m.faces)
 
 
@@ -98,12 +98,17 @@ class LayerStage(Stage):
     def init_params(self, rng):
         n = int(self.cfg.surfels)
         params = sample_on_mesh(*self.surface, n, rng, self.cfg.init_sigma, self.cfg.init_opacity, self.cfg.sh_degree)
-        params = self.source_colours(params, self.cfg.init_colour)
+        params = self.source_colours(self.place(params), self.cfg.init_colour)
         if self.cfg.warm_start:
             params = self._with_stage1_surfels(params)
             n = int(params["means"].shape[0])
         self.strategy.reset_stats(n)
         return params, np.full(n, self.layer, np.int64)
+
+    def place(self, params: dict) -> dict:
+        """The new surfels where the stage's constraints put them, before they are coloured for where they are
+        (stage 2's ``under_garment``); none by default."""
+        return params
 
     def source_colours(self, params: dict, mode: str) -> dict:
         """``nearest_colours`` from ``colour_source``, whose training-view votes are rendered once per stage."""
