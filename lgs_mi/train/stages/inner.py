@@ -27,9 +27,9 @@ Stage 2, recipe §1.9).
   inner surfels over the voted garment mesh (within ``UNDER_REACH`` of it, offset along its normal) that lie less
   than ``under_garment`` under it are moved along the normal to that depth (``keep_under``; also at the start,
   before the new surfels are coloured).
-  Where the garment is skin-tight the inner surfels sampled on the body lie millimetres from the frozen coarse
-  garment, and those poking through it show as body in garment pixels: the segmentation term then pushes them out
-  of sight, and the inner layer loses the legs and hips (docs/decomposition.md, the MakeHuman scene).
+  Under a skin-tight garment it takes the inner surfels poking through the coarse garment back under it; alone it
+  does not keep the inner layer whole there (``unseen_opacity`` does; docs/decomposition.md, "Holding the unseen
+  inner surfels").
 """
 from __future__ import annotations
 
@@ -84,14 +84,13 @@ class Stage2(LayerStage):
             return params, 0
         import drjit as dr
         import mitsuba as mi
-        x = np.asarray(params["means"].numpy())
         depth = self.cfg.under_garment
-        moved, m = self._garment.push_under(x, depth, max(UNDER_REACH, depth + UNDER_FOOT), UNDER_FOOT)
+        moved, m = self._garment.push_under(params["means"].numpy(), depth, max(UNDER_REACH, depth + UNDER_FOOT),
+                                            UNDER_FOOT)
         if not m.any():
             return params, 0
-        x = x.copy()
-        x[m] = moved[m]
-        means = mi.TensorXf(np.ascontiguousarray(x, np.float32))
+        # the unmoved rows went float32 -> float64 -> float32: their bits come back unchanged
+        means = mi.TensorXf(np.ascontiguousarray(moved, np.float32))
         dr.enable_grad(means)
         return {**params, "means": means}, int(m.sum())
 

@@ -39,7 +39,8 @@ def load_garment_mesh(stage1_dir, needed_by: str):
         raise ValueError(f"{p}: missing; {needed_by} needs the garment mesh of 'lgs-mi mesh {stage1_dir}'")
     m = trimesh.load(p, process=False)
     if len(m.faces) == 0:
-        raise ValueError(f"{p}: the garment vote kept no face; is there an outer garment (label {LABEL_OUTER}) in the masks?")
+        raise ValueError(f"{p}: the garment vote kept no face; is there an outer garment (label {LABEL_OUTER}) "
+                         "in the masks?")
     return np.asarray(m.vertices), np.asarray(m.faces)
 
 
