@@ -10,7 +10,7 @@ from conftest import decompose_overrides as _overrides
 from conftest import one_thread
 
 
-def test_segmentation_matches_a_torch_reference_value_and_gradient():
+def _segmentation_case(coverage: bool):
     import mitsuba as mi
     import torch
 
@@ -20,24 +20,44 @@ def test_segmentation_matches_a_torch_reference_value_and_gradient():
     lab = rng.random((H, W, L)).astype(np.float32)
     cls = rng.integers(0, 4, (H, W))       # 0 body, 1 garment, 2 background, 3 band (free)
     masks = [(cls == k)[..., None].astype(np.float32) for k in range(3)]
+    a = rng.random((H, W, 1)).astype(np.float32) if coverage else None
     t = mi.TensorXf(lab)
     dr.enable_grad(t)
-    val = segmentation(t, *[mi.TensorXf(m) for m in masks])
+    val = segmentation(t, *[mi.TensorXf(m) for m in masks], coverage=mi.TensorXf(a) if coverage else None)
     dr.backward(val)
     g = dr.grad(t).numpy()
-    # independent reference: per-pixel target colours (inner, outer) and L1, mean over all pixels
+    # independent reference: per-pixel targets (inner, outer) and L1 on the subject; on the background the summed
+    # weight against the coverage; mean over all pixels
     x = torch.tensor(lab, dtype=torch.float64, requires_grad=True)
+    cov = torch.tensor(a[..., 0] if coverage else (cls < 2).astype(np.float32), dtype=torch.float64)
     target = torch.zeros(H, W, 2, dtype=torch.float64)
-    target[..., 0] = torch.tensor(cls == 0, dtype=torch.float64)
-    target[..., 1] = torch.tensor(cls == 1, dtype=torch.float64)
-    known = torch.tensor(cls < 3, dtype=torch.float64)[..., None]
-    ref = ((x[..., :2] - target).abs() * known).mean(-1).mean()
+    target[..., 0] = torch.tensor(cls == 0, dtype=torch.float64) * cov
+    target[..., 1] = torch.tensor(cls == 1, dtype=torch.float64) * cov
+    on_subject = torch.tensor(cls < 2, dtype=torch.float64)
+    on_bg = torch.tensor(cls == 2, dtype=torch.float64)
+    per_pixel = (x[..., :2] - target).abs().sum(-1) * on_subject + (x[..., 0] + x[..., 1] - cov).abs() * on_bg
+    ref = (0.5 * per_pixel).mean()
     ref.backward()
     assert abs(float(val[0]) - ref.item()) < 1e-6
     np.testing.assert_allclose(g, x.grad.numpy(), atol=1e-7)
     assert np.all(g[..., 2] == 0)          # the dummy channel takes no gradient
+    return t, masks
+
+
+def test_segmentation_matches_a_torch_reference_value_and_gradient():
+    import mitsuba as mi
+
+    from lgs_mi.losses import segmentation
+    t, masks = _segmentation_case(coverage=False)
+    H, W = t.shape[:2]
     with pytest.raises(ValueError, match="mask body"):
         segmentation(t, mi.TensorXf(np.zeros((H, W + 1, 1), np.float32)), *[mi.TensorXf(m) for m in masks[1:]])
+    with pytest.raises(ValueError, match="mask coverage"):
+        segmentation(t, *[mi.TensorXf(m) for m in masks], coverage=mi.TensorXf(np.zeros((H, 2, 1), np.float32)))
+
+
+def test_segmentation_with_coverage_targets_matches_a_torch_reference():
+    _segmentation_case(coverage=True)
 
 
 def test_hidden_coverage_matches_a_torch_reference_value_and_gradient():
@@ -570,3 +590,30 @@ def test_repose_and_tryon_write_scored_poses(decomposed, tmp_path):
     assert t["transfer"]["garment_from"] == run.name and len(t["poses"]) == 1
     # the same body: the garment does not move, so the capture pose scores as the repose did
     assert abs(t["poses"][0]["mean"]["psnr_masked"] - cap["mean"]["psnr_masked"]) < 0.05
+
+
+def test_segmentation_targets_are_the_views_coverage(decomposed, tiny_dataset):
+    """segmentation_targets='coverage' (the default): stages 2 and 3 take the segmentation targets from the view's
+    alpha, so the term differs from the recipe's hard labels only on the anti-aliased rim; 'labels' is the recipe."""
+    from lgs_mi.losses import segmentation
+    from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.train.stages.inner import Stage2
+    run, _ = decomposed
+    vals = {}
+    for mode in ("coverage", "labels"):
+        cfg = decompose_config("quick", _overrides() + [f"stage2.segmentation_targets={mode}"]).stage2
+        st = Stage2(tiny_dataset, cfg, run / "stage1")
+        params, layers = st.init_params(np.random.default_rng(0))
+        v = st.ctx.train[0]
+        M = st.masks(v)
+        out, terms = st.step(100, params, layers, v, (0.5, 0.5, 0.5))
+        if mode == "coverage":
+            rim = (v.alpha > 0.02) & (v.alpha < 0.98)
+            assert rim.sum() > 0
+            np.testing.assert_array_equal(M.coverage.numpy(), v.alpha.astype(np.float32))
+        else:
+            assert M.coverage is None
+        ref = cfg.segmentation * segmentation(out.labels, M.body, M.garment, M.background, M.coverage)
+        assert abs(float(terms["segmentation"][0]) - float(ref[0])) <= 1e-7
+        vals[mode] = float(terms["segmentation"][0])
+    assert vals["coverage"] != vals["labels"]

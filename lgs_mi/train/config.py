@@ -86,10 +86,18 @@ class Stage1Config(StageConfig):
 
 
 @dataclass
-class Stage2Config(StageConfig):
+class LayerStageConfig(StageConfig):
+    """What stages 2 and 3 share (``stages.layered.LayerStage``): the segmentation term."""
+    segmentation: float = 1.0          # L1 of the layer label image against the body / garment / background masks
+    # its targets on the anti-aliased silhouette rim: 'coverage' (the view's alpha) or 'labels' (1 on every
+    # pixel labelled subject, 0 elsewhere: the recipe); losses.segmentation
+    segmentation_targets: str = ranged("coverage", choices=("coverage", "labels"))
+
+
+@dataclass
+class Stage2Config(LayerStageConfig):
     """Stage 2, the inner layer (recipe §1.9): new inner surfels on the canonical body, the coarse garment frozen,
     a frozen dummy body guiding the occluded depth."""
-    segmentation: float = 1.0          # L1 of the layer label image against the body / garment / background masks
     # 'grey' (the recipe starts from random colours), 'nearest': the colour of the nearest stage-1 surfel the
     # training views saw as body / inner garment, 'skin': that within 3 cm of one, else the nearest skin
     # (base.nearest_colours; docs/decomposition.md compares them)
@@ -114,10 +122,9 @@ class Stage2Config(StageConfig):
 
 
 @dataclass
-class Stage3Config(StageConfig):
+class Stage3Config(LayerStageConfig):
     """Stage 3, the outer layer (recipe §1.10): outer surfels re-sampled on the coarse garment mesh, the inner
     layer frozen, frozen dummy garment surfels, the scale constraint and distance pruning to the garment mesh."""
-    segmentation: float = 1.0
     init_colour: str = ranged("nearest", choices=("grey", "nearest"))  # as stage 2's, from the coarse garment surfels seen as garment (the garment is
                                        # seen, so its nearest colour is its own)
     warm_start: bool = False           # the stage-1 coarse garment surfels join the new ones, trainable
@@ -148,7 +155,9 @@ PRESETS = {
 
 
 # stages 2 and 3: the recipe's schedule (15,000 / 10,200 iterations, 50k inner / 70k outer surfels, SDS 1.5e-5 /
-# 8e-6) scaled like stage 1's presets; presets change numbers, never code paths
+# 8e-6) scaled like stage 1's presets; presets change numbers, never code paths. SDS only in 'paper': with the
+# embedded prior it painted stage 2's hidden torso and changed nothing in stage 3 but its time
+# (docs/decomposition.md, "No SDS in the quick and default presets")
 STAGE2_PRESETS = {
     "quick": dict(iterations=600, surfels=6000, K=64, eval_every=300, checkpoint_every=300, eval_views=6,
                   lr=dict(sh=0.01), densify=dict(start=0, stop=0), loss=dict(distortion_from=300, normal_from=400),
@@ -164,10 +173,12 @@ STAGE2_PRESETS = {
 STAGE3_PRESETS = {
     "quick": dict(iterations=600, surfels=4000, K=64, eval_every=300, checkpoint_every=300, eval_views=6,
                   lr=dict(sh=0.01), densify=dict(start=0, stop=0), loss=dict(distortion_from=300, normal_from=400),
-                  dummy_normal_from=250, prune_every=150, prune_from=150, guidance=dict(weight=8e-6, start=50)),
+                  dummy_normal_from=250, prune_every=150, prune_from=150,
+                  guidance=dict(prior="none", weight=8e-6, start=50)),
     "default": dict(iterations=1800, surfels=8000, K=64, lr=dict(sh=0.005), eval_every=600, checkpoint_every=600,
                     densify=dict(start=0, stop=0), loss=dict(distortion_from=900, normal_from=1200),
-                    dummy_normal_from=750, prune_every=300, prune_from=300, guidance=dict(weight=8e-6, start=100)),
+                    dummy_normal_from=750, prune_every=300, prune_from=300,
+                    guidance=dict(prior="none", weight=8e-6, start=100)),
     "paper": dict(iterations=10200, surfels=70000, dummy_surfels=100000, eval_every=2400, checkpoint_every=1000,
                   eval_views=72, densify=dict(start=300, stop=12000, interval=300, min_opacity=0.005,
                                              percent_dense=0.01, opacity_reset_interval=3600),

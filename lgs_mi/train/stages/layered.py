@@ -53,10 +53,11 @@ class ViewMasks:
     garment_fraction: float
     background_fraction: float
     garment_pixels: object  # mi.Bool (H·W): the garment mask as render's ``pixels``
+    coverage: object = None  # mi.TensorXf (H, W, 1): the view's alpha, the segmentation targets on the rim
 
 
-def view_masks(labels: np.ndarray, dilation_px_at_1024: float = 0.0) -> ViewMasks:
-    """Masks of one label map (H, W) (module docstring)."""
+def view_masks(labels: np.ndarray, dilation_px_at_1024: float = 0.0, alpha: np.ndarray | None = None) -> ViewMasks:
+    """Masks of one label map (H, W) (module docstring); ``alpha`` (H, W, 1): the view's coverage."""
     import mitsuba as mi
     from scipy.ndimage import maximum_filter
     garment = labels == LABEL_OUTER
@@ -65,8 +66,9 @@ def view_masks(labels: np.ndarray, dilation_px_at_1024: float = 0.0) -> ViewMask
     grown = maximum_filter(garment, size=2 * r + 1) if r > 0 else garment
     body = subject & ~grown
     f = lambda m: mi.TensorXf(np.ascontiguousarray(m[..., None], np.float32))
+    cov = None if alpha is None else mi.TensorXf(np.ascontiguousarray(alpha, np.float32).reshape(labels.shape + (1,)))
     return ViewMasks(f(body), f(garment), f(~subject), float(body.mean()), float(garment.mean()),
-                     float((~subject).mean()), mi.Bool(np.ascontiguousarray(garment.ravel())))
+                     float((~subject).mean()), mi.Bool(np.ascontiguousarray(garment.ravel())), cov)
 
 
 class LayerStage(Stage):
@@ -144,7 +146,8 @@ class LayerStage(Stage):
 
     def masks(self, view) -> ViewMasks:
         if view.name not in self._masks:
-            self._masks[view.name] = view_masks(view.labels, self.body_dilation_px)
+            alpha = view.alpha if self.cfg.segmentation_targets == "coverage" else None
+            self._masks[view.name] = view_masks(view.labels, self.body_dilation_px, alpha)
         return self._masks[view.name]
 
     def sds_clouds(self, mine) -> list:
@@ -172,7 +175,8 @@ class LayerStage(Stage):
         terms = {"l1": (L.l1 * ffrac) * l1(out.rgb, target, fit),
                  "dssim": L.dssim * dssim(out.rgb * fit, target * fit)}
         if self.cfg.segmentation:
-            terms["segmentation"] = self.cfg.segmentation * segmentation(out.labels, M.body, M.garment, M.background)
+            terms["segmentation"] = self.cfg.segmentation * segmentation(out.labels, M.body, M.garment, M.background,
+                                                                      M.coverage)
         if L.distortion and it >= L.distortion_from:
             terms["distortion"] = (L.distortion * frac) * depth_distortion(out.distortion, own)
         if L.normal and it >= L.normal_from:
