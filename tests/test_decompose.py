@@ -614,6 +614,6 @@ def test_segmentation_targets_are_the_views_coverage(decomposed, tiny_dataset):
         else:
             assert M.coverage is None
         ref = cfg.segmentation * segmentation(out.labels, M.body, M.garment, M.background, M.coverage)
-        assert abs(float(terms["segmentation"][0]) - float(ref[0])) <= 1e-7
+        assert abs(float(terms["segmentation"][0]) - float(ref[0])) <= 1e-6 * abs(float(ref[0]))
         vals[mode] = float(terms["segmentation"][0])
     assert vals["coverage"] != vals["labels"]

@@ -232,11 +232,17 @@ def stage1_config(preset: str = "default", yaml_path=None, overrides=()) -> Stag
 
 
 RETIRED = {"views_per_step"}     # settings older runs saved that no code reads any more (they did nothing)
+# settings added later, with the value runs made before them (whose config.json lacks the key) ran with: resuming
+# such a run with today's default is refused by name, and ``--set KEY=VALUE`` continues it as it was
+INTRODUCED = {"segmentation_targets": "labels"}
 
 
 def restore_config(cfg, saved: dict):
     """Copy a saved config (``dataclasses.asdict`` of one, from a run's config.json) back into ``cfg``; retired
-    keys (``RETIRED``) are skipped."""
+    keys (``RETIRED``) are skipped, and a field the saved config lacks takes its ``INTRODUCED`` value."""
+    for f in dataclasses.fields(cfg):
+        if f.name not in saved and f.name in INTRODUCED:
+            setattr(cfg, f.name, INTRODUCED[f.name])
     for k, v in saved.items():
         if k in RETIRED:
             continue

@@ -36,12 +36,12 @@ def refuse_changed_config(run: Path, info: dict) -> None:
 
 def config_changes(a, b, prefix="") -> list:
     """(dotted key, saved, now) for every setting that differs between two saved configs (dicts), retired keys
-    (``config.RETIRED``) left out."""
-    from .config import RETIRED
+    (``config.RETIRED``) left out; a key the saved config lacks counts as its ``config.INTRODUCED`` value."""
+    from .config import INTRODUCED, RETIRED
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
         for k in sorted((set(a) | set(b)) - RETIRED):
-            out += config_changes(a.get(k), b.get(k), f"{prefix}{k}.")
+            out += config_changes(a.get(k, INTRODUCED.get(k)), b.get(k), f"{prefix}{k}.")
         return out
     return [] if a == b else [(prefix.rstrip("."), a, b)]
 

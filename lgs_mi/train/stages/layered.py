@@ -175,8 +175,8 @@ class LayerStage(Stage):
         terms = {"l1": (L.l1 * ffrac) * l1(out.rgb, target, fit),
                  "dssim": L.dssim * dssim(out.rgb * fit, target * fit)}
         if self.cfg.segmentation:
-            terms["segmentation"] = self.cfg.segmentation * segmentation(out.labels, M.body, M.garment, M.background,
-                                                                      M.coverage)
+            seg = segmentation(out.labels, M.body, M.garment, M.background, M.coverage)
+            terms["segmentation"] = self.cfg.segmentation * seg
         if L.distortion and it >= L.distortion_from:
             terms["distortion"] = (L.distortion * frac) * depth_distortion(out.distortion, own)
         if L.normal and it >= L.normal_from:
