@@ -27,9 +27,8 @@ def segmentation(labels, body, garment, background, coverage=None):
     H, W, L = labels.shape
     if L < 2:
         raise ValueError(f"segmentation: the label image needs >= 2 channels (inner, outer), got {L}")
-    named = [("body", body), ("garment", garment), ("background", background)]
-    for name, m in named + ([("coverage", coverage)] if coverage is not None else []):
-        if tuple(m.shape) != (H, W, 1):
+    for name, m in (("body", body), ("garment", garment), ("background", background), ("coverage", coverage)):
+        if m is not None and tuple(m.shape) != (H, W, 1):
             raise ValueError(f"segmentation: mask {name} must have shape ({H}, {W}, 1), got {tuple(m.shape)}")
     j = dr.arange(mi.UInt32, H * W)
     l0 = dr.gather(mi.Float, labels.array, j * L)
