@@ -590,7 +590,8 @@ def _print_poses(out, m) -> None:
     for r in m["poses"]:
         s, pen = r["mean"], r["penetration"]
         dn = r["dino_similarity"]
-        print(f"  {r['pose']}: PSNR {s['psnr']:.2f} dB, masked {s['psnr_masked']:.2f} dB, IoU {s['iou']:.3f}, DINO "
+        print(f"  {r['pose']}: PSNR {s['psnr']:.2f} dB, masked {s['psnr_masked']:.2f} dB (GT in the capture pose's "
+              f"light {s['psnr_masked_capture_light']:.2f}), IoU {s['iou']:.3f}, DINO "
               f"{f'{dn:.3f}' if isinstance(dn, float) else dn} on {r['views']} views; garment vertices inside the "
               f"body {pen['inside_before']} -> {pen['inside_after']}")
     print(f"report {out}/report.html")

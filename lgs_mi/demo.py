@@ -84,7 +84,7 @@ class DemoConfig:
                                                "stage1.guidance.start=75"]
                              + [f"{s}.{k}" for s in ("stage2", "stage3") for k in
                                 ("iterations=100", "eval_every=100", "checkpoint_every=100", "surfels=3000",
-                                 "lr.sh=0.02", "guidance.start=25", "loss.distortion_from=50",
+                                 "lr.sh=0.02", "loss.distortion_from=50",
                                  "loss.normal_from=60")] + ["stage3.prune_every=50", "stage3.prune_from=50"],
                              "mesh_resolution": 128})
 
@@ -274,16 +274,19 @@ def _demo_repose(cfg, out: Path, rep, progress) -> dict:
     rows = []
     for r in m["poses"]:
         s, pen = r["mean"], r["penetration"]
-        rows.append([r["pose"], f"{s['psnr_masked']:.2f}", f"{s['iou']:.3f}", pen["inside_before"], pen["inside_after"]])
+        rows.append([r["pose"], f"{s['psnr_masked']:.2f}", f"{s['psnr_masked_capture_light']:.2f}", f"{s['iou']:.3f}",
+                     pen["inside_before"], pen["inside_after"]])
     rep.p("Against the generator's scan in the same pose, 6 test-rig views each ('capture': the dataset's own pose, "
           "through the meshes). Full report: repose/report.html.")
-    rep.table(["pose", "PSNR masked (dB)", "silhouette IoU", "garment vertices inside the body: after LBS",
+    rep.table(["pose", "PSNR masked (dB)", "the same, GT in the capture pose's light", "silhouette IoU",
+               "garment vertices inside the body: after LBS",
                "after de-penetration"], rows)
     rep.images([out / "repose" / "turntable.gif", out / "repose" / "walk.gif"], out, ["turntable", "walking cycle"],
                width=240)
     shots = [out / "repose" / r["images"][0] for r in m["poses"]]
     rep.images(shots, out, [f"{r['pose']}: GT | ours | 4×|error|" for r in m["poses"]], width=420)
-    return {r["pose"]: {**{k: r["mean"][k] for k in ("psnr", "psnr_masked", "ssim_masked", "iou")},
+    return {r["pose"]: {**{k: r["mean"][k] for k in ("psnr", "psnr_masked", "ssim_masked", "iou",
+                                                      "psnr_masked_capture_light")},
                         "garment_vertices_inside_before": r["penetration"]["inside_before"],
                         "garment_vertices_inside_after": r["penetration"]["inside_after"]} for r in m["poses"]}
 

@@ -1,4 +1,5 @@
 """Layered scans, the Mitsuba ground-truth renderer and the dataset format, on the tiny scene."""
+import dataclasses
 import json
 from pathlib import Path
 
@@ -58,6 +59,46 @@ def test_texture_orientation_in_mitsuba():
     assert v.rgb[2, 8, 0] > 0.9 and v.rgb[13, 8, 2] > 0.9  # red on top, blue below
     assert (v.labels == 5).all() and abs(v.depth[8, 8] - 3.0) < 1e-4
     np.testing.assert_allclose(v.normal[8, 8], [0, -1, 0], atol=1e-5)
+
+
+@pytest.mark.parametrize("faces", [[[0, 1, 2], [0, 2, 3]], [[0, 2, 1], [0, 3, 2]]], ids=["facing", "reversed"])
+def test_carried_lighting_is_the_light_where_the_point_was(faces):
+    """``lit_as``: a quad turned from facing +x (capture) to facing the camera (-y) is lit as it was lit facing +x,
+    from either winding (the side the camera sees keeps its side there), not as the world's lights light it now."""
+    from lgs_mi.dataset.mitsuba_gt import AMBIENT, LIGHTS
+    col = np.array([0.6, 0.4, 0.2])
+    turned = [[-1, 0, -1], [1, 0, -1], [1, 0, 1], [-1, 0, 1]]                 # normal -y (first winding)
+    before = [[-y, x, z] for x, y, z in turned]                                 # the same quad facing +x
+    mk = lambda v: TexturedMesh("q", v, faces, 1, vertex_colors=np.tile(col, (4, 1)))
+    cam = Camera.look_at([0, -3, 0], [0, 0, 0], width=16, height=16, fov_y_deg=20)
+    light = lambda n: AMBIENT + sum(i * max(np.dot(n, d) / np.linalg.norm(d), 0) for d, i in LIGHTS)
+    now = GTScene([mk(turned)])
+    carried = now.render(cam, lit_as=GTScene([mk(before)]))
+    lit = now.render(cam)
+    np.testing.assert_allclose(carried.rgb[8, 8], col * light([1, 0, 0]), atol=1e-5)
+    np.testing.assert_allclose(lit.rgb[8, 8], col * light([0, -1, 0]), atol=1e-5)
+    assert light([0, -1, 0]) - light([1, 0, 0]) > 0.2 and light([1, 0, 0]) - AMBIENT > 0.15
+    np.testing.assert_array_equal(carried.alpha, lit.alpha)
+
+
+def test_carried_lighting_in_the_same_pose_is_the_lit_render(tiny_scan):
+    """Lit as in the same scan (its own points, normals and shadows), the render is the lit render; scans that are
+    not the same meshes are refused."""
+    meshes = tiny_scan.combined_meshes()
+    sc = GTScene(meshes)
+    cam = Camera.look_at([0.4, -2.5, 1.0], [0, 0, 0.9], width=48, height=48, fov_y_deg=40)
+    lit = sc.render(cam)
+    same = sc.render(cam, lit_as=GTScene(tiny_scan.combined_meshes(positions_from=tiny_scan)))
+    assert lit.alpha.mean() > 0.1
+    d = np.abs(same.rgb - lit.rgb)
+    assert d.mean() < 1e-4 and d.max() < 0.02, (d.mean(), d.max())
+    with pytest.raises(ValueError, match="same meshes"):
+        sc.render(cam, lit_as=GTScene(meshes[:1]))
+    with pytest.raises(ValueError, match="shading='lit'"):
+        sc.render(cam, shading="albedo", lit_as=sc)
+    short = dataclasses.replace(tiny_scan, garments=tiny_scan.garments[:-1])
+    with pytest.raises(ValueError, match="positions_from"):
+        tiny_scan.combined_meshes(positions_from=short)
 
 
 def test_scan_has_layers_and_no_penetration(tiny_scan):

@@ -584,6 +584,10 @@ def test_repose_and_tryon_write_scored_poses(decomposed, tmp_path):
     assert [p["pose"] for p in r["poses"]] == ["capture", "arms_raised"] and raised["views"] == 2
     assert abs(cap["mean"]["psnr_masked"] - m["composite"]["psnr_masked"]) < 1.0
     assert 0.5 < raised["mean"]["iou"] <= 1 and np.isfinite(raised["mean"]["psnr_masked"])
+    # scored also against the GT lit as in the capture pose: the same there, another number where the arms moved
+    assert cap["mean"]["psnr_masked_capture_light"] == cap["mean"]["psnr_masked"]
+    assert np.isfinite(raised["mean"]["psnr_masked_capture_light"])
+    assert raised["mean"]["psnr_masked_capture_light"] != raised["mean"]["psnr_masked"]
     assert raised["penetration"]["inside_after"] <= raised["penetration"]["inside_before"]
     assert len(r["walk"]["inside_after_per_frame"]) == 12
     t = run_tryon(run, run, [], tmp_path / "tryon", views=2, gifs=False, progress=lambda *a: None)

@@ -1,5 +1,7 @@
 import json
 
+import numpy as np
+
 from lgs_mi.demo import DemoConfig, run_demo
 
 
@@ -25,6 +27,7 @@ def test_demo_runs_end_to_end_and_reports(tmp_path):
     assert "Decomposition: inner and outer layer" in html and "decompose/eval/layers_" in html
     assert 0 < s["decompose"]["layers"]["outer_iou"] <= 1
     assert set(s["repose"]) == {"capture", "arms_raised"} and 0 < s["repose"]["arms_raised"]["iou"] <= 1
+    assert np.isfinite(s["repose"]["arms_raised"]["psnr_masked_capture_light"])
     assert "Reposing" in html and "repose/walk.gif" in html
     assert set(s["tryon"]) == {"capture", "arms_raised"} and 0 < s["tryon"]["capture"]["iou"] <= 1
     assert "Try-on: the garment of scenes/tiny.yaml on scenes/tiny_female.yaml" in html

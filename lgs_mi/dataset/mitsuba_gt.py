@@ -7,6 +7,10 @@ vertex colours (``mesh_attribute``). Per camera and pixel:
   (``eval_diffuse_reflectance``); ``shading="lit"`` multiplies it by a fixed world-space lighting — ambient plus
   two directional lights with ray-traced shadows, Lambertian, no view dependence — and ``shading="albedo"``
   leaves it unlit. Both are exact per sample, so images are noise-free and identical for a given input.
+- **carried lighting** (``lit_as``, another GTScene of the same meshes in another pose): each sample is lit where
+  its point — the same triangle, the same barycentrics — lies in that scene, with that scene's normal and shadows.
+  This is the light a texture baked in that pose carries along when the subject moves; scoring a reposed model
+  against it leaves out the shading change that world-fixed lights put on a moved surface.
 - **alpha** — fraction of the samples that hit a surface.
 - **labels** — point-sampled at the pixel centre: the per-face label of the first surface hit (0 = background),
   never blended, so every pixel holds exactly one label. (Antialiasing policy: masks are centre-sampled; rgb and
@@ -62,6 +66,20 @@ def _mi_mesh(m: TexturedMesh, key: str):
     return mesh
 
 
+def _light(scene, n, active, shadow_ray):
+    """Ambient plus the directional lights at normal ``n``; ``shadow_ray(l)`` the ray each light's shadow test
+    traces in ``scene``."""
+    import drjit as dr
+    import mitsuba as mi
+    light = mi.Float(AMBIENT)
+    for direction, intensity in LIGHTS:
+        l = dr.normalize(mi.Vector3f(*direction))
+        cos = dr.maximum(dr.dot(n, l), 0.0)
+        shadow = scene.ray_test(shadow_ray(l), active & (cos > 0))
+        light += dr.select(shadow, 0.0, intensity * cos)
+    return light
+
+
 class GTScene:
     """A Mitsuba scene of meshes with per-face labels, rendered by :meth:`render`."""
 
@@ -84,12 +102,34 @@ class GTScene:
             off += len(meshes[i].face_labels)
         self._offsets = mi.UInt32(np.array(offsets, dtype=np.uint32))
         self._labels = mi.UInt32(np.concatenate(labels))
+        # triangles in the meshes' own order (what ``lit_as`` gathers) and each scene shape's first face there
+        self.face_counts = tuple(len(m.faces) for m in meshes)
+        first = np.concatenate([[0], np.cumsum(self.face_counts)[:-1]])
+        self._first_face = mi.UInt32(np.array([first[i] for i in order], dtype=np.uint32))
+        self._triangles = mi.Float(np.ascontiguousarray(
+            np.concatenate([m.vertices[m.faces] for m in meshes]), dtype=np.float32).ravel())
 
-    def render(self, camera, spp_side: int = 3, shading: str = "lit", background=(1.0, 1.0, 1.0)) -> GTView:
+    def _point(self, pi, first_face, active):
+        """(point, geometric normal) in this scene of the hits ``pi`` of a scene of the same meshes whose shapes
+        start at ``first_face`` (in the meshes' order): the same triangle, the same barycentrics."""
+        import drjit as dr
+        import mitsuba as mi
+        f = (dr.gather(mi.UInt32, first_face, pi.shape_index, active) + pi.prim_index) * 9
+        c = [mi.Point3f(*[dr.gather(mi.Float, self._triangles, f + 3 * k + i, active) for i in range(3)])
+             for k in range(3)]
+        u, v = pi.prim_uv.x, pi.prim_uv.y
+        return (1 - u - v) * c[0] + u * c[1] + v * c[2], dr.normalize(dr.cross(c[1] - c[0], c[2] - c[0]))
+
+    def render(self, camera, spp_side: int = 3, shading: str = "lit", background=(1.0, 1.0, 1.0),
+               lit_as: "GTScene | None" = None) -> GTView:
+        """``lit_as``: light each sample as its point is lit in that scene (module docstring; ``shading='lit'``)."""
         import drjit as dr
         import mitsuba as mi
         if shading not in ("lit", "albedo"):
             raise ValueError(f"shading must be 'lit' or 'albedo', got {shading!r}")
+        if lit_as is not None and (shading != "lit" or lit_as.face_counts != self.face_counts):
+            raise ValueError(f"lit_as: needs shading='lit' (got {shading!r}) and the same meshes (faces per mesh "
+                             f"{lit_as.face_counts} vs {self.face_counts})")
         W, H = camera.width, camera.height
         op = lambda v: dr.opaque(mi.Float, float(v))
         r = [[op(camera.c2w[i, j]) for j in range(3)] for i in range(3)]
@@ -111,14 +151,12 @@ class GTScene:
         hit = si.is_valid()
         albedo = si.bsdf().eval_diffuse_reflectance(si, hit)
         n = dr.select(dr.dot(si.n, ray.d) < 0, si.n, -si.n)
-        if shading == "lit":
-            light = mi.Float(AMBIENT)
-            for direction, intensity in LIGHTS:
-                l = dr.normalize(mi.Vector3f(*direction))
-                cos = dr.maximum(dr.dot(n, l), 0.0)
-                shadow = self.scene.ray_test(si.spawn_ray(l), hit & (cos > 0))
-                light += dr.select(shadow, 0.0, intensity * cos)
-            albedo = albedo * light
+        if lit_as is not None:
+            x, n_there = lit_as._point(self.scene.ray_intersect_preliminary(ray), self._first_face, hit)
+            n_there = dr.select(dr.dot(si.n, ray.d) < 0, n_there, -n_there)   # the side the camera sees here
+            albedo = albedo * _light(lit_as.scene, n_there, hit, lambda l: mi.Ray3f(x + 1e-4 * n_there, l))
+        elif shading == "lit":
+            albedo = albedo * _light(self.scene, n, hit, si.spawn_ray)
         bg = mi.Color3f(*[op(v) for v in background])
         col = dr.select(hit, albedo, bg)
         cov = dr.select(hit, 1.0, 0.0)

@@ -8,7 +8,11 @@ garment definition (try-on; its wrinkles take B's seed) — and rendered by Mits
 dataset's shading and samples, from ``views`` cameras of the dataset's test rig framed on the posed GT scan
 (the held-out views' spacing: ``np.linspace`` over the 72 test cameras). Scores per pose: PSNR / SSIM over the
 full image and inside the GT subject (alpha > 0.5), the silhouette IoU of the alphas, and the DINO similarity to
-the GT render of the same camera when a DINOv2 folder is given (``dino_score``). The same is computed in
+the GT render of the same camera when a DINOv2 folder is given (``dino_score``); and, for a lit dataset, the masked
+PSNR / SSIM against the GT with each surface point lit as in the capture pose (``*_capture_light``): the lights are
+fixed in the world, so a moved surface is shaded anew, which colours learnt in the capture pose cannot follow. For a
+try-on that GT is body B wearing A's garment in B's capture pose, while the garment's colours were learnt on A, so
+it removes only part of the lighting change there. The same is computed in
 the dataset's own pose (``capture``), which separates what meshing and binding cost from what the new pose costs.
 
 ```
@@ -103,15 +107,17 @@ def test_cameras(scan, rig: dict, views: int) -> list:
     return [cams[i] for i in np.linspace(0, len(cams) - 1, min(views, len(cams))).astype(int)]
 
 
-def render_gt(scan, cams, meta: dict) -> list:
-    """(rgb over white, alpha) per camera, as the dataset renders its views."""
+def render_gt(scan, cams, meta: dict, lit_in=None) -> list:
+    """(rgb over white, alpha) per camera, as the dataset renders its views; ``lit_in``: the same subject in another
+    pose, whose lighting each surface point carries (``GTScene.render``'s ``lit_as``; lit datasets only)."""
     from ..dataset.mitsuba_gt import GTScene
     from ..dataset.writer import rgba
     sc = GTScene(scan.combined_meshes())
+    there = None if lit_in is None else GTScene(scan.combined_meshes(positions_from=lit_in))
     spp_side = int(round(np.sqrt(meta.get("spp", 9))))
     out = []
     for c in cams:
-        im = rgba(sc.render(c, spp_side, meta.get("shading", "lit"), background=(0.0, 0.0, 0.0)))
+        im = rgba(sc.render(c, spp_side, meta.get("shading", "lit"), background=(0.0, 0.0, 0.0), lit_as=there))
         a = im[..., 3:]
         out.append((im[..., :3] * a + (1 - a), a))
     return out
@@ -163,11 +169,16 @@ def evaluate_pose(layers, label: str, pose, spec: dict, meta: dict, views: int, 
     gt = gt_scan(spec, layers.capture_pose if pose == "capture" else pose)
     cams = test_cameras(gt, meta["rig"], views)
     gts = render_gt(gt, cams, meta)
+    # the GT lit as in the capture pose (what a colour baked there carries): differs only for a moved, lit subject
+    carried = gts if pose == "capture" or meta.get("shading", "lit") != "lit" else \
+        render_gt(gt, cams, meta, lit_in=gt_scan(spec, layers.capture_pose))
     preds = render_clouds([posed["inner"], posed["outer"]], cams, layers.K, np.concatenate(
         [m.vertices for m in gt.meshes()]).mean(0))
     rows = []
-    for c, p, g in zip(cams, preds, gts):
-        rows.append({"view": c.name, **scores(p, g)})
+    for c, p, g, gc in zip(cams, preds, gts, carried):
+        sc = scores(p, gc)
+        rows.append({"view": c.name, **scores(p, g), "psnr_masked_capture_light": sc["psnr_masked"],
+                     "ssim_masked_capture_light": sc["ssim_masked"]})
         save_png(d / f"{c.name}.png", np.concatenate([g[0], p[0], 4 * np.abs(g[0] - p[0])], 1))
     mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "view"}
     dino_s = dino_similarity([p[0] for p in preds], [g[0] for g in gts], dino)
@@ -282,10 +293,15 @@ def _report(out: Path, title: str, m: dict, gifs: bool) -> None:
         s, pen = r["mean"], r["penetration"]
         dn = r["dino_similarity"]
         rows.append([r["pose"], f"{s['psnr']:.2f}", f"{s['psnr_masked']:.2f}", f"{s['ssim_masked']:.4f}",
-                     f"{s['iou']:.3f}", f"{dn:.3f}" if isinstance(dn, float) else dn, pen["inside_before"], pen["inside_after_laplacian"], pen["inside_after"],
+                     f"{s['psnr_masked_capture_light']:.2f}", f"{s['iou']:.3f}", f"{dn:.3f}" if isinstance(dn, float) else dn, pen["inside_before"], pen["inside_after_laplacian"], pen["inside_after"],
                      pen["body_self_overlap_vertices"], f"{1000 * pen['mean_displacement_m']:.1f}"])
-    rep.table(["pose", "PSNR", "PSNR masked", "SSIM masked", "silhouette IoU", "DINO similarity", "garment vertices inside: after LBS",
+    rep.table(["pose", "PSNR", "PSNR masked", "SSIM masked", "PSNR masked, GT in the capture pose's light",
+               "silhouette IoU", "DINO similarity", "garment vertices inside: after LBS",
                "after Laplacian", "after projection", "inner-mesh vertices inside itself", "mean garment move (mm)"], rows)
+    rep.p("The dataset's lights are fixed in the world, so a moved surface is shaded anew in the ground truth while "
+          "the layers keep the colours they learnt in the capture pose; the column on the capture pose's light scores "
+          "against the ground truth with each surface point lit where it was in the capture pose (the same "
+          "triangle and barycentrics), which leaves out that shading change.")
     rep.p("Garment vertices left inside the body sit where the posed inner-layer mesh overlaps itself (skinning folds "
           "at raised shoulders or a bent hip): there no short move leads out of both sheets.")
     if gifs:

@@ -34,17 +34,27 @@ class LayeredScan:
     def meshes(self) -> list:
         return [self.body] + list(self.garments)
 
-    def combined_meshes(self) -> list:
-        """What the full views show: the garments, and the body without the faces they hide."""
+    def combined_meshes(self, positions_from: "LayeredScan | None" = None) -> list:
+        """What the full views show: the garments, and the body without the faces they hide. ``positions_from``:
+        the same subject in another pose (same meshes, same vertex counts): these faces at its vertex positions."""
+        mine = self.meshes()
+        if positions_from is None:
+            pos = [m.vertices for m in mine]
+        else:
+            pos = [m.vertices for m in positions_from.meshes()]
+            if [len(p) for p in pos] != [len(m.vertices) for m in mine]:
+                raise ValueError(f"positions_from: scan {positions_from.name!r} has other meshes than {self.name!r} "
+                                 f"(vertices per mesh {[len(p) for p in pos]} vs {[len(m.vertices) for m in mine]})")
+        moved = [m if p is m.vertices else dataclasses.replace(m, vertices=p) for m, p in zip(mine, pos)]
         if self.hidden_body_faces is None or not self.hidden_body_faces.any():
-            return self.meshes()
+            return moved
         keep = ~self.hidden_body_faces
         vid, inv = np.unique(self.body.faces[keep], return_inverse=True)
-        b = self.body
+        b = moved[0]
         body = TexturedMesh(b.name, b.vertices[vid], inv.reshape(-1, 3), b.face_labels[keep],
                             vertex_colors=None if b.vertex_colors is None else b.vertex_colors[vid],
                             uv=b.uv, face_uv=None if b.face_uv is None else b.face_uv[keep], texture=b.texture)
-        return [body] + list(self.garments)
+        return [body] + moved[1:]
 
     def layer_meshes(self, layer: str) -> list:
         if layer == "inner":
