@@ -429,6 +429,50 @@ def test_skin_colours_continue_a_seen_garment_a_little_then_are_the_skin_tone():
     assert np.isfinite(none).all()                      # no skin seen: the nearest seen colours
 
 
+def test_skin_shading_is_the_seen_skins_colour_at_the_normal():
+    """skin_shading='normal': fitted on seen skin lit by the dataset's lights (colour = albedo x light(normal)), with
+    a fifth of the surfels mislabelled (navy), it predicts the colour at normals it was not given far better than the
+    one flat tone; the trimming keeps the mislabelled ones from tilting it; never past the seen colours' range; no
+    fit from too few surfels."""
+    from lgs_mi.dataset.mitsuba_gt import AMBIENT, LIGHTS
+    from lgs_mi.train.stages.skin_shading import MIN_SKIN, SkinShading
+    rng = np.random.default_rng(0)
+    unit = lambda v: v / np.linalg.norm(v, axis=1, keepdims=True)
+    light = lambda n: AMBIENT + sum(i * np.maximum(n @ (np.array(d) / np.linalg.norm(d)), 0) for d, i in LIGHTS)
+    albedo = np.array([0.8, 0.55, 0.4])
+    n_seen, n_new = unit(rng.normal(size=(600, 3))), unit(rng.normal(size=(300, 3)))
+    col = light(n_seen)[:, None] * albedo
+    col[rng.random(600) < 0.2] = [0.1, 0.1, 0.3]
+    want = light(n_new)[:, None] * albedo
+    fit = SkinShading.fit(n_seen, col)
+    rms = np.sqrt(((fit(n_new) - want) ** 2).mean())
+    flat = np.sqrt(((np.median(col, 0) - want) ** 2).mean())
+    assert rms < 0.025 and rms < flat / 4, (rms, flat)          # measured: 0.0145 (0.052 untrimmed)
+    far = fit(np.tile([[0.0, 0.0, -1.0]], (1, 1)) * 50)         # a normal far off the unit sphere: clipped
+    assert (far >= fit.lo - 1e-12).all() and (far <= fit.hi + 1e-12).all()
+    assert SkinShading.fit(n_seen[:MIN_SKIN - 1], col[:MIN_SKIN - 1]) is None
+
+
+def test_shaded_skin_tone_far_under_the_garment_near_colours_unchanged():
+    """continued_colours with a SkinShading: the far points' DC is the shading at their normal, their other SH the
+    skin's median; points near a seen surface keep the continued colours."""
+    from lgs_mi.train.stages.base import continued_colours
+    from lgs_mi.train.stages.skin_shading import SkinShading
+    rng = np.random.default_rng(1)
+    seen = rng.uniform(-1, 1, (200, 3)) + [0, 0, 3]              # seen skin, far from the points below
+    seen_sh = rng.normal(size=(200, 4, 3))
+    x = np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], seen[0] + [0.01, 0, 0]])
+    normals = {0: [1.0, 0, 0], 1: [0, 0, 1.0], 2: [0, 1.0, 0]}
+    normal_of = lambda p: np.array([normals[int(np.argmin(np.linalg.norm(x - q, axis=1)))] for q in p])
+    shading = SkinShading.fit(rng.normal(size=(100, 3)), rng.normal(size=(100, 3)))
+    got = continued_colours(x, seen, seen_sh, seen_sh, k=8, continue_m=0.03, shading=shading, normal_of=normal_of)
+    flat = continued_colours(x, seen, seen_sh, seen_sh, k=8, continue_m=0.03)
+    np.testing.assert_allclose(got[:2, 0], shading(np.array([normals[0], normals[1]])))
+    np.testing.assert_allclose(got[:2, 1:], flat[:2, 1:])
+    np.testing.assert_allclose(got[2], flat[2])
+    assert not np.allclose(got[0, 0], got[1, 0])
+
+
 def test_detach_rows_stops_the_gradient_of_the_unkept_rows_only():
     import mitsuba as mi
 
@@ -541,7 +585,8 @@ def test_after_the_last_step_unseen_inner_surfels_take_the_prior_colour(decompos
                            st.colour_labels)
     assert 0 < (~seen).sum() < len(seen)
     rule = np.asarray(nearest_colours(params, read_colour_source(st.ctx, st.colour_source), st.colour_labels,
-                                      "skin")["sh"].numpy())
+                                      "skin", normal_of=st.skin_normals())["sh"].numpy())
+    assert st.skin_normals() is not None                                      # skin_shading='normal', the default
     assert st.recolours_at_end()
     before_last, _, _ = st.after_step(cfg.iterations - 2, dict(params), layers, None)
     np.testing.assert_array_equal(before_last["sh"].numpy(), learnt)          # not before the last step

@@ -102,6 +102,8 @@ class Stage2Config(LayerStageConfig):
     # training views saw as body / inner garment, 'skin': that within 3 cm of one, else the nearest skin
     # (base.nearest_colours; docs/decomposition.md compares them)
     init_colour: str = ranged("skin", choices=("grey", "nearest", "skin"))
+    skin_shading: str = ranged("normal", choices=("flat", "normal"))  # init_colour='skin''s tone: one colour ('flat'),
+                                       # or the seen skin's at the surfel's posed normal (stages/skin_shading.py)
     warm_start: bool = False           # the stage-1 coarse inner surfels join the new ones, trainable (not in the
                                        # recipe: its 15,000 iterations re-learn the seen body from scratch)
     dummy: bool = True                 # dummy-body guidance (the paper's ablation: false)
@@ -234,7 +236,7 @@ def stage1_config(preset: str = "default", yaml_path=None, overrides=()) -> Stag
 RETIRED = {"views_per_step"}     # settings older runs saved that no code reads any more (they did nothing)
 # settings added later, with the value runs made before them (whose config.json lacks the key) ran with: resuming
 # such a run with today's default is refused by name, and ``--set KEY=VALUE`` continues it as it was
-INTRODUCED = {"segmentation_targets": "labels"}
+INTRODUCED = {"segmentation_targets": "labels", "skin_shading": "flat"}
 
 
 def restore_config(cfg, saved: dict):

@@ -198,7 +198,7 @@ def read_colour_source(ctx, source_ply, every: int = SEEN_EVERY):
                         seen_labels(ctx, src, ctx.train[::every]))      # one render pass for every label set
 
 
-def nearest_colours(params: dict, source, labels, mode: str, k: int = 8) -> dict:
+def nearest_colours(params: dict, source, labels, mode: str, k: int = 8, normal_of=None) -> dict:
     """Colours from an earlier stage's layer (a ``ColourSource``), from its surfels that the training images
     coloured as one of ``labels`` (``seen_as``):
 
@@ -209,7 +209,9 @@ def nearest_colours(params: dict, source, labels, mode: str, k: int = 8) -> dict
       the subject's skin tone, the per-channel median SH of all the surfels seen as skin (label 1): farther under a
       garment the inner layer is taken to be skin until SDS says otherwise. The medians keep a few mislabelled
       source surfels from making patches; one tone rather than the nearest skin's keeps the shading of the arms
-      and neck (and their mislabelled edges) off the torso (docs/decomposition.md: +2.4 dB hidden PSNR).
+      and neck (and their mislabelled edges) off the torso (docs/decomposition.md: +2.4 dB hidden PSNR). With
+      ``normal_of`` (canonical points (N, 3) -> their posed unit normals) the tone's colour (SH DC) is the seen
+      skin's at the surfel's own normal instead (``skin_shading.SkinShading``): shaded as the skin facing that way.
     - ``'grey'`` or no source (None): unchanged."""
     if mode == "grey" or source is None:
         return params
@@ -228,16 +230,23 @@ def nearest_colours(params: dict, source, labels, mode: str, k: int = 8) -> dict
         sh[:, :c] = sh_src[ok][idx, :c]
     else:
         skin = seen_as(*source.votes, (SKIN_LABEL,))
-        sh[:, :c] = continued_colours(x, means[ok], sh_src[ok, :c], sh_src[skin, :c], k)
+        shading = None
+        if normal_of is not None:
+            from .skin_shading import SkinShading
+            shading = SkinShading.fit(normal_of(means[skin]), sh_src[skin, 0])
+        sh[:, :c] = continued_colours(x, means[ok], sh_src[ok, :c], sh_src[skin, :c], k, shading=shading,
+                                      normal_of=normal_of)
     out = dict(params)
     out["sh"] = mi.TensorXf(np.ascontiguousarray(sh, np.float32))
     return out
 
 
-def continued_colours(x, seen_means, seen_sh, skin_sh, k: int = 8, continue_m: float = CONTINUE_M):
+def continued_colours(x, seen_means, seen_sh, skin_sh, k: int = 8, continue_m: float = CONTINUE_M, shading=None,
+                      normal_of=None):
     """``init_colour='skin'`` (``nearest_colours``) on arrays: per point of ``x``, the per-channel median of the
     ``k`` nearest seen surfels' SH where the nearest is within ``continue_m``, else the per-channel median of
-    all the skin surfels' SH (of the nearest seen ones when none was seen as skin)."""
+    all the skin surfels' SH (of the nearest seen ones when none was seen as skin), its DC ``shading`` at
+    ``normal_of`` the point when a ``SkinShading`` is given."""
     from scipy.spatial import cKDTree
     x = np.asarray(x, np.float64)
     kk = min(k, len(seen_means))
@@ -247,6 +256,8 @@ def continued_colours(x, seen_means, seen_sh, skin_sh, k: int = 8, continue_m: f
     far = d[:, 0] > continue_m
     if len(skin_sh) and far.any():
         out[far] = np.median(skin_sh, axis=0)
+        if shading is not None:
+            out[far, 0] = shading(normal_of(x[far]))
     return out
 
 

@@ -7,7 +7,9 @@ Stage 2, recipe §1.9).
   With ``unseen_colour='prior'`` the colours of the surfels no training view sees as inner take no photometric
   gradient (``photometric_cloud``; with ``unseen_opacity='dummy'`` their opacities neither), so they keep that
   colour plus what SDS paints; without SDS, those no view sees where they end take the rule's colour there after
-  the last step (``recolour_unseen``).
+  the last step (``recolour_unseen``). With ``skin_shading='normal'`` (not in the recipe) the skin tone is the
+  seen skin's colour at the surfel's posed normal (``skin_shading``): the hidden torso shaded as the arms, neck and
+  legs facing the same way are.
 - Frozen partner: the coarse garment, the stage-1 surfels within 0.015 m of the voted garment mesh
   (``<stage 1>/mesh/garment_surfels.ply``), layer 1.
 - Frozen dummy body (``dummy=true``): ``dummy_surfels`` opaque surfels on the canonical body surface, layer 2.
@@ -68,11 +70,26 @@ class Stage2(LayerStage):
         self.body_dilation_px = cfg.body_dilation_px
         self._seen = None       # photometric_cloud's mask: 1 / 0 per surfel seen / unseen as inner, (N, 1, 1)
         self._garment = None    # under_garment > 0: SurfaceSamples of the voted garment mesh
+        self._normals = None    # skin_normals: (KD-tree of the canonical body's vertices, the posed body's normals)
         if cfg.under_garment > 0:
             from ...mesh.garment import SurfaceSamples
             self._garment = SurfaceSamples(*load_garment_mesh(stage1_dir, "stage 2's under_garment"))
         super().__init__(ctx, cfg, SurfelCloud.load_ply(garment).with_layer(OUTER), (ctx.can.vertices, ctx.can.faces),
                          Path(stage1_dir) / "mesh" / "inner_surfels.ply")
+
+    def skin_normals(self):
+        return self._body_normal if self.cfg.skin_shading == "normal" else None
+
+    def _body_normal(self, x):
+        """The observed (posed) body's vertex normal at the canonical body vertex nearest each point of ``x``."""
+        if self._normals is None:
+            import trimesh
+            from scipy.spatial import cKDTree
+            obs = self.ctx.obs
+            self._normals = (cKDTree(self.ctx.can.vertices),
+                             trimesh.Trimesh(obs.vertices, obs.faces, process=False).vertex_normals.copy())
+        tree, n = self._normals
+        return n[tree.query(np.asarray(x, np.float64))[1]]
 
     def place(self, params):
         return self.keep_under(params)[0]

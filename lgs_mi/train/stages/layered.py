@@ -117,7 +117,12 @@ class LayerStage(Stage):
         """``nearest_colours`` from ``colour_source``, whose training-view votes are rendered once per stage."""
         if mode == "grey":
             return params
-        return nearest_colours(params, self._colour_votes, self.colour_labels, mode)
+        return nearest_colours(params, self._colour_votes, self.colour_labels, mode, normal_of=self.skin_normals())
+
+    def skin_normals(self):
+        """canonical points (N, 3) -> posed unit normals (N, 3), which shade the skin tone of ``init_colour='skin'``
+        (stage 2's ``skin_shading``); None: one flat tone."""
+        return None
 
     @cached_property
     def _colour_votes(self):
