@@ -84,7 +84,7 @@ class DemoConfig:
                                                "stage1.guidance.start=75"]
                              + [f"{s}.{k}" for s in ("stage2", "stage3") for k in
                                 ("iterations=100", "eval_every=100", "checkpoint_every=100", "surfels=3000",
-                                 "lr.sh=0.02", "loss.distortion_from=50",
+                                 "lr.sh=0.02", "guidance.start=25", "loss.distortion_from=50",
                                  "loss.normal_from=60")] + ["stage3.prune_every=50", "stage3.prune_from=50"],
                              "mesh_resolution": 128})
 

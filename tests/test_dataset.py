@@ -81,6 +81,30 @@ def test_carried_lighting_is_the_light_where_the_point_was(faces):
     np.testing.assert_array_equal(carried.alpha, lit.alpha)
 
 
+def test_carried_lighting_takes_the_shadows_of_the_pose_it_was_lit_in():
+    """``lit_as``: a blocker that shadowed part of the quad from the first light in the capture pose, and has moved
+    out of the way now, still shadows that part (the shadow rays run in the capture pose's scene); the lit render
+    of the scene as it is now has no such shadow."""
+    from lgs_mi.dataset.mitsuba_gt import AMBIENT, LIGHTS
+    col = np.array([0.6, 0.4, 0.2])
+    turned = [[-1, 0, -1], [1, 0, -1], [1, 0, 1], [-1, 0, 1]]                 # facing the camera (-y)
+    before = [[-y, x, z] for x, y, z in turned]                                 # facing +x, lit by light 1 only
+    block = [[0.5, -5, -5], [0.5, -1.5, -5], [0.5, -1.5, 5], [0.5, -5, 5]]      # shadows y < -0.35 of `before`
+    away = [[x, y, z + 30] for x, y, z in block]                                # out of view, out of the way
+    mk = lambda name, v: TexturedMesh(name, v, [[0, 1, 2], [0, 2, 3]], 1, vertex_colors=np.tile(col, (4, 1)))
+    cam = Camera.look_at([0, -3, 0], [0, 0, 0], width=32, height=32, fov_y_deg=60)
+    now = GTScene([mk("q", turned), mk("b", away)])
+    carried = now.render(cam, lit_as=GTScene([mk("q", before), mk("b", block)]))
+    d = np.array(LIGHTS[0][0]) / np.linalg.norm(LIGHTS[0][0])
+    lit_there, dark_there = col * (AMBIENT + LIGHTS[0][1] * d[0]), col * AMBIENT
+    row = carried.rgb[16][carried.alpha[16] == 1]
+    near = lambda want: np.abs(row - want).max(1) < 1e-4
+    assert near(lit_there).sum() >= 4 and near(dark_there).sum() >= 4, row
+    assert (near(lit_there) | near(dark_there)).sum() >= len(row) - 1      # the shadow's edge: at most one pixel
+    lit = now.render(cam).rgb[16][carried.alpha[16] == 1]
+    assert np.ptp(lit, 0).max() < 1e-5                                          # no shadow in the pose as it is
+
+
 def test_carried_lighting_in_the_same_pose_is_the_lit_render(tiny_scan):
     """Lit as in the same scan (its own points, normals and shadows), the render is the lit render; scans that are
     not the same meshes are refused."""

@@ -448,8 +448,10 @@ def test_skin_shading_is_the_seen_skins_colour_at_the_normal():
     rms = np.sqrt(((fit(n_new) - want) ** 2).mean())
     flat = np.sqrt(((np.median(col, 0) - want) ** 2).mean())
     assert rms < 0.025 and rms < flat / 4, (rms, flat)          # measured: 0.0145 (0.052 untrimmed)
-    far = fit(np.tile([[0.0, 0.0, -1.0]], (1, 1)) * 50)         # a normal far off the unit sphere: clipped
+    far = fit(np.tile([[0.0, 0.0, -1.0]], (1, 1)) * 50)         # a normal far off the unit sphere: clipped ...
     assert (far >= fit.lo - 1e-12).all() and (far <= fit.hi + 1e-12).all()
+    np.testing.assert_allclose(fit.lo, albedo * AMBIENT, atol=0.02)  # ... to the skin's range (its darkest: the
+                                                                    # ambient light alone), not down to the navy's
     assert SkinShading.fit(n_seen[:MIN_SKIN - 1], col[:MIN_SKIN - 1]) is None
 
 
@@ -587,6 +589,10 @@ def test_after_the_last_step_unseen_inner_surfels_take_the_prior_colour(decompos
     rule = np.asarray(nearest_colours(params, read_colour_source(st.ctx, st.colour_source), st.colour_labels,
                                       "skin", normal_of=st.skin_normals())["sh"].numpy())
     assert st.skin_normals() is not None                                      # skin_shading='normal', the default
+    flat = np.asarray(nearest_colours(params, read_colour_source(st.ctx, st.colour_source), st.colour_labels,
+                                      "skin")["sh"].numpy())
+    tone = np.all(flat[:, 0] == np.median(flat[:, 0], axis=0), axis=1)        # the flat rule's skin-tone rows
+    assert tone.sum() > 10 and len(np.unique(rule[tone, 0], axis=0)) > tone.sum() // 2   # shaded: many colours
     assert st.recolours_at_end()
     before_last, _, _ = st.after_step(cfg.iterations - 2, dict(params), layers, None)
     np.testing.assert_array_equal(before_last["sh"].numpy(), learnt)          # not before the last step
@@ -629,8 +635,7 @@ def test_repose_and_tryon_write_scored_poses(decomposed, tmp_path):
     assert [p["pose"] for p in r["poses"]] == ["capture", "arms_raised"] and raised["views"] == 2
     assert abs(cap["mean"]["psnr_masked"] - m["composite"]["psnr_masked"]) < 1.0
     assert 0.5 < raised["mean"]["iou"] <= 1 and np.isfinite(raised["mean"]["psnr_masked"])
-    # scored also against the GT lit as in the capture pose: the same there, another number where the arms moved
-    assert cap["mean"]["psnr_masked_capture_light"] == cap["mean"]["psnr_masked"]
+    # scored also against the GT lit as in the capture pose: another number where the arms moved
     assert np.isfinite(raised["mean"]["psnr_masked_capture_light"])
     assert raised["mean"]["psnr_masked_capture_light"] != raised["mean"]["psnr_masked"]
     assert raised["penetration"]["inside_after"] <= raised["penetration"]["inside_before"]

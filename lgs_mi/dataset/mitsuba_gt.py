@@ -150,10 +150,11 @@ class GTScene:
         si = self.scene.ray_intersect(ray)
         hit = si.is_valid()
         albedo = si.bsdf().eval_diffuse_reflectance(si, hit)
-        n = dr.select(dr.dot(si.n, ray.d) < 0, si.n, -si.n)
+        front = dr.dot(si.n, ray.d) < 0           # the camera sees the side the geometric normal points to
+        n = dr.select(front, si.n, -si.n)
         if lit_as is not None:
             x, n_there = lit_as._point(self.scene.ray_intersect_preliminary(ray), self._first_face, hit)
-            n_there = dr.select(dr.dot(si.n, ray.d) < 0, n_there, -n_there)   # the side the camera sees here
+            n_there = dr.select(front, n_there, -n_there)
             albedo = albedo * _light(lit_as.scene, n_there, hit, lambda l: mi.Ray3f(x + 1e-4 * n_there, l))
         elif shading == "lit":
             albedo = albedo * _light(self.scene, n, hit, si.spawn_ray)

@@ -12,7 +12,8 @@ the GT render of the same camera when a DINOv2 folder is given (``dino_score``);
 PSNR / SSIM against the GT with each surface point lit as in the capture pose (``*_capture_light``): the lights are
 fixed in the world, so a moved surface is shaded anew, which colours learnt in the capture pose cannot follow. For a
 try-on that GT is body B wearing A's garment in B's capture pose, while the garment's colours were learnt on A, so
-it removes only part of the lighting change there. The same is computed in
+it removes only part of the lighting change there; in the capture pose, and for an albedo dataset, they are the
+plain scores. The same is computed in
 the dataset's own pose (``capture``), which separates what meshing and binding cost from what the new pose costs.
 
 ```
@@ -150,9 +151,9 @@ def scores(pred, gt) -> dict:
 
 
 def evaluate_pose(layers, label: str, pose, spec: dict, meta: dict, views: int, out: Path,
-                  dcfg: DepenetrationConfig, dino: str = "") -> tuple:
+                  dcfg: DepenetrationConfig, capture_scan, dino: str = "") -> tuple:
     """Pose ``layers``, write its PLYs, meshes and comparison images under ``out/label``; (the scores, the posed
-    layers)."""
+    layers). ``capture_scan``: the generator's scan in the capture pose."""
     import trimesh
 
     from ..dino_score import dino_similarity
@@ -166,12 +167,12 @@ def evaluate_pose(layers, label: str, pose, spec: dict, meta: dict, views: int, 
         posed[n].save_ply(d / f"{n}_posed.ply")
         trimesh.Trimesh(*posed[f"{n}_mesh"], process=False).export(d / f"{n}_mesh.ply")
     SurfelCloud.concat([posed["inner"], posed["outer"]]).save_ply(d / "composite_posed.ply")
-    gt = gt_scan(spec, layers.capture_pose if pose == "capture" else pose)
+    gt = capture_scan if pose == "capture" else gt_scan(spec, pose)
     cams = test_cameras(gt, meta["rig"], views)
     gts = render_gt(gt, cams, meta)
     # the GT lit as in the capture pose (what a colour baked there carries): differs only for a moved, lit subject
     carried = gts if pose == "capture" or meta.get("shading", "lit") != "lit" else \
-        render_gt(gt, cams, meta, lit_in=gt_scan(spec, layers.capture_pose))
+        render_gt(gt, cams, meta, lit_in=capture_scan)
     preds = render_clouds([posed["inner"], posed["outer"]], cams, layers.K, np.concatenate(
         [m.vertices for m in gt.meshes()]).mean(0))
     rows = []
@@ -236,9 +237,10 @@ def run_poses(layers, poses, spec: dict, meta: dict, out: Path, views: int = 6, 
     results, posed = [], []
     from ..body.poses import walk_cycle
     single = [p for p in poses if not isinstance(p[1], list) and p[0] != "capture"]
+    capture_scan = gt_scan(spec, layers.capture_pose)
     for label, pose in [("capture", "capture")] + single:
         progress(f"  {label}: pose, de-penetrate, render, ground truth")
-        r, p = evaluate_pose(layers, label, pose, spec, meta, views, out, dcfg, dino)
+        r, p = evaluate_pose(layers, label, pose, spec, meta, views, out, dcfg, capture_scan, dino)
         results.append(r)
         posed.append(p)
     metrics = {"subject": layers.name, "poses": results, "transfer": layers.transfer, "baseline": baseline or {},

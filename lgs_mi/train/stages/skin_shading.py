@@ -6,9 +6,10 @@ faces: the torso under a t-shirt is shaded like the seen arms, neck and legs tha
 seen skin surfels — their colours (SH DC) against their posed normals — a quadratic in the normal's components (the
 span of real spherical harmonics up to degree 2, which approximates a Lambertian surface's irradiance under distant
 light closely: Ramamoorthi & Hanrahan 2001), by least squares with a small ridge on the non-constant terms and
-residual trimming, so that mislabelled source surfels (garment colours at the skin's edges) do not tilt it. The
-prediction is clipped to the seen skin's 2nd–98th percentile per channel: a normal the seen skin never faced does
-not extrapolate past it. Self-shadowing (under the arms) is not modelled.
+residual trimming (the residual: the L1 sum over the channels, against 2.5 × 1.4826 × its median, a rough robust
+sigma), so that mislabelled source surfels (garment colours at the skin's edges) do not tilt it. The prediction is
+clipped to the 2nd–98th percentile per channel of the last fit's inliers: a normal the seen skin never faced does
+not extrapolate past the seen skin's colours. Self-shadowing (under the arms) is not modelled.
 """
 from __future__ import annotations
 
@@ -48,7 +49,8 @@ class SkinShading:
             coef = np.linalg.solve(X.T @ Xw + reg, Xw.T @ colours)
             r = np.abs(colours - X @ coef).sum(1)
             w = np.where(r <= TRIM * 1.4826 * max(np.median(r), 1e-12), 1.0, 1e-3)
-        lo, hi = np.percentile(colours, [2, 98], axis=0)
+        kept = colours[w == 1.0] if (w == 1.0).sum() >= MIN_SKIN else colours   # the last fit's inliers
+        lo, hi = np.percentile(kept, [2, 98], axis=0)
         return cls(coef, lo, hi)
 
     def __call__(self, normals: np.ndarray) -> np.ndarray:
