@@ -97,12 +97,12 @@ def test_carried_lighting_takes_the_shadows_of_the_pose_it_was_lit_in():
     carried = now.render(cam, lit_as=GTScene([mk("q", before), mk("b", block)]))
     d = np.array(LIGHTS[0][0]) / np.linalg.norm(LIGHTS[0][0])
     lit_there, dark_there = col * (AMBIENT + LIGHTS[0][1] * d[0]), col * AMBIENT
-    row = carried.rgb[16][carried.alpha[16] == 1]
-    near = lambda want: np.abs(row - want).max(1) < 1e-4
-    assert near(lit_there).sum() >= 4 and near(dark_there).sum() >= 4, row
-    assert (near(lit_there) | near(dark_there)).sum() >= len(row) - 1      # the shadow's edge: at most one pixel
-    lit = now.render(cam).rgb[16][carried.alpha[16] == 1]
-    assert np.ptp(lit, 0).max() < 1e-5                                          # no shadow in the pose as it is
+    (p0, p1), _ = cam.project(np.array([[-0.7, 0.0, 0.0], [0.5, 0.0, 0.0]]))  # were at y = -0.7 (shadowed), 0.5
+    (c0, r0), (c1, r1) = np.floor(p0).astype(int), np.floor(p1).astype(int)
+    np.testing.assert_allclose(carried.rgb[r0, c0], dark_there, atol=1e-4)
+    np.testing.assert_allclose(carried.rgb[r1, c1], lit_there, atol=1e-4)
+    lit = now.render(cam).rgb
+    np.testing.assert_allclose(lit[r0, c0], lit[r1, c1], atol=1e-5)            # no shadow in the pose as it is
 
 
 def test_carried_lighting_in_the_same_pose_is_the_lit_render(tiny_scan):
