@@ -467,7 +467,8 @@ def test_shaded_skin_tone_far_under_the_garment_near_colours_unchanged():
     normals = {0: [1.0, 0, 0], 1: [0, 0, 1.0], 2: [0, 1.0, 0]}
     normal_of = lambda p: np.array([normals[int(np.argmin(np.linalg.norm(x - q, axis=1)))] for q in p])
     shading = SkinShading.fit(rng.normal(size=(100, 3)), rng.normal(size=(100, 3)))
-    got = continued_colours(x, seen, seen_sh, seen_sh, k=8, continue_m=0.03, shading=shading, normal_of=normal_of)
+    got = continued_colours(x, seen, seen_sh, seen_sh, k=8, continue_m=0.03,
+                            skin_dc=lambda p: shading(normal_of(p)))
     flat = continued_colours(x, seen, seen_sh, seen_sh, k=8, continue_m=0.03)
     np.testing.assert_allclose(got[:2, 0], shading(np.array([normals[0], normals[1]])))
     np.testing.assert_allclose(got[:2, 1:], flat[:2, 1:])

@@ -230,23 +230,22 @@ def nearest_colours(params: dict, source, labels, mode: str, k: int = 8, normal_
         sh[:, :c] = sh_src[ok][idx, :c]
     else:
         skin = seen_as(*source.votes, (SKIN_LABEL,))
-        shading = None
+        skin_dc = None
         if normal_of is not None:
             from .skin_shading import SkinShading
-            shading = SkinShading.fit(normal_of(means[skin]), sh_src[skin, 0])
-        sh[:, :c] = continued_colours(x, means[ok], sh_src[ok, :c], sh_src[skin, :c], k, shading=shading,
-                                      normal_of=normal_of)
+            fit = SkinShading.fit(normal_of(means[skin]), sh_src[skin, 0])
+            skin_dc = None if fit is None else (lambda p: fit(normal_of(p)))
+        sh[:, :c] = continued_colours(x, means[ok], sh_src[ok, :c], sh_src[skin, :c], k, skin_dc=skin_dc)
     out = dict(params)
     out["sh"] = mi.TensorXf(np.ascontiguousarray(sh, np.float32))
     return out
 
 
-def continued_colours(x, seen_means, seen_sh, skin_sh, k: int = 8, continue_m: float = CONTINUE_M, shading=None,
-                      normal_of=None):
+def continued_colours(x, seen_means, seen_sh, skin_sh, k: int = 8, continue_m: float = CONTINUE_M, skin_dc=None):
     """``init_colour='skin'`` (``nearest_colours``) on arrays: per point of ``x``, the per-channel median of the
     ``k`` nearest seen surfels' SH where the nearest is within ``continue_m``, else the per-channel median of
-    all the skin surfels' SH (of the nearest seen ones when none was seen as skin), its DC ``shading`` at
-    ``normal_of`` the point when a ``SkinShading`` is given."""
+    all the skin surfels' SH (of the nearest seen ones when none was seen as skin), its DC ``skin_dc(points)``
+    when given (the shaded tone: a ``SkinShading`` at the points' posed normals)."""
     from scipy.spatial import cKDTree
     x = np.asarray(x, np.float64)
     kk = min(k, len(seen_means))
@@ -256,8 +255,8 @@ def continued_colours(x, seen_means, seen_sh, skin_sh, k: int = 8, continue_m: f
     far = d[:, 0] > continue_m
     if len(skin_sh) and far.any():
         out[far] = np.median(skin_sh, axis=0)
-        if shading is not None:
-            out[far, 0] = shading(normal_of(x[far]))
+        if skin_dc is not None:
+            out[far, 0] = skin_dc(x[far])
     return out
 
 

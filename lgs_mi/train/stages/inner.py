@@ -35,6 +35,7 @@ Stage 2, recipe §1.9).
 """
 from __future__ import annotations
 
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -70,7 +71,6 @@ class Stage2(LayerStage):
         self.body_dilation_px = cfg.body_dilation_px
         self._seen = None       # photometric_cloud's mask: 1 / 0 per surfel seen / unseen as inner, (N, 1, 1)
         self._garment = None    # under_garment > 0: SurfaceSamples of the voted garment mesh
-        self._normals = None    # skin_normals: (KD-tree of the canonical body's vertices, the posed body's normals)
         if cfg.under_garment > 0:
             from ...mesh.garment import SurfaceSamples
             self._garment = SurfaceSamples(*load_garment_mesh(stage1_dir, "stage 2's under_garment"))
@@ -82,14 +82,17 @@ class Stage2(LayerStage):
 
     def _body_normal(self, x):
         """The observed (posed) body's vertex normal at the canonical body vertex nearest each point of ``x``."""
-        if self._normals is None:
-            import trimesh
-            from scipy.spatial import cKDTree
-            obs = self.ctx.obs
-            self._normals = (cKDTree(self.ctx.can.vertices),
-                             trimesh.Trimesh(obs.vertices, obs.faces, process=False).vertex_normals.copy())
-        tree, n = self._normals
+        tree, n = self._body_normals
         return n[tree.query(np.asarray(x, np.float64))[1]]
+
+    @cached_property
+    def _body_normals(self):
+        """(KD-tree of the canonical body's vertices, the observed body's vertex normals), built at the first use."""
+        import trimesh
+        from scipy.spatial import cKDTree
+        obs = self.ctx.obs
+        normals = trimesh.Trimesh(obs.vertices, obs.faces, process=False).vertex_normals.copy()
+        return cKDTree(self.ctx.can.vertices), normals
 
     def place(self, params):
         return self.keep_under(params)[0]
