@@ -131,12 +131,13 @@ def _parser() -> argparse.ArgumentParser:
     t1.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
 
     de = sub.add_parser("decompose", help="the layered decomposition: stage 1 -> mesh + garment vote -> stage 2 "
-                                          "(inner layer) -> stage 3 (outer layer), layers, evaluation, report")
+                                          "(inner layer) -> stage 3 (outer layer) -> stage 4 (both together), layers, "
+                                          "evaluation, report")
     de.add_argument("data", help="dataset folder (lgs-mi dataset or lgs-mi preprocess)")
     de.add_argument("-o", "--out", required=True, help="run folder (one sub-folder per stage)")
     de.add_argument("--preset", default="quick", choices=["quick", "default", "paper"])
     de.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                    help="overrides per stage, e.g. stage2.dummy=false stage3.scale_clip=none stage1.iterations=300")
+                    help="overrides per stage, e.g. stage2.dummy=false stage3.scale_clip=none stage4.enabled=false")
     de.add_argument("--resume", action="store_true", help="continue at the stage and iteration where it stopped")
 
     rp = sub.add_parser("repose", help="a decomposed run's layers in new poses (surfels bound to the layer meshes, "
@@ -169,7 +170,7 @@ def _parser() -> argparse.ArgumentParser:
     b_r.add_argument("--res", type=int, help="image resolution (default: a spec's own, else 256)")
     b_r.add_argument("--shading", choices=["lit", "albedo"], default="lit")
     b_r.add_argument("--up", choices=["z", "y"], default="z", help="up axis of scan files")
-    b_d = bas.add_parser("decompose", help="decompose datasets (stage 1 -> mesh -> stage 2 -> stage 3 -> layers)")
+    b_d = bas.add_parser("decompose", help="decompose datasets (stage 1 -> mesh -> stage 2 -> stage 3 -> stage 4 -> layers)")
     b_d.add_argument("inputs", nargs="+", help="dataset folders, or a subjects YAML ({subjects: [{data, name, set}]})")
     b_d.add_argument("--preset", default="quick", choices=["quick", "default", "paper"])
     b_d.add_argument("--set", nargs="*", default=[], metavar="stageN.KEY=V", help="for every subject")

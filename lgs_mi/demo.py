@@ -85,7 +85,9 @@ class DemoConfig:
                              + [f"{s}.{k}" for s in ("stage2", "stage3") for k in
                                 ("iterations=100", "eval_every=100", "checkpoint_every=100", "surfels=3000",
                                  "lr.sh=0.02", "guidance.start=25", "loss.distortion_from=50",
-                                 "loss.normal_from=60")] + ["stage3.prune_every=50", "stage3.prune_from=50"],
+                                 "loss.normal_from=60")] + ["stage3.prune_every=50", "stage3.prune_from=50"]
+                             + ["stage4.iterations=30", "stage4.eval_every=30", "stage4.checkpoint_every=30",
+                                "stage4.lr.sh=0.02"],
                              "mesh_resolution": 128})
 
 
@@ -224,7 +226,7 @@ def _demo_decompose(cfg, out: Path, rep, progress):
     dc = cfg.decompose_config()
     progress(f"[5/7] decomposition ({cfg.decompose_preset} preset): stage 1 ({dc.stage1.iterations} iterations, "
              f"{dc.stage1.surfels} surfels), mesh + garment vote, stage 2 ({dc.stage2.iterations}), stage 3 "
-             f"({dc.stage3.iterations})")
+             f"({dc.stage3.iterations}), stage 4 ({dc.stage4.iterations if dc.stage4.enabled else 'off'})")
     md = run_decompose(out / "dataset", run, dc, progress=lambda *a: None, bars=False)
     s1 = run / "stage1"
     m = json.loads((s1 / "metrics.json").read_text())
@@ -252,9 +254,12 @@ def _demo_decompose(cfg, out: Path, rep, progress):
     progress("[6/7] layers: inner and outer against the GT layer renders and meshes")
     c, L = md["composite"], md["layers"]
     rep.h2("Decomposition: inner and outer layer")
-    rep.p(f"Stage 2 ({dc.stage2.iterations} iterations) and stage 3 ({dc.stage3.iterations}) in "
-          f"{md['stage_seconds'].get('stage2', 0) + md['stage_seconds'].get('stage3', 0):.0f} s. Recomposition "
-          f"masked PSNR {c['psnr_masked']:.2f} dB (stage 1 alone {f['psnr_masked']:.2f}); inner layer alone vs "
+    secs = sum(md["stage_seconds"].get(s, 0) for s in ("stage2", "stage3", "stage4"))
+    before = md.get("before_stage4", {}).get("composite", {}).get("psnr_masked")
+    rep.p(f"Stage 2 ({dc.stage2.iterations} iterations), stage 3 ({dc.stage3.iterations}) and stage 4 "
+          f"({dc.stage4.iterations if dc.stage4.enabled else 'off'}) in {secs:.0f} s. Recomposition masked PSNR "
+          f"{c['psnr_masked']:.2f} dB (stage 1 alone {f['psnr_masked']:.2f}"
+          + (f", before stage 4 {before:.2f}" if before is not None else "") + "); inner layer alone vs "
           f"gt/body in the garment-hidden region {L.get('inner_psnr_hidden', float('nan')):.2f} dB (stage-1 coarse "
           f"inner {md['stage1_coarse_inner'].get('inner_psnr_hidden', float('nan')):.2f}); outer alone vs "
           f"gt/garment IoU {L.get('outer_iou', float('nan')):.3f}. Full report: decompose/report.html.")

@@ -28,7 +28,7 @@ def tiny_dataset(tmp_path_factory):
 def decompose_overrides(iterations=16):
     """The tiny decomposition's settings (16 iterations per stage, no prior): for test_decompose and test_batch."""
     ov = []
-    for s in ("stage1", "stage2", "stage3"):
+    for s in ("stage1", "stage2", "stage3", "stage4"):
         ov += [f"{s}.iterations={iterations}", f"{s}.eval_every={iterations}", f"{s}.checkpoint_every=8",
                f"{s}.eval_views=2", f"{s}.grid_resolution=48", f"{s}.guidance.prior=none", f"{s}.surfels=1200",
                f"{s}.loss.distortion_from=4", f"{s}.loss.normal_from=6"]

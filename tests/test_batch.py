@@ -14,7 +14,8 @@ from conftest import decompose_overrides, write_4d_dress_take
 
 PACKAGE = Path(__file__).resolve().parents[1] / "lgs_mi"
 SAME = ("layers/composite_canonical.ply", "layers/inner_mesh.ply", "layers/outer_mesh.ply",
-        "stage1/surfels_canonical.ply", "stage2/inner_canonical.ply", "stage3/outer_canonical.ply")
+        "stage1/surfels_canonical.ply", "stage2/inner_canonical.ply", "stage3/outer_canonical.ply",
+        "stage4/outer_canonical.ply")
 
 
 def _kill_when_checkpointed(out: Path, name: str, step: str, killed: list, stop: threading.Event):
@@ -65,8 +66,8 @@ def test_a_failing_subject_fails_alone_and_the_manifest_says_why(batch):
     for name in ("a", "b"):
         assert all(r["state"] == "done" for r in m[name]["steps"].values()), m[name]
     bad = m["bad"]["steps"]
-    assert [bad[s]["state"] for s in ("stage1", "mesh", "stage2", "stage3", "layers")] == \
-        ["done", "done", "failed", "skipped", "skipped"]
+    assert [bad[s]["state"] for s in ("stage1", "mesh", "stage2", "stage3", "stage4", "layers")] == \
+        ["done", "done", "failed", "skipped", "skipped", "skipped"]
     assert str(batch["weights"]) in bad["stage2"]["error"] and "safetensors" in bad["stage2"]["error"]
     assert "Traceback" in (out / "logs" / "bad.log").read_text()
     text = (out / "summary.txt").read_text()

@@ -110,7 +110,7 @@ def test_decompose_writes_layers_and_scores_them(decomposed):
     run, m = decomposed
     for f in ("layers/inner_canonical.ply", "layers/outer_posed.ply", "layers/composite_canonical.ply",
               "layers/inner_mesh.ply", "layers/outer_mesh.ply", "report.html", "metrics.json",
-              "stage2/report.html", "stage3/report.html", "stage1/mesh/garment_canonical.ply"):
+              "stage2/report.html", "stage3/report.html", "stage4/report.html", "stage1/mesh/garment_canonical.ply"):
         assert (run / f).is_file(), f
     import trimesh
     mesh = trimesh.load(run / "layers" / "outer_mesh.ply", process=False)
@@ -133,8 +133,15 @@ def test_decompose_writes_layers_and_scores_them(decomposed):
     assert np.exp(outer["log_scales"]).max() <= 0.01 * (1 + 1e-5)
     inner = read_surfel_ply(run / "stage2" / "inner_canonical.ply")
     assert np.exp(inner["log_scales"]).max() <= 0.02 * (1 + 1e-5)
+    # the layers are stage 4's, each layer's scales clipped as its own stage clips them; stages 2 + 3 scored beside
+    for name, clip in (("inner", 0.02), ("outer", 0.01)):
+        final = read_surfel_ply(run / "layers" / f"{name}_canonical.ply")
+        np.testing.assert_array_equal(final["means"], read_surfel_ply(run / "stage4" / f"{name}_canonical.ply")["means"])
+        assert np.exp(final["log_scales"]).max() <= clip * (1 + 1e-5), name
+    assert not np.array_equal(read_surfel_ply(run / "layers" / "outer_canonical.ply")["means"], outer["means"])
+    assert m["before_stage4"]["composite"]["psnr_masked"] != m["composite"]["psnr_masked"]
     html = (run / "report.html").read_text()
-    assert "garment-hidden region" in html and "layers_test_" in html
+    assert "garment-hidden region" in html and "layers_test_" in html and "before stage 4" in html
 
 
 def test_the_viewer_offers_the_layers_and_the_frozen_dummy_layers(decomposed):
@@ -188,7 +195,7 @@ def test_decompose_resume_skips_finished_stages_and_refuses_other_inputs(decompo
     said = []
     before = (run / "stage2" / "inner_canonical.ply").read_bytes()
     run_decompose(tiny_dataset, run, cfg, resume=True, progress=said.append, bars=False)
-    assert sum("finished, skipped" in s for s in said) == 4      # stage1, mesh, stage2, stage3
+    assert sum("finished, skipped" in s for s in said) == 5      # stage1, mesh, stage2, stage3, stage4
     assert (run / "stage2" / "inner_canonical.ply").read_bytes() == before
     other = tmp_path / "other"
     import shutil
@@ -200,8 +207,8 @@ def test_decompose_resume_skips_finished_stages_and_refuses_other_inputs(decompo
         run_decompose(other, run, cfg, resume=True, progress=lambda *a: None, bars=False)
     with pytest.raises(ValueError, match="stage2.init_colour"):
         decompose_config("quick", ["stage2.init_colour=blue"])
-    with pytest.raises(ValueError, match="expected stage1.KEY"):
-        decompose_config("quick", ["stage4.K=3"])
+    with pytest.raises(ValueError, match=r"expected stageN.KEY=V \(N = 1 to 4\)"):
+        decompose_config("quick", ["stage5.K=3"])
 
 
 @pytest.mark.parametrize("stage", ["stage2", "stage3"])
@@ -238,6 +245,71 @@ def test_stage_learns_and_resumes_bit_exact(decomposed, tiny_dataset, tmp_path, 
     src = run / "stage1" / "mesh" / "garment_surfels.ply" if stage == "stage2" else run / "stage2" / "inner_canonical.ply"
     np.testing.assert_array_equal(a.stage.partner.means.numpy(), read_surfel_ply(src)["means"].astype(np.float32))
 
+
+
+def test_stage4_refines_both_layers_holds_the_unseen_inner_surfels_and_resumes_bit_exact(decomposed, tiny_dataset,
+                                                                                       tmp_path):
+    from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.ply import read_surfel_ply
+    from lgs_mi.train.stages.joint import Stage4
+    from lgs_mi.train.trainer import Trainer
+    run, _ = decomposed
+    cfg = decompose_config("quick", _overrides(iterations=12) + ["stage4.hold_unseen=all"]).stage4
+    cfg.checkpoint_every = 6
+    make = lambda: Stage4(tiny_dataset, cfg, run / "stage2", run / "stage3")
+    with one_thread():
+        a = Trainer(make(), cfg, tmp_path / "a", progress=False)
+        a.train()
+        b = Trainer(make(), cfg, tmp_path / "b", progress=False)
+        b.train(until=6)
+        c = Trainer(make(), cfg, tmp_path / "b", progress=False)
+        c.load()
+        c.train()
+    np.testing.assert_array_equal([h["loss"] for h in c.history], [h["loss"] for h in a.history])
+    np.testing.assert_array_equal(c.params["means"].numpy(), a.params["means"].numpy())
+    assert {"l1", "dssim", "segmentation"} <= set(a.history[-1])
+    l1 = [h["l1"] for h in a.history]
+    assert np.mean(l1[-4:]) < np.mean(l1[:4])
+    # inner rows first, then outer; the held rows (inner surfels no view sees as inner) kept every bit
+    inner0 = read_surfel_ply(run / "stage2" / "inner_canonical.ply")
+    outer0 = read_surfel_ply(run / "stage3" / "outer_canonical.ply")
+    n = len(inner0["means"])
+    held = a.stage.held_rows
+    assert 0 < held.sum() < n and not held[n:].any()
+    start = {k: np.concatenate([inner0[k], outer0[k]]).astype(np.float32) for k in ("means", "opacity_logits")}
+    for k in ("means", "opacity_logits"):
+        now = np.asarray(a.params[k].numpy())
+        np.testing.assert_array_equal(now[held], start[k][held], err_msg=k)
+        assert (now[~held] != start[k][~held]).any(axis=-1 if now.ndim > 1 else 0).mean() > 0.5, k
+    assert a.stage.extra_metrics()["held_surfels"] == int(held.sum())
+    assert (np.asarray(a.layers)[:n] == 0).all() and (np.asarray(a.layers)[n:] == 1).all()
+
+
+def test_a_decomposition_made_before_stage4_resumes_with_it_off(decomposed, tiny_dataset, tmp_path):
+    """Its decompose.json has no stage4: resuming it is refused by name unless stage 4 is off, and then its layers
+    are stage 2's inner and stage 3's outer."""
+    import shutil
+
+    from lgs_mi.pipeline.decompose import decompose_config, run_decompose
+    from lgs_mi.ply import read_surfel_ply
+    src, _ = decomposed
+    run = tmp_path / "old"
+    shutil.copytree(src, run, ignore=shutil.ignore_patterns("stage4"))
+    info = json.loads((run / "decompose.json").read_text())
+    del info["config"]["stage4"]
+    (run / "decompose.json").write_text(json.dumps(info))
+    with pytest.raises(ValueError, match=r"stage4.enabled: False -> True"):
+        run_decompose(tiny_dataset, run, decompose_config("quick", _overrides()), resume=True,
+                      progress=lambda *a: None, bars=False)
+    said = []
+    with one_thread():
+        m = run_decompose(tiny_dataset, run, decompose_config("quick", _overrides() + ["stage4.enabled=false"]),
+                          resume=True, progress=said.append, bars=False)
+    assert any("stage4: off" in s for s in said) and not (run / "stage4").exists()
+    for name, st in (("inner", "stage2"), ("outer", "stage3")):
+        np.testing.assert_array_equal(read_surfel_ply(run / "layers" / f"{name}_canonical.ply")["means"],
+                                      read_surfel_ply(run / st / f"{name}_canonical.ply")["means"])
+    assert "before_stage4" not in m and np.isfinite(m["composite"]["psnr_masked"])
 
 def test_stage3_prunes_surfels_far_from_the_garment_mesh(decomposed, tiny_dataset):
     import mitsuba as mi
@@ -358,7 +430,8 @@ def test_decompose_interrupted_in_stage2_resumes_to_the_same_layers(decomposed, 
         said = []
         mb = run_decompose(tiny_dataset, run_b, cfg, resume=True, progress=said.append, bars=False)
     assert any("stage2 (resumed from its checkpoint)" in s for s in said)
-    for f in ("stage2/inner_canonical.ply", "stage3/outer_canonical.ply"):
+    for f in ("stage2/inner_canonical.ply", "stage3/outer_canonical.ply", "stage4/inner_canonical.ply",
+              "stage4/outer_canonical.ply"):
         assert (run_b / f).read_bytes() == (run_a / f).read_bytes(), f
     assert mb["layers"] == ma["layers"]
     hist_a = json.loads((run_a / "stage2" / "history.json").read_text())

@@ -4,7 +4,7 @@ subject, in its first task).
 
 - ``decompose``: dataset folders, or a subjects file (YAML) ``subjects: [{data: DIR, name: N, set: [K=V ...]}]``
   (paths relative to the file; ``set`` after the batch's ``--set``), or a ``batch render`` folder (its finished
-  datasets); steps ``stage1 mesh stage2 stage3 layers``.
+  datasets); steps ``stage1 mesh stage2 stage3 stage4 layers``.
 - ``render``: scene specs (``scenes/*.yaml``), variation files (``base: SCENE.yaml`` + ``vary: {key: [values]}``:
   every combination, ``key`` a dotted path into the spec such as ``subject.phenotype``), scan files
   (PLY / OBJ / GLB, or a 4D-DRESS frame's ``mesh-fNNNNN.pkl``), ``lgs-mi scan`` folders, 4D-DRESS take folders

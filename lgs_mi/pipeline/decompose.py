@@ -1,11 +1,13 @@
 """``lgs-mi decompose DATASET -o RUN``: the whole layered decomposition — stage 1 → mesh + garment vote → stage 2 →
-stage 3 — each in its own sub-folder with checkpoints, then the layers, their meshes, the evaluation against the
+stage 3 → stage 4 (both layers refined together; ``stage4.enabled=false`` leaves it out) — each in its own sub-folder
+with checkpoints, then the layers, their meshes, the evaluation against the
 dataset's ground truth and a report.
 
 ```
 RUN/decompose.json                 dataset hash, preset, the resolved configuration (checked on --resume)
 RUN/stage1/  (+ mesh/)             stage 1 run and its mesh, garment vote, coarse garment
 RUN/stage2/  RUN/stage3/           the inner and the outer stage (checkpoint, metrics, report each)
+RUN/stage4/                        both layers refined together (when enabled)
 RUN/layers/{inner,outer,composite}_{canonical,posed}.ply   surfels (2DGS layout + layer)
 RUN/layers/{inner,outer}_mesh.ply  canonical meshes: TSDF of the inner surfels; the garment sheet of the composite's TSDF
 RUN/layers/{inner,outer}_mesh_skin.npz   their skinning weights from the canonical body (top 8 bones per vertex)
@@ -26,9 +28,9 @@ from pathlib import Path
 
 from ..outputs import mark, require_folder
 from ..schema import merge, ranged
-from ..train.config import Stage1Config, Stage2Config, Stage3Config, stage_config
+from ..train.config import Stage1Config, Stage2Config, Stage3Config, Stage4Config, stage_config
 
-STAGES = ("stage1", "stage2", "stage3")
+STAGES = ("stage1", "stage2", "stage3", "stage4")
 MESH_RESOLUTION = {"quick": 192, "default": 256, "paper": 512}
 
 
@@ -38,6 +40,7 @@ class DecomposeConfig:
     stage1: Stage1Config = field(default_factory=Stage1Config)
     stage2: Stage2Config = field(default_factory=Stage2Config)
     stage3: Stage3Config = field(default_factory=Stage3Config)
+    stage4: Stage4Config = field(default_factory=Stage4Config)
     mesh_resolution: int = ranged(256, lo=32, hi=1024)  # TSDF resolution of the stage-1 mesh and the layer meshes
     garment_threshold: float = ranged(0.015, lo=0.0, lo_open=True)  # coarse garment: stage-1 surfels within this of the garment mesh (m)
 
@@ -57,8 +60,8 @@ def decompose_config(preset: str = "default", overrides=()) -> DecomposeConfig:
         elif key in ("mesh_resolution", "garment_threshold"):
             top[key] = val
         else:
-            raise ValueError(f"override {ov!r}: expected stage1.KEY=V, stage2.KEY=V, stage3.KEY=V, "
-                             f"mesh_resolution=N or garment_threshold=M")
+            raise ValueError(f"override {ov!r}: expected stageN.KEY=V (N = 1 to 4), mesh_resolution=N or "
+                             f"garment_threshold=M")
     cfg = DecomposeConfig(preset=preset, **{s: stage_config(s, preset, overrides=per[s], named=f"{s}.")
                                             for s in STAGES})
     cfg.mesh_resolution = MESH_RESOLUTION.get(preset, 256)
@@ -67,7 +70,7 @@ def decompose_config(preset: str = "default", overrides=()) -> DecomposeConfig:
     return cfg
 
 
-STEPS = ("stage1", "mesh", "stage2", "stage3", "layers")   # what ``run_step`` runs, in order
+STEPS = ("stage1", "mesh", "stage2", "stage3", "stage4", "layers")   # what ``run_step`` runs, in order
 
 
 def _finished(d: Path) -> bool:
@@ -81,7 +84,23 @@ def step_done(run_dir, name: str) -> bool:
         return (run / "stage1" / "mesh" / "mesh_metrics.json").is_file()
     if name == "layers":
         return _finished(run) and (run / "layers" / "composite_canonical.ply").is_file()
+    if name == "stage4" and not stage4_enabled(run):
+        return True
     return _finished(run / name)
+
+
+def stage4_enabled(run_dir) -> bool:
+    """Whether the decomposition in ``run_dir`` refines its layers in stage 4 (``decompose.json``; a run made
+    before stage 4 existed does not)."""
+    p = Path(run_dir) / "decompose.json"
+    return bool(json.loads(p.read_text())["config"].get("stage4", {}).get("enabled", False)) if p.is_file() else False
+
+
+def layer_folders(run_dir) -> tuple:
+    """(folder of the final inner layer, folder of the final outer layer): stage 4's when it is enabled, else
+    stage 2's and stage 3's."""
+    run = Path(run_dir)
+    return (run / "stage4",) * 2 if stage4_enabled(run) else (run / "stage2", run / "stage3")
 
 
 def prepare(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False) -> None:
@@ -92,7 +111,7 @@ def prepare(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False) -> No
     data, run = Path(data_dir), Path(run_dir)
     load_dataset(data, test_limit=1)       # bad input first: the dataset is checked before any stage starts
     from ..guidance.hook import check_prior
-    for name, stage in (("stage1", cfg.stage1), ("stage2", cfg.stage2), ("stage3", cfg.stage3)):
+    for name, stage in (("stage1", cfg.stage1), ("stage2", cfg.stage2), ("stage3", cfg.stage3), ("stage4", cfg.stage4)):
         g = stage.guidance                 # and every stage's prior weights (stage 2's would fail after stage 1)
         try:
             check_prior(g)                 # nothing to check for prior=none
@@ -128,7 +147,7 @@ def run_step(data_dir, run_dir, cfg: DecomposeConfig, name: str, progress=print,
     ``RUN/timings.json``, which the layers step reports as ``stage_seconds``)."""
     from ..report import write_json
     data, run = Path(data_dir), Path(run_dir)
-    d1, d2, d3 = run / "stage1", run / "stage2", run / "stage3"
+    d1, d2, d3, d4 = run / "stage1", run / "stage2", run / "stage3", run / "stage4"
     s0 = time.perf_counter()
     if name in STAGES:
         again = (run / name / "checkpoint.npz").is_file()
@@ -150,12 +169,21 @@ def run_step(data_dir, run_dir, cfg: DecomposeConfig, name: str, progress=print,
         from ..train.stages.outer import Stage3
         run_stage(Stage3(data, cfg.stage3, d1, d2), cfg.stage3, d3, data, again, bars,
                   f"lgs-mi stage 3 (outer layer): {data.name}")
+    elif name == "stage4":
+        if not cfg.stage4.enabled:
+            progress("[decompose] stage4: off (stage4.enabled=false)")
+            return 0.0
+        from ..train.run import run_stage
+        from ..train.stages.joint import Stage4
+        run_stage(Stage4(data, cfg.stage4, d2, d3), cfg.stage4, d4, data, again, bars,
+                  f"lgs-mi stage 4 (both layers together): {data.name}")
     elif name == "layers":
         from .layers import write_layers
         progress("[decompose] layers, layer meshes, evaluation against the ground truth")
         metrics = write_layers(data, run, cfg, progress)
         metrics["stage_seconds"] = _timings(run)
-        metrics["seconds"] = sum(json.loads((run / s / "metrics.json").read_text())["seconds"] for s in STAGES)
+        metrics["seconds"] = sum(json.loads((run / s / "metrics.json").read_text())["seconds"] for s in STAGES
+                                 if _finished(run / s))
         write_json(run / "metrics.json", metrics)
     else:
         raise ValueError(f"decompose: no step {name!r}; steps: {STEPS}")
@@ -182,7 +210,8 @@ def run_decompose(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False,
     t0 = time.perf_counter()
     for name in STEPS:
         if name != "layers" and step_done(run, name):       # the layers are written again at every call
-            progress(f"[decompose] {name}: finished, skipped")
+            off = name == "stage4" and not stage4_enabled(run)
+            progress(f"[decompose] {name}: " + ("off (stage4.enabled=false)" if off else "finished, skipped"))
             continue
         run_step(data_dir, run, cfg, name, progress, bars)
     metrics = json.loads((run / "metrics.json").read_text())

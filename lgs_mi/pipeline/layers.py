@@ -2,7 +2,8 @@
 evaluation against the dataset's ground truth, and the report.
 
 Measured (on every held-out view the stages evaluate; metrics.json says how many):
-- recomposition: inner + outer against the test images, PSNR / SSIM over the full image and the subject;
+- recomposition: inner + outer against the test images, PSNR / SSIM over the full image and the subject (the layers
+  of stage 4 when it is on, with stage 2's inner + stage 3's outer beside them as ``before_stage4``);
 - the inner layer alone against ``gt/body``, in the visible and in the garment-hidden region
   (``train.evaluate``), beside the same for the stage-1 coarse inner layer (stage-1 surfels not in the garment);
 - the outer layer alone against ``gt/garment``: PSNR / SSIM and the IoU of its alpha;
@@ -102,9 +103,12 @@ def write_layers(data, run: Path, cfg, progress=print) -> dict:
     data = Path(data)
     out = run / "layers"
     out.mkdir(exist_ok=True)
+    from .decompose import layer_folders
     ctx = SubjectContext(data, cfg.stage3)
-    inner = SurfelCloud.load_ply(run / "stage2" / "inner_canonical.ply").with_layer(INNER)
-    outer = SurfelCloud.load_ply(run / "stage3" / "outer_canonical.ply").with_layer(OUTER)
+    load = lambda d, name, layer: SurfelCloud.load_ply(d / f"{name}_canonical.ply").with_layer(layer)
+    inner_dir, outer_dir = layer_folders(run)
+    inner, outer = load(inner_dir, "inner", INNER), load(outer_dir, "outer", OUTER)
+    inner2 = load(run / "stage2", "inner", INNER) if inner_dir != run / "stage2" else inner
     comp = SurfelCloud.concat([inner, outer])
     for name, c in (("inner", inner), ("outer", outer), ("composite", comp)):
         c.save_ply(out / f"{name}_canonical.ply")
@@ -122,8 +126,8 @@ def write_layers(data, run: Path, cfg, progress=print) -> dict:
     coarse = evaluate_layers(ctx, SurfelCloud.load_ply(coarse_p).with_layer(INNER)) if coarse_p.is_file() else {}
     # stage 2 alone: the inner layer with the coarse garment it was trained beside (the ablation "without stage 3")
     coarse_outer = SurfelCloud.load_ply(run / "stage1" / "mesh" / "garment_surfels.ply").with_layer(OUTER)
-    s2_comp = evaluate_composite(ctx, [inner, coarse_outer])
-    s2_outer = evaluate_layers(ctx, inner, coarse_outer).get("mean", {})
+    s2_comp = evaluate_composite(ctx, [inner2, coarse_outer])
+    s2_outer = evaluate_layers(ctx, inner2, coarse_outer).get("mean", {})
     s1 = json.loads((run / "stage1" / "metrics.json").read_text())
     metrics = {"views": len(ctx.test), "composite": composite["mean"], "layers": layers.get("mean", {}),
                "layer_views": layers.get("views", 0), "stage1_composite": s1["final"]["mean"],
@@ -131,6 +135,10 @@ def write_layers(data, run: Path, cfg, progress=print) -> dict:
                "stage2_only": {"composite": s2_comp["mean"],
                                "outer": {k: v for k, v in s2_outer.items() if k.startswith("outer_")}},
                "surfels": {"inner": len(inner), "outer": len(outer)}}
+    if inner is not inner2:     # stage 4's ablation: the layers of stages 2 and 3 as they came
+        before = [inner2, load(run / "stage3", "outer", OUTER)]
+        metrics["before_stage4"] = {"composite": evaluate_composite(ctx, before)["mean"],
+                                    "layers": evaluate_layers(ctx, *before).get("mean", {})}
     from ..mesh.evaluate import load_gt_scan
     gt = load_gt_scan(data, "canonical")
     if gt is not None:
@@ -175,13 +183,19 @@ def _report(run: Path, data: Path, m: dict, layers: dict) -> None:
              _fmt(s2c, "ssim", nd=4), _fmt(s2c, "ssim_masked", nd=4)],
             ["stage 2 alone: coarse garment vs gt/garment", _fmt(s2o, "outer_psnr"),
              f"IoU {_fmt(s2o, 'outer_iou', nd=3)}", _fmt(s2o, "outer_ssim", nd=4), ""]]
+    if "before_stage4" in m:
+        b4, bl = m["before_stage4"]["composite"], m["before_stage4"]["layers"]
+        rows.insert(2, ["before stage 4 (stage 2 inner + stage 3 outer)", _fmt(b4, "psnr"), _fmt(b4, "psnr_masked"),
+                        _fmt(b4, "ssim", nd=4), _fmt(b4, "ssim_masked", nd=4)])
+        rows.insert(6, ["before stage 4: inner, garment-hidden region", "", _fmt(bl, "inner_psnr_hidden"), "",
+                        _fmt(bl, "inner_ssim_hidden", nd=4)])
     rep.table(["", "PSNR (dB)", "PSNR masked / region", "SSIM", "SSIM masked / region"], rows)
     if "body_under_garment" in m:
         b, b1, o = m["body_under_garment"], m["body_under_garment_stage1_mesh"], m["outer_to_gt_garment"]
         rep.p("Body-under-garment surface error: GT inner-layer points under the GT garment → nearest point of the "
               "mesh (m).")
         rep.table(["mesh", "mean", "std", "max", "p99", "points"],
-                  [["inner layer (stage 2)", *[_fmt(b, k, nd=4) for k in ("mean_m", "std_m", "max_m", "p99_m")],
+                  [["inner layer", *[_fmt(b, k, nd=4) for k in ("mean_m", "std_m", "max_m", "p99_m")],
                     b.get("points", "–")],
                    ["stage-1 mesh (one layer)", *[_fmt(b1, k, nd=4) for k in ("mean_m", "std_m", "max_m", "p99_m")],
                     b1.get("points", "–")]])
@@ -189,8 +203,8 @@ def _report(run: Path, data: Path, m: dict, layers: dict) -> None:
               f"{_fmt(o, 'p99_m', ' m', nd=4)}, {_fmt(o, 'within_0.02_m', ' %', 100, 1)} within 0.02 m.")
     rep.images(sorted((run / "layers").glob("inner_mesh_*.png")) + sorted((run / "layers").glob("layers_mesh_*.png")),
                run, ["inner-layer mesh (canonical)"] * 3 + ["inner (grey) and outer (green) meshes"] * 3, width=200)
-    rep.images([run / s / "loss.png" for s in ("stage1", "stage2", "stage3")], run,
-               ["stage 1 loss", "stage 2 loss", "stage 3 loss"], width=360)
+    losses = [s for s in ("stage1", "stage2", "stage3", "stage4") if (run / s / "loss.png").is_file()]
+    rep.images([run / s / "loss.png" for s in losses], run, [f"stage {s[-1]} loss" for s in losses], width=360)
     for r in layers.get("per_view", []):
         v = r["view"]
         rep.images([run / "eval" / f"{v}.png", run / "eval" / f"layers_{v}.png"], run,

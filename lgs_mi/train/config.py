@@ -144,6 +144,16 @@ class Stage3Config(LayerStageConfig):
     prune_from: int = 2000
 
 
+
+@dataclass
+class Stage4Config(LayerStageConfig):
+    """Stage 4 (not in LayerGS): the inner and outer layers refined together on the whole image
+    (``stages.joint.Stage4``)."""
+    enabled: bool = True               # false: the layers are stage 2's inner and stage 3's outer, as the paper's
+    # what of the inner surfels that no training view sees as inner (under the garment) takes no gradient: their
+    # colour and opacity ('appearance': they move, but keep what stage 2 made them); docs/decomposition.md, "Stage 4"
+    hold_unseen: str = ranged("appearance", choices=("none", "colour", "appearance", "all"))
+
 PRESETS = {
     # why each preset is what it is, with the runs that chose it: docs/training.md (Presets)
     "quick": dict(iterations=900, surfels=8000, K=64, resolution_scale=1.0, eval_every=300, checkpoint_every=300,
@@ -187,9 +197,19 @@ STAGE3_PRESETS = {
                   loss=dict(distortion_from=2000, normal_from=3000), guidance=dict(weight=8e-6, start=300)),
 }
 
+# stage 4: a quarter of stage 3's iterations (only 'quick' measured: docs/decomposition.md, "Stage 4")
+STAGE4_PRESETS = {
+    "quick": dict(iterations=150, K=64, eval_every=150, checkpoint_every=150, eval_views=6, lr=dict(sh=0.01),
+                  densify=dict(start=0, stop=0), guidance=dict(prior="none")),
+    "default": dict(iterations=450, K=64, lr=dict(sh=0.005), eval_every=450, checkpoint_every=450,
+                    densify=dict(start=0, stop=0), guidance=dict(prior="none")),
+    "paper": dict(iterations=2500, eval_every=2500, checkpoint_every=1000, eval_views=72,
+                  densify=dict(start=0, stop=0), guidance=dict(prior="none")),
+}
+
 
 STAGES = {"stage1": (Stage1Config, PRESETS), "stage2": (Stage2Config, STAGE2_PRESETS),
-          "stage3": (Stage3Config, STAGE3_PRESETS)}
+          "stage3": (Stage3Config, STAGE3_PRESETS), "stage4": (Stage4Config, STAGE4_PRESETS)}
 
 
 def _override_dict(ov: str) -> dict:
@@ -236,7 +256,7 @@ def stage1_config(preset: str = "default", yaml_path=None, overrides=()) -> Stag
 RETIRED = {"views_per_step"}     # settings older runs saved that no code reads any more (they did nothing)
 # settings added later, with the value runs made before them (whose config.json lacks the key) ran with: resuming
 # such a run with today's default is refused by name, and ``--set KEY=VALUE`` continues it as it was
-INTRODUCED = {"segmentation_targets": "labels", "skin_shading": "flat"}
+INTRODUCED = {"segmentation_targets": "labels", "skin_shading": "flat", "stage4": {"enabled": False}}
 
 
 def restore_config(cfg, saved: dict):

@@ -36,12 +36,17 @@ def refuse_changed_config(run: Path, info: dict) -> None:
 
 def config_changes(a, b, prefix="") -> list:
     """(dotted key, saved, now) for every setting that differs between two saved configs (dicts), retired keys
-    (``config.RETIRED``) left out; a key the saved config lacks counts as its ``config.INTRODUCED`` value."""
+    (``config.RETIRED``) left out; a key the saved config lacks counts as its ``config.INTRODUCED`` value (for a
+    group of settings, a dict: only the keys it names are compared)."""
     from .config import INTRODUCED, RETIRED
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
         for k in sorted((set(a) | set(b)) - RETIRED):
-            out += config_changes(a.get(k, INTRODUCED.get(k)), b.get(k), f"{prefix}{k}.")
+            was = a.get(k, INTRODUCED.get(k))
+            now = b.get(k)
+            if k not in a and isinstance(was, dict) and isinstance(now, dict):
+                now = {j: now.get(j) for j in was}
+            out += config_changes(was, now, f"{prefix}{k}.")
         return out
     return [] if a == b else [(prefix.rstrip("."), a, b)]
 

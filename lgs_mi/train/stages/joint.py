@@ -1,0 +1,173 @@
+"""Stage 4: both layers refined together on the whole image (not in LayerGS; ``stage4.enabled=false`` leaves it out).
+
+Stages 2 and 3 each fit one layer on its own pixels beside the other, frozen: the body pixels for the inner layer,
+the garment pixels for the outer one. Neither fits the composite as it is seen: where the outer layer is not quite
+opaque the inner layer shows through it, and on the silhouette rim each layer was fitted against a partner that
+changed after it (docs/decomposition.md, "Where the recomposition's 3 dB go"). This stage trains them as one cloud:
+
+- Trainable: the inner layer of stage 2 (``<stage 2>/inner_canonical.ply``, layer 0) and the outer layer of stage 3
+  (``<stage 3>/outer_canonical.ply``, layer 1), inner rows first; no densification, no dummy layer, no SDS.
+- Terms: 0.8·L1 + 0.2·D-SSIM of the composite over the whole image (subject and background) and the segmentation
+  term of the layer label image against the dataset's labels (``segmentation_targets``), which keeps each layer on
+  its own pixels.
+- ``hold_unseen``: what of the inner surfels that no training view sees as body or inner garment (under the garment,
+  ``seen_as`` at the initial opacity, from stage 2's PLY, so a resumed run holds the same rows) takes no gradient:
+  ``'none'``, ``'colour'`` (their SH), ``'appearance'`` (SH and opacity) or ``'all'`` (every parameter).
+- After every step, each layer's scales are clipped as its own stage clipped them (``scale_clip`` read from the
+  stage 2 and stage 3 run folders' ``config.json``, so the rule stays where the stage defines it).
+"""
+from __future__ import annotations
+
+import json
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from ..context import SubjectContext
+from .base import INNER, OUTER, SEEN_EVERY, Stage, surfels_seen_as
+from .layered import view_masks
+
+HELD = {"none": (), "colour": ("sh",), "appearance": ("sh", "opacity_logits"),
+        "all": ("means", "quats", "log_scales", "opacity_logits", "sh")}
+
+
+def _stage_file(stage_dir, name: str, needed: str) -> Path:
+    p = Path(stage_dir) / name
+    if not p.is_file():
+        raise ValueError(f"{p}: missing; stage 4 needs {needed}")
+    return p
+
+
+def saved_scale_clip(stage_dir) -> float:
+    """The ``scale_clip`` a finished stage ran with (its ``config.json``; 0 = none)."""
+    p = _stage_file(stage_dir, "config.json", "the finished stage's config.json")
+    cfg = json.loads(p.read_text()).get("config", {})
+    if "scale_clip" not in cfg:
+        raise ValueError(f"{p}: field 'config.scale_clip' missing")
+    return float(cfg["scale_clip"] or 0.0)
+
+
+class Stage4(Stage):
+    name = "stage4"
+
+    def __init__(self, data_dir, cfg, stage2_dir, stage3_dir):
+        from ...surfels import SurfelCloud
+        if cfg.guidance.validate().prior != "none":
+            raise ValueError(f"stage4.guidance.prior={cfg.guidance.prior}: stage 4 has no SDS term; leave it 'none'")
+        inner_p = _stage_file(stage2_dir, "inner_canonical.ply", "a finished stage 2")
+        outer_p = _stage_file(stage3_dir, "outer_canonical.ply", "a finished stage 3")
+        self.clips = (saved_scale_clip(stage2_dir), saved_scale_clip(stage3_dir))     # inner, outer
+        super().__init__(SubjectContext(data_dir, cfg), cfg)
+        self.inner = SurfelCloud.load_ply(inner_p).with_layer(INNER)
+        self.outer = SurfelCloud.load_ply(outer_p).with_layer(OUTER)
+        self._masks: dict = {}
+
+    def init_params(self, rng):
+        import mitsuba as mi
+        a, b = self.inner.to_numpy(), self.outer.to_numpy()
+        keys = ("means", "quats", "log_scales", "opacity_logits", "sh")
+        c = max(a["sh"].shape[1], b["sh"].shape[1])
+        for d in (a, b):    # the two stages' SH degrees may differ: pad the lower one with zeros
+            d["sh"] = np.concatenate([d["sh"], np.zeros((len(d["sh"]), c - d["sh"].shape[1], 3))], 1)
+        params = {k: mi.TensorXf(np.ascontiguousarray(np.concatenate([a[k], b[k]], 0), np.float32)) for k in keys}
+        layers = np.concatenate([np.full(len(self.inner), INNER), np.full(len(self.outer), OUTER)]).astype(np.int64)
+        self.strategy.reset_stats(len(layers))
+        return params, layers
+
+    @cached_property
+    def held_rows(self) -> np.ndarray:
+        """(N_inner + N_outer,) bool: the inner surfels no training view sees as inner (module docstring)."""
+        import dataclasses
+
+        import mitsuba as mi
+
+        from ...surfels import opacity_logit
+        n = len(self.inner)
+        probe = dataclasses.replace(self.inner, opacity_logits=mi.TensorXf(
+            np.full(n, float(opacity_logit(self.cfg.init_opacity)), np.float32)))
+        seen = surfels_seen_as(self.ctx, probe, self.ctx.train[::SEEN_EVERY], (1, 3))
+        return np.concatenate([~seen, np.zeros(len(self.outer), bool)])
+
+    def masks(self, view):
+        if view.name not in self._masks:
+            alpha = view.alpha if self.cfg.segmentation_targets == "coverage" else None
+            self._masks[view.name] = view_masks(view.labels, 0.0, alpha)
+        return self._masks[view.name]
+
+    def trained_cloud(self, params, layers):
+        """The cloud the render sees, the ``hold_unseen`` parameters of the held rows detached."""
+        held = HELD[self.cfg.hold_unseen]
+        mine = self.cloud(params, layers)
+        if not held or not self.held_rows.any():
+            return mine
+        import dataclasses
+
+        import mitsuba as mi
+
+        from .inner import detach_rows
+        keep = (~self.held_rows).astype(np.float32)
+        n = len(keep)
+        shape = {"means": (n, 1), "quats": (n, 1), "log_scales": (n, 1), "opacity_logits": (n,), "sh": (n, 1, 1)}
+        return dataclasses.replace(mine, **{k: detach_rows(getattr(mine, k),
+                                                          mi.TensorXf(np.ascontiguousarray(keep.reshape(shape[k]))))
+                                            for k in held})
+
+    def step(self, it, params, layers, view, bg):
+        from ...losses import dssim, l1, segmentation
+        ctx, L = self.ctx, self.cfg.loss
+        out = ctx.render([self.trained_cloud(params, layers)], view.camera, bg, num_labels=2)
+        target = ctx.composite_target(view, bg)
+        terms = {"l1": L.l1 * l1(out.rgb, target), "dssim": L.dssim * dssim(out.rgb, target)}
+        if self.cfg.segmentation:
+            M = self.masks(view)
+            terms["segmentation"] = self.cfg.segmentation * segmentation(out.labels, M.body, M.garment,
+                                                                         M.background, M.coverage)
+        out.stats_small = self.stats_small(out)
+        return out, terms
+
+    def after_step(self, it, params, layers, optim):
+        """Each layer's scales clipped at its own stage's ``scale_clip`` (rows of the other layer unchanged)."""
+        if not any(self.clips):
+            return params, layers, {}
+        import drjit as dr
+        import mitsuba as mi
+        lay = np.asarray(layers)
+        cap = np.full(len(lay), np.inf)
+        for layer, clip in zip((INNER, OUTER), self.clips):
+            if clip > 0:
+                cap[lay == layer] = np.log(clip)
+        ls = np.asarray(params["log_scales"].numpy())
+        if not (ls > cap[:, None]).any():
+            return params, layers, {}
+        clipped = mi.TensorXf(np.ascontiguousarray(np.minimum(ls, cap[:, None]), np.float32))
+        dr.enable_grad(clipped)
+        return {**params, "log_scales": clipped}, layers, {}
+
+    def layer_clouds(self, params, layers) -> dict:
+        """{'inner': ..., 'outer': ...}: the trained cloud split by layer (canonical space)."""
+        from ...surfels import SurfelCloud
+        c = self.cloud(params, layers).to_numpy()
+        lay = np.asarray(layers)
+        return {name: SurfelCloud.from_numpy(**{k: v[lay == layer] for k, v in c.items()})
+                for name, layer in (("inner", INNER), ("outer", OUTER))}
+
+    def outputs(self, params, layers, run) -> None:
+        for name, cloud in self.layer_clouds(params, layers).items():
+            cloud.save_ply(run / f"{name}_canonical.ply")
+            self.ctx.poser.pose_cloud(cloud).save_ply(run / f"{name}_posed.ply")
+
+    def evaluate(self, params, layers, out_dir=None) -> dict:
+        from ..evaluate import evaluate_composite
+        return evaluate_composite(self.ctx, [self.cloud(params, layers)], out_dir)
+
+    def extra_metrics(self) -> dict:
+        return {"inner_surfels": len(self.inner), "outer_surfels": len(self.outer),
+                "held_surfels": int(self.held_rows.sum()) if HELD[self.cfg.hold_unseen] else 0,
+                "hold_unseen": self.cfg.hold_unseen, "scale_clips": list(self.clips)}
+
+    def report(self, rep, final, run, metrics) -> None:
+        rep.p(f"Both layers refined together on the whole image: {metrics['inner_surfels']} inner and "
+              f"{metrics['outer_surfels']} outer surfels; held inner surfels (unseen as inner, "
+              f"{metrics['hold_unseen']}): {metrics['held_surfels']}; scale clips {self.clips[0] or 'none'} / "
+              f"{self.clips[1] or 'none'} m.")
