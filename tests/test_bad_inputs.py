@@ -222,14 +222,15 @@ def test_a_bad_config_file_is_named(text, want, tiny_dataset, tmp_path, capsys):
 
 def test_bad_decomposition_and_demo_settings(tiny_dataset, tmp_path, capsys, monkeypatch):
     for ov, want in (("stage2.K=0", r"stage2|K: 0 is out of range"), ("mesh_resolution=abc", r"mesh_resolution"),
-                     ("stage4.K=3", r"expected stage1.KEY=V")):
+                     ("stage5.K=3", r"expected stageN.KEY=V")):
         rc, msg = _run(["decompose", tiny_dataset, "-o", tmp_path / "run", "--set", ov], capsys, tiny_dataset)
         assert rc == 2 and __import__("re").search(want, msg), msg
-    # stage 2's or 3's missing prior weights stop the decomposition before stage 1, not after it
+    # stage 2's or 3's missing prior weights (or a prior for stage 4, which has no SDS) stop the decomposition before stage 1, not after it
     monkeypatch.delenv("LGS_MI_SD_PATH", raising=False)
     for ov, want in (("stage2.guidance.prior=sd", r"stage2.guidance.prior=sd: Stable Diffusion guidance needs local"),
                      ("stage3.guidance.embedded_path=" + str(tmp_path / "none.safetensors"),
-                      r"stage3.guidance.prior=embedded: .*none.safetensors: no embedded prior weights file")):
+                      r"stage3.guidance.prior=embedded: .*none.safetensors: no embedded prior weights file"),
+                     ("stage4.guidance.prior=embedded", r"stage4.guidance.prior=embedded: stage 4 has no SDS term")):
         extra = ["stage3.guidance.prior=embedded"] if "stage3" in ov else []
         rc, msg = _run(["decompose", tiny_dataset, "-o", tmp_path / "run", "--preset", "quick", "--set", ov, *extra],
                        capsys, tiny_dataset)

@@ -111,7 +111,9 @@ def prepare(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False) -> No
     data, run = Path(data_dir), Path(run_dir)
     load_dataset(data, test_limit=1)       # bad input first: the dataset is checked before any stage starts
     from ..guidance.hook import check_prior
-    for name, stage in (("stage1", cfg.stage1), ("stage2", cfg.stage2), ("stage3", cfg.stage3), ("stage4", cfg.stage4)):
+    from ..train.stages.joint import check_config
+    check_config(cfg.stage4)
+    for name, stage in (("stage1", cfg.stage1), ("stage2", cfg.stage2), ("stage3", cfg.stage3)):
         g = stage.guidance                 # and every stage's prior weights (stage 2's would fail after stage 1)
         try:
             check_prior(g)                 # nothing to check for prior=none

@@ -48,13 +48,18 @@ def saved_scale_clip(stage_dir) -> float:
     return float(cfg["scale_clip"] or 0.0)
 
 
+def check_config(cfg) -> None:
+    """Settings stage 4 would silently ignore are refused (``decompose.prepare`` calls it before stage 1 starts)."""
+    if cfg.guidance.validate().prior != "none":
+        raise ValueError(f"stage4.guidance.prior={cfg.guidance.prior}: stage 4 has no SDS term; leave it 'none'")
+
+
 class Stage4(Stage):
     name = "stage4"
 
     def __init__(self, data_dir, cfg, stage2_dir, stage3_dir):
         from ...surfels import SurfelCloud
-        if cfg.guidance.validate().prior != "none":
-            raise ValueError(f"stage4.guidance.prior={cfg.guidance.prior}: stage 4 has no SDS term; leave it 'none'")
+        check_config(cfg)
         inner_p = _stage_file(stage2_dir, "inner_canonical.ply", "a finished stage 2")
         outer_p = _stage_file(stage3_dir, "outer_canonical.ply", "a finished stage 3")
         self.clips = (saved_scale_clip(stage2_dir), saved_scale_clip(stage3_dir))     # inner, outer
