@@ -211,17 +211,10 @@ def test_decompose_resume_skips_finished_stages_and_refuses_other_inputs(decompo
         decompose_config("quick", ["stage5.K=3"])
 
 
-@pytest.mark.parametrize("stage", ["stage2", "stage3"])
-def test_stage_learns_and_resumes_bit_exact(decomposed, tiny_dataset, tmp_path, stage):
-    from lgs_mi.pipeline.decompose import decompose_config
-    from lgs_mi.train.stages.inner import Stage2
-    from lgs_mi.train.stages.outer import Stage3
+def _trained_and_resumed(make, cfg, tmp_path):
+    """A stage (``make()``) trained for ``cfg.iterations`` in one go, and again stopped at iteration 6 and resumed
+    from that checkpoint: the two end on the same bits (losses and means). Returns the first trainer."""
     from lgs_mi.train.trainer import Trainer
-    run, _ = decomposed
-    cfg = getattr(decompose_config("quick", _overrides(iterations=12)), stage)
-    cfg.checkpoint_every = 6
-    make = (lambda: Stage2(tiny_dataset, cfg, run / "stage1")) if stage == "stage2" else \
-        (lambda: Stage3(tiny_dataset, cfg, run / "stage1", run / "stage2"))
     with one_thread():
         a = Trainer(make(), cfg, tmp_path / "a", progress=False)
         a.train()
@@ -232,9 +225,23 @@ def test_stage_learns_and_resumes_bit_exact(decomposed, tiny_dataset, tmp_path, 
         assert c.it == 6
         c.train()
     la, lc = [h["loss"] for h in a.history], [h["loss"] for h in c.history]
-    assert len(la) == len(lc) == 12
+    assert len(la) == len(lc) == cfg.iterations
     np.testing.assert_array_equal(lc, la)
     np.testing.assert_array_equal(c.params["means"].numpy(), a.params["means"].numpy())
+    return a
+
+
+@pytest.mark.parametrize("stage", ["stage2", "stage3"])
+def test_stage_learns_and_resumes_bit_exact(decomposed, tiny_dataset, tmp_path, stage):
+    from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.train.stages.inner import Stage2
+    from lgs_mi.train.stages.outer import Stage3
+    run, _ = decomposed
+    cfg = getattr(decompose_config("quick", _overrides(iterations=12)), stage)
+    cfg.checkpoint_every = 6
+    make = (lambda: Stage2(tiny_dataset, cfg, run / "stage1")) if stage == "stage2" else \
+        (lambda: Stage3(tiny_dataset, cfg, run / "stage1", run / "stage2"))
+    a = _trained_and_resumed(make, cfg, tmp_path)
     terms = set(a.history[-1])
     assert {"l1", "dssim", "segmentation", "distortion", "normal", "dummy_distortion"} <= terms
     assert ("hidden_coverage" in terms) == (stage == "stage2") and ("dummy_normal" in terms) == (stage == "stage3")
@@ -252,21 +259,11 @@ def test_stage4_refines_both_layers_holds_the_unseen_inner_surfels_and_resumes_b
     from lgs_mi.pipeline.decompose import decompose_config
     from lgs_mi.ply import read_surfel_ply
     from lgs_mi.train.stages.joint import Stage4
-    from lgs_mi.train.trainer import Trainer
     run, _ = decomposed
     cfg = decompose_config("quick", _overrides(iterations=12) + ["stage4.hold_unseen=all"]).stage4
     cfg.checkpoint_every = 6
     make = lambda: Stage4(tiny_dataset, cfg, run / "stage2", run / "stage3")
-    with one_thread():
-        a = Trainer(make(), cfg, tmp_path / "a", progress=False)
-        a.train()
-        b = Trainer(make(), cfg, tmp_path / "b", progress=False)
-        b.train(until=6)
-        c = Trainer(make(), cfg, tmp_path / "b", progress=False)
-        c.load()
-        c.train()
-    np.testing.assert_array_equal([h["loss"] for h in c.history], [h["loss"] for h in a.history])
-    np.testing.assert_array_equal(c.params["means"].numpy(), a.params["means"].numpy())
+    a = _trained_and_resumed(make, cfg, tmp_path)
     assert {"l1", "dssim", "segmentation"} <= set(a.history[-1])
     l1 = [h["l1"] for h in a.history]
     assert np.mean(l1[-4:]) < np.mean(l1[:4])
