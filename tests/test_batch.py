@@ -119,7 +119,7 @@ def test_a_rerun_after_the_fix_runs_only_the_missing_steps(batch):
     shutil.copy(PACKAGE / "guidance" / "weights" / "embedded_prior.safetensors", batch["weights"])
     lines = []
     s = run_batch("decompose", batch["subjects"], out, batch["opts"], progress=lines.append)
-    assert "3 steps to run (12 finished before, skipped)" in lines[0], lines[0]
+    assert "4 steps to run (14 finished before, skipped)" in lines[0], lines[0]
     assert s["states"] == {"done": 3}
     after = _manifest(out)
     for name in ("a", "b"):
@@ -132,7 +132,7 @@ def test_a_rerun_after_the_fix_runs_only_the_missing_steps(batch):
     # a third call has nothing to do and does not start Ray
     lines = []
     run_batch("decompose", batch["subjects"], out, batch["opts"], progress=lines.append)
-    assert lines == [f"[batch] decompose: 3 subjects, 0 steps to run (15 finished before, skipped); manifest "
+    assert lines == [f"[batch] decompose: 3 subjects, 0 steps to run (18 finished before, skipped); manifest "
                      f"{out / 'manifest.json'}"]
 
 
