@@ -549,7 +549,7 @@ def test_shaded_skin_tone_far_under_the_garment_near_colours_unchanged():
 def test_detach_rows_stops_the_gradient_of_the_unkept_rows_only():
     import mitsuba as mi
 
-    from lgs_mi.train.stages.inner import detach_rows
+    from lgs_mi.train.stages.base import detach_rows
     rng = np.random.default_rng(5)
     x0, w = rng.normal(size=(6, 1, 3)).astype(np.float32), rng.normal(size=(6, 1, 3)).astype(np.float32)
     keep = np.array([1, 0, 1, 1, 0, 0], np.float32).reshape(6, 1, 1)

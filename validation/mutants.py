@@ -198,7 +198,7 @@ PIECES = (
       "zz, = exact_gather((z,), mi.UInt32(dr.select(ok, yy * W + xx, 0)), ok)",
       "zz = dr.gather(mi.Float, z, mi.UInt32(dr.select(ok, yy * W + xx, 0)), ok)",
       ("tests/test_losses.py::test_depth_normals_backward_is_the_same_bits_at_several_threads",)),
-    M("unseen_colours_not_detached", "piece", "train/stages/inner.py",
+    M("unseen_colours_not_detached", "piece", "train/stages/base.py",
       "return x * keep + dr.detach(x) * (1.0 - keep)", "return x * keep + x * (1.0 - keep)",
       ("tests/test_decompose.py::test_detach_rows_stops_the_gradient_of_the_unkept_rows_only",)),
     M("skin_colours_nearest_not_median", "piece", "train/stages/base.py",

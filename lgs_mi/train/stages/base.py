@@ -270,6 +270,13 @@ def dummy_cloud(vertices, faces, n: int, rng, init_sigma: float, sh_degree: int 
                        mi.UInt32(np.full(n, DUMMY, np.uint32)))
 
 
+def detach_rows(x, keep):
+    """``x`` (N, ...) with the rows where ``keep`` (1 or 0; (N,) for x (N,), else (N, 1, ...)) is 0 detached: same
+    values, their gradient stopped (stage 2's unseen colours, stage 4's held surfels)."""
+    import drjit as dr
+    return x * keep + dr.detach(x) * (1.0 - keep)
+
+
 def clip_scales(params: dict, max_scale: float) -> dict:
     """log s ← min(log s, log max_scale) per axis (recipe: after every optimiser step); 0 = no clip."""
     if not max_scale or max_scale <= 0:

@@ -41,18 +41,11 @@ from pathlib import Path
 import numpy as np
 
 from ..context import SubjectContext
-from .base import OUTER, clip_scales
+from .base import OUTER, clip_scales, detach_rows
 from .layered import LayerStage, load_garment_mesh
 
 UNDER_REACH = 0.03      # keep_under: surfels within this of the garment mesh ...
 UNDER_FOOT = 0.005      # ... whose offset from the nearest sample is along its normal but for this (m)
-
-
-def detach_rows(x, keep):
-    """``x`` (N, ...) with the rows where ``keep`` (1 or 0; (N,) for x (N,), else (N, 1, ...)) is 0 detached: same
-    values, their gradient stopped."""
-    import drjit as dr
-    return x * keep + dr.detach(x) * (1.0 - keep)
 
 
 class Stage2(LayerStage):

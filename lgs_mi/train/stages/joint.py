@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..context import SubjectContext
-from .base import INNER, OUTER, SEEN_EVERY, Stage, surfels_seen_as
+from .base import INNER, OUTER, SEEN_EVERY, Stage, detach_rows, surfels_seen_as
 from .layered import view_masks
 
 HELD = {"none": (), "colour": ("sh",), "appearance": ("sh", "opacity_logits"),
@@ -110,7 +110,6 @@ class Stage4(Stage):
 
         import mitsuba as mi
 
-        from .inner import detach_rows
         keep = (~self.held_rows).astype(np.float32)
         n = len(keep)
         shape = {"means": (n, 1), "quats": (n, 1), "log_scales": (n, 1), "opacity_logits": (n,), "sh": (n, 1, 1)}
