@@ -96,13 +96,6 @@ def stage4_enabled(run_dir) -> bool:
     return bool(json.loads(p.read_text())["config"].get("stage4", {}).get("enabled", False)) if p.is_file() else False
 
 
-def layer_folders(run_dir) -> tuple:
-    """(folder of the final inner layer, folder of the final outer layer): stage 4's when it is enabled, else
-    stage 2's and stage 3's."""
-    run = Path(run_dir)
-    return (run / "stage4",) * 2 if stage4_enabled(run) else (run / "stage2", run / "stage3")
-
-
 def prepare(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False) -> None:
     """Check the dataset and the run folder before any stage starts, and write ``decompose.json``: a RUN made from
     another dataset or with another configuration is refused; an existing one only with ``resume``."""

@@ -103,10 +103,10 @@ def write_layers(data, run: Path, cfg, progress=print) -> dict:
     data = Path(data)
     out = run / "layers"
     out.mkdir(exist_ok=True)
-    from .decompose import layer_folders
     ctx = SubjectContext(data, cfg.stage3)
     load = lambda d, name, layer: SurfelCloud.load_ply(d / f"{name}_canonical.ply").with_layer(layer)
-    inner_dir, outer_dir = layer_folders(run)
+    # the final layers: stage 4's when it is on, else stage 2's inner and stage 3's outer
+    inner_dir, outer_dir = (run / "stage4",) * 2 if cfg.stage4.enabled else (run / "stage2", run / "stage3")
     inner, outer = load(inner_dir, "inner", INNER), load(outer_dir, "outer", OUTER)
     inner2 = load(run / "stage2", "inner", INNER) if inner_dir != run / "stage2" else inner
     comp = SurfelCloud.concat([inner, outer])
