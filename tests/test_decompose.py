@@ -280,6 +280,13 @@ def test_stage4_refines_both_layers_holds_the_unseen_inner_surfels_and_resumes_b
         assert (now[~held] != start[k][~held]).any(axis=-1 if now.ndim > 1 else 0).mean() > 0.5, k
     assert a.stage.extra_metrics()["held_surfels"] == int(held.sum())
     assert (np.asarray(a.layers)[:n] == 0).all() and (np.asarray(a.layers)[n:] == 1).all()
+    # after each step every layer's scales are clipped at its own stage's scale_clip (stage 2: 2 cm, stage 3: 1 cm)
+    import mitsuba as mi
+    assert a.stage.clips == (0.02, 0.01)
+    big = {**a.params, "log_scales": mi.TensorXf(np.full((len(a.layers), 2), np.log(0.05), np.float32))}
+    clipped = np.exp(np.asarray(a.stage.after_step(0, big, a.layers, None)[0]["log_scales"].numpy()))
+    np.testing.assert_allclose(clipped[:n], 0.02, rtol=1e-5)
+    np.testing.assert_allclose(clipped[n:], 0.01, rtol=1e-5)
 
 
 def test_a_decomposition_made_before_stage4_resumes_with_it_off(decomposed, tiny_dataset, tmp_path):

@@ -176,7 +176,7 @@ PIECES = (
       ("tests/test_decompose.py::test_stage4_refines_both_layers_holds_the_unseen_inner_surfels_and_resumes_bit_exact",)),
     M("stage4_clips_the_inner_layer_as_the_outer", "piece", "train/stages/joint.py",
       "for layer, clip in zip((INNER, OUTER), self.clips):", "for layer, clip in zip((INNER, OUTER), self.clips[::-1]):",
-      ("tests/test_decompose.py::test_decompose_writes_layers_and_scores_them",)),
+      ("tests/test_decompose.py::test_stage4_refines_both_layers_holds_the_unseen_inner_surfels_and_resumes_bit_exact",)),
     M("posed_tangent_not_orthogonalised", "piece", "body/canonical.py",
       "tv2 = dr.normalize(b - dr.dot(b, tu2) * tu2)", "tv2 = dr.normalize(b)",
       ("tests/test_canonical.py::test_posing_matches_numpy_reference_and_keeps_rotations",)),
