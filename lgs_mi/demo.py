@@ -47,7 +47,7 @@ class DemoConfig:
     dataset_scene: str = "male_tshirt_trousers"  # a scenes/*.yaml name rendered as a dataset (empty: skip)
     dataset_resolution: int = ranged(128, lo=16, hi=4096)
     decompose_preset: str = ranged("quick", choices=("", "quick", "default", "paper"))  # the decomposition of
-    #                                   that dataset ('' skips it): stage 1, mesh, stages 2, 3
+    #                                   that dataset ('' skips it): stage 1, mesh, stages 2, 3, 4
     decompose_set: list = field(default_factory=list)   # stageN.KEY=VALUE overrides (lgs-mi decompose --set)
     mesh_resolution: int = ranged(192, lo=32, hi=1024)
     repose: list = field(default_factory=lambda: ["arms_raised", "seated_bend"])  # poses of step 7 ([] skips it)

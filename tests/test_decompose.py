@@ -277,7 +277,8 @@ def test_stage4_refines_both_layers_holds_the_unseen_inner_surfels_and_resumes_b
     for k in ("means", "opacity_logits"):
         now = np.asarray(a.params[k].numpy())
         np.testing.assert_array_equal(now[held], start[k][held], err_msg=k)
-        assert (now[~held] != start[k][~held]).any(axis=-1 if now.ndim > 1 else 0).mean() > 0.5, k
+        moved = now[~held] != start[k][~held]
+        assert (moved.any(axis=1) if moved.ndim > 1 else moved).mean() > 0.5, k
     assert a.stage.extra_metrics()["held_surfels"] == int(held.sum())
     assert (np.asarray(a.layers)[:n] == 0).all() and (np.asarray(a.layers)[n:] == 1).all()
     # after each step every layer's scales are clipped at its own stage's scale_clip (stage 2: 2 cm, stage 3: 1 cm)
@@ -302,7 +303,7 @@ def test_a_decomposition_made_before_stage4_resumes_with_it_off(decomposed, tiny
     info = json.loads((run / "decompose.json").read_text())
     del info["config"]["stage4"]
     (run / "decompose.json").write_text(json.dumps(info))
-    with pytest.raises(ValueError, match=r"stage4.enabled: False -> True"):
+    with pytest.raises(ValueError, match=r"stage4.enabled: False -> True.*add --set stage4.enabled=false"):
         run_decompose(tiny_dataset, run, decompose_config("quick", _overrides()), resume=True,
                       progress=lambda *a: None, bars=False)
     said = []
@@ -749,3 +750,13 @@ def test_segmentation_targets_are_the_views_coverage(decomposed, tiny_dataset):
         assert abs(float(terms["segmentation"][0]) - float(ref[0])) <= 1e-6 * abs(float(ref[0]))
         vals[mode] = float(terms["segmentation"][0])
     assert vals["coverage"] != vals["labels"]
+
+
+def test_a_batch_task_with_stage4_off_is_done_without_running_it(decomposed, tmp_path):
+    from lgs_mi.batch.tasks import _decompose
+    run, _ = decomposed
+    job = {"data": str(json.loads((run / "decompose.json").read_text())["data"]), "preset": "quick",
+           "set": _overrides() + ["stage4.enabled=false"]}
+    said = []
+    assert _decompose("stage4", job, tmp_path / "none", False, said.append) == {"enabled": False}
+    assert said == ["[decompose] stage4: off (stage4.enabled=false)"] and not (tmp_path / "none").exists()

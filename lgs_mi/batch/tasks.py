@@ -35,6 +35,8 @@ def _decompose(step: str, job: dict, out: Path, first: bool, progress) -> dict:
         if m.get("body_under_garment"):
             r["body_under_garment_mm"] = 1000 * m["body_under_garment"]["mean_m"]
         return r
+    if step == "stage4" and not cfg.stage4.enabled:
+        return {"enabled": False}
     m = json.loads((out / step / "metrics.json").read_text())
     return {"psnr": m["final"]["mean"]["psnr"], "psnr_masked": m["final"]["mean"]["psnr_masked"],
             "surfels": m["surfels"], "iterations": m["iterations"]}

@@ -128,9 +128,12 @@ def prepare(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False) -> No
         from ..train.run import config_changes
         diff = config_changes(json.loads(json.dumps(old["config"])), json.loads(json.dumps(saved["config"])))
         if diff:
+            old4 = "stage4" not in old["config"]
             raise ValueError(f"{run}: was made with another configuration (preset {old.get('preset')}: "
                              + ", ".join(f"{k}: {a!r} -> {b!r}" for k, a, b in diff[:6])
-                             + "); resume it with the same --preset and --set values, or use a new run folder")
+                             + "); resume it with the same --preset and --set values"
+                             + (" (it was made before stage 4 existed: add --set stage4.enabled=false)" if old4 else "")
+                             + ", or use a new run folder")
     elif run.exists() and any(run.iterdir()):
         raise ValueError(f"{run}: exists and is not a decomposition; choose a new folder")
     mark(run, "decomposition")
@@ -143,6 +146,9 @@ def run_step(data_dir, run_dir, cfg: DecomposeConfig, name: str, progress=print,
     from ..report import write_json
     data, run = Path(data_dir), Path(run_dir)
     d1, d2, d3, d4 = run / "stage1", run / "stage2", run / "stage3", run / "stage4"
+    if name == "stage4" and not cfg.stage4.enabled:
+        progress("[decompose] stage4: off (stage4.enabled=false)")
+        return 0.0
     s0 = time.perf_counter()
     if name in STAGES:
         again = (run / name / "checkpoint.npz").is_file()
@@ -165,9 +171,6 @@ def run_step(data_dir, run_dir, cfg: DecomposeConfig, name: str, progress=print,
         run_stage(Stage3(data, cfg.stage3, d1, d2), cfg.stage3, d3, data, again, bars,
                   f"lgs-mi stage 3 (outer layer): {data.name}")
     elif name == "stage4":
-        if not cfg.stage4.enabled:
-            progress("[decompose] stage4: off (stage4.enabled=false)")
-            return 0.0
         from ..train.run import run_stage
         from ..train.stages.joint import Stage4
         run_stage(Stage4(data, cfg.stage4, d2, d3), cfg.stage4, d4, data, again, bars,

@@ -52,6 +52,9 @@ def check_config(cfg) -> None:
     """Settings stage 4 would silently ignore are refused (``decompose.prepare`` calls it before stage 1 starts)."""
     if cfg.guidance.validate().prior != "none":
         raise ValueError(f"stage4.guidance.prior={cfg.guidance.prior}: stage 4 has no SDS term; leave it 'none'")
+    if cfg.densify.stop > cfg.densify.start:
+        raise ValueError(f"stage4.densify.stop={cfg.densify.stop}: stage 4 does not densify (its held rows are the "
+                         f"two stages' surfels); leave densify.start = densify.stop = 0")
 
 
 class Stage4(Stage):
