@@ -224,9 +224,10 @@ def _demo_decompose(cfg, out: Path, rep, progress):
     run = out / "decompose"
     remove_own(run, "decomposition")      # the demo's own output of an earlier demo run
     dc = cfg.decompose_config()
+    s4 = dc.stage4.iterations if dc.stage4.enabled else "off"
     progress(f"[5/7] decomposition ({cfg.decompose_preset} preset): stage 1 ({dc.stage1.iterations} iterations, "
              f"{dc.stage1.surfels} surfels), mesh + garment vote, stage 2 ({dc.stage2.iterations}), stage 3 "
-             f"({dc.stage3.iterations}), stage 4 ({dc.stage4.iterations if dc.stage4.enabled else 'off'})")
+             f"({dc.stage3.iterations}), stage 4 ({s4})")
     md = run_decompose(out / "dataset", run, dc, progress=lambda *a: None, bars=False)
     s1 = run / "stage1"
     m = json.loads((s1 / "metrics.json").read_text())
@@ -257,7 +258,7 @@ def _demo_decompose(cfg, out: Path, rep, progress):
     secs = sum(md["stage_seconds"].get(s, 0) for s in ("stage2", "stage3", "stage4"))
     before = md.get("before_stage4", {}).get("composite", {}).get("psnr_masked")
     rep.p(f"Stage 2 ({dc.stage2.iterations} iterations), stage 3 ({dc.stage3.iterations}) and stage 4 "
-          f"({dc.stage4.iterations if dc.stage4.enabled else 'off'}) in {secs:.0f} s. Recomposition masked PSNR "
+          f"({s4}) in {secs:.0f} s. Recomposition masked PSNR "
           f"{c['psnr_masked']:.2f} dB (stage 1 alone {f['psnr_masked']:.2f}"
           + (f", before stage 4 {before:.2f}" if before is not None else "") + "); inner layer alone vs "
           f"gt/body in the garment-hidden region {L.get('inner_psnr_hidden', float('nan')):.2f} dB (stage-1 coarse "

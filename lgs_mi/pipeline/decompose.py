@@ -207,9 +207,9 @@ def run_decompose(data_dir, run_dir, cfg: DecomposeConfig, resume: bool = False,
     prepare(data_dir, run, cfg, resume)
     t0 = time.perf_counter()
     for name in STEPS:
-        if name != "layers" and step_done(run, name):       # the layers are written again at every call
-            off = name == "stage4" and not stage4_enabled(run)
-            progress(f"[decompose] {name}: " + ("off (stage4.enabled=false)" if off else "finished, skipped"))
+        # the layers are written again at every call; run_step says that a stage 4 that is off is off
+        if name != "layers" and step_done(run, name) and (name != "stage4" or cfg.stage4.enabled):
+            progress(f"[decompose] {name}: finished, skipped")
             continue
         run_step(data_dir, run, cfg, name, progress, bars)
     metrics = json.loads((run / "metrics.json").read_text())

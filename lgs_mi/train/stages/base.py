@@ -170,6 +170,27 @@ def surfels_seen_as(ctx, cloud, views, labels, min_weight: float = 0.1) -> np.nd
     return seen_as(*seen_labels(ctx, cloud, views, min_weight), labels)
 
 
+INNER_LABELS = (1, 3)   # dataset labels of the inner layer: body (skin) and inner garment
+
+
+def at_opacity(cloud, opacity: float):
+    """``cloud`` with every surfel at ``opacity``: whether a surfel is seen is then a matter of where it is, not of
+    its learnt (or just reset) opacity."""
+    import dataclasses
+
+    import mitsuba as mi
+
+    from ...surfels import opacity_logit
+    return dataclasses.replace(cloud, opacity_logits=mi.TensorXf(
+        np.full(len(cloud), float(opacity_logit(opacity)), np.float32)))
+
+
+def seen_where_they_are(ctx, cloud, opacity: float, labels) -> np.ndarray:
+    """Which surfels of ``cloud`` the training views (every ``SEEN_EVERY``-th) see as one of ``labels``, all of them
+    at ``opacity`` (``at_opacity``): stage 2's unseen inner surfels, stage 4's held ones."""
+    return surfels_seen_as(ctx, at_opacity(cloud, opacity), ctx.train[::SEEN_EVERY], labels)
+
+
 SKIN_LABEL = 1          # dataset label of bare skin ("body")
 CONTINUE_M = 0.03       # init_colour='skin': a seen inner surface continues this far under the garment
 
@@ -281,13 +302,17 @@ def clip_scales(params: dict, max_scale: float) -> dict:
     """log s ← min(log s, log max_scale) per axis (recipe: after every optimiser step); 0 = no clip."""
     if not max_scale or max_scale <= 0:
         return params
+    return clip_log_scales(params, float(np.log(max_scale)))
+
+
+def clip_log_scales(params: dict, log_cap) -> dict:
+    """log s ← min(log s, ``log_cap``) per axis; ``log_cap`` one float, or an (N, 1) mi.TensorXf per surfel
+    (stage 4: each layer at its own stage's clip, inf where none)."""
     import drjit as dr
     import mitsuba as mi
-    out = dict(params)
-    clipped = mi.TensorXf(dr.minimum(dr.detach(params["log_scales"]), float(np.log(max_scale))))
+    clipped = mi.TensorXf(dr.minimum(dr.detach(params["log_scales"]), log_cap))
     dr.enable_grad(clipped)
-    out["log_scales"] = clipped
-    return out
+    return {**params, "log_scales": clipped}
 
 
 def select_rows(params: dict, layers: np.ndarray, keep: np.ndarray, optim, strategy) -> tuple:

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from ..context import SubjectContext
-from .base import OUTER, clip_scales, detach_rows
+from .base import INNER_LABELS, OUTER, at_opacity, clip_scales, detach_rows, seen_where_they_are
 from .layered import LayerStage, load_garment_mesh
 
 UNDER_REACH = 0.03      # keep_under: surfels within this of the garment mesh ...
@@ -52,7 +52,7 @@ class Stage2(LayerStage):
     name = "stage2"
     fits = "body"
     layer_name = "inner"
-    colour_labels = (1, 3)
+    colour_labels = INNER_LABELS
     dummy_seed = 2
 
     def __init__(self, data_dir, cfg, stage1_dir):
@@ -151,20 +151,12 @@ class Stage2(LayerStage):
         return dataclasses.replace(mine, **held)
 
     def _probe(self, mine):
-        """``mine`` at the initial opacity: seen is a matter of where a surfel is, not of its learnt (or just
-        reset) opacity."""
-        import dataclasses
-
-        import mitsuba as mi
-
-        from ...surfels import opacity_logit
-        o = float(opacity_logit(self.cfg.init_opacity))
-        return dataclasses.replace(mine, opacity_logits=mi.TensorXf(np.full(len(mine), o, np.float32)))
+        """``mine`` at the initial opacity (``at_opacity``)."""
+        return at_opacity(mine, self.cfg.init_opacity)
 
     def _seen_now(self, mine) -> np.ndarray:
         """Which surfels of ``mine`` the training views (every third) see as inner where they are now."""
-        from .base import SEEN_EVERY, surfels_seen_as
-        return surfels_seen_as(self.ctx, self._probe(mine), self.ctx.train[::SEEN_EVERY], self.colour_labels)
+        return seen_where_they_are(self.ctx, mine, self.cfg.init_opacity, self.colour_labels)
 
     def recolours_at_end(self) -> bool:
         """``unseen_colour='prior'`` with no SDS prior: after the last step the surfels that no training view sees

@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from ..context import SubjectContext
-from .base import INNER, OUTER, SEEN_EVERY, Stage, detach_rows, surfels_seen_as
-from .layered import view_masks
+from .base import INNER, INNER_LABELS, OUTER, Stage, clip_log_scales, detach_rows, seen_where_they_are
+from .layered import cached_masks
 
 HELD = {"none": (), "colour": ("sh",), "appearance": ("sh", "opacity_logits"),
         "all": ("means", "quats", "log_scales", "opacity_logits", "sh")}
@@ -73,11 +73,8 @@ class Stage4(Stage):
 
     def init_params(self, rng):
         import mitsuba as mi
-        a, b = self.inner.to_numpy(), self.outer.to_numpy()
+        a, b = self.inner.to_numpy(), self.outer.to_numpy()     # one SH degree: stage 3 rendered them together
         keys = ("means", "quats", "log_scales", "opacity_logits", "sh")
-        c = max(a["sh"].shape[1], b["sh"].shape[1])
-        for d in (a, b):    # the two stages' SH degrees may differ: pad the lower one with zeros
-            d["sh"] = np.concatenate([d["sh"], np.zeros((len(d["sh"]), c - d["sh"].shape[1], 3))], 1)
         params = {k: mi.TensorXf(np.ascontiguousarray(np.concatenate([a[k], b[k]], 0), np.float32)) for k in keys}
         layers = np.concatenate([np.full(len(self.inner), INNER), np.full(len(self.outer), OUTER)]).astype(np.int64)
         self.strategy.reset_stats(len(layers))
@@ -86,39 +83,38 @@ class Stage4(Stage):
     @cached_property
     def held_rows(self) -> np.ndarray:
         """(N_inner + N_outer,) bool: the inner surfels no training view sees as inner (module docstring)."""
-        import dataclasses
-
-        import mitsuba as mi
-
-        from ...surfels import opacity_logit
-        n = len(self.inner)
-        probe = dataclasses.replace(self.inner, opacity_logits=mi.TensorXf(
-            np.full(n, float(opacity_logit(self.cfg.init_opacity)), np.float32)))
-        seen = surfels_seen_as(self.ctx, probe, self.ctx.train[::SEEN_EVERY], (1, 3))
+        seen = seen_where_they_are(self.ctx, self.inner, self.cfg.init_opacity, INNER_LABELS)
         return np.concatenate([~seen, np.zeros(len(self.outer), bool)])
 
-    def masks(self, view):
-        if view.name not in self._masks:
-            alpha = view.alpha if self.cfg.segmentation_targets == "coverage" else None
-            self._masks[view.name] = view_masks(view.labels, 0.0, alpha)
-        return self._masks[view.name]
-
-    def trained_cloud(self, params, layers):
-        """The cloud the render sees, the ``hold_unseen`` parameters of the held rows detached."""
-        held = HELD[self.cfg.hold_unseen]
-        mine = self.cloud(params, layers)
-        if not held or not self.held_rows.any():
-            return mine
-        import dataclasses
-
+    @cached_property
+    def _keep(self) -> dict:
+        """{parameter: 1 / 0 per row, kept / held, shaped for ``detach_rows``} of the ``hold_unseen`` parameters."""
         import mitsuba as mi
-
         keep = (~self.held_rows).astype(np.float32)
         n = len(keep)
         shape = {"means": (n, 1), "quats": (n, 1), "log_scales": (n, 1), "opacity_logits": (n,), "sh": (n, 1, 1)}
-        return dataclasses.replace(mine, **{k: detach_rows(getattr(mine, k),
-                                                          mi.TensorXf(np.ascontiguousarray(keep.reshape(shape[k]))))
-                                            for k in held})
+        return {k: mi.TensorXf(np.ascontiguousarray(keep.reshape(shape[k]))) for k in HELD[self.cfg.hold_unseen]}
+
+    @cached_property
+    def _log_caps(self):
+        """(N, 1) log of each row's scale clip (its layer's stage's ``scale_clip``; inf where none), or None."""
+        if not any(self.clips):
+            return None
+        import mitsuba as mi
+        rows = (len(self.inner), len(self.outer))
+        caps = np.concatenate([np.full(n, np.log(c) if c > 0 else np.inf) for n, c in zip(rows, self.clips)])
+        return mi.TensorXf(np.ascontiguousarray(caps[:, None], np.float32))
+
+    def masks(self, view):
+        return cached_masks(self._masks, view, self.cfg.segmentation_targets)
+
+    def trained_cloud(self, params, layers):
+        """The cloud the render sees, the ``hold_unseen`` parameters of the held rows detached."""
+        mine = self.cloud(params, layers)
+        if not HELD[self.cfg.hold_unseen] or not self.held_rows.any():
+            return mine
+        import dataclasses
+        return dataclasses.replace(mine, **{k: detach_rows(getattr(mine, k), m) for k, m in self._keep.items()})
 
     def step(self, it, params, layers, view, bg):
         from ...losses import dssim, l1, segmentation
@@ -134,22 +130,10 @@ class Stage4(Stage):
         return out, terms
 
     def after_step(self, it, params, layers, optim):
-        """Each layer's scales clipped at its own stage's ``scale_clip`` (rows of the other layer unchanged)."""
-        if not any(self.clips):
+        """Each layer's scales clipped at its own stage's ``scale_clip`` (the rows keep their order: inner, outer)."""
+        if self._log_caps is None:
             return params, layers, {}
-        import drjit as dr
-        import mitsuba as mi
-        lay = np.asarray(layers)
-        cap = np.full(len(lay), np.inf)
-        for layer, clip in zip((INNER, OUTER), self.clips):
-            if clip > 0:
-                cap[lay == layer] = np.log(clip)
-        ls = np.asarray(params["log_scales"].numpy())
-        if not (ls > cap[:, None]).any():
-            return params, layers, {}
-        clipped = mi.TensorXf(np.ascontiguousarray(np.minimum(ls, cap[:, None]), np.float32))
-        dr.enable_grad(clipped)
-        return {**params, "log_scales": clipped}, layers, {}
+        return clip_log_scales(params, self._log_caps), layers, {}
 
     def layer_clouds(self, params, layers) -> dict:
         """{'inner': ..., 'outer': ...}: the trained cloud split by layer (canonical space)."""

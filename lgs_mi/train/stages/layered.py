@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .base import INNER, OUTER, Stage, dummy_cloud, nearest_colours, read_colour_source, sample_on_mesh
+from .base import INNER, INNER_LABELS, OUTER, Stage, dummy_cloud, nearest_colours, read_colour_source, sample_on_mesh
 
 LABEL_OUTER = 2          # the dataset's outer-garment label
 
@@ -71,10 +71,19 @@ def view_masks(labels: np.ndarray, dilation_px_at_1024: float = 0.0, alpha: np.n
                      float((~subject).mean()), mi.Bool(np.ascontiguousarray(garment.ravel())), cov)
 
 
+def cached_masks(cache: dict, view, segmentation_targets: str, dilation_px_at_1024: float = 0.0) -> ViewMasks:
+    """``view_masks`` of a training view, kept in ``cache`` by view name; the view's alpha as the coverage targets
+    when ``segmentation_targets`` is 'coverage'."""
+    if view.name not in cache:
+        alpha = view.alpha if segmentation_targets == "coverage" else None
+        cache[view.name] = view_masks(view.labels, dilation_px_at_1024, alpha)
+    return cache[view.name]
+
+
 class LayerStage(Stage):
     fits = "body"           # which mask the trainable layer's photometric term covers: 'body' or 'garment'
     layer_name = "inner"    # the trained layer ('inner' or 'outer'): its label, SDS prompt and PLY names
-    colour_labels = (1, 3)  # dataset labels whose seen colours ``init_colour`` copies (and stage 2's seen mask)
+    colour_labels = INNER_LABELS  # dataset labels whose seen colours ``init_colour`` copies (and stage 2's seen mask)
     dummy_seed = 2          # the dummy layer's draw: np.random.default_rng([cfg.seed, dummy_seed])
     body_dilation_px = 0.0
 
@@ -150,10 +159,7 @@ class LayerStage(Stage):
                 for key in new}
 
     def masks(self, view) -> ViewMasks:
-        if view.name not in self._masks:
-            alpha = view.alpha if self.cfg.segmentation_targets == "coverage" else None
-            self._masks[view.name] = view_masks(view.labels, self.body_dilation_px, alpha)
-        return self._masks[view.name]
+        return cached_masks(self._masks, view, self.cfg.segmentation_targets, self.body_dilation_px)
 
     def sds_clouds(self, mine) -> list:
         return [mine]
