@@ -290,6 +290,43 @@ def test_stage4_refines_both_layers_holds_the_unseen_inner_surfels_and_resumes_b
     np.testing.assert_allclose(clipped[n:], 0.01, rtol=1e-5)
 
 
+def test_each_stage4_hold_setting_stops_the_gradient_of_its_parameters_on_the_held_rows_only(decomposed, tiny_dataset):
+    """``stage4.hold_unseen``: in the cloud stage 4 renders, the held rows take no gradient for exactly the setting's
+    parameters; every other parameter of theirs, and every parameter of the other rows, still does. (The inner layer
+    rendered alone, its surfels widened to 8 cm: the tiny scene's trained ones are smaller than the 48² pixels' low-pass,
+    which gives their scales and rotations no gradient at all.)"""
+    import drjit as dr
+    import mitsuba as mi
+    from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.train.config import HOLD_UNSEEN
+    from lgs_mi.train.stages.joint import Stage4
+    run, _ = decomposed
+    cfg = decompose_config("quick", _overrides(iterations=12)).stage4
+    stage = Stage4(tiny_dataset, cfg, run / "stage2", run / "stage3")
+    n = len(stage.inner)
+    held = stage.held_rows[:n]
+    assert 0 < held.sum() < n
+    params, layers = stage.init_params(np.random.default_rng(0))
+    params["log_scales"] = mi.TensorXf(np.full((len(layers), 2), np.log(0.08), np.float32))
+    for setting, frozen in HOLD_UNSEEN.items():
+        cfg.hold_unseen = setting
+        stage.__dict__.pop("_keep", None)
+        for v in params.values():
+            dr.enable_grad(v)
+            dr.clear_grad(v)
+        inner = stage.trained_cloud(params, layers).subset(np.arange(n))
+        for view in stage.train[:4]:
+            out = stage.ctx.render(inner, view.camera, (1.0, 1.0, 1.0))
+            dr.backward(dr.mean(dr.square(out.rgb.array - 0.3)))
+        for k, v in params.items():
+            g = np.abs(np.asarray(dr.grad(v).numpy())).reshape(len(layers), -1).sum(1)[:n]
+            assert (g[~held] > 0).mean() > 0.5, (setting, k)
+            if k in frozen:
+                assert (g[held] == 0).all(), (setting, k)
+            else:
+                assert (g[held] > 0).mean() > 0.5, (setting, k)
+
+
 def test_a_decomposition_made_before_stage4_resumes_with_it_off(decomposed, tiny_dataset, tmp_path):
     """Its decompose.json has no stage4: resuming it is refused by name unless stage 4 is off, and then its layers
     are stage 2's inner and stage 3's outer."""

@@ -145,6 +145,12 @@ class Stage3Config(LayerStageConfig):
 
 
 
+# stage4.hold_unseen: the parameters of the unseen inner surfels each setting holds (takes no gradient for)
+HOLD_UNSEEN = {"none": (), "colour": ("sh",), "appearance": ("sh", "opacity_logits"),
+               "appearance_scale": ("sh", "opacity_logits", "log_scales"),
+               "all": ("means", "quats", "log_scales", "opacity_logits", "sh")}
+
+
 @dataclass
 class Stage4Config(LayerStageConfig):
     """Stage 4 (not in LayerGS): the inner and outer layers refined together on the whole image
@@ -152,7 +158,7 @@ class Stage4Config(LayerStageConfig):
     enabled: bool = True               # false: the layers are stage 2's inner and stage 3's outer, as the paper's
     # what of the inner surfels that no training view sees as inner (under the garment) takes no gradient: their
     # colour and opacity ('appearance': they move, but keep what stage 2 made them); docs/decomposition.md, "Stage 4"
-    hold_unseen: str = ranged("appearance", choices=("none", "colour", "appearance", "all"))
+    hold_unseen: str = ranged("appearance", choices=tuple(HOLD_UNSEEN))
 
 PRESETS = {
     # why each preset is what it is, with the runs that chose it: docs/training.md (Presets)

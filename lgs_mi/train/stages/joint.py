@@ -12,7 +12,8 @@ changed after it (docs/decomposition.md, "Where the recomposition's 3 dB go"). T
   its own pixels.
 - ``hold_unseen``: what of the inner surfels that no training view sees as body or inner garment (under the garment,
   ``seen_as`` at the initial opacity, from stage 2's PLY, so a resumed run holds the same rows) takes no gradient:
-  ``'none'``, ``'colour'`` (their SH), ``'appearance'`` (SH and opacity) or ``'all'`` (every parameter).
+  ``'none'``, ``'colour'`` (their SH), ``'appearance'`` (SH and opacity), ``'appearance_scale'`` (and their scales)
+  or ``'all'`` (every parameter); ``config.HOLD_UNSEEN``.
 - After every step, each layer's scales are clipped as its own stage clipped them (``scale_clip`` read from the
   stage 2 and stage 3 run folders' ``config.json``, so the rule stays where the stage defines it).
 """
@@ -24,12 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import HOLD_UNSEEN as HELD
 from ..context import SubjectContext
 from .base import INNER, INNER_LABELS, OUTER, Stage, clip_log_scales, detach_rows, seen_where_they_are
 from .layered import cached_masks
 
-HELD = {"none": (), "colour": ("sh",), "appearance": ("sh", "opacity_logits"),
-        "all": ("means", "quats", "log_scales", "opacity_logits", "sh")}
 
 
 def _stage_file(stage_dir, name: str, needed: str) -> Path:
