@@ -31,6 +31,17 @@ import sys
 from pathlib import Path
 
 
+class _Repeatable(argparse.Action):
+    """A list option that may be given more than once: ``--set a=1 --set b=2`` is ``[a=1, b=2]`` (argparse's own
+    ``nargs`` keeps only the last). The first use replaces the default, later ones add to it."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        given = namespace.__dict__.setdefault("_repeated", set())
+        items = list(getattr(namespace, self.dest) or []) if self.dest in given else []
+        given.add(self.dest)
+        setattr(namespace, self.dest, items + list(values))
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lgs-mi", description="Layered 2D Gaussian surfels on Mitsuba 3 / Dr.Jit.")
     p.add_argument("--variant", choices=["llvm_ad_rgb", "cuda_ad_rgb"],
@@ -51,9 +62,9 @@ def _parser() -> argparse.ArgumentParser:
     vs = v.add_subparsers(dest="what", required=True)
     vr = vs.add_parser("renderer", help="Dr.Jit renderer vs torch reference vs finite differences")
     vr.add_argument("--json", help="write the full results as JSON")
-    vr.add_argument("--families", nargs="+", help="scene families (default: all)")
+    vr.add_argument("--families", nargs="+", action=_Repeatable, help="scene families (default: all)")
     vr.add_argument("--seeds", type=int, default=3, help="seeds per family (default 3)")
-    vr.add_argument("--mutants", nargs="*", metavar="NAME",
+    vr.add_argument("--mutants", nargs="*", action=_Repeatable, metavar="NAME",
                     help="instead: plant each bug of validation/mutants.py (or those named) in a copy of lgs_mi and "
                          "check that the cross-checks catch it (minutes)")
     vr.add_argument("--jobs", type=int, default=2, help="mutants run at once (default 2)")
@@ -127,7 +138,8 @@ def _parser() -> argparse.ArgumentParser:
     t1.add_argument("-o", "--out", required=True, help="run folder")
     t1.add_argument("--preset", default="quick", choices=["quick", "default", "paper"])
     t1.add_argument("--config", help="YAML with Stage1Config fields (applied after the preset)")
-    t1.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides, e.g. iterations=300")
+    t1.add_argument("--set", nargs="*", action=_Repeatable,
+                    default=[], metavar="KEY=VALUE", help="overrides, e.g. iterations=300")
     t1.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
 
     de = sub.add_parser("decompose", help="the layered decomposition: stage 1 -> mesh + garment vote -> stage 2 "
@@ -136,14 +148,15 @@ def _parser() -> argparse.ArgumentParser:
     de.add_argument("data", help="dataset folder (lgs-mi dataset or lgs-mi preprocess)")
     de.add_argument("-o", "--out", required=True, help="run folder (one sub-folder per stage)")
     de.add_argument("--preset", default="quick", choices=["quick", "default", "paper"])
-    de.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+    de.add_argument("--set", nargs="*", action=_Repeatable, default=[], metavar="KEY=VALUE",
                     help="overrides per stage, e.g. stage2.dummy=false stage3.scale_clip=none stage4.enabled=false")
     de.add_argument("--resume", action="store_true", help="continue at the stage and iteration where it stopped")
 
     rp = sub.add_parser("repose", help="a decomposed run's layers in new poses (surfels bound to the layer meshes, "
                                        "LBS, Laplacian de-penetration), scored against the generator's re-posed scan")
     rp.add_argument("run", help="lgs-mi decompose run folder")
-    rp.add_argument("--pose", nargs="+", default=["arms_raised", "seated_bend"], metavar="NAME|FILE",
+    rp.add_argument("--pose", nargs="+", action=_Repeatable,
+                    default=["arms_raised", "seated_bend"], metavar="NAME|FILE",
                     help="named poses (arms_raised, seated_bend, walking, t_pose, random-<seed>, ...) or JSON/YAML "
                          "files of bone rotations (a list of them: an animated sequence)")
     rp.add_argument("-o", "--out", required=True, help="output folder")
@@ -155,7 +168,8 @@ def _parser() -> argparse.ArgumentParser:
                                       "against the generator's scan of that body in that garment")
     to.add_argument("--body", required=True, help="decompose run whose body and inner layer are kept")
     to.add_argument("--garment", required=True, help="decompose run whose outer garment is worn")
-    to.add_argument("--pose", nargs="*", default=["arms_raised"], metavar="NAME|FILE", help="as for repose")
+    to.add_argument("--pose", nargs="*", action=_Repeatable,
+                    default=["arms_raised"], metavar="NAME|FILE", help="as for repose")
     to.add_argument("-o", "--out", required=True, help="output folder")
     to.add_argument("--views", type=int, default=6, help="held-out test cameras per pose")
     to.add_argument("--no-gif", action="store_true", help="skip the turntable and walking-cycle GIFs")
@@ -173,11 +187,15 @@ def _parser() -> argparse.ArgumentParser:
     b_d = bas.add_parser("decompose", help="decompose datasets (stage 1 -> mesh -> stage 2 -> stage 3 -> stage 4 -> layers)")
     b_d.add_argument("inputs", nargs="+", help="dataset folders, or a subjects YAML ({subjects: [{data, name, set}]})")
     b_d.add_argument("--preset", default="quick", choices=["quick", "default", "paper"])
-    b_d.add_argument("--set", nargs="*", default=[], metavar="stageN.KEY=V", help="for every subject")
+    b_d.add_argument("--set", nargs="*", action=_Repeatable,
+                     default=[], metavar="stageN.KEY=V", help="for every subject")
     b_t = bas.add_parser("tryon", help="every body run wearing every other run's garment")
-    b_t.add_argument("--bodies", nargs="+", required=True, help="decompose runs whose bodies are dressed")
-    b_t.add_argument("--garments", nargs="+", required=True, help="decompose runs whose garments are worn")
-    b_t.add_argument("--pose", nargs="*", default=["arms_raised"], metavar="NAME|FILE", help="as for tryon")
+    b_t.add_argument("--bodies", nargs="+", action=_Repeatable,
+                     required=True, help="decompose runs whose bodies are dressed")
+    b_t.add_argument("--garments", nargs="+", action=_Repeatable,
+                     required=True, help="decompose runs whose garments are worn")
+    b_t.add_argument("--pose", nargs="*", action=_Repeatable,
+                     default=["arms_raised"], metavar="NAME|FILE", help="as for tryon")
     b_t.add_argument("--views", type=int, default=6)
     b_t.add_argument("--no-gif", action="store_true")
     for b in (b_r, b_d, b_t):
@@ -274,6 +292,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    args.__dict__.pop("_repeated", None)
     from . import backend
     try:
         backend.init(args.variant, args.threads)

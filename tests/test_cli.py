@@ -29,6 +29,20 @@ def test_unknown_family_is_a_clear_error(capsys):
     assert "unknown scene families" in capsys.readouterr().err
 
 
+def test_a_list_option_given_twice_keeps_both_and_replaces_its_default():
+    from lgs_mi.cli import _parser
+    a = _parser().parse_args(["decompose", "d", "-o", "r", "--set", "stage4.iterations=300", "stage1.K=32",
+                              "--set", "stage4.hold_unseen=all"])
+    assert a.set == ["stage4.iterations=300", "stage1.K=32", "stage4.hold_unseen=all"]
+    assert _parser().parse_args(["decompose", "d", "-o", "r"]).set == []
+    assert _parser().parse_args(["repose", "r", "-o", "o"]).pose == ["arms_raised", "seated_bend"]
+    assert _parser().parse_args(["repose", "r", "-o", "o", "--pose", "t_pose", "--pose", "walking"]).pose == \
+        ["t_pose", "walking"]
+    assert _parser().parse_args(["tryon", "--body", "b", "--garment", "g", "-o", "o", "--pose"]).pose == []
+    assert _parser().parse_args(["validate", "renderer"]).mutants is None
+    assert _parser().parse_args(["validate", "renderer", "--mutants"]).mutants == []
+
+
 def test_view_command_writes_images(tmp_path):
     from lgs_mi.shapes import humanoid
     body, garment = humanoid(2000)
