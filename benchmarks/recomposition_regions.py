@@ -7,7 +7,8 @@ Regions of each held-out view (from its label mask; disjoint, inside the subject
 For stage 1, stages 2 + 3 and stage 4 of a decomposition (and any other stage-4 folders given): the masked PSNR and,
 per region, its PSNR and its share of the masked squared error. Then, inside the outer garment eroded by 2 px, the
 outer layer's transmittance and its PSNR alone over white (is the gap there see-through, or the layer's own fit?).
-No test-time camera alignment (the decomposition's own scores have it), so stage 1 reads a little lower. Not a test.
+PSNRs here pool the squared error of all views (the decomposition's scores average per-view PSNRs, after a
+test-time camera alignment), so they read a little lower than ``metrics.json``'s. Not a test.
 
   .venv/bin/python benchmarks/recomposition_regions.py RUN [--stage4 DIR ...] [--json OUT]
 """
@@ -46,11 +47,14 @@ def main(argv=None) -> int:
     import drjit as dr
 
     from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.train.config import restore_config
     from lgs_mi.surfels import SurfelCloud
     from lgs_mi.train.context import SubjectContext
     run = Path(a.run)
     info = json.loads((run / "decompose.json").read_text())
-    ctx = SubjectContext(info["data"], decompose_config(info["preset"], []).stage4)
+    # the run's own stage-4 settings (its eval views, resolution, grid), as the decomposition scored it
+    cfg = restore_config(decompose_config(info["preset"], []), info["config"]).stage4
+    ctx = SubjectContext(info["data"], cfg)
     load = SurfelCloud.load_ply
     layered = lambda d: [load(Path(d) / "inner_canonical.ply"), load(Path(d) / "outer_canonical.ply")]
     clouds = {"stage 1": [load(run / "stage1" / "surfels_canonical.ply")],

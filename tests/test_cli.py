@@ -39,6 +39,8 @@ def test_a_list_option_given_twice_keeps_both_and_replaces_its_default():
     assert _parser().parse_args(["repose", "r", "-o", "o", "--pose", "t_pose", "--pose", "walking"]).pose == \
         ["t_pose", "walking"]
     assert _parser().parse_args(["tryon", "--body", "b", "--garment", "g", "-o", "o", "--pose"]).pose == []
+    assert _parser().parse_args(["batch", "tryon", "--bodies", "a", "--bodies", "b", "--garments", "c", "-o", "o"]
+                                ).bodies == ["a", "b"]
     assert _parser().parse_args(["validate", "renderer"]).mutants is None
     assert _parser().parse_args(["validate", "renderer", "--mutants"]).mutants == []
 

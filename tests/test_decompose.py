@@ -306,6 +306,9 @@ def test_each_stage4_hold_setting_stops_the_gradient_of_its_parameters_on_the_he
     n = len(stage.inner)
     held = stage.held_rows[:n]
     assert 0 < held.sum() < n
+    assert HOLD_UNSEEN == {"none": (), "colour": ("sh",), "appearance": ("sh", "opacity_logits"),
+                           "appearance_scale": ("sh", "opacity_logits", "log_scales"),
+                           "all": ("means", "quats", "log_scales", "opacity_logits", "sh")}
     params, layers = stage.init_params(np.random.default_rng(0))
     params["log_scales"] = mi.TensorXf(np.full((len(layers), 2), np.log(0.08), np.float32))
     for setting, frozen in HOLD_UNSEEN.items():
