@@ -25,7 +25,8 @@ SKIN, OUTER, INNER_GARMENT = 1, 2, 3
 
 
 def regions(alpha, labels, band: int = 2) -> dict:
-    """{region: (H, W) bool} of one view (module docstring)."""
+    """{region: (H, W) bool} of one view (module docstring), with the whole subject and the outer garment eroded by
+    ``band`` (the see-through check's pixels, rim included)."""
     from scipy import ndimage
     m = alpha > 0.5
     rim = m & ~ndimage.binary_erosion(m, iterations=band)
@@ -33,7 +34,8 @@ def regions(alpha, labels, band: int = 2) -> dict:
     edge = ndimage.binary_dilation(outer, iterations=band) & ~ndimage.binary_erosion(outer, iterations=band) & m & ~rim
     inside = m & ~rim & ~edge
     return {"rim": rim, "garment_edge": edge, "outer": inside & outer, "skin": inside & (labels == SKIN),
-            "inner_garment": inside & (labels == INNER_GARMENT), "subject": m}
+            "inner_garment": inside & (labels == INNER_GARMENT), "subject": m,
+            "garment_interior": ndimage.binary_erosion(outer, iterations=band) & m}
 
 
 def main(argv=None) -> int:
@@ -58,7 +60,8 @@ def main(argv=None) -> int:
     load = SurfelCloud.load_ply
     layered = lambda d: [load(Path(d) / "inner_canonical.ply"), load(Path(d) / "outer_canonical.ply")]
     clouds = {"stage 1": [load(run / "stage1" / "surfels_canonical.ply")],
-              "stages 2 + 3": [load(run / "stage2" / "inner_canonical.ply"), load(run / "stage3" / "outer_canonical.ply")]}
+              "stages 2 + 3": [load(run / "stage2" / "inner_canonical.ply"),
+                               load(run / "stage3" / "outer_canonical.ply")]}
     for d in [run / "stage4", *map(Path, a.stage4)]:
         if (d / "outer_canonical.ply").is_file():
             clouds[str(d.relative_to(run)) if d.is_relative_to(run) else str(d)] = layered(d)
@@ -69,10 +72,8 @@ def main(argv=None) -> int:
     n_in = 0
     with dr.suspend_grad():
         for v in ctx.test:
-            from scipy import ndimage
-            lab = v.labels[..., 0] if v.labels.ndim == 3 else v.labels
-            R = regions(v.alpha[..., 0], lab)
-            inside = ndimage.binary_erosion(lab == OUTER, iterations=2) & R["subject"]
+            R = regions(v.alpha[..., 0], v.labels[..., 0] if v.labels.ndim == 3 else v.labels)
+            inside = R["garment_interior"]
             n_in += int(inside.sum())
             for r in px:
                 px[r] += int(R[r].sum())

@@ -36,9 +36,9 @@ class _Repeatable(argparse.Action):
     ``nargs`` keeps only the last). The first use replaces the default, later ones add to it."""
 
     def __call__(self, parser, namespace, values, option_string=None):
-        given = namespace.__dict__.setdefault("_repeated", set())
-        items = list(getattr(namespace, self.dest) or []) if self.dest in given else []
-        given.add(self.dest)
+        current = getattr(namespace, self.dest, None)
+        # argparse puts the default object itself in the namespace; every use here makes a new list
+        items = [] if current is self.default or current is None else current
         setattr(namespace, self.dest, items + list(values))
 
 
@@ -292,7 +292,6 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    args.__dict__.pop("_repeated", None)
     from . import backend
     try:
         backend.init(args.variant, args.threads)

@@ -25,11 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import HOLD_UNSEEN as HELD
+from ..config import HOLD_UNSEEN
 from ..context import SubjectContext
 from .base import INNER, INNER_LABELS, OUTER, Stage, clip_log_scales, detach_rows, seen_where_they_are
 from .layered import cached_masks
-
 
 
 def _stage_file(stage_dir, name: str, needed: str) -> Path:
@@ -93,7 +92,7 @@ class Stage4(Stage):
         keep = (~self.held_rows).astype(np.float32)
         n = len(keep)
         shape = {"means": (n, 1), "quats": (n, 1), "log_scales": (n, 1), "opacity_logits": (n,), "sh": (n, 1, 1)}
-        return {k: mi.TensorXf(np.ascontiguousarray(keep.reshape(shape[k]))) for k in HELD[self.cfg.hold_unseen]}
+        return {k: mi.TensorXf(np.ascontiguousarray(keep.reshape(shape[k]))) for k in HOLD_UNSEEN[self.cfg.hold_unseen]}
 
     @cached_property
     def _log_caps(self):
@@ -111,7 +110,7 @@ class Stage4(Stage):
     def trained_cloud(self, params, layers):
         """The cloud the render sees, the ``hold_unseen`` parameters of the held rows detached."""
         mine = self.cloud(params, layers)
-        if not HELD[self.cfg.hold_unseen] or not self.held_rows.any():
+        if not HOLD_UNSEEN[self.cfg.hold_unseen] or not self.held_rows.any():
             return mine
         import dataclasses
         return dataclasses.replace(mine, **{k: detach_rows(getattr(mine, k), m) for k, m in self._keep.items()})
@@ -154,7 +153,7 @@ class Stage4(Stage):
 
     def extra_metrics(self) -> dict:
         return {"inner_surfels": len(self.inner), "outer_surfels": len(self.outer),
-                "held_surfels": int(self.held_rows.sum()) if HELD[self.cfg.hold_unseen] else 0,
+                "held_surfels": int(self.held_rows.sum()) if HOLD_UNSEEN[self.cfg.hold_unseen] else 0,
                 "hold_unseen": self.cfg.hold_unseen, "scale_clips": list(self.clips)}
 
     def report(self, rep, final, run, metrics) -> None:
