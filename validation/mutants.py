@@ -172,7 +172,7 @@ PIECES = (
     M("skin_shading_not_wired", "piece", "train/stages/inner.py",
       'return self._body_normal if self.cfg.skin_shading == "normal" else None', "return None",
       ("tests/test_decompose.py::test_after_the_last_step_unseen_inner_surfels_take_the_prior_colour",)),
-    M("stage4_holds_nothing", "piece", "train/stages/joint.py", "for k in HELD[self.cfg.hold_unseen]}", "for k in ()}",
+    M("stage4_holds_nothing", "piece", "train/stages/joint.py", "for k in HOLD_UNSEEN[self.cfg.hold_unseen]}", "for k in ()}",
       ("tests/test_decompose.py::test_stage4_refines_both_layers_holds_the_unseen_inner_surfels_and_resumes_bit_exact",)),
     M("stage4_clips_the_inner_layer_as_the_outer", "piece", "train/stages/joint.py",
       "for n, c in zip(rows, self.clips)", "for n, c in zip(rows, self.clips[::-1])",
