@@ -189,7 +189,8 @@ STAGE2_PRESETS = {
                   loss=dict(distortion_from=2000, normal_from=6000), guidance=dict(weight=1.5e-5, start=0)),
 }
 STAGE3_PRESETS = {
-    "quick": dict(iterations=600, surfels=4000, K=64, eval_every=300, checkpoint_every=300, eval_views=6,
+    # quick: 8,000 outer surfels (4,000 until 2026-12-22: the stripes at 256² need twice as many; docs/training.md)
+    "quick": dict(iterations=600, surfels=8000, K=64, eval_every=300, checkpoint_every=300, eval_views=6,
                   lr=dict(sh=0.01), densify=dict(start=0, stop=0), loss=dict(distortion_from=300, normal_from=400),
                   dummy_normal_from=250, prune_every=150, prune_from=150,
                   guidance=dict(prior="none", weight=8e-6, start=50)),
