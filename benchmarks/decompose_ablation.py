@@ -2,9 +2,10 @@
 dummy-body guidance (``stage2.dummy=false``), without the scale constraint (``stage3.scale_clip=none``), stages 2
 and 3 warm-started from stage 1's surfels of their layer (``warm_start``, not in the paper), and stage 2
 alone (the inner layer with the coarse garment; every decomposition's metrics.json has it as ``stage2_only``).
-On request (``--variants``), two more not in the paper: the inner surfels kept 5 mm under the garment mesh
+On request (``--variants``), three more not in the paper: the inner surfels kept 5 mm under the garment mesh
 (``under_garment``), and that at 2 mm with the opacities of the inner surfels no view sees left to the dummy
-render (``hold_unseen``); stage 3 with 8,000 outer surfels (``outer_8000``: twice the quick preset's).
+render (``hold_unseen``); stage 3 with 4,000 outer surfels (``outer_4000``: the quick preset's until 2026-12-22,
+half of its 8,000 now).
 Every variant shares the base run's stage 1 and mesh (copied), and its stage 2 too where only stage 3's settings
 differ (stages are deterministic: the same config and inputs give the same bits), so the stages that differ are
 all that differ; all use the same seeds. Prints one table and writes it as JSON. Not a test.
@@ -25,7 +26,7 @@ VARIANTS = {"full": [], "no_dummy": ["stage2.dummy=false"], "no_scale_clip": ["s
             "warm_start": ["stage2.warm_start=true", "stage3.warm_start=true"],
             "under_garment": ["stage2.under_garment=0.005"],
             "hold_unseen": ["stage2.unseen_opacity=dummy", "stage2.under_garment=0.002"],
-            "outer_8000": ["stage3.surfels=8000"]}
+            "outer_4000": ["stage3.surfels=4000"]}
 DEFAULT = ["full", "no_dummy", "no_scale_clip", "warm_start"]    # the others on request (--variants)
 
 
