@@ -31,11 +31,11 @@ def regions(alpha, labels, band: int = 2) -> dict:
     m = alpha > 0.5
     rim = m & ~ndimage.binary_erosion(m, iterations=band)
     outer = labels == OUTER
-    edge = ndimage.binary_dilation(outer, iterations=band) & ~ndimage.binary_erosion(outer, iterations=band) & m & ~rim
+    core = ndimage.binary_erosion(outer, iterations=band)
+    edge = ndimage.binary_dilation(outer, iterations=band) & ~core & m & ~rim
     inside = m & ~rim & ~edge
     return {"rim": rim, "garment_edge": edge, "outer": inside & outer, "skin": inside & (labels == SKIN),
-            "inner_garment": inside & (labels == INNER_GARMENT), "subject": m,
-            "garment_interior": ndimage.binary_erosion(outer, iterations=band) & m}
+            "inner_garment": inside & (labels == INNER_GARMENT), "subject": m, "garment_interior": core & m}
 
 
 def main(argv=None) -> int:
