@@ -262,7 +262,7 @@ def test_stage4_refines_both_layers_holds_the_unseen_inner_surfels_and_resumes_b
     run, _ = decomposed
     cfg = decompose_config("quick", _overrides(iterations=12) + ["stage4.hold_unseen=all"]).stage4
     cfg.checkpoint_every = 6
-    make = lambda: Stage4(tiny_dataset, cfg, run / "stage2", run / "stage3")
+    make = lambda: Stage4(tiny_dataset, cfg, run / "stage1", run / "stage2", run / "stage3")
     a = _trained_and_resumed(make, cfg, tmp_path)
     assert {"l1", "dssim", "segmentation"} <= set(a.history[-1])
     l1 = [h["l1"] for h in a.history]
@@ -290,6 +290,38 @@ def test_stage4_refines_both_layers_holds_the_unseen_inner_surfels_and_resumes_b
     np.testing.assert_allclose(clipped[n:], 0.01, rtol=1e-5)
 
 
+def test_stage4_behind_outer_moves_the_inner_surfels_in_front_of_the_outer_layer_only(decomposed, tiny_dataset):
+    import mitsuba as mi
+    from lgs_mi.mesh.garment import SurfaceSamples
+    from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.train.stages.joint import BEHIND_RADIUS, BEHIND_REACH, Stage4
+    from lgs_mi.train.stages.layered import load_garment_mesh
+    run, _ = decomposed
+    cfg = decompose_config("quick", _overrides(iterations=12) + ["stage4.behind_outer=0.003"]).stage4
+    stage = Stage4(tiny_dataset, cfg, run / "stage1", run / "stage2", run / "stage3")
+    n = len(stage.inner)
+    params, layers = stage.init_params(np.random.default_rng(0))
+    x = np.array(params["means"].numpy())
+    S = SurfaceSamples(*load_garment_mesh(run / "stage1", "the test"))
+    from scipy.spatial import cKDTree
+    _, foot, _, reach = S.offsets(x[n:], BEHIND_REACH)
+    dense = cKDTree(foot[reach]).query_ball_point(foot[reach], BEHIND_RADIUS, return_length=True) >= 4
+    near = np.nonzero(reach)[0][dense][:20]   # outer surfels with 3 more within the radius: the layer's depth known
+    assert len(near) == 20
+    x[near] = x[n + near]                     # 20 inner surfels planted on outer ones: in front of the layer's depth
+    planted = {**params, "means": mi.TensorXf(x)}
+    out, _, info = stage.after_step(0, planted, layers, None)
+    y = np.asarray(out["means"].numpy())
+    np.testing.assert_array_equal(y[n:], x[n:])                               # the outer layer keeps every bit
+    moved = np.any(y[:n] != x[:n], 1)
+    assert moved[near].mean() > 0.7 and info["behind_outer_moved"] == int(moved.sum())
+    # each moved one is behind the outer layer now: moving it again moves nothing
+    assert not S.keep_behind(y[:n], y[n:], 0.003 - 1e-4, BEHIND_REACH, BEHIND_RADIUS)[1].any()
+    cfg.behind_outer = 0.0                    # off: the planted rows stay where they are
+    off = Stage4(tiny_dataset, cfg, run / "stage1", run / "stage2", run / "stage3")
+    np.testing.assert_array_equal(np.asarray(off.after_step(0, planted, layers, None)[0]["means"].numpy()), x)
+
+
 def test_each_stage4_hold_setting_stops_the_gradient_of_its_parameters_on_the_held_rows_only(decomposed, tiny_dataset):
     """``stage4.hold_unseen``: in the cloud stage 4 renders, the held rows take no gradient for exactly the setting's
     parameters; every other parameter of theirs, and every parameter of the other rows, still does. (The inner layer
@@ -302,7 +334,7 @@ def test_each_stage4_hold_setting_stops_the_gradient_of_its_parameters_on_the_he
     from lgs_mi.train.stages.joint import Stage4
     run, _ = decomposed
     cfg = decompose_config("quick", _overrides(iterations=12)).stage4
-    stage = Stage4(tiny_dataset, cfg, run / "stage2", run / "stage3")
+    stage = Stage4(tiny_dataset, cfg, run / "stage1", run / "stage2", run / "stage3")
     n = len(stage.inner)
     held = stage.held_rows[:n]
     assert 0 < held.sum() < n
@@ -408,6 +440,30 @@ def test_push_under_moves_points_over_the_surface_to_the_depth_under_it_only():
     np.testing.assert_allclose(y[:2], [[0.5, 0.5, -0.005], [0.3, 0.6, -0.005]], atol=1e-12)
     np.testing.assert_array_equal(y[2:], x[2:])
     np.testing.assert_allclose(S.distance(x[[2, 4]]), [0.01, 0.02], atol=0.004)
+
+
+def test_keep_behind_moves_points_in_front_of_the_outer_layer_behind_its_local_depth_only():
+    from lgs_mi.mesh.garment import SurfaceSamples
+    # the unit square in z = 0, its normal +z (out); the outer layer 4 mm under it on the left half, 2 mm over it
+    # on the right half (its own depth, not the mesh's, is what counts), none near x = 0.9
+    S = SurfaceSamples(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float), np.array([[0, 1, 2], [0, 2, 3]]),
+                       samples=40000)
+    g = np.stack(np.meshgrid(np.linspace(0.05, 0.75, 141), np.linspace(0.05, 0.95, 181)), -1).reshape(-1, 2)
+    outer = np.c_[g, np.where(g[:, 0] < 0.4, -0.004, 0.002)]
+    x = np.array([[0.2, 0.5, -0.003],   # under the mesh, but in front of the outer layer (-4 mm): to -7 mm
+                  [0.2, 0.3, -0.010],   # deep enough behind it: kept
+                  [0.6, 0.5, 0.001],    # over the mesh, 1 mm behind the outer layer (+2 mm): to -1 mm
+                  [0.6, 0.7, -0.002],   # 4 mm behind it: kept
+                  [0.9, 0.5, 0.004],    # no outer surfel within the radius: kept
+                  [0.2, 0.5, 0.05]])    # beyond the reach: kept
+    y, moved = S.keep_behind(x, outer, margin=0.003, reach=0.03, radius=0.01)
+    np.testing.assert_array_equal(moved, [True, False, True, False, False, False])
+    np.testing.assert_allclose(y[[0, 2]], [[0.2, 0.5, -0.007], [0.6, 0.5, -0.001]], atol=1e-9)
+    np.testing.assert_array_equal(y[~moved], x[~moved])
+    # the same points with the outer layer's depth read from the median: one stray outer surfel in front changes
+    # nothing
+    stray = np.r_[outer, [[0.2, 0.5, 0.02]]]
+    np.testing.assert_allclose(S.keep_behind(x, stray, 0.003, 0.03, 0.01)[0], y, atol=1e-9)
 
 
 def test_stage2_keeps_inner_surfels_under_the_garment_mesh(decomposed, tiny_dataset):

@@ -106,6 +106,47 @@ class SurfaceSamples:
             moved[todo] = True
         return out, moved
 
+    def offsets(self, x: np.ndarray, reach: float) -> tuple:
+        """(signed offset along the nearest sample's normal, footprint = the point moved onto that sample's
+        tangent plane, that normal, within ``reach``) of each point; offset 0, footprint inf where out of reach."""
+        x = np.asarray(x, np.float64)
+        d, i = self.tree.query(x, distance_upper_bound=reach)
+        near = d < reach
+        n = np.zeros_like(x)
+        n[near] = self.normals[i[near]]
+        s = np.where(near, np.einsum("ij,ij->i", x - self.points[np.minimum(i, len(self.points) - 1)], n), 0.0)
+        foot = np.where(near[:, None], x - s[:, None] * n, np.inf)
+        return s, foot, n, near
+
+    def keep_behind(self, x: np.ndarray, over: np.ndarray, margin: float, reach: float, radius: float,
+                    min_over: int = 3, k: int = 16) -> tuple:
+        """Points ``x`` kept ``margin`` behind the layer ``over`` (both within ``reach`` of this surface): where at
+        least ``min_over`` points of ``over`` have their footprints within ``radius`` of a point's footprint (of the
+        ``k`` nearest), the median of their offsets along the normal is that layer's depth there, and a point less
+        than ``margin`` under it is moved along the normal to that depth. The depths are the layer's own, so it
+        holds wherever that layer lies against this surface (over it or under it). Returns (points, which moved)."""
+        from scipy.spatial import cKDTree
+        out = np.array(x, np.float64)
+        s, foot, n, near = self.offsets(out, reach)
+        so, fo, _, near_o = self.offsets(over, reach)
+        moved = np.zeros(len(out), bool)
+        if not near.any() or near_o.sum() < min_over:
+            return out, moved
+        so, fo = so[near_o], fo[near_o]
+        idx = np.nonzero(near)[0]
+        d, j = cKDTree(fo).query(foot[idx], k=min(k, len(fo)), distance_upper_bound=radius)
+        d, j = d.reshape(len(idx), -1), j.reshape(len(idx), -1)
+        hit = d < radius
+        depth = np.where(hit, so[np.minimum(j, len(so) - 1)], np.nan)
+        enough = hit.sum(1) >= min_over
+        ref = np.full(len(idx), np.inf)
+        ref[enough] = np.nanmedian(depth[enough], axis=1) - margin
+        sel = s[idx] > ref + PUSH_EPS
+        idx = idx[sel]
+        out[idx] -= (s[idx] - ref[sel])[:, None] * n[idx]
+        moved[idx] = True
+        return out, moved
+
 
 def surfels_near(points: np.ndarray, vertices, faces, threshold: float = 0.015, samples: int = 500000):
     """Which points lie within ``threshold`` of the mesh (nearest of ``samples`` area samples, as LayerGS)."""

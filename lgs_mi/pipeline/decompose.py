@@ -173,7 +173,7 @@ def run_step(data_dir, run_dir, cfg: DecomposeConfig, name: str, progress=print,
     elif name == "stage4":
         from ..train.run import run_stage
         from ..train.stages.joint import Stage4
-        run_stage(Stage4(data, cfg.stage4, d2, d3), cfg.stage4, d4, data, again, bars,
+        run_stage(Stage4(data, cfg.stage4, d1, d2, d3), cfg.stage4, d4, data, again, bars,
                   f"lgs-mi stage 4 (both layers together): {data.name}")
     elif name == "layers":
         from .layers import write_layers

@@ -159,6 +159,9 @@ class Stage4Config(LayerStageConfig):
     # what of the inner surfels that no training view sees as inner (under the garment) takes no gradient: their
     # colour and opacity ('appearance': they move, but keep what stage 2 made them); docs/decomposition.md, "Stage 4"
     hold_unseen: str = ranged("appearance", choices=tuple(HOLD_UNSEEN))
+    # after every step, inner surfels under the outer layer less than this under its local depth are moved to it
+    # (m; 0: off); the inner layer poked through the shirt more the longer stage 4 ran (docs/decomposition.md)
+    behind_outer: float = ranged(0.003, lo=0.0, hi=0.05)
 
 PRESETS = {
     # why each preset is what it is, with the runs that chose it: docs/training.md (Presets)
@@ -204,9 +207,11 @@ STAGE3_PRESETS = {
                   loss=dict(distortion_from=2000, normal_from=3000), guidance=dict(weight=8e-6, start=300)),
 }
 
-# stage 4: a quarter of stage 3's iterations (only 'quick' measured: docs/decomposition.md, "Stage 4")
+# stage 4: quick runs half of stage 3's iterations (a quarter until 2026-12-22: with 8,000 outer surfels and the inner
+# layer kept behind the outer one, 300 gained 0.4 dB on both 256² scenes and kept the hidden region), the others a
+# quarter (only 'quick' measured: docs/decomposition.md, "Stage 4")
 STAGE4_PRESETS = {
-    "quick": dict(iterations=150, K=64, eval_every=150, checkpoint_every=150, eval_views=6, lr=dict(sh=0.01),
+    "quick": dict(iterations=300, K=64, eval_every=300, checkpoint_every=300, eval_views=6, lr=dict(sh=0.01),
                   densify=dict(start=0, stop=0), guidance=dict(prior="none")),
     "default": dict(iterations=450, K=64, lr=dict(sh=0.005), eval_every=450, checkpoint_every=450,
                     densify=dict(start=0, stop=0), guidance=dict(prior="none")),
@@ -263,7 +268,8 @@ def stage1_config(preset: str = "default", yaml_path=None, overrides=()) -> Stag
 RETIRED = {"views_per_step"}     # settings older runs saved that no code reads any more (they did nothing)
 # settings added later, with the value runs made before them (whose config.json lacks the key) ran with: resuming
 # such a run with today's default is refused by name, and ``--set KEY=VALUE`` continues it as it was
-INTRODUCED = {"segmentation_targets": "labels", "skin_shading": "flat", "stage4": {"enabled": False}}
+INTRODUCED = {"segmentation_targets": "labels", "skin_shading": "flat", "stage4": {"enabled": False},
+              "behind_outer": 0.0}
 
 
 def restore_config(cfg, saved: dict):

@@ -15,7 +15,14 @@ changed after it (docs/decomposition.md, "Where the recomposition's 3 dB go"). T
   ``'none'``, ``'colour'`` (their SH), ``'appearance'`` (SH and opacity), ``'appearance_scale'`` (and their scales)
   or ``'all'`` (every parameter); ``config.HOLD_UNSEEN``.
 - After every step, each layer's scales are clipped as its own stage clipped them (``scale_clip`` read from the
-  stage 2 and stage 3 run folders' ``config.json``, so the rule stays where the stage defines it).
+  stage 2 and stage 3 run folders' ``config.json``, so the rule stays where the stage defines it); then, with
+  ``behind_outer`` > 0, every inner surfel under the outer layer (offsets and footprints along the voted garment
+  mesh of stage 1's ``lgs-mi mesh``, within ``BEHIND_REACH`` of it) that lies less than ``behind_outer`` under the
+  outer layer's local depth there (the median offset of the outer surfels whose footprints are within
+  ``BEHIND_RADIUS``) is moved along the mesh normal to that depth (``SurfaceSamples.keep_behind``; not the held
+  rows when ``hold_unseen`` holds their means). Against the outer layer itself, not the voted mesh: the outer
+  surfels end millimetres under that mesh in places, and an inner layer pushed under the mesh still showed in
+  front of them (docs/decomposition.md, "Stage 4").
 """
 from __future__ import annotations
 
@@ -28,7 +35,10 @@ import numpy as np
 from ..config import HOLD_UNSEEN
 from ..context import SubjectContext
 from .base import INNER, INNER_LABELS, OUTER, Stage, clip_log_scales, detach_rows, seen_where_they_are
-from .layered import cached_masks
+from .layered import cached_masks, load_garment_mesh
+
+BEHIND_REACH = 0.03     # behind_outer: surfels (inner and outer) within this of the voted garment mesh (m) ...
+BEHIND_RADIUS = 0.01    # ... the outer layer's depth over an inner surfel: the outer footprints within this (m)
 
 
 def _stage_file(stage_dir, name: str, needed: str) -> Path:
@@ -59,7 +69,7 @@ def check_config(cfg) -> None:
 class Stage4(Stage):
     name = "stage4"
 
-    def __init__(self, data_dir, cfg, stage2_dir, stage3_dir):
+    def __init__(self, data_dir, cfg, stage1_dir, stage2_dir, stage3_dir):
         from ...surfels import SurfelCloud
         check_config(cfg)
         inner_p = _stage_file(stage2_dir, "inner_canonical.ply", "a finished stage 2")
@@ -69,6 +79,10 @@ class Stage4(Stage):
         self.inner = SurfelCloud.load_ply(inner_p).with_layer(INNER)
         self.outer = SurfelCloud.load_ply(outer_p).with_layer(OUTER)
         self._masks: dict = {}
+        self._garment = None    # behind_outer > 0: SurfaceSamples of the voted garment mesh
+        if cfg.behind_outer > 0:
+            from ...mesh.garment import SurfaceSamples
+            self._garment = SurfaceSamples(*load_garment_mesh(stage1_dir, "stage 4's behind_outer"))
 
     def init_params(self, rng):
         import mitsuba as mi
@@ -129,10 +143,32 @@ class Stage4(Stage):
         return out, terms
 
     def after_step(self, it, params, layers, optim):
-        """Each layer's scales clipped at its own stage's ``scale_clip`` (the rows keep their order: inner, outer)."""
-        if self._log_caps is None:
+        """Each layer's scales clipped at its own stage's ``scale_clip``, then the inner layer kept behind the outer
+        one (``behind_outer``; module docstring); the rows keep their order: inner, outer."""
+        if self._log_caps is not None:
+            params = clip_log_scales(params, self._log_caps)
+        if self._garment is None:
             return params, layers, {}
-        return clip_log_scales(params, self._log_caps), layers, {}
+        params, moved = self.keep_behind(params)
+        return params, layers, {"behind_outer_moved": moved}
+
+    def keep_behind(self, params) -> tuple:
+        """(params, how many inner surfels moved) with the inner means ``behind_outer`` under the outer layer's
+        local depth; every other row's bits unchanged."""
+        import drjit as dr
+        import mitsuba as mi
+        x = params["means"].numpy()
+        n = len(self.inner)
+        inner, m = self._garment.keep_behind(x[:n], x[n:], self.cfg.behind_outer, BEHIND_REACH, BEHIND_RADIUS)
+        if "means" in HOLD_UNSEEN[self.cfg.hold_unseen]:
+            m &= ~self.held_rows[:n]        # held in place ('all'): they keep every bit
+        if not m.any():
+            return params, 0
+        x = np.array(x)
+        x[:n][m] = inner[m]
+        means = mi.TensorXf(np.ascontiguousarray(x, np.float32))
+        dr.enable_grad(means)
+        return {**params, "means": means}, int(m.sum())
 
     def layer_clouds(self, params, layers) -> dict:
         """{'inner': ..., 'outer': ...}: the trained cloud split by layer (canonical space)."""
@@ -154,7 +190,8 @@ class Stage4(Stage):
     def extra_metrics(self) -> dict:
         return {"inner_surfels": len(self.inner), "outer_surfels": len(self.outer),
                 "held_surfels": int(self.held_rows.sum()) if HOLD_UNSEEN[self.cfg.hold_unseen] else 0,
-                "hold_unseen": self.cfg.hold_unseen, "scale_clips": list(self.clips)}
+                "hold_unseen": self.cfg.hold_unseen, "scale_clips": list(self.clips),
+                "behind_outer": self.cfg.behind_outer}
 
     def report(self, rep, final, run, metrics) -> None:
         rep.p(f"Both layers refined together on the whole image: {metrics['inner_surfels']} inner and "
