@@ -294,7 +294,7 @@ def test_stage4_behind_outer_moves_the_inner_surfels_in_front_of_the_outer_layer
     import mitsuba as mi
     from lgs_mi.mesh.garment import SurfaceSamples
     from lgs_mi.pipeline.decompose import decompose_config
-    from lgs_mi.train.stages.joint import BEHIND_RADIUS, BEHIND_REACH, Stage4
+    from lgs_mi.train.stages.joint import BEHIND_FOOT, BEHIND_RADIUS, BEHIND_REACH, Stage4
     from lgs_mi.train.stages.layered import load_garment_mesh
     run, _ = decomposed
     cfg = decompose_config("quick", _overrides(iterations=12) + ["stage4.behind_outer=0.003"]).stage4
@@ -304,7 +304,7 @@ def test_stage4_behind_outer_moves_the_inner_surfels_in_front_of_the_outer_layer
     x = np.array(params["means"].numpy())
     S = SurfaceSamples(*load_garment_mesh(run / "stage1", "the test"))
     from scipy.spatial import cKDTree
-    _, foot, _, reach = S.offsets(x[n:], BEHIND_REACH)
+    _, foot, _, reach = S.offsets(x[n:], BEHIND_REACH, BEHIND_FOOT)
     dense = cKDTree(foot[reach]).query_ball_point(foot[reach], BEHIND_RADIUS, return_length=True) >= 4
     near = np.nonzero(reach)[0][dense][:20]   # outer surfels with 3 more within the radius: the layer's depth known
     assert len(near) == 20
@@ -316,7 +316,7 @@ def test_stage4_behind_outer_moves_the_inner_surfels_in_front_of_the_outer_layer
     moved = np.any(y[:n] != x[:n], 1)
     assert moved[near].mean() > 0.7 and info["behind_outer_moved"] == int(moved.sum())
     # each moved one is behind the outer layer now: moving it again moves nothing
-    assert not S.keep_behind(y[:n], y[n:], 0.003 - 1e-4, BEHIND_REACH, BEHIND_RADIUS)[1].any()
+    assert not S.keep_behind(y[:n], y[n:], 0.003 - 1e-4, BEHIND_REACH, BEHIND_FOOT, BEHIND_RADIUS)[1].any()
     cfg.behind_outer = 0.0                    # off: the planted rows stay where they are
     off = Stage4(tiny_dataset, cfg, run / "stage1", run / "stage2", run / "stage3")
     np.testing.assert_array_equal(np.asarray(off.after_step(0, planted, layers, None)[0]["means"].numpy()), x)
@@ -444,26 +444,27 @@ def test_push_under_moves_points_over_the_surface_to_the_depth_under_it_only():
 
 def test_keep_behind_moves_points_in_front_of_the_outer_layer_behind_its_local_depth_only():
     from lgs_mi.mesh.garment import SurfaceSamples
-    # the unit square in z = 0, its normal +z (out); the outer layer 4 mm under it on the left half, 2 mm over it
-    # on the right half (its own depth, not the mesh's, is what counts), none near x = 0.9
+    # the unit square in z = 0, its normal +z (out); the outer layer 4 mm under it on the left (x < 0.4), 2 mm over
+    # it on the right (its own depth, not the mesh's, is what counts), none near x = 0.9 but two surfels at y = 0.2
     S = SurfaceSamples(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float), np.array([[0, 1, 2], [0, 2, 3]]),
                        samples=40000)
-    g = np.stack(np.meshgrid(np.linspace(0.05, 0.75, 141), np.linspace(0.05, 0.95, 181)), -1).reshape(-1, 2)
-    outer = np.c_[g, np.where(g[:, 0] < 0.4, -0.004, 0.002)]
+    g = np.stack(np.meshgrid(np.linspace(0.05, 0.75, 141), np.linspace(0.05, 1.0, 191)), -1).reshape(-1, 2)
+    outer = np.r_[np.c_[g, np.where(g[:, 0] < 0.4, -0.004, 0.002)], [[0.9, 0.2, 0.0], [0.905, 0.2, 0.0]]]
     x = np.array([[0.2, 0.5, -0.003],   # under the mesh, but in front of the outer layer (-4 mm): to -7 mm
                   [0.2, 0.3, -0.010],   # deep enough behind it: kept
                   [0.6, 0.5, 0.001],    # over the mesh, 1 mm behind the outer layer (+2 mm): to -1 mm
                   [0.6, 0.7, -0.002],   # 4 mm behind it: kept
                   [0.9, 0.5, 0.004],    # no outer surfel within the radius: kept
+                  [0.9, 0.2, 0.001],    # two within it, fewer than min_over: kept
+                  [0.2, 1.008, -0.001],  # past the mesh's boundary (offset not along the normal): kept
                   [0.2, 0.5, 0.05]])    # beyond the reach: kept
-    y, moved = S.keep_behind(x, outer, margin=0.003, reach=0.03, radius=0.01)
-    np.testing.assert_array_equal(moved, [True, False, True, False, False, False])
+    y, moved = S.keep_behind(x, outer, margin=0.003, reach=0.03, foot=0.005, radius=0.01)
+    np.testing.assert_array_equal(moved, [True, False, True, False, False, False, False, False])
     np.testing.assert_allclose(y[[0, 2]], [[0.2, 0.5, -0.007], [0.6, 0.5, -0.001]], atol=1e-9)
     np.testing.assert_array_equal(y[~moved], x[~moved])
-    # the same points with the outer layer's depth read from the median: one stray outer surfel in front changes
-    # nothing
-    stray = np.r_[outer, [[0.2, 0.5, 0.02]]]
-    np.testing.assert_allclose(S.keep_behind(x, stray, 0.003, 0.03, 0.01)[0], y, atol=1e-9)
+    # the outer layer's depth is the median of its surfels there: a stray one in front and one behind change nothing
+    stray = np.r_[outer, [[0.2, 0.5, 0.02], [0.2, 0.5, -0.02]]]
+    np.testing.assert_allclose(S.keep_behind(x, stray, 0.003, 0.03, 0.005, 0.01)[0], y, atol=1e-9)
 
 
 def test_stage2_keeps_inner_surfels_under_the_garment_mesh(decomposed, tiny_dataset):

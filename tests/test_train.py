@@ -419,29 +419,30 @@ def test_a_run_saved_with_a_retired_setting_still_loads_and_resumes(tmp_path):
     assert config_changes(older, whole) == [("stage2.iterations", 7, whole["stage2"]["iterations"])]
 
 
-@pytest.mark.parametrize("key,where", [("segmentation_targets", "stage3"), ("skin_shading", "stage2")])
+@pytest.mark.parametrize("key,where", [("segmentation_targets", "stage3"), ("skin_shading", "stage2"),
+                                       ("behind_outer", "stage4")])
 def test_a_run_saved_before_a_setting_existed_resumes_as_it_ran(tmp_path, key, where):
-    """Settings that came later (``INTRODUCED``): a stage-2 config.json without one ran with its ``INTRODUCED``
-    value (``segmentation_targets``: the recipe's 'labels'; ``skin_shading``: 'flat'): it loads so, resuming it
-    with today's default is refused by name, and ``--set stage2.KEY=VALUE`` resumes it; a whole decomposition's
-    config without it differs by that key alone."""
+    """Settings that came later (``INTRODUCED``): a stage's config.json without one ran with its ``INTRODUCED``
+    value (``segmentation_targets``: the recipe's 'labels'; ``skin_shading``: 'flat'; ``behind_outer``: 0, off):
+    it loads so, resuming it with today's default is refused by name, and ``--set STAGE.KEY=VALUE`` resumes it; a
+    whole decomposition's config without it differs by that key alone."""
     import json
     from dataclasses import asdict
 
     from lgs_mi.pipeline.decompose import decompose_config
-    from lgs_mi.train.config import INTRODUCED, Stage2Config, restore_config
+    from lgs_mi.train.config import INTRODUCED, restore_config
     from lgs_mi.train.run import config_changes, refuse_changed_config
-    cfg = decompose_config("quick").stage2
+    cfg = getattr(decompose_config("quick"), where)
     was, now = INTRODUCED[key], getattr(cfg, key)
     assert was != now
     old = asdict(cfg)
     del old[key]
-    assert getattr(restore_config(Stage2Config(), old), key) == was
-    info = {"stage": "stage2", "data": str(tmp_path), "config": asdict(cfg)}
+    assert getattr(restore_config(type(cfg)(), old), key) == was
+    info = {"stage": where, "data": str(tmp_path), "config": asdict(cfg)}
     (tmp_path / "config.json").write_text(json.dumps({**info, "config": old}))
-    with pytest.raises(ValueError, match=f"{key}: '{was}' -> '{now}'"):
+    with pytest.raises(ValueError, match=f"{key}: {was!r} -> {now!r}"):
         refuse_changed_config(tmp_path, info)
-    as_it_ran = decompose_config("quick", [f"stage2.{key}={was}"]).stage2
+    as_it_ran = getattr(decompose_config("quick", [f"{where}.{key}={was}"]), where)
     refuse_changed_config(tmp_path, {**info, "config": asdict(as_it_ran)})
     whole = json.loads(json.dumps(asdict(decompose_config("quick"))))
     older = json.loads(json.dumps(whole))

@@ -106,35 +106,42 @@ class SurfaceSamples:
             moved[todo] = True
         return out, moved
 
-    def offsets(self, x: np.ndarray, reach: float) -> tuple:
-        """(signed offset along the nearest sample's normal, footprint = the point moved onto that sample's
-        tangent plane, that normal, within ``reach``) of each point; offset 0, footprint inf where out of reach."""
+    def offsets(self, x: np.ndarray, reach: float, foot: float) -> tuple:
+        """(signed offset along the nearest sample's normal, footprint = the point moved onto that sample's tangent
+        plane, that normal, which points count) of each point: those within ``reach`` of the surface whose offset
+        from the nearest sample is along its normal but for ``foot`` (over the surface, not beyond its boundary, as
+        ``push_under``); offset 0, footprint inf for the others."""
         x = np.asarray(x, np.float64)
         d, i = self.tree.query(x, distance_upper_bound=reach)
         near = d < reach
         n = np.zeros_like(x)
         n[near] = self.normals[i[near]]
-        s = np.where(near, np.einsum("ij,ij->i", x - self.points[np.minimum(i, len(self.points) - 1)], n), 0.0)
-        foot = np.where(near[:, None], x - s[:, None] * n, np.inf)
-        return s, foot, n, near
+        v = np.where(near[:, None], x - self.points[np.minimum(i, len(self.points) - 1)], 0.0)
+        s = np.einsum("ij,ij->i", v, n)
+        near &= np.linalg.norm(v - s[:, None] * n, axis=1) < foot
+        s = np.where(near, s, 0.0)
+        foot_pt = np.where(near[:, None], x - s[:, None] * n, np.inf)
+        return s, foot_pt, n, near
 
-    def keep_behind(self, x: np.ndarray, over: np.ndarray, margin: float, reach: float, radius: float,
+    def keep_behind(self, x: np.ndarray, over: np.ndarray, margin: float, reach: float, foot: float, radius: float,
                     min_over: int = 3, k: int = 16) -> tuple:
-        """Points ``x`` kept ``margin`` behind the layer ``over`` (both within ``reach`` of this surface): where at
-        least ``min_over`` points of ``over`` have their footprints within ``radius`` of a point's footprint (of the
-        ``k`` nearest), the median of their offsets along the normal is that layer's depth there, and a point less
-        than ``margin`` under it is moved along the normal to that depth. The depths are the layer's own, so it
-        holds wherever that layer lies against this surface (over it or under it). Returns (points, which moved)."""
+        """Points ``x`` kept ``margin`` behind the layer ``over`` (both as ``offsets`` counts them): where at least
+        ``min_over`` of the ``k`` points of ``over`` nearest a point's footprint have their footprints within
+        ``radius`` of it, the median of their offsets along the normal is that layer's depth there, and a point less
+        than ``margin`` under that depth is moved along the normal to ``margin`` under it. The depths are the layer's
+        own, so the rule holds wherever that layer lies against this surface (over it or under it). One pass (a
+        moved point may lie over another sample then; the next call moves it again). Returns (points, which
+        moved)."""
         from scipy.spatial import cKDTree
         out = np.array(x, np.float64)
-        s, foot, n, near = self.offsets(out, reach)
-        so, fo, _, near_o = self.offsets(over, reach)
+        s, fp, n, near = self.offsets(out, reach, foot)
+        so, fo, _, near_o = self.offsets(over, reach, foot)
         moved = np.zeros(len(out), bool)
         if not near.any() or near_o.sum() < min_over:
             return out, moved
         so, fo = so[near_o], fo[near_o]
         idx = np.nonzero(near)[0]
-        d, j = cKDTree(fo).query(foot[idx], k=min(k, len(fo)), distance_upper_bound=radius)
+        d, j = cKDTree(fo).query(fp[idx], k=min(k, len(fo)), distance_upper_bound=radius)
         d, j = d.reshape(len(idx), -1), j.reshape(len(idx), -1)
         hit = d < radius
         depth = np.where(hit, so[np.minimum(j, len(so) - 1)], np.nan)

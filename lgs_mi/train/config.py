@@ -159,9 +159,10 @@ class Stage4Config(LayerStageConfig):
     # what of the inner surfels that no training view sees as inner (under the garment) takes no gradient: their
     # colour and opacity ('appearance': they move, but keep what stage 2 made them); docs/decomposition.md, "Stage 4"
     hold_unseen: str = ranged("appearance", choices=tuple(HOLD_UNSEEN))
-    # after every step, inner surfels under the outer layer less than this under its local depth are moved to it
-    # (m; 0: off); the inner layer poked through the shirt more the longer stage 4 ran (docs/decomposition.md)
-    behind_outer: float = ranged(0.003, lo=0.0, hi=0.05)
+    # after every step, inner surfels under the outer layer less than this under its local depth are moved to this
+    # depth under it (m; 0: off); the inner layer poked through the shirt more the longer stage 4 ran
+    # (docs/decomposition.md, "The inner layer kept behind the outer one")
+    behind_outer: float = ranged(0.003, lo=0.0, hi=0.02)
 
 PRESETS = {
     # why each preset is what it is, with the runs that chose it: docs/training.md (Presets)
@@ -208,8 +209,8 @@ STAGE3_PRESETS = {
 }
 
 # stage 4: quick runs half of stage 3's iterations (a quarter until 2026-12-22: with 8,000 outer surfels and the inner
-# layer kept behind the outer one, 300 gained 0.4 dB on both 256² scenes and kept the hidden region), the others a
-# quarter (only 'quick' measured: docs/decomposition.md, "Stage 4")
+# layer kept behind the outer one, 300 instead of 150 gained 0.6 dB on both 256² scenes and kept the hidden region),
+# the others a quarter (only 'quick' measured: docs/decomposition.md, "Stage 4")
 STAGE4_PRESETS = {
     "quick": dict(iterations=300, K=64, eval_every=300, checkpoint_every=300, eval_views=6, lr=dict(sh=0.01),
                   densify=dict(start=0, stop=0), guidance=dict(prior="none")),

@@ -17,10 +17,11 @@ changed after it (docs/decomposition.md, "Where the recomposition's 3 dB go"). T
 - After every step, each layer's scales are clipped as its own stage clipped them (``scale_clip`` read from the
   stage 2 and stage 3 run folders' ``config.json``, so the rule stays where the stage defines it); then, with
   ``behind_outer`` > 0, every inner surfel under the outer layer (offsets and footprints along the voted garment
-  mesh of stage 1's ``lgs-mi mesh``, within ``BEHIND_REACH`` of it) that lies less than ``behind_outer`` under the
-  outer layer's local depth there (the median offset of the outer surfels whose footprints are within
-  ``BEHIND_RADIUS``) is moved along the mesh normal to that depth (``SurfaceSamples.keep_behind``; not the held
-  rows when ``hold_unseen`` holds their means). Against the outer layer itself, not the voted mesh: the outer
+  mesh of stage 1's ``lgs-mi mesh``: within ``BEHIND_REACH`` of it and over it, not past its boundary) that lies
+  less than ``behind_outer`` under the outer layer's local depth there (the median offset of the outer surfels,
+  of the 16 nearest, whose footprints are within ``BEHIND_RADIUS``; at least 3) is moved along the mesh normal to
+  ``behind_outer`` under that depth (``SurfaceSamples.keep_behind``; not the held rows when ``hold_unseen`` holds
+  their means). Against the outer layer itself, not the voted mesh: the outer
   surfels end millimetres under that mesh in places, and an inner layer pushed under the mesh still showed in
   front of them (docs/decomposition.md, "Stage 4").
 """
@@ -38,6 +39,7 @@ from .base import INNER, INNER_LABELS, OUTER, Stage, clip_log_scales, detach_row
 from .layered import cached_masks, load_garment_mesh
 
 BEHIND_REACH = 0.03     # behind_outer: surfels (inner and outer) within this of the voted garment mesh (m) ...
+BEHIND_FOOT = 0.005     # ... whose offset from the nearest sample is along its normal but for this (m) ...
 BEHIND_RADIUS = 0.01    # ... the outer layer's depth over an inner surfel: the outer footprints within this (m)
 
 
@@ -159,7 +161,8 @@ class Stage4(Stage):
         import mitsuba as mi
         x = params["means"].numpy()
         n = len(self.inner)
-        inner, m = self._garment.keep_behind(x[:n], x[n:], self.cfg.behind_outer, BEHIND_REACH, BEHIND_RADIUS)
+        inner, m = self._garment.keep_behind(x[:n], x[n:], self.cfg.behind_outer, BEHIND_REACH, BEHIND_FOOT,
+                                             BEHIND_RADIUS)
         if "means" in HOLD_UNSEEN[self.cfg.hold_unseen]:
             m &= ~self.held_rows[:n]        # held in place ('all'): they keep every bit
         if not m.any():
