@@ -90,15 +90,8 @@ class SurfaceSamples:
         moved = np.zeros(len(out), bool)
         todo = np.arange(len(out))
         for _ in range(passes):
-            # the bounded search is 3x faster: points farther than ``reach`` get d = inf
-            d, i = self.tree.query(out[todo], distance_upper_bound=reach)
-            near = d < reach
-            todo, i = todo[near], i[near]
-            n = self.normals[i]
-            v = out[todo] - self.points[i]
-            s = np.einsum("ij,ij->i", v, n)
-            t = np.linalg.norm(v - s[:, None] * n, axis=1)
-            sel = (t < foot) & (s > PUSH_EPS - depth)
+            s, _, n, near = self.offsets(out[todo], reach, foot)
+            sel = near & (s > PUSH_EPS - depth)
             todo, n, s = todo[sel], n[sel], s[sel]
             if not len(todo):
                 break
@@ -112,6 +105,7 @@ class SurfaceSamples:
         from the nearest sample is along its normal but for ``foot`` (over the surface, not beyond its boundary, as
         ``push_under``); offset 0, footprint inf for the others."""
         x = np.asarray(x, np.float64)
+        # the bounded search is 3x faster: points farther than ``reach`` get d = inf
         d, i = self.tree.query(x, distance_upper_bound=reach)
         near = d < reach
         n = np.zeros_like(x)
