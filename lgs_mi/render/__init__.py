@@ -8,7 +8,8 @@ Dr.Jit AD (``composite``).
 **Low-pass rule** (the ray-traced counterpart of 2DGS's object-space filter). A surfel's response to a ray is
 G = exp(−ρ/2) with ρ = min(ρ3D, ρ2D): ρ3D = (ξ/s_u)² + (η/s_v)² at the exact ray–plane hit (ξ, η in-plane
 offsets from the centre, metres), and ρ2D = 2‖π(p) − pixel‖², the squared distance in pixels between the ray's
-pixel and the projected centre, i.e. a screen-space Gaussian of σ = 1/√2 px (2DGS FilterInvSquare = 2). So a
+pixel and the projected centre, i.e. a screen-space Gaussian of σ = 1/√2 px (2DGS FilterInvSquare = 2; ρ2D =
+‖π(p) − pixel‖²/σ² with σ = ``lowpass_sigma_px``, which also sets the floor ℓ below). So a
 sub-pixel or steeply tilted surfel still answers with at least a σ = 0.7 px blob around its centre, and its
 position gets gradients through ρ2D. The ray must find the surfel: the proxy half-extents are
 E = k(o)·max(s, ℓ) with k(o) = sqrt(2 ln(o/α_min)), at most ``support_sigmas`` = sqrt(2 ln 255) = 3.33 (beyond

@@ -60,6 +60,11 @@ class RenderOptions:
     proxy_max_age: int = 20
     deterministic: bool = True
 
+    @property
+    def lowpass_inv_square(self) -> float:
+        """1/σ² of the screen-space low-pass in ρ2D = ‖π(p) − pixel‖²/σ² (2DGS FilterInvSquare: 2 at the default)."""
+        return 1.0 / (self.lowpass_sigma_px * self.lowpass_sigma_px)
+
     def lowpass_floor(self, distance: float, focal: float) -> float:
         """The low-pass floor ℓ (metres): ``lowpass_sigma_px`` pixels of a camera with focal length ``focal``
         (pixels) at ``distance`` metres (at least ``near``). The one rule for every caller: the renderer's default,

@@ -150,7 +150,7 @@ def eval_hits(Sg: SurfelFrame, valid: mi.Bool, o: mi.Point3f, d: mi.Vector3f, pi
     rho = dr.square(xi / s_safe.x) + dr.square(eta / s_safe.y)
     if opts.lowpass:
         c2d, cz = Sg.c2d, Sg.cz
-        rho2d = 2.0 * dr.squared_norm(pix - c2d)
+        rho2d = opts.lowpass_inv_square * dr.squared_norm(pix - c2d)
         rho = dr.minimum(rho, dr.select(cz > 1e-6, rho2d, 1e30))
     alpha = dr.minimum(opts.alpha_max, op * dr.exp(-0.5 * rho))
     z = t * (d.x * fwd[0] + d.y * fwd[1] + d.z * fwd[2])
