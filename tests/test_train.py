@@ -349,6 +349,36 @@ def test_train_azimuth_keeps_front_views_and_scores_the_rest_apart(tiny_dataset,
         Stage1(tiny_dataset, _cfg(train_azimuth=-1.0))
 
 
+def test_sds_views_at_half_size_keep_the_low_pass_of_the_full_size(tiny_dataset):
+    """``guidance.cameras.lowpass_resolution``: a 24² SDS view with 48²'s low-pass is, ray for ray, the 48² view
+    (principal point moved half a pixel) at every other pixel: the same proxy floor, the screen-space σ halved."""
+    import dataclasses
+
+    from lgs_mi.guidance.cameras import orbit_camera
+    from lgs_mi.train.context import SubjectContext
+    from lgs_mi.train.stages.base import sample_on_mesh
+    from lgs_mi.surfels import SurfelCloud
+    half = SubjectContext(tiny_dataset, _cfg(**{"guidance.cameras.resolution": 24,
+                                                "guidance.cameras.lowpass_resolution": 48}))
+    full = SubjectContext(tiny_dataset, _cfg(**{"guidance.cameras.resolution": 48}))
+    assert half.sds_lowpass_extent == pytest.approx(full.sds_lowpass_extent, rel=1e-12)
+    rng = np.random.default_rng(0)
+    p = sample_on_mesh(half.can.vertices, half.can.faces, 1500, rng, 0.7, 0.8, rgb=rng.random((1500, 3)))
+    cloud = SurfelCloud.from_numpy(p["means"].numpy(), p["quats"].numpy(), p["log_scales"].numpy(),
+                                   p["opacity_logits"].numpy(), sh=p["sh"].numpy())
+    target = half.can.vertices.mean(0)
+    small = orbit_camera(target, 1.8, 30.0, 10.0, 60.0, 24)
+    big = orbit_camera(target, 1.8, 30.0, 10.0, 60.0, 48)
+    big = dataclasses.replace(big, cx=big.cx - 0.5, cy=big.cy - 0.5)
+    a = half.render(cloud, small, (1.0, 1.0, 1.0), pose="canonical", exact=True)
+    b = full.render(cloud, big, (1.0, 1.0, 1.0), pose="canonical", exact=True)
+    assert a.stats["lowpass_extent"] == pytest.approx(b.stats["lowpass_extent"], rel=1e-12)
+    ra, rb = a.numpy("rgb"), b.numpy("rgb")[::2, ::2]
+    assert (ra < 0.99).mean() > 0.1                     # the figure fills a good part of the frame
+    np.testing.assert_allclose(ra, rb, atol=2e-4)
+    np.testing.assert_allclose(a.numpy("alpha"), b.numpy("alpha")[::2, ::2], atol=2e-4)
+
+
 def test_a_sigkilled_run_resumes_to_the_same_bits(tiny_dataset, tmp_path):
     """The real thing, at the default thread count: ``lgs-mi train`` SIGKILLed after a checkpoint, resumed with
     ``--resume``, gives the uninterrupted run's metrics.json (wall-clock seconds aside), history.json (proxy build
@@ -420,10 +450,12 @@ def test_a_run_saved_with_a_retired_setting_still_loads_and_resumes(tmp_path):
 
 
 @pytest.mark.parametrize("key,where", [("segmentation_targets", "stage3"), ("skin_shading", "stage2"),
-                                       ("behind_outer", "stage4")])
+                                       ("behind_outer", "stage4"),
+                                       ("guidance.cameras.lowpass_resolution", "stage1")])
 def test_a_run_saved_before_a_setting_existed_resumes_as_it_ran(tmp_path, key, where):
     """Settings that came later (``INTRODUCED``): a stage's config.json without one ran with its ``INTRODUCED``
-    value (``segmentation_targets``: the recipe's 'labels'; ``skin_shading``: 'flat'; ``behind_outer``: 0, off):
+    value (``segmentation_targets``: the recipe's 'labels'; ``skin_shading``: 'flat'; ``behind_outer``: 0, off;
+    ``lowpass_resolution``: 0, the SDS view's own size):
     it loads so, resuming it with today's default is refused by name, and ``--set STAGE.KEY=VALUE`` resumes it; a
     whole decomposition's config without it differs by that key alone."""
     import json
@@ -432,12 +464,18 @@ def test_a_run_saved_before_a_setting_existed_resumes_as_it_ran(tmp_path, key, w
     from lgs_mi.pipeline.decompose import decompose_config
     from lgs_mi.train.config import INTRODUCED, restore_config
     from lgs_mi.train.run import config_changes, refuse_changed_config
+    def get(c, path):
+        for part in path.split("."):
+            c = c[part] if isinstance(c, dict) else getattr(c, part)
+        return c
+
+    group, _, name = key.rpartition(".")
     cfg = getattr(decompose_config("quick"), where)
-    was, now = INTRODUCED[key], getattr(cfg, key)
+    was, now = INTRODUCED[name], get(cfg, key)
     assert was != now
     old = asdict(cfg)
-    del old[key]
-    assert getattr(restore_config(type(cfg)(), old), key) == was
+    (get(old, group) if group else old).pop(name)
+    assert get(restore_config(type(cfg)(), old), key) == was
     info = {"stage": where, "data": str(tmp_path), "config": asdict(cfg)}
     (tmp_path / "config.json").write_text(json.dumps({**info, "config": old}))
     with pytest.raises(ValueError, match=f"{key}: {was!r} -> {now!r}"):
@@ -446,5 +484,5 @@ def test_a_run_saved_before_a_setting_existed_resumes_as_it_ran(tmp_path, key, w
     refuse_changed_config(tmp_path, {**info, "config": asdict(as_it_ran)})
     whole = json.loads(json.dumps(asdict(decompose_config("quick"))))
     older = json.loads(json.dumps(whole))
-    del older[where][key]
+    (get(older[where], group) if group else older[where]).pop(name)
     assert config_changes(older, whole) == [(f"{where}.{key}", was, now)]

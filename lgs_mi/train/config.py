@@ -164,13 +164,18 @@ class Stage4Config(LayerStageConfig):
     # (docs/decomposition.md, "The inner layer kept behind the outer one")
     behind_outer: float = ranged(0.003, lo=0.0, hi=0.02)
 
+# SDS views at the embedded prior's 64² with the low-pass (and proxies) of a 128² render: a quarter of the rays, the
+# same surfels found; uncovered held-out views 23.99 against 23.77 dB at 128² (docs/speed.md, "SDS views at the
+# prior's size"). 'paper' keeps 128² views (Stable Diffusion's 512² input is resized from them)
+SDS_AT_PRIOR_SIZE = dict(resolution=64, lowpass_resolution=128)
 PRESETS = {
     # why each preset is what it is, with the runs that chose it: docs/training.md (Presets)
     "quick": dict(iterations=900, surfels=8000, K=64, resolution_scale=1.0, eval_every=300, checkpoint_every=300,
                   eval_views=6, lr=dict(sh=0.01), densify=dict(start=0, stop=0),
-                  loss=dict(distortion_from=450, normal_from=600)),
+                  loss=dict(distortion_from=450, normal_from=600), guidance=dict(cameras=SDS_AT_PRIOR_SIZE)),
     "default": dict(iterations=2400, surfels=16000, K=64, lr=dict(sh=0.005), eval_every=600, checkpoint_every=600,
-                    densify=dict(start=0, stop=0), loss=dict(distortion_from=1200, normal_from=1600)),
+                    densify=dict(start=0, stop=0), loss=dict(distortion_from=1200, normal_from=1600),
+                    guidance=dict(cameras=SDS_AT_PRIOR_SIZE)),
     "paper": dict(iterations=10000, surfels=300000, eval_every=2000, checkpoint_every=1000, eval_views=72,
                   densify=dict(start=500, stop=8000, interval=100), loss=dict(distortion_from=2000, normal_from=3000)),
 }
@@ -270,7 +275,7 @@ RETIRED = {"views_per_step"}     # settings older runs saved that no code reads 
 # settings added later, with the value runs made before them (whose config.json lacks the key) ran with: resuming
 # such a run with today's default is refused by name, and ``--set KEY=VALUE`` continues it as it was
 INTRODUCED = {"segmentation_targets": "labels", "skin_shading": "flat", "stage4": {"enabled": False},
-              "behind_outer": 0.0}
+              "behind_outer": 0.0, "lowpass_resolution": 0}
 
 
 def restore_config(cfg, saved: dict):

@@ -10,7 +10,9 @@ renders a list of canonical-space clouds in one of three poses:
 
 Training renders reuse margin proxies (``RenderOptions.proxy_margin``); ``exact`` renders (evaluation) never do.
 The low-pass floor is fixed per context so proxies can be reused: the first training camera at the subject's
-centre, and for SDS views the widest, farthest SDS camera (``RenderOptions.lowpass_floor``, the one rule).
+centre, and for SDS views the widest, farthest SDS camera (``RenderOptions.lowpass_floor``, the one rule), at
+``guidance.cameras.lowpass_resolution`` when set: SDS views rendered smaller than that keep its floor and its
+screen-space low-pass (σ scaled by the ratio of the two sizes), so they find the same surfels with fewer rays.
 """
 from __future__ import annotations
 
@@ -59,7 +61,9 @@ class SubjectContext:
         self.lowpass_extent = rule.lowpass_floor(np.linalg.norm(cam0.center - self.scene_centre), cam0.fx)
         c = cfg.guidance.cameras
         f_min = 0.5 * c.resolution / np.tan(np.radians(max(c.fovy)) / 2)
-        self.sds_lowpass_extent = rule.lowpass_floor(max(c.distance), f_min)
+        self.sds_lowpass_sigma = rule.lowpass_sigma_px * c.resolution / (c.lowpass_resolution or c.resolution)
+        self.sds_lowpass_extent = RenderOptions(lowpass_sigma_px=self.sds_lowpass_sigma).lowpass_floor(
+            max(c.distance), f_min)
         self._sds_poser = None
         self._targets: dict = {}
 
@@ -120,8 +124,10 @@ class SubjectContext:
             from .camera_refine import rigid_cloud
             posed = rigid_cloud(posed, delta, self.scene_centre)
         c = self.cfg
-        ell = self.lowpass_extent if pose == "observed" else self.sds_lowpass_extent
-        return render(posed, camera, RenderOptions(K=c.K, background=bg, lowpass_extent=ell,
+        observed = pose == "observed"
+        ell = self.lowpass_extent if observed else self.sds_lowpass_extent
+        sigma = RenderOptions.lowpass_sigma_px if observed else self.sds_lowpass_sigma
+        return render(posed, camera, RenderOptions(K=c.K, background=bg, lowpass_extent=ell, lowpass_sigma_px=sigma,
                                                    proxy_margin=0.0 if exact else c.proxy_margin,
                                                    proxy_max_age=c.proxy_max_age, num_labels=num_labels),
                       pixels=pixels)
