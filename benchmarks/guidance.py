@@ -5,7 +5,11 @@ preset, measured in one run (medians over iterations). Not a test.
 Without shipped weights it times a randomly initialised network of the same configuration (the cost does not
 depend on the weights) and says so.
 
-  .venv/bin/python benchmarks/guidance.py --data DATASET [--preset quick] [--iters 8] [--json FILE]
+``--from RUN`` times both on the surfels of a trained stage-1 run of that dataset instead of the initial ones (a
+trained cloud is more opaque and has other sizes, so its rays cost what they cost in the second half of stage 1).
+
+  .venv/bin/python benchmarks/guidance.py --data DATASET [--from STAGE1_RUN] [--preset quick] [--iters 8]
+      [--json FILE]
 """
 from __future__ import annotations
 
@@ -24,6 +28,7 @@ def main(argv=None) -> int:
     ap.add_argument("--data", required=True)
     ap.add_argument("--preset", default="quick")
     ap.add_argument("--set", nargs="*", default=[])
+    ap.add_argument("--from", dest="start", help="a stage-1 run of DATASET whose trained surfels are timed")
     ap.add_argument("--iters", type=int, default=8)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 4, 8])
     ap.add_argument("--json")
@@ -45,6 +50,12 @@ def main(argv=None) -> int:
         mc = EmbeddedPriorConfig()
         prior, note = EmbeddedPrior(net=build_net(mc).eval().requires_grad_(False), cfg=mc), \
             "no shipped weights: a random network of the same configuration"
+    if a.start:
+        import mitsuba as mi
+        from lgs_mi.train.checkpoint import load_run
+        done = load_run(a.start)
+        tr.params = {k: mi.TensorXf(v) for k, v in done["params"].items()}
+        tr.layers = done["layers"]
     for v in tr.params.values():
         dr.enable_grad(v)
 
@@ -52,7 +63,9 @@ def main(argv=None) -> int:
         dr.sync_thread()
         return time.perf_counter()
 
-    # a plain stage-1 iteration (forward + losses + backward), as the trainer runs it
+    # a plain stage-1 iteration (forward + losses + backward) of the late schedule, as the trainer runs it, without
+    # its SDS step (the stage attaches the preset's prior; until 2026-12-23 this baseline included a batch-1 SDS step)
+    stage.sds = None
     plain = []
     for it in range(a.iters + 2):
         v = stage.train[it % len(stage.train)]
@@ -79,7 +92,7 @@ def main(argv=None) -> int:
             times.append(T() - t0)
         ms = 1000 * statistics.median(times[2:])
         rows.append({"batch": B, "ms_per_sds_step": ms, "ratio_to_stage1_iteration": ms / (1000 * base)})
-    res = {"dataset": str(a.data), "preset": a.preset, "prior": prior.describe(), "weights": note,
+    res = {"dataset": str(a.data), "from": a.start, "preset": a.preset, "prior": prior.describe(), "weights": note,
            "sds_resolution": cfg.guidance.cameras.resolution, "stage1_iteration_ms": 1000 * base, "rows": rows}
     print(f"prior: {res['prior']} ({note}); SDS renders {res['sds_resolution']}², prior input {prior.resolution}²")
     print(f"plain stage-1 iteration ({a.preset}): {1000 * base:.0f} ms (median of {a.iters})")

@@ -145,7 +145,7 @@ def run_step(data_dir, run_dir, cfg: DecomposeConfig, name: str, progress=print,
     ``RUN/timings.json``, which the layers step reports as ``stage_seconds``)."""
     from ..report import write_json
     data, run = Path(data_dir), Path(run_dir)
-    d1, d2, d3, d4 = run / "stage1", run / "stage2", run / "stage3", run / "stage4"
+    d1 = run / "stage1"
     if name == "stage4" and not cfg.stage4.enabled:
         progress("[decompose] stage4: off (stage4.enabled=false)")
         return 0.0
@@ -160,21 +160,11 @@ def run_step(data_dir, run_dir, cfg: DecomposeConfig, name: str, progress=print,
         from .mesh import run_mesh
         progress(f"[decompose] mesh + garment vote of stage 1 (TSDF {cfg.mesh_resolution})")
         run_mesh(d1, cfg.mesh_resolution, cfg.garment_threshold, progress=progress)
-    elif name == "stage2":
+    elif name in ("stage2", "stage3", "stage4"):
         from ..train.run import run_stage
-        from ..train.stages.inner import Stage2
-        run_stage(Stage2(data, cfg.stage2, d1), cfg.stage2, d2, data, again, bars,
-                  f"lgs-mi stage 2 (inner layer): {data.name}")
-    elif name == "stage3":
-        from ..train.run import run_stage
-        from ..train.stages.outer import Stage3
-        run_stage(Stage3(data, cfg.stage3, d1, d2), cfg.stage3, d3, data, again, bars,
-                  f"lgs-mi stage 3 (outer layer): {data.name}")
-    elif name == "stage4":
-        from ..train.run import run_stage
-        from ..train.stages.joint import Stage4
-        run_stage(Stage4(data, cfg.stage4, d1, d2, d3), cfg.stage4, d4, data, again, bars,
-                  f"lgs-mi stage 4 (both layers together): {data.name}")
+        what = {"stage2": "inner layer", "stage3": "outer layer", "stage4": "both layers together"}[name]
+        run_stage(build_stage(name, data, run, getattr(cfg, name)), getattr(cfg, name), run / name, data, again,
+                  bars, f"lgs-mi stage {name[-1]} ({what}): {data.name}")
     elif name == "layers":
         from .layers import write_layers
         progress("[decompose] layers, layer meshes, evaluation against the ground truth")
@@ -189,6 +179,26 @@ def run_step(data_dir, run_dir, cfg: DecomposeConfig, name: str, progress=print,
     if name != "layers":
         write_json(run / "timings.json", {**_timings(run), name: seconds})
     return seconds
+
+
+def build_stage(name: str, data_dir, run_dir, cfg):
+    """The stage object of step ``name`` (stage1 … stage4) of the decomposition in ``run_dir``, with ``cfg`` that
+    stage's config; stages 2–4 read the earlier stages' folders there."""
+    data, run = Path(data_dir), Path(run_dir)
+    d1, d2, d3 = run / "stage1", run / "stage2", run / "stage3"
+    if name == "stage1":
+        from ..train.stages.whole import Stage1
+        return Stage1(data, cfg)
+    if name == "stage2":
+        from ..train.stages.inner import Stage2
+        return Stage2(data, cfg, d1)
+    if name == "stage3":
+        from ..train.stages.outer import Stage3
+        return Stage3(data, cfg, d1, d2)
+    if name == "stage4":
+        from ..train.stages.joint import Stage4
+        return Stage4(data, cfg, d1, d2, d3)
+    raise ValueError(f"decompose: no stage {name!r}; stages: {STAGES}")
 
 
 def _timings(run: Path) -> dict:

@@ -95,6 +95,11 @@ class Stage:
         return SurfelCloud(params["means"], params["quats"], params["log_scales"], params["opacity_logits"],
                            params["sh"], mi.UInt32(np.asarray(layers).astype(np.uint32)))
 
+    def composite(self, params, layers) -> list:
+        """The canonical clouds a view of this stage shows, as its evaluation renders them: the trained surfels,
+        and the frozen layer beside them where there is one."""
+        return [self.cloud(params, layers)]
+
     def attach_guidance(self, prior, prompt_stage: str, prompt: str = "") -> None:
         """The SDS term with ``prior`` (settings from ``cfg.guidance``); ``prompt`` replaces the stage's default
         prompt unless the config names one."""

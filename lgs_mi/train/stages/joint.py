@@ -188,7 +188,7 @@ class Stage4(Stage):
 
     def evaluate(self, params, layers, out_dir=None) -> dict:
         from ..evaluate import evaluate_composite
-        return evaluate_composite(self.ctx, [self.cloud(params, layers)], out_dir)
+        return evaluate_composite(self.ctx, self.composite(params, layers), out_dir)
 
     def extra_metrics(self) -> dict:
         return {"inner_surfels": len(self.inner), "outer_surfels": len(self.outer),

@@ -212,6 +212,9 @@ class LayerStage(Stage):
         return {"prompt": self.prompt, "dummy_surfels": 0 if self.dummy is None else len(self.dummy),
                 "partner_surfels": len(self.partner)}
 
+    def composite(self, params, layers) -> list:
+        return [self.cloud(params, layers), self.partner]
+
     def evaluate(self, params, layers, out_dir=None) -> dict:
         from ..evaluate import evaluate_composite
-        return evaluate_composite(self.ctx, [self.cloud(params, layers), self.partner], out_dir)
+        return evaluate_composite(self.ctx, self.composite(params, layers), out_dir)

@@ -115,7 +115,7 @@ class Stage1(Stage):
         keys = ("psnr", "ssim", "psnr_masked", "ssim_masked")
         align = self.views_fix is not None
         deltas = {v.name: self.align_test_view(params, layers, v) for v in self.test} if align else None
-        res = evaluate_composite(self.ctx, self.cloud(params, layers), out_dir, deltas)
+        res = evaluate_composite(self.ctx, self.composite(params, layers), out_dir, deltas)
         rows = res["views"]
         if self.cfg.train_azimuth < 180.0:
             for r, v in zip(rows, self.test):
