@@ -54,6 +54,8 @@ def main(argv=None) -> int:
         import mitsuba as mi
         from lgs_mi.train.checkpoint import load_run
         done = load_run(a.start)
+        if done["stage"] != "stage1" or Path(done["data"]).resolve() != Path(a.data).resolve():
+            ap.error(f"--from {a.start}: a {done['stage']} run of {done['data']}, not a stage-1 run of {a.data}")
         tr.params = {k: mi.TensorXf(v) for k, v in done["params"].items()}
         tr.layers = done["layers"]
     for v in tr.params.values():

@@ -16,7 +16,8 @@ excluded) per iteration over that cast.
   .venv/bin/python benchmarks/stage.py --data DATASET [--stage stage3 --run DECOMPOSE_RUN] [--preset quick]
       [--set KEY=VALUE ...] [--json FILE]
 
-``--set`` takes the stage's own keys (``iterations=300``, not ``stage3.iterations=300``).
+``--set`` takes the stage's own keys (``iterations=300``, not ``stage3.iterations=300``); the stage is built as
+``lgs-mi decompose`` builds it (``pipeline.decompose.build_stage``).
 """
 from __future__ import annotations
 
@@ -82,7 +83,8 @@ def main(argv=None) -> int:
     its = m_plain["iterations"]
     timed = sum(p["seconds"] for p in phases.values())
     per_it = 1e3 * m_plain["seconds"] / its
-    res = {"data": a.data, "stage": a.stage, "run": a.run, "preset": a.preset, "overrides": a.set, "iterations": its, "surfels": m_plain["surfels"],
+    res = {"data": a.data, "stage": a.stage, "run": a.run, "preset": a.preset, "overrides": a.set, "iterations": its,
+           "surfels": m_plain["surfels"],
            "setup_s": setup_plain, "wall_s": wall_plain, "training_s": m_plain["seconds"],
            "ms_per_iteration_amortised": per_it,
            "instrumented_wall_s": wall_inst, "instrumented_over_plain": wall_inst / wall_plain,

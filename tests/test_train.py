@@ -350,7 +350,7 @@ def test_train_azimuth_keeps_front_views_and_scores_the_rest_apart(tiny_dataset,
 
 
 def test_sds_views_at_half_size_keep_the_low_pass_of_the_full_size(tiny_dataset):
-    """``guidance.cameras.lowpass_resolution``: a 24² SDS view with 48²'s low-pass is, ray for ray, the 48² view
+    """``guidance.cameras.lowpass_scale``: a 24² SDS view with 48²'s low-pass is, ray for ray, the 48² view
     (principal point moved half a pixel) at every other pixel: the same proxy floor, the screen-space σ halved."""
     import dataclasses
 
@@ -359,8 +359,9 @@ def test_sds_views_at_half_size_keep_the_low_pass_of_the_full_size(tiny_dataset)
     from lgs_mi.train.stages.base import sample_on_mesh
     from lgs_mi.surfels import SurfelCloud
     half = SubjectContext(tiny_dataset, _cfg(**{"guidance.cameras.resolution": 24,
-                                                "guidance.cameras.lowpass_resolution": 48}))
-    full = SubjectContext(tiny_dataset, _cfg(**{"guidance.cameras.resolution": 48}))
+                                                "guidance.cameras.lowpass_scale": 2.0}))
+    full = SubjectContext(tiny_dataset, _cfg(**{"guidance.cameras.resolution": 48,
+                                                "guidance.cameras.lowpass_scale": 1.0}))
     assert half.sds_lowpass_extent == pytest.approx(full.sds_lowpass_extent, rel=1e-12)
     rng = np.random.default_rng(0)
     p = sample_on_mesh(half.can.vertices, half.can.faces, 1500, rng, 0.7, 0.8, rgb=rng.random((1500, 3)))
@@ -451,11 +452,11 @@ def test_a_run_saved_with_a_retired_setting_still_loads_and_resumes(tmp_path):
 
 @pytest.mark.parametrize("key,where", [("segmentation_targets", "stage3"), ("skin_shading", "stage2"),
                                        ("behind_outer", "stage4"),
-                                       ("guidance.cameras.lowpass_resolution", "stage1")])
+                                       ("guidance.cameras.lowpass_scale", "stage1")])
 def test_a_run_saved_before_a_setting_existed_resumes_as_it_ran(tmp_path, key, where):
     """Settings that came later (``INTRODUCED``): a stage's config.json without one ran with its ``INTRODUCED``
     value (``segmentation_targets``: the recipe's 'labels'; ``skin_shading``: 'flat'; ``behind_outer``: 0, off;
-    ``lowpass_resolution``: 0, the SDS view's own size):
+    ``lowpass_scale``: 1, the SDS view's own low-pass):
     it loads so, resuming it with today's default is refused by name, and ``--set STAGE.KEY=VALUE`` resumes it; a
     whole decomposition's config without it differs by that key alone."""
     import json

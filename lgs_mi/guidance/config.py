@@ -34,10 +34,10 @@ class SDSCameraConfig:
     resolution: int = ranged(128, lo=16, hi=4096)  # render size of SDS views; the prior resizes (antialiased) to its input.
                                           # 2× the embedded prior's 64², as the recipe renders 1024² for SD's 512²:
                                           # surfels stay near pixel size, so the low-pass proxies stay small
-    # the screen-space low-pass (σ = 0.71 px × resolution / lowpass_resolution) and proxy floor of a render at this
-    # size (0: ``resolution``): 64² views with 128²'s low-pass cast a quarter of the rays on the same proxies (stage
-    # 1's quick and default presets, train/config.SDS_AT_PRIOR_SIZE)
-    lowpass_resolution: int = ranged(0, lo=0, hi=4096)
+    # the screen-space low-pass (σ = 0.71 px / lowpass_scale) and proxy floor of a render lowpass_scale times this
+    # size (1: the view's own): 64² views with 128²'s low-pass (2) cast a quarter of the rays on the same proxies
+    # (stage 1's quick and default presets, train/config.SDS_AT_PRIOR_SIZE)
+    lowpass_scale: float = ranged(1.0, lo=1.0, hi=16.0)
     uniform_sphere_prob: float = ranged(0.5, hi=1.0)  # share of batches whose elevation is uniform on the sphere (arcsin)
     canonical_prob: float = ranged(0.5, hi=1.0)  # SDS renders in the canonical pose, else in the SDS pose (arms down)
     back: ZoomConfig = field(default_factory=lambda: ZoomConfig(prob=0.2, height=0.15, azimuth=(90.0, 270.0),

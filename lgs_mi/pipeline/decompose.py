@@ -183,12 +183,16 @@ def run_step(data_dir, run_dir, cfg: DecomposeConfig, name: str, progress=print,
 
 def build_stage(name: str, data_dir, run_dir, cfg):
     """The stage object of step ``name`` (stage1 … stage4) of the decomposition in ``run_dir``, with ``cfg`` that
-    stage's config; stages 2–4 read the earlier stages' folders there."""
-    data, run = Path(data_dir), Path(run_dir)
-    d1, d2, d3 = run / "stage1", run / "stage2", run / "stage3"
+    stage's config; stages 2–4 read the earlier stages' folders there (stage 1 reads none: ``run_dir`` may be
+    None)."""
+    data = Path(data_dir)
     if name == "stage1":
         from ..train.stages.whole import Stage1
         return Stage1(data, cfg)
+    if run_dir is None:
+        raise ValueError(f"decompose: {name} needs the run folder of the stages before it")
+    run = Path(run_dir)
+    d1, d2, d3 = run / "stage1", run / "stage2", run / "stage3"
     if name == "stage2":
         from ..train.stages.inner import Stage2
         return Stage2(data, cfg, d1)

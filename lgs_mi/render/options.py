@@ -62,7 +62,7 @@ class RenderOptions:
 
     @property
     def lowpass_inv_square(self) -> float:
-        """1/σ² of the screen-space low-pass in ρ2D = ‖π(p) − pixel‖²/σ² (2DGS FilterInvSquare: 2 at the default)."""
+        """1/σ² of the screen-space low-pass, ρ2D = ‖π(p) − pixel‖²/σ² (2DGS FilterInvSquare: 2 by default)."""
         return 1.0 / (self.lowpass_sigma_px * self.lowpass_sigma_px)
 
     def lowpass_floor(self, distance: float, focal: float) -> float:

@@ -166,8 +166,9 @@ class Stage4Config(LayerStageConfig):
 
 # SDS views at the embedded prior's 64² with the low-pass (and proxies) of a 128² render: a quarter of the rays, the
 # same surfels found; uncovered held-out views 23.99 against 23.77 dB at 128² (docs/speed.md, "SDS views at the
-# prior's size"). 'paper' keeps 128² views (Stable Diffusion's 512² input is resized from them)
-SDS_AT_PRIOR_SIZE = dict(resolution=64, lowpass_resolution=128)
+# prior's size"). 'paper' keeps the config's default (128² views, their own low-pass); sized for the embedded prior:
+# with guidance.prior=sd, set guidance.cameras.resolution to its input size and lowpass_scale=1 (docs/guidance.md)
+SDS_AT_PRIOR_SIZE = dict(resolution=64, lowpass_scale=2.0)
 PRESETS = {
     # why each preset is what it is, with the runs that chose it: docs/training.md (Presets)
     "quick": dict(iterations=900, surfels=8000, K=64, resolution_scale=1.0, eval_every=300, checkpoint_every=300,
@@ -275,7 +276,7 @@ RETIRED = {"views_per_step"}     # settings older runs saved that no code reads 
 # settings added later, with the value runs made before them (whose config.json lacks the key) ran with: resuming
 # such a run with today's default is refused by name, and ``--set KEY=VALUE`` continues it as it was
 INTRODUCED = {"segmentation_targets": "labels", "skin_shading": "flat", "stage4": {"enabled": False},
-              "behind_outer": 0.0, "lowpass_resolution": 0}
+              "behind_outer": 0.0, "lowpass_scale": 1.0}
 
 
 def restore_config(cfg, saved: dict):

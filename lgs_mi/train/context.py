@@ -11,8 +11,8 @@ renders a list of canonical-space clouds in one of three poses:
 Training renders reuse margin proxies (``RenderOptions.proxy_margin``); ``exact`` renders (evaluation) never do.
 The low-pass floor is fixed per context so proxies can be reused: the first training camera at the subject's
 centre, and for SDS views the widest, farthest SDS camera (``RenderOptions.lowpass_floor``, the one rule), at
-``guidance.cameras.lowpass_resolution`` when set: SDS views rendered smaller than that keep its floor and its
-screen-space low-pass (σ scaled by the ratio of the two sizes), so they find the same surfels with fewer rays.
+``guidance.cameras.lowpass_scale`` times the SDS view's size: a view rendered at half that size keeps its floor
+and its screen-space low-pass (σ halved), so it finds the same surfels with a quarter of the rays.
 """
 from __future__ import annotations
 
@@ -61,7 +61,7 @@ class SubjectContext:
         self.lowpass_extent = rule.lowpass_floor(np.linalg.norm(cam0.center - self.scene_centre), cam0.fx)
         c = cfg.guidance.cameras
         f_min = 0.5 * c.resolution / np.tan(np.radians(max(c.fovy)) / 2)
-        self.sds_lowpass_sigma = rule.lowpass_sigma_px * c.resolution / (c.lowpass_resolution or c.resolution)
+        self.sds_lowpass_sigma = rule.lowpass_sigma_px / c.lowpass_scale
         self.sds_lowpass_extent = RenderOptions(lowpass_sigma_px=self.sds_lowpass_sigma).lowpass_floor(
             max(c.distance), f_min)
         self._sds_poser = None
