@@ -19,13 +19,13 @@ def geometry_metrics(v, f, gt_v, gt_f, n: int = 100000, dense: int = 1000000) ->
     """Distances from ``n`` area samples of one surface to ``dense`` samples of the other, both ways. The dense
     side stands in for the surface: its sample spacing leaves a floor of about 0.5·sqrt(area/dense) (~0.7 mm for
     a body at 1M samples) in every distance."""
-    from scipy.spatial import cKDTree
+    from .nearest import nearest
     a, fa, ma = _samples(v, f, n)
     b, fb, mb = _samples(gt_v, gt_f, n, seed=1)
     a_dense, _, _ = _samples(v, f, dense, seed=2)
     b_dense, fbd, _ = _samples(gt_v, gt_f, dense, seed=3)
-    da, ia = cKDTree(b_dense).query(a)
-    db, _ = cKDTree(a_dense).query(b)
+    da, ia = nearest(b_dense, a)
+    db, _ = nearest(a_dense, b)
     fb = fbd
     out = {"chamfer_mm": float(500 * (da.mean() + db.mean())), "accuracy_mm": float(1000 * da.mean()),
            "completeness_mm": float(1000 * db.mean())}

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .nearest import nearest, query, tree
+
 
 def face_ids(vertices, faces, camera):
     """(H,W) index of the face seen at each pixel centre, −1 for background."""
@@ -68,16 +70,15 @@ class SurfaceSamples:
 
     def __init__(self, vertices, faces, samples: int = 200000, seed: int = 0):
         import trimesh
-        from scipy.spatial import cKDTree
         if len(faces) == 0:
             raise ValueError("SurfaceSamples: the mesh has no face")
         m = trimesh.Trimesh(vertices, faces, process=False)
         self.points, fid = trimesh.sample.sample_surface(m, samples, seed=seed)
         self.normals = np.asarray(m.face_normals)[fid]
-        self.tree = cKDTree(self.points)
+        self.tree = tree(self.points)
 
     def distance(self, x: np.ndarray) -> np.ndarray:
-        return self.tree.query(np.asarray(x, np.float64))[0]
+        return query(self.tree, x)[0]
 
     def push_under(self, x: np.ndarray, depth: float, reach: float, foot: float, passes: int = 8) -> tuple:
         """Points within ``reach`` of the surface whose offset from the nearest sample is along its normal (the
@@ -106,7 +107,7 @@ class SurfaceSamples:
         ``push_under``); offset 0, footprint inf for the others."""
         x = np.asarray(x, np.float64)
         # the bounded search is 3x faster: points farther than ``reach`` get d = inf
-        d, i = self.tree.query(x, distance_upper_bound=reach)
+        d, i = query(self.tree, x, distance_upper_bound=reach)
         near = d < reach
         n = np.zeros_like(x)
         n[near] = self.normals[i[near]]
@@ -126,7 +127,6 @@ class SurfaceSamples:
         own, so the rule holds wherever that layer lies against this surface (over it or under it). One pass (a
         moved point may lie over another sample then; the next call moves it again). Returns (points, which
         moved)."""
-        from scipy.spatial import cKDTree
         out = np.array(x, np.float64)
         s, fp, n, near = self.offsets(out, reach, foot)
         so, fo, _, near_o = self.offsets(over, reach, foot)
@@ -135,7 +135,7 @@ class SurfaceSamples:
             return out, moved
         so, fo = so[near_o], fo[near_o]
         idx = np.nonzero(near)[0]
-        d, j = cKDTree(fo).query(fp[idx], k=min(k, len(fo)), distance_upper_bound=radius)
+        d, j = nearest(fo, fp[idx], k=min(k, len(fo)), distance_upper_bound=radius)
         d, j = d.reshape(len(idx), -1), j.reshape(len(idx), -1)
         hit = d < radius
         depth = np.where(hit, so[np.minimum(j, len(so) - 1)], np.nan)

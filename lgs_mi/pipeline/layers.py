@@ -42,7 +42,8 @@ def _ray_hits(vertices, faces, origins, directions, tmax: float) -> np.ndarray:
 def surface_errors(pred_v, pred_f, gt, samples: int = 200000, dense: int = 1000000) -> dict:
     """Distances (m) from GT inner-layer samples under the GT garment to a predicted mesh (module docstring)."""
     import trimesh
-    from scipy.spatial import cKDTree
+
+    from ..mesh.nearest import nearest
     v, f, lab = gt
     inner = trimesh.Trimesh(v, f[(lab == 1) | (lab == 3)], process=False)
     gar_f = f[lab == 2]
@@ -52,7 +53,7 @@ def surface_errors(pred_v, pred_f, gt, samples: int = 200000, dense: int = 10000
     nrm = inner.face_normals[fid]
     covered = _ray_hits(v, gar_f, pts + 1e-4 * nrm, nrm, COVER_DISTANCE)
     q, _ = trimesh.sample.sample_surface(trimesh.Trimesh(pred_v, pred_f, process=False), dense, seed=1)
-    d, _ = cKDTree(q).query(pts[covered])
+    d, _ = nearest(q, pts[covered])
     return {"mean_m": float(d.mean()), "std_m": float(d.std()), "max_m": float(d.max()),
             "p99_m": float(np.percentile(d, 99)), "covered_fraction": float(covered.mean()),
             "points": int(covered.sum())}
@@ -60,13 +61,14 @@ def surface_errors(pred_v, pred_f, gt, samples: int = 200000, dense: int = 10000
 
 def outer_distance(means, gt, dense: int = 1000000) -> dict:
     import trimesh
-    from scipy.spatial import cKDTree
+
+    from ..mesh.nearest import nearest
     v, f, lab = gt
     gf = f[lab == 2]
     if len(gf) == 0:
         return {}
     s, _ = trimesh.sample.sample_surface(trimesh.Trimesh(v, gf, process=False), dense, seed=2)
-    d, _ = cKDTree(s).query(means)
+    d, _ = nearest(s, means)
     return {"median_m": float(np.median(d)), "p99_m": float(np.percentile(d, 99)),
             "within_0.02_m": float((d <= 0.02).mean())}
 
