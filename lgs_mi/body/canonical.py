@@ -189,9 +189,29 @@ def frame_to_quat(tu, tv, n):
     return dr.select(c0, q0, dr.select(c1, q1, dr.select(c2, q2, q3)))
 
 
+_SETUPS: list = []      # (body model, key, setup) of the last few canonical_setup calls of this process
+_SETUPS_KEPT = 4
+
+
 def canonical_setup(bm, phenotype: dict, observed_pose, resolution: int = 96):
-    """(canonical BodyInstance, observed BodyInstance, SkinningGrid, Poser) for a phenotype and observed pose."""
+    """(canonical BodyInstance, observed BodyInstance, SkinningGrid, Poser) for a phenotype and observed pose.
+
+    Every stage of a decomposition builds its subject context anew, and the grid takes ~3 s (the Anny body at 96
+    voxels: 0.24 M voxels), so the last few setups of the process are kept and handed out again for the same
+    body model, phenotype, pose and resolution (their arrays read-only: a caller that wrote into one would change
+    it for every later stage)."""
+    import pickle
+    key = (pickle.dumps((phenotype, observed_pose)), int(resolution))
+    for model, k, setup in _SETUPS:
+        if model is bm and k == key:
+            return setup
     can = bm.instance(phenotype, "canonical")
     obs = bm.instance(phenotype, observed_pose)
     grid = SkinningGrid.build(can.vertices, can.weights, resolution=resolution)
-    return can, obs, grid, Poser(grid, can.bone_transforms, obs.bone_transforms)
+    for a in (can.vertices, can.rest_vertices, can.bone_transforms, can.keypoints, obs.vertices, obs.rest_vertices,
+              obs.bone_transforms, obs.keypoints, grid.origin, grid.bones, grid.weights):
+        a.flags.writeable = False
+    setup = (can, obs, grid, Poser(grid, can.bone_transforms, obs.bone_transforms))
+    _SETUPS.append((bm, key, setup))
+    del _SETUPS[:-_SETUPS_KEPT]
+    return setup
