@@ -121,6 +121,12 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     rep = HtmlReport("lgs-mi demo")
     rep.p(f"variant {variant}, LLVM {llvm}, Mitsuba {mi.__version__}, Dr.Jit {dr.__version__}")
     summary = {"config": asdict(cfg), "variant": variant, "llvm": llvm}
+    steps, t_lap = {}, [t_start]
+
+    def lap(name):          # wall seconds of each step since the one before (summary's step_seconds)
+        now = time.perf_counter()
+        steps[name] = now - t_lap[0]
+        t_lap[0] = now
 
     # 1. cross-check
     xc_progress = progress
@@ -139,6 +145,7 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     summary["validation"] = {"pass": xc["pass"], "elapsed_s": xc["elapsed_s"],
                              "families": {k: {"margins": v["margins"], "pass": v["pass"]}
                                           for k, v in xc["families"].items()}}
+    lap("cross_check")
 
     # 2. showcase renders
     progress(f"[2/7] rendering the built-in humanoid ({cfg.surfels} surfels, {cfg.views} views, {cfg.resolution}²)")
@@ -171,6 +178,7 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     rep.table(["view", "render ms", "rays hit", "hits / hit ray", "max hits", "saturated / hit rays",
                "mean residual T", "casts / ray", "proxy build"], rows)
     summary["views"] = view_stats
+    lap("showcase")
 
     # 3. smoke fit
     progress(f"[3/7] renderer smoke fit ({cfg.fit_surfels} surfels, {cfg.fit_views} views, "
@@ -187,6 +195,7 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
               [[f"{fit['psnr'][0]:.2f}", f"{fit['psnr'][-1]:.2f}", len(fit["psnr"]) - 1,
                 f"{fit['seconds_per_iteration']:.2f}", fit["proxy_builds"]]])
     summary["fit"] = fit
+    lap("smoke_fit")
     ds_ok = True
     if cfg.dataset_scene:
         from .dataset.check import check_dataset
@@ -204,13 +213,19 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
         rep.images([out / "dataset" / "contact_sheet.png"], out, ["contact sheet"], width=600)
         summary["dataset"] = {"scene": cfg.dataset_scene, "views": meta["views"], "checks": scan.checks,
                               "check_ok": ds_ok, "convention_fraction": chk["convention_check"]["fraction"]}
+        lap("dataset")
         if cfg.decompose_preset and ds_ok:
             summary["stage1"], summary["mesh"], summary["decompose"] = _demo_decompose(cfg, out, rep, progress)
+            lap("decompose")
             if cfg.repose:
                 summary["repose"] = _demo_repose(cfg, out, rep, progress)
+                lap("repose")
             if cfg.tryon:
                 summary["tryon"] = _demo_tryon(cfg, out, rep, progress)
+                lap("tryon")
     summary["elapsed_s"] = time.perf_counter() - t_start
+    summary["step_seconds"] = steps
+    rep.table(["step"] + list(steps), [["seconds"] + [f"{v:.0f}" for v in steps.values()]])
     summary["pass"] = bool(xc["pass"] and fit["psnr"][-1] > fit["psnr"][0] + 3.0 and ds_ok)
     rep.p(f"Total {summary['elapsed_s']:.0f} s. Overall: {'PASS' if summary['pass'] else 'FAIL'}.")
     rep.write(out / "report.html")

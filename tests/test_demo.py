@@ -22,6 +22,9 @@ def test_demo_runs_end_to_end_and_reports(tmp_path):
     assert s["dataset"]["check_ok"] and s["dataset"]["checks"] == {"shorts_body_penetrations": 0,
                                                                 "tshirt_body_penetrations": 0}
     assert json.loads((tmp_path / "summary.json").read_text())["pass"] is True
+    steps = s["step_seconds"]       # where the demo's time went, step by step, adding up to its wall time
+    assert list(steps) == ["cross_check", "showcase", "smoke_fit", "dataset", "decompose", "repose", "tryon"]
+    assert abs(sum(steps.values()) - s["elapsed_s"]) < 0.05 * s["elapsed_s"] and min(steps.values()) > 0
     assert s["stage1"]["iterations"] == 20 and "chamfer_mm" in s["mesh"] and s["mesh"]["garment_faces"] > 0
     assert "Mesh and garment extraction" in html and "decompose/stage1/canonical.png" in html
     assert "Decomposition: inner and outer layer" in html and "decompose/eval/layers_" in html
