@@ -45,8 +45,11 @@ def sphere():
     from lgs_mi import backend
     backend.init()
     from lgs_mi.mesh.tsdf import sphere_cameras
+    from lgs_mi.render.camera import Camera
     centre, radius = np.array([0.1, -0.2, 0.9]), 0.3
     cams = sphere_cameras(centre, radius, views=12, res=48)
+    # and one inside the box, so that some voxels lie behind a camera
+    cams.append(Camera.look_at(centre + [0.325, 0.02, 0.01], centre, width=48, height=40, fov_y_deg=100))
     lo, hi = centre - radius, centre + radius
     voxel = 2 * radius / 40
     return sphere_depths(cams, centre, radius), cams, lo - 0.05, hi + 0.05, voxel, 5 * voxel
@@ -59,7 +62,7 @@ def test_fuse_matches_the_numpy_loop(sphere):
     t0, w0 = fuse_numpy(depths, cams, lo, hi, voxel, trunc)
     assert t.shape == t0.shape and np.array_equal(origin, lo)
     # the same float64 arithmetic but for the order of the projection's sums: a voxel that projects onto a pixel
-    # edge to the last bit may land in the neighbouring pixel (on this grid none does)
+    # edge to the last bit may land in the neighbouring pixel (``agrees``)
     assert agrees(t, w, t0, w0)
     assert (w > 0).sum() > 0.5 * w.size
     v, _ = marching_cubes(t, w, origin, voxel)
@@ -73,15 +76,18 @@ MUTANTS = [
      "x, y = mi.Int32(dr.round(u)), mi.Int32(dr.floor(v))"),                      # pixel of a voxel
     ("/ mi.Float64(wsum + 1.0)", "/ mi.Float64(wsum + 2.0)"),                      # running mean
     ("d = dr.select(ok & (d <= 0), dr.inf, d)", "d = dr.select(ok & (d < 0), dr.inf, d)"),  # free space
+    ("(dr.floor(u) < W)", "(dr.floor(u) <= W)"),                                   # image edge
+    ("ok = (z > 0) & ", "ok = "),                                                  # behind the camera
 ]
 
 
 def agrees(t, w, t0, w0) -> bool:
+    """At most 1 voxel in 10⁴ of another weight (a pixel edge, above), the rest the same to float32 rounding."""
     same_w = w == w0
-    return bool(same_w.mean() > 0.999 and np.abs(t - t0)[same_w].max() < 1e-6)
+    return bool(same_w.mean() >= 1 - 1e-4 and np.abs(t - t0)[same_w].max() < 1e-6)
 
 
-@pytest.mark.parametrize("old,new", MUTANTS, ids=["truncation", "pixel", "mean", "free_space"])
+@pytest.mark.parametrize("old,new", MUTANTS, ids=["truncation", "pixel", "mean", "free_space", "edge", "behind"])
 def test_a_planted_bug_in_the_fuse_is_caught(sphere, old, new):
     """Each planted bug in ``fuse``'s source, run as a copy of the function, fails the comparison above."""
     import inspect

@@ -201,7 +201,7 @@ def canonical_setup(bm, phenotype: dict, observed_pose, resolution: int = 96):
     body model, phenotype, pose and resolution (their arrays read-only: a caller that wrote into one would change
     it for every later stage)."""
     import pickle
-    key = (pickle.dumps((phenotype, observed_pose)), int(resolution))
+    key = pickle.dumps((phenotype, observed_pose, resolution))
     for model, k, setup in _SETUPS:
         if model is bm and k == key:
             return setup

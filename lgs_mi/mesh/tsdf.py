@@ -19,12 +19,14 @@ import numpy as np
 def fuse(depths, cameras, lo, hi, voxel: float, trunc: float):
     """Fuse depth maps ((H,W) camera z, 0 = empty) into a TSDF over the box [lo, hi]: (tsdf, weights, origin).
 
-    One Dr.Jit kernel per view over every voxel (the camera's pose and intrinsics opaque, so the views share one
-    compiled kernel): a voxel in front of the camera inside its image takes the depth of the pixel it projects
-    into (floor of the pixel coordinates), a background pixel (depth 0) as free space along the whole ray; where
-    sdf = depth − z > −trunc it takes the running mean of clip(sdf / trunc, −1, 1). The arithmetic is the numpy
-    loop's it replaced (``tests/test_mesh_tsdf.py`` keeps it and checks this against it): projection and sdf in
-    float64, the running mean stored in float32 (5.8 → 0.3 s for 48 views of 1.85 M voxels on 2 cores)."""
+    One Dr.Jit kernel per view over every voxel (every value opaque, so all views share one compiled kernel): a
+    voxel in front of the camera inside its image takes the depth of the pixel it projects into (floor of the pixel
+    coordinates), a background pixel (depth 0) as free space along the whole ray; where sdf = depth − z > −trunc it
+    takes the running mean of clip(sdf / trunc, −1, 1). The precision is that of the numpy loop it replaced
+    (``tests/test_mesh_tsdf.py`` keeps it and checks this against it): projection and sdf in float64, the running
+    mean stored in float32; the projection sums in its own order (numpy's goes through BLAS), so a voxel that
+    projects onto a pixel edge to the last bit may land in the neighbouring pixel. 48 views of 1.85 M voxels on
+    2 cores: 5.8 → 0.5 s."""
     import drjit as dr
     import mitsuba as mi
     shape = np.ceil((hi - lo) / voxel).astype(int) + 1
@@ -36,8 +38,8 @@ def fuse(depths, cameras, lo, hi, voxel: float, trunc: float):
     f = lambda v: dr.opaque(mi.Float64, float(v))
     pts = [f(lo[a]) + f(voxel) * mi.Float64(q) for a, q in enumerate((i, j, k))]
     dr.eval(pts)
-    tsdf = dr.full(mi.Float, 1.0, n)
-    wsum = dr.zeros(mi.Float, n)
+    tsdf = dr.opaque(mi.Float, 1.0, n)
+    wsum = dr.opaque(mi.Float, 0.0, n)
     for depth, cam in zip(depths, cameras):
         w2c = cam.w2c
         pc = [pts[0] * f(w2c[row, 0]) + pts[1] * f(w2c[row, 1]) + pts[2] * f(w2c[row, 2]) + f(w2c[row, 3])
