@@ -225,7 +225,8 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
                 lap("tryon")
     summary["elapsed_s"] = time.perf_counter() - t_start
     summary["step_seconds"] = steps
-    rep.table(["step"] + list(steps), [["seconds"] + [f"{v:.0f}" for v in steps.values()]])
+    rep.h2("Where the time went")
+    rep.table(["step"] + list(steps), [["wall seconds"] + [f"{v:.0f}" for v in steps.values()]])
     summary["pass"] = bool(xc["pass"] and fit["psnr"][-1] > fit["psnr"][0] + 3.0 and ds_ok)
     rep.p(f"Total {summary['elapsed_s']:.0f} s. Overall: {'PASS' if summary['pass'] else 'FAIL'}.")
     rep.write(out / "report.html")
