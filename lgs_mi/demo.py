@@ -121,12 +121,10 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     rep = HtmlReport("lgs-mi demo")
     rep.p(f"variant {variant}, LLVM {llvm}, Mitsuba {mi.__version__}, Dr.Jit {dr.__version__}")
     summary = {"config": asdict(cfg), "variant": variant, "llvm": llvm}
-    steps, t_lap = {}, [t_start]
+    steps = {}
 
     def lap(name):          # wall seconds of each step since the one before (summary's step_seconds)
-        now = time.perf_counter()
-        steps[name] = now - t_lap[0]
-        t_lap[0] = now
+        steps[name] = time.perf_counter() - t_start - sum(steps.values())
 
     # 1. cross-check
     xc_progress = progress

@@ -18,7 +18,8 @@ def test_demo_runs_end_to_end_and_reports(tmp_path):
     assert s["fit"]["psnr"][-1] > s["fit"]["psnr"][0] + 3.0, s["fit"]["psnr"]
     assert s["fit"]["proxy_builds"] >= cfg.fit_iterations  # the surfels move, so proxies follow them
     html = (tmp_path / "report.html").read_text()
-    assert "Where the time went" in html and "Renderer cross-check" in html and "view_00_rgb.png" in html and "contact_sheet.png" in html
+    assert "Renderer cross-check" in html and "view_00_rgb.png" in html and "contact_sheet.png" in html
+    assert "Where the time went" in html
     assert s["dataset"]["check_ok"] and s["dataset"]["checks"] == {"shorts_body_penetrations": 0,
                                                                 "tshirt_body_penetrations": 0}
     assert json.loads((tmp_path / "summary.json").read_text())["pass"] is True

@@ -72,11 +72,10 @@ def test_fuse_matches_the_numpy_loop(sphere):
 
 MUTANTS = [
     ("ok &= sdf > -f(trunc)", "ok &= sdf > -f(2 * trunc)"),                       # truncation edge
-    ("x, y = mi.Int32(dr.floor(u)), mi.Int32(dr.floor(v))",
-     "x, y = mi.Int32(dr.round(u)), mi.Int32(dr.floor(v))"),                      # pixel of a voxel
+    ("x, y = mi.Int32(fu), mi.Int32(fv)", "x, y = mi.Int32(dr.round(u)), mi.Int32(fv)"),  # pixel of a voxel
     ("/ mi.Float64(wsum + 1.0)", "/ mi.Float64(wsum + 2.0)"),                      # running mean
     ("d = dr.select(ok & (d <= 0), dr.inf, d)", "d = dr.select(ok & (d < 0), dr.inf, d)"),  # free space
-    ("(dr.floor(u) < W)", "(dr.floor(u) <= W)"),                                   # image edge
+    ("(fu < W)", "(fu <= W)"),                                                     # image edge
     ("ok = (z > 0) & ", "ok = "),                                                  # behind the camera
 ]
 

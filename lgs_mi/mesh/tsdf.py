@@ -47,9 +47,10 @@ def fuse(depths, cameras, lo, hi, voxel: float, trunc: float):
         z = pc[2]
         u = f(cam.fx) * pc[0] / z + f(cam.cx)
         v = f(cam.fy) * pc[1] / z + f(cam.cy)
-        x, y = mi.Int32(dr.floor(u)), mi.Int32(dr.floor(v))
+        fu, fv = dr.floor(u), dr.floor(v)
+        x, y = mi.Int32(fu), mi.Int32(fv)
         W, H = dr.opaque(mi.Int32, cam.width), dr.opaque(mi.Int32, cam.height)
-        ok = (z > 0) & (dr.floor(u) >= 0) & (dr.floor(u) < W) & (dr.floor(v) >= 0) & (dr.floor(v) < H)
+        ok = (z > 0) & (fu >= 0) & (fu < W) & (fv >= 0) & (fv < H)
         dmap = mi.Float(np.ascontiguousarray(depth, np.float32).ravel())
         d = mi.Float64(dr.gather(mi.Float, dmap, mi.UInt32(dr.select(ok, y * W + x, 0)), ok))
         d = dr.select(ok & (d <= 0), dr.inf, d)      # background pixel: free space along the whole ray
