@@ -6,7 +6,9 @@ rebuild ms, peak RSS, hits per ray, and the ratios measured in the same process:
   (a) forward / bare K-layer ray_intersect_preliminary loop on the same proxies (the machine's ray-casting limit),
   (b) backward / forward,
   (v) Mitsuba's volprim_rf_basic (ellipsoids, forward + backward) / ours (forward + backward) on the same
-      centres, rotations, scales, opacities and colours at the same N and resolution (``anchors.py``),
+      centres, rotations, scales, opacities and colours at the same N and resolution (``anchors.py``), and its
+      ceiling ``ratio_v_ceiling_volprim_over_bare``: volprim's forward + backward over our bare cast alone, what (v)
+      would be if our forward cost no more than its casting and our backward nothing,
 and, for information only (not a target: it measures the reference's brute force), the torch reference / Dr.Jit
 forward on a small scene (2k surfels, 64²).
 Medians over repetitions after a warm-up (kernel compilation excluded). Not a test.
@@ -98,6 +100,7 @@ def run_one(n: int, res: int, reps: int, K: int = 32) -> dict:
             "saturated_fraction_of_hit_rays": st["saturated_rays"] / max(st["rays_hit"], 1),
             "ratio_a_forward_over_bare": med(fwd) / med(bare), "ratio_b_backward_over_forward": med(bwd) / med(fwd),
             **vp, "ratio_v_volprim_over_ours_fwd_bwd": (vp["volprim_forward_ms"] + vp["volprim_backward_ms"]) / ours,
+            "ratio_v_ceiling_volprim_over_bare": (vp["volprim_forward_ms"] + vp["volprim_backward_ms"]) / med(bare),
             "reps": reps}
 
 
@@ -168,7 +171,8 @@ def main(argv=None) -> int:
               f"peak {row['peak_rss_mb']:6.0f} MB  hits/ray {row['hits_per_ray']:.2f}  "
               f"(a) {row['ratio_a_forward_over_bare']:.2f}  (b) {row['ratio_b_backward_over_forward']:.2f}  "
               f"volprim fwd {row['volprim_forward_ms']:.0f} + bwd {row['volprim_backward_ms']:.0f} ms: "
-              f"(v) {row['ratio_v_volprim_over_ours_fwd_bwd']:.2f}", flush=True)
+              f"(v) {row['ratio_v_volprim_over_ours_fwd_bwd']:.2f} (ceiling: volprim / bare "
+              f"{row['ratio_v_ceiling_volprim_over_bare']:.2f})", flush=True)
     r = subprocess.run([sys.executable, __file__, "--torch", "--reps", str(min(reps, 3))], capture_output=True,
                        text=True)
     if r.returncode:

@@ -354,7 +354,7 @@ def test_sds_views_at_half_size_keep_the_low_pass_of_the_full_size(tiny_dataset)
     (principal point moved half a pixel) at every other pixel: the same proxy floor, the screen-space σ halved."""
     import dataclasses
 
-    from lgs_mi.guidance.cameras import orbit_camera
+    from lgs_mi.guidance.cameras import SDSCameraSampler, orbit_camera
     from lgs_mi.train.context import SubjectContext
     from lgs_mi.train.stages.base import sample_on_mesh
     from lgs_mi.surfels import SurfelCloud
@@ -368,7 +368,9 @@ def test_sds_views_at_half_size_keep_the_low_pass_of_the_full_size(tiny_dataset)
     cloud = SurfelCloud.from_numpy(p["means"].numpy(), p["quats"].numpy(), p["log_scales"].numpy(),
                                    p["opacity_logits"].numpy(), sh=p["sh"].numpy())
     target = half.can.vertices.mean(0)
-    small = orbit_camera(target, 1.8, 30.0, 10.0, 60.0, 24)
+    sampled = SDSCameraSampler(half.cfg.guidance.cameras, target, 1.7).sample(rng, 3)
+    assert [v.camera.lowpass_scale for v in sampled] == [2.0, 2.0, 2.0]   # what the hook renders carries the scale
+    small = orbit_camera(target, 1.8, 30.0, 10.0, 60.0, 24, lowpass_scale=2.0)
     big = orbit_camera(target, 1.8, 30.0, 10.0, 60.0, 48)
     big = dataclasses.replace(big, cx=big.cx - 0.5, cy=big.cy - 0.5)
     a = half.render(cloud, small, (1.0, 1.0, 1.0), pose="canonical", exact=True)
@@ -378,6 +380,44 @@ def test_sds_views_at_half_size_keep_the_low_pass_of_the_full_size(tiny_dataset)
     assert (ra < 0.99).mean() > 0.1                     # the figure fills a good part of the frame
     np.testing.assert_allclose(ra, rb, atol=2e-4)
     np.testing.assert_allclose(a.numpy("alpha"), b.numpy("alpha")[::2, ::2], atol=2e-4)
+
+
+def test_a_strided_training_view_is_the_whole_view_at_every_sth_pixel(tiny_dataset, tmp_path):
+    """``View.strided`` / ``Camera.strided``: every s-th pixel of a training view from an offset renders, ray for ray,
+    as the whole view there (the same rays, the whole view's screen-space low-pass), and its images are the
+    dataset's pixels there; the trainer strides views wider than ``stride_width`` only before ``stride_until``."""
+    from lgs_mi.surfels import SurfelCloud
+    from lgs_mi.train.stages.base import sample_on_mesh
+    from lgs_mi.train.stages.whole import Stage1
+    from lgs_mi.train.trainer import Trainer
+    st = Stage1(tiny_dataset, _cfg())
+    rng = np.random.default_rng(1)
+    p = sample_on_mesh(st.ctx.can.vertices, st.ctx.can.faces, 1500, rng, 0.7, 0.8, rgb=rng.random((1500, 3)))
+    cloud = SurfelCloud.from_numpy(p["means"].numpy(), p["quats"].numpy(), p["log_scales"].numpy(),
+                                   p["opacity_logits"].numpy(), sh=p["sh"].numpy())
+    view = st.train[2]
+    whole = st.ctx.render(cloud, view.camera, (1.0, 1.0, 1.0), exact=True)
+    for s, x0, y0 in ((2, 1, 0), (2, 0, 1), (3, 2, 1)):
+        sv = view.strided(s, x0, y0)
+        h, w = view.camera.height // s, view.camera.width // s
+        assert (sv.camera.width, sv.camera.height, sv.camera.lowpass_scale) == (w, h, float(s))
+        assert sv.name == view.name and sv.key != view.key
+        rows, cols = slice(y0, y0 + s * h, s), slice(x0, x0 + s * w, s)
+        for a, b in ((sv.rgb, view.rgb), (sv.alpha, view.alpha), (sv.labels, view.labels)):
+            np.testing.assert_array_equal(a, b[rows, cols])
+        part = st.ctx.render(cloud, sv.camera, (1.0, 1.0, 1.0), exact=True)
+        assert (part.numpy("alpha") > 0.5).mean() > 0.1                # the figure fills a good part of the frame
+        for ch in ("rgb", "alpha", "depth"):   # float32 rays from other intrinsics: a hit at a proxy's edge may flip
+            d = np.abs(part.numpy(ch) - whole.numpy(ch)[rows, cols])
+            assert np.quantile(d, 0.99) <= 2e-4 and d.max() <= 2e-3, (s, x0, y0, ch, np.quantile(d, 0.99), d.max())
+    cfg = _cfg(stride_width=view.camera.width // 2, stride_until=0.5)
+    tr = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "run", progress=False)
+    tr.it = cfg.iterations // 2 - 1
+    early = tr._strided(view)
+    assert (early.camera.width, early.camera.lowpass_scale) == (view.camera.width // 2, 2.0)
+    state = tr.rng.bit_generator.state
+    tr.it += 1
+    assert tr._strided(view) is view and tr.rng.bit_generator.state == state   # whole again, nothing drawn
 
 
 def test_a_sigkilled_run_resumes_to_the_same_bits(tiny_dataset, tmp_path):

@@ -225,6 +225,12 @@ PIECES = (
     M("sds_guidance_on_conditional", "piece", "guidance/sds.py", "e_hat = eu + self.scale * (ec - eu)",
       "e_hat = ec + self.scale * (ec - eu)",
       ("tests/test_guidance.py::test_sds_gradient_is_w_times_guided_noise_residual",)),
+    M("strided_camera_without_half_pixel", "piece", "render/camera.py",
+      "(self.cx - x0 - 0.5) / s + 0.5, (self.cy - y0 - 0.5) / s + 0.5", "(self.cx - x0) / s, (self.cy - y0) / s",
+      ("tests/test_train.py::test_a_strided_training_view_is_the_whole_view_at_every_sth_pixel",)),
+    M("strided_view_low_pass_of_its_own_pixels", "piece", "train/context.py",
+      "sigma = RenderOptions.lowpass_sigma_px / camera.lowpass_scale", "sigma = RenderOptions.lowpass_sigma_px",
+      ("tests/test_train.py::test_a_strided_training_view_is_the_whole_view_at_every_sth_pixel",)),
 )
 MITSUBA = (
     M("pixel_centre_at_corner_vs_mitsuba", "camera", "render/camera.py", "px = mi.Float(idx % w) + 0.5",

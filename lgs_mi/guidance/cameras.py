@@ -11,6 +11,7 @@ canonical pelvis raised by ``height × body height``. The prompt suffix follows 
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,11 +38,13 @@ def view_direction(azimuth_deg: float) -> str:
     return "side"
 
 
-def orbit_camera(target, distance, azimuth_deg, elevation_deg, fovy_deg, resolution, name="sds") -> Camera:
+def orbit_camera(target, distance, azimuth_deg, elevation_deg, fovy_deg, resolution, name="sds",
+                 lowpass_scale: float = 1.0) -> Camera:
     az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
     eye = np.asarray(target, np.float64) + distance * np.array(
         [np.cos(el) * np.sin(az), -np.cos(el) * np.cos(az), np.sin(el)])
-    return Camera.look_at(eye, target, width=resolution, height=resolution, fov_y_deg=fovy_deg, name=name)
+    cam = Camera.look_at(eye, target, width=resolution, height=resolution, fov_y_deg=fovy_deg, name=name)
+    return dataclasses.replace(cam, lowpass_scale=lowpass_scale) if lowpass_scale != 1.0 else cam
 
 
 class SDSCameraSampler:
@@ -78,6 +81,6 @@ class SDSCameraSampler:
             else:
                 dist = float(rng.uniform(*c.distance))
             az = (az + 180.0) % 360.0 - 180.0
-            cam = orbit_camera(target, dist, az, el, fovy, c.resolution, name=f"sds_{i}")
+            cam = orbit_camera(target, dist, az, el, fovy, c.resolution, name=f"sds_{i}", lowpass_scale=c.lowpass_scale)
             views.append(SDSView(cam, az, el, view_direction(az), name))
         return views

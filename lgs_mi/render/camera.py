@@ -5,6 +5,10 @@ A ``Camera`` holds intrinsics ``fx fy cx cy`` in pixels, the image size, and a c
 ray through image point (x, y) has camera-space direction ((x − cx)/fx, (y − cy)/fy, 1). On disk, cameras
 follow the NeRF / instant-ngp ``transforms.json`` convention (OpenGL camera-to-world: x right, y up, z back);
 ``to_nerf`` / ``from_nerf`` convert.
+
+``lowpass_scale`` (default 1): the camera samples the image plane of a camera that many times finer, so the
+trainer renders its screen-space low-pass (σ in pixels) at that finer camera's size: σ / ``lowpass_scale`` of its own
+pixels. ``strided`` makes such a camera from every s-th pixel of this one (its rays are the same rays).
 """
 from __future__ import annotations
 
@@ -25,6 +29,7 @@ class Camera:
     height: int
     c2w: np.ndarray = field(default_factory=lambda: np.eye(4))
     name: str = ""
+    lowpass_scale: float = 1.0
 
     def __post_init__(self):
         for nm in ("fx", "fy", "cx", "cy"):
@@ -38,6 +43,9 @@ class Camera:
             setattr(self, nm, v)
         if self.fx <= 0 or self.fy <= 0:
             raise ValueError(f"Camera.fx/fy: focal lengths must be > 0, got fx={self.fx}, fy={self.fy}")
+        if not (np.isfinite(float(self.lowpass_scale)) and float(self.lowpass_scale) >= 1.0):
+            raise ValueError(f"Camera.lowpass_scale: must be a finite number >= 1, got {self.lowpass_scale!r}")
+        self.lowpass_scale = float(self.lowpass_scale)
         for nm in ("width", "height"):
             v = getattr(self, nm)
             if int(v) != v or int(v) <= 0:
@@ -120,6 +128,18 @@ class Camera:
         zero = dr.zeros(mi.Float, w * h)
         o = mi.Point3f(*[zero + op(v) for v in self.c2w[:3, 3]])
         return o, d, mi.Point2f(px, py)
+
+    def strided(self, stride: int, x0: int = 0, y0: int = 0) -> "Camera":
+        """The camera of pixels (x0 + stride·i, y0 + stride·j) of this one, i < width // stride, j < height //
+        stride: the same rays, a ``stride``-times coarser grid, the low-pass of this camera (``lowpass_scale``)."""
+        s = int(stride)
+        if s < 1 or not (0 <= x0 < s and 0 <= y0 < s):
+            raise ValueError(f"Camera.strided: stride {stride} >= 1 and an offset in [0, stride) needed, got "
+                             f"({x0}, {y0})")
+        # pixel centre (i + 0.5) of the strided camera is pixel centre (x0 + s·i + 0.5) of this one
+        return Camera(self.fx / s, self.fy / s, (self.cx - x0 - 0.5) / s + 0.5, (self.cy - y0 - 0.5) / s + 0.5,
+                      self.width // s, self.height // s, self.c2w, name=self.name,
+                      lowpass_scale=self.lowpass_scale * s)
 
     # ---- conversions ----------------------------------------------------------------------------------
     def to_nerf(self) -> dict:

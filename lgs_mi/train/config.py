@@ -60,6 +60,11 @@ class StageConfig:
     init_sigma: float = ranged(0.7, lo=0.0, lo_open=True)  # initial σ in units of the mean spacing sqrt(area / surfels)
     init_opacity: float = ranged(0.5, lo=0.0, hi=1.0, lo_open=True, hi_open=True)
     resolution_scale: float = ranged(1.0, lo=0.0, hi=1.0, lo_open=True)  # train on images downscaled by this factor (1 = dataset resolution)
+    # a training view wider than stride_width pixels is trained on every s-th pixel (s = ceil(width / stride_width),
+    # a random offset each step: the dataset's own pixels and rays, the full view's low-pass) for the first
+    # stride_until of the iterations, then whole; 0 = always whole (docs/speed.md, "Strided training views")
+    stride_width: int = ranged(0, lo=0)
+    stride_until: float = ranged(1.0, lo=0.0, hi=1.0)
     K: int = ranged(32, lo=1, hi=1024)
     proxy_margin: float = ranged(0.1, hi=1.0)  # training renders reuse (1 + margin)-sized proxies (lgs_mi.render.proxies)
     proxy_max_age: int = 20            # ... for at most this many iterations before a rebuild
@@ -276,7 +281,7 @@ RETIRED = {"views_per_step"}     # settings older runs saved that no code reads 
 # settings added later, with the value runs made before them (whose config.json lacks the key) ran with: resuming
 # such a run with today's default is refused by name, and ``--set KEY=VALUE`` continues it as it was
 INTRODUCED = {"segmentation_targets": "labels", "skin_shading": "flat", "stage4": {"enabled": False},
-              "behind_outer": 0.0, "lowpass_scale": 1.0}
+              "behind_outer": 0.0, "lowpass_scale": 1.0, "stride_width": 0, "stride_until": 1.0}
 
 
 def restore_config(cfg, saved: dict):

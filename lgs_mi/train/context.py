@@ -12,7 +12,9 @@ Training renders reuse margin proxies (``RenderOptions.proxy_margin``); ``exact`
 The low-pass floor is fixed per context so proxies can be reused: the first training camera at the subject's
 centre, and for SDS views the widest, farthest SDS camera (``RenderOptions.lowpass_floor``, the one rule), at
 ``guidance.cameras.lowpass_scale`` times the SDS view's size: a view rendered at half that size keeps its floor
-and its screen-space low-pass (σ halved), so it finds the same surfels with a quarter of the rays.
+and its screen-space low-pass (σ halved), so it finds the same surfels with a quarter of the rays. The σ of every
+render is the camera's: ``RenderOptions.lowpass_sigma_px / camera.lowpass_scale`` (the SDS sampler's cameras carry
+``lowpass_scale``; a strided training view's camera carries its stride), one rule for both.
 """
 from __future__ import annotations
 
@@ -61,9 +63,8 @@ class SubjectContext:
         self.lowpass_extent = rule.lowpass_floor(np.linalg.norm(cam0.center - self.scene_centre), cam0.fx)
         c = cfg.guidance.cameras
         f_min = 0.5 * c.resolution / np.tan(np.radians(max(c.fovy)) / 2)
-        self.sds_lowpass_sigma = rule.lowpass_sigma_px / c.lowpass_scale
-        self.sds_lowpass_extent = RenderOptions(lowpass_sigma_px=self.sds_lowpass_sigma).lowpass_floor(
-            max(c.distance), f_min)
+        self.sds_lowpass_extent = RenderOptions(lowpass_sigma_px=rule.lowpass_sigma_px / c.lowpass_scale
+                                                ).lowpass_floor(max(c.distance), f_min)
         self._sds_poser = None
         self._targets: dict = {}
 
@@ -79,9 +80,9 @@ class SubjectContext:
     def target(self, view):
         """(rgb, alpha) of a view as Dr.Jit tensors, cached."""
         import mitsuba as mi
-        if view.name not in self._targets:
-            self._targets[view.name] = (mi.TensorXf(view.rgb), mi.TensorXf(view.alpha))
-        return self._targets[view.name]
+        if view.key not in self._targets:
+            self._targets[view.key] = (mi.TensorXf(view.rgb), mi.TensorXf(view.alpha))
+        return self._targets[view.key]
 
     def composite_target(self, view, bg):
         """The view's image composited over ``bg`` (a Dr.Jit tensor)."""
@@ -126,7 +127,7 @@ class SubjectContext:
         c = self.cfg
         observed = pose == "observed"
         ell = self.lowpass_extent if observed else self.sds_lowpass_extent
-        sigma = RenderOptions.lowpass_sigma_px if observed else self.sds_lowpass_sigma
+        sigma = RenderOptions.lowpass_sigma_px / camera.lowpass_scale
         return render(posed, camera, RenderOptions(K=c.K, background=bg, lowpass_extent=ell, lowpass_sigma_px=sigma,
                                                    proxy_margin=0.0 if exact else c.proxy_margin,
                                                    proxy_max_age=c.proxy_max_age, num_labels=num_labels),

@@ -16,7 +16,20 @@ class View:
     rgb: np.ndarray      # (H,W,3) sRGB values in [0,1]
     alpha: np.ndarray    # (H,W,1)
     labels: np.ndarray   # (H,W) uint8
-    name: str
+    name: str            # the dataset's frame: its camera correction, its scores
+    key: str = ""        # what caches of per-view tensors are keyed by ('' = name; a strided view's own)
+
+    def __post_init__(self):
+        self.key = self.key or self.name
+
+    def strided(self, stride: int, x0: int, y0: int) -> "View":
+        """Every ``stride``-th pixel from (x0, y0) of this view: its camera (``Camera.strided``, the same rays)
+        and its images at those pixels (the dataset's own pixels, not a resampled image)."""
+        cam = self.camera.strided(stride, x0, y0)
+        rows = slice(y0, y0 + stride * cam.height, stride)
+        cols = slice(x0, x0 + stride * cam.width, stride)
+        return View(cam, np.ascontiguousarray(self.rgb[rows, cols]), np.ascontiguousarray(self.alpha[rows, cols]),
+                    np.ascontiguousarray(self.labels[rows, cols]), self.name, f"{self.key}@{stride}:{x0},{y0}")
 
 
 def _scaled(cam: Camera, s: float) -> Camera:

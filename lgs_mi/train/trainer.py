@@ -102,6 +102,16 @@ class Trainer:
             self._order = list(self.rng.permutation(len(self.stage.train)))
         return self.stage.train[self._order.pop()]
 
+    def _strided(self, view):
+        """The step's view: every s-th pixel of it from a random offset while ``stride_width`` asks for it
+        (config), else the view itself (and no random draw)."""
+        c = self.cfg
+        s = -(-view.camera.width // c.stride_width) if c.stride_width else 1
+        if s <= 1 or self.it >= c.stride_until * c.iterations:
+            return view
+        x0, y0 = (int(v) for v in self.rng.integers(s, size=2))
+        return view.strided(s, x0, y0)
+
     def train(self, until: int | None = None) -> dict:
         import drjit as dr
         cfg = self.cfg
@@ -114,7 +124,7 @@ class Trainer:
             from ..report import progress_bar
             bar = progress_bar(end, self.it)
         while self.it < end:
-            view = self._next_view()
+            view = self._strided(self._next_view())
             bg = self._background()
             with TIMER.phase("render + losses"):
                 out, terms = self.stage.step(self.it, self.params, self.layers, view, bg)

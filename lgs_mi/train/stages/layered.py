@@ -72,12 +72,12 @@ def view_masks(labels: np.ndarray, dilation_px_at_1024: float = 0.0, alpha: np.n
 
 
 def cached_masks(cache: dict, view, segmentation_targets: str, dilation_px_at_1024: float = 0.0) -> ViewMasks:
-    """``view_masks`` of a training view, kept in ``cache`` by view name; the view's alpha as the coverage targets
+    """``view_masks`` of a training view, kept in ``cache`` by its key (a strided view's own); the view's alpha as the coverage targets
     when ``segmentation_targets`` is 'coverage'."""
-    if view.name not in cache:
+    if view.key not in cache:
         alpha = view.alpha if segmentation_targets == "coverage" else None
-        cache[view.name] = view_masks(view.labels, dilation_px_at_1024, alpha)
-    return cache[view.name]
+        cache[view.key] = view_masks(view.labels, dilation_px_at_1024, alpha)
+    return cache[view.key]
 
 
 class LayerStage(Stage):
