@@ -7,8 +7,9 @@ depend on the weights) and says so.
 
 Each batch's steps run a second time with the phase timer on (``lgs_mi.timing``): the JSON row's
 ``phases_ms_per_step`` (the SDS views' ray casts, compositing and proxies; the prior; the skeletons; the backward)
-and ``ratio_renders_to_stage1_iteration``, what the SDS views' renders alone cost against a plain iteration, the
-floor under ``ratio_to_stage1_iteration`` whatever the prior costs.
+and ``ratio_renders_to_stage1_iteration``, what the SDS views' renders alone cost against a plain iteration (their
+forward passes; their backward is in ``sds: backward``), a floor under ``ratio_to_stage1_iteration`` whatever the
+prior costs.
 
 ``--from RUN`` times both on the surfels of a trained stage-1 run of that dataset instead of the initial ones (a
 trained cloud is more opaque and has other sizes, so its rays cost what they cost in the second half of stage 1).

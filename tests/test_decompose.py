@@ -857,3 +857,42 @@ def test_a_batch_task_with_stage4_off_is_done_without_running_it(decomposed, tmp
     said = []
     assert _decompose("stage4", job, tmp_path / "none", False, said.append) == {"enabled": False}
     assert said == ["[decompose] stage4: off (stage4.enabled=false)"] and not (tmp_path / "none").exists()
+
+
+def test_a_strided_dummy_render_gives_the_dummy_terms_on_average(decomposed, tiny_dataset):
+    """``dummy_stride=2``: the dummy render of stages 2 and 3 traces every other pixel of the step's view, its offset
+    cycling through all four over four steps, so the four steps' dummy terms (image means) average to the terms of
+    the whole view's dummy render (each ray the same ray)."""
+    import drjit as dr
+
+    from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.render.proxies import CACHE
+    from lgs_mi.train.stages.inner import Stage2
+    from lgs_mi.train.stages.outer import Stage3
+    run, _ = decomposed
+    for name in ("stage2", "stage3"):
+        terms = {}
+        for s in (1, 2):
+            CACHE.clear()
+            cfg = getattr(decompose_config("quick", _overrides() + [f"{name}.dummy_stride={s}"]), name)
+            st = (Stage2(tiny_dataset, cfg, run / "stage1") if name == "stage2"
+                  else Stage3(tiny_dataset, cfg, run / "stage1", run / "stage2"))
+            params, layers = st.init_params(np.random.default_rng(0))
+            mine = st.cloud(params, layers)
+            view = st.ctx.train[3]
+            got = []
+            for it in range(s * s):
+                dv = st.dummy_view(it, view)
+                assert (dv is view) == (s == 1) and dv.camera.width == view.camera.width // s
+                t = st.dummy_terms(it, mine, dv, (1.0, 1.0, 1.0), st.masks(dv))
+                got.append({k: float(dr.detach(v)[0]) for k, v in t.items()})
+            terms[s] = {k: np.mean([g[k] for g in got]) for k in got[0]}
+            if s == 2:   # each offset alone is another sample of the image: not the whole view's terms
+                assert max(abs(g["dummy_distortion"] - terms[1]["dummy_distortion"]) for g in got) \
+                    > 0.01 * terms[1]["dummy_distortion"]
+        assert set(terms[1]) == set(terms[2]) and terms[1]["dummy_distortion"] > 0, (name, terms)
+        # the rays are the same, but the dummy distortion of this fixture is a few float32 depth steps per pixel
+        # (its layers lie within micrometres): a pixel's value moves by up to half with the ray's last bits, their sum
+        # by 0.3 %; an offset that does not cycle through all four moves the mean by 4 % or more
+        for k in terms[1]:
+            assert terms[2][k] == pytest.approx(terms[1][k], rel=1e-2, abs=1e-9), (name, k, terms)

@@ -410,14 +410,31 @@ def test_a_strided_training_view_is_the_whole_view_at_every_sth_pixel(tiny_datas
         for ch in ("rgb", "alpha", "depth"):   # float32 rays from other intrinsics: a hit at a proxy's edge may flip
             d = np.abs(part.numpy(ch) - whole.numpy(ch)[rows, cols])
             assert np.quantile(d, 0.99) <= 2e-4 and d.max() <= 2e-3, (s, x0, y0, ch, np.quantile(d, 0.99), d.max())
-    cfg = _cfg(stride_width=view.camera.width // 2, stride_until=0.5)
+    # per-view tensors are the strided view's own: the targets, and the masks (the whole view's at its pixels, with
+    # the whole view's garment dilation: 2 px here, which rounded at the strided size would be 1)
+    from lgs_mi.train.stages.layered import cached_masks, view_masks
+    sv = view.strided(3, 2, 1)
+    assert st.ctx.target(view)[0].shape == (48, 48, 3) and st.ctx.target(sv)[0].shape == (16, 16, 3)
+    cache, dil = {}, 1 + 2 * 2 * 1024 / 48
+    whole = view_masks(view.labels, dil, view.alpha)
+    assert 0 < whole.garment_fraction and whole.body_fraction < view_masks(view.labels, 0.0).body_fraction
+    got = cached_masks(cache, sv, "coverage", dil)
+    assert cached_masks(cache, view, "coverage", dil).body.shape == (48, 48, 1)
+    for k in ("body", "garment", "background", "coverage"):
+        np.testing.assert_array_equal(getattr(got, k).numpy(), sv.take(getattr(whole, k).numpy()), err_msg=k)
+    # the trainer: a stride of ceil(48 / 23) = 3 before stride_until, drawn from its rng; whole views after it
+    cfg = _cfg(stride_width=view.camera.width // 2 - 1, stride_until=0.5)
     tr = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "run", progress=False)
+    tr.train(until=2)
+    assert tr.it == 2 and np.isfinite(tr.history[-1]["loss"])
     tr.it = cfg.iterations // 2 - 1
     early = tr._strided(view)
-    assert (early.camera.width, early.camera.lowpass_scale) == (view.camera.width // 2, 2.0)
+    assert (early.camera.width, early.camera.lowpass_scale) == (view.camera.width // 3, 3.0)
     state = tr.rng.bit_generator.state
     tr.it += 1
     assert tr._strided(view) is view and tr.rng.bit_generator.state == state   # whole again, nothing drawn
+    with pytest.raises(ValueError, match=r"stride_width=8: training view .* on 8×8 pixels \(stride 6\)"):
+        Trainer(Stage1(tiny_dataset, cfg), _cfg(stride_width=8), tmp_path / "run2", progress=False)
 
 
 def test_a_sigkilled_run_resumes_to_the_same_bits(tiny_dataset, tmp_path):

@@ -231,6 +231,13 @@ PIECES = (
     M("strided_view_low_pass_of_its_own_pixels", "piece", "train/context.py",
       "sigma = RenderOptions.lowpass_sigma_px / camera.lowpass_scale", "sigma = RenderOptions.lowpass_sigma_px",
       ("tests/test_train.py::test_a_strided_training_view_is_the_whole_view_at_every_sth_pixel",)),
+    M("strided_masks_dilated_at_their_own_size", "piece", "train/stages/layered.py",
+      "    if view.source is not None:\n        return tuple(",
+      "    if view.source is not None and False:\n        return tuple(",
+      ("tests/test_train.py::test_a_strided_training_view_is_the_whole_view_at_every_sth_pixel",)),
+    M("strided_dummy_offset_not_cycling", "piece", "train/stages/layered.py",
+      "return view.strided(s, k % s, k // s)", "return view.strided(s, k % s, k % s)",
+      ("tests/test_decompose.py::test_a_strided_dummy_render_gives_the_dummy_terms_on_average",)),
 )
 MITSUBA = (
     M("pixel_centre_at_corner_vs_mitsuba", "camera", "render/camera.py", "px = mi.Float(idx % w) + 0.5",

@@ -97,6 +97,10 @@ class LayerStageConfig(StageConfig):
     # its targets on the anti-aliased silhouette rim: 'coverage' (the view's alpha) or 'labels' (1 on every
     # pixel labelled subject, 0 elsewhere: the recipe); losses.segmentation
     segmentation_targets: str = ranged("coverage", choices=("coverage", "labels"))
+    # the dummy render (its terms are image means) traces every dummy_stride-th pixel of the step's view, from an
+    # offset that cycles through all dummy_stride² of them: the same terms on average at 1/dummy_stride² of its
+    # rays (docs/speed.md, "A strided dummy render"); 1 = every pixel
+    dummy_stride: int = ranged(1, lo=1, hi=8)
 
 
 @dataclass
@@ -281,7 +285,8 @@ RETIRED = {"views_per_step"}     # settings older runs saved that no code reads 
 # settings added later, with the value runs made before them (whose config.json lacks the key) ran with: resuming
 # such a run with today's default is refused by name, and ``--set KEY=VALUE`` continues it as it was
 INTRODUCED = {"segmentation_targets": "labels", "skin_shading": "flat", "stage4": {"enabled": False},
-              "behind_outer": 0.0, "lowpass_scale": 1.0, "stride_width": 0, "stride_until": 1.0}
+              "behind_outer": 0.0, "lowpass_scale": 1.0, "stride_width": 0, "stride_until": 1.0,
+              "dummy_stride": 1}
 
 
 def restore_config(cfg, saved: dict):

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -18,18 +18,28 @@ class View:
     labels: np.ndarray   # (H,W) uint8
     name: str            # the dataset's frame: its camera correction, its scores
     key: str = ""        # what caches of per-view tensors are keyed by ('' = name; a strided view's own)
+    source: "View | None" = field(default=None, repr=False)   # a strided view: the view it takes pixels of ...
+    window: tuple = (1, 0, 0)                                 # ... (stride, x0, y0)
 
     def __post_init__(self):
         self.key = self.key or self.name
 
+    def take(self, a: np.ndarray) -> np.ndarray:
+        """An (H, W, ...) array of ``source`` at this view's pixels; ``a`` itself for a view of the dataset."""
+        if self.source is None:
+            return a
+        s, x0, y0 = self.window
+        return np.ascontiguousarray(a[y0:y0 + s * self.camera.height:s, x0:x0 + s * self.camera.width:s])
+
     def strided(self, stride: int, x0: int, y0: int) -> "View":
         """Every ``stride``-th pixel from (x0, y0) of this view: its camera (``Camera.strided``, the same rays)
-        and its images at those pixels (the dataset's own pixels, not a resampled image)."""
+        and its images at those pixels (the dataset's own pixels, not a resampled image); a size that ``stride``
+        does not divide leaves the last columns or rows out."""
         cam = self.camera.strided(stride, x0, y0)
-        rows = slice(y0, y0 + stride * cam.height, stride)
-        cols = slice(x0, x0 + stride * cam.width, stride)
-        return View(cam, np.ascontiguousarray(self.rgb[rows, cols]), np.ascontiguousarray(self.alpha[rows, cols]),
-                    np.ascontiguousarray(self.labels[rows, cols]), self.name, f"{self.key}@{stride}:{x0},{y0}")
+        v = View(cam, self.rgb, self.alpha, self.labels, self.name, f"{self.key}@{stride}:{x0},{y0}", self,
+                 (int(stride), int(x0), int(y0)))
+        v.rgb, v.alpha, v.labels = v.take(self.rgb), v.take(self.alpha), v.take(self.labels)
+        return v
 
 
 def _scaled(cam: Camera, s: float) -> Camera:

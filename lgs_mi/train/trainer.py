@@ -28,12 +28,27 @@ class NaNError(RuntimeError):
     pass
 
 
+MIN_STRIDED_PX = 16     # a strided training view keeps at least this many pixels on each side (D-SSIM's windows)
+
+
+def stride_of(width: int, stride_width: int) -> int:
+    """The stride that leaves a view ``width`` pixels wide at most ``stride_width`` wide (1: none; 0 = off)."""
+    return -(-int(width) // int(stride_width)) if stride_width else 1
+
+
 class Trainer:
     def __init__(self, stage, cfg, run_dir: Path, progress: bool = True):
         backend.init()
         self.stage, self.cfg, self.run = stage, cfg, Path(run_dir)
         self.progress = progress
         self.run.mkdir(parents=True, exist_ok=True)
+        for v in stage.train if cfg.stride_width else ():     # a stride that leaves too little is refused up front
+            k = stride_of(v.camera.width, cfg.stride_width)
+            w, h = v.camera.width // k, v.camera.height // k
+            if k > 1 and min(w, h) < MIN_STRIDED_PX:
+                raise ValueError(f"stride_width={cfg.stride_width}: training view {v.name} ({v.camera.width}×"
+                                 f"{v.camera.height}) would be trained on {w}×{h} pixels (stride {k}), fewer than "
+                                 f"{MIN_STRIDED_PX} on a side; use 0 (whole views) or a larger value")
         self.rng = np.random.default_rng(cfg.seed)
         self.it = 0
         self.history: list = []
@@ -106,7 +121,7 @@ class Trainer:
         """The step's view: every s-th pixel of it from a random offset while ``stride_width`` asks for it
         (config), else the view itself (and no random draw)."""
         c = self.cfg
-        s = -(-view.camera.width // c.stride_width) if c.stride_width else 1
+        s = stride_of(view.camera.width, c.stride_width)
         if s <= 1 or self.it >= c.stride_until * c.iterations:
             return view
         x0, y0 = (int(v) for v in self.rng.integers(s, size=2))

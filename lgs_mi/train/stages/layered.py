@@ -11,7 +11,8 @@ Per iteration (``LayerStage.step``):
 - the segmentation term on the label image (``losses.segmentation``);
 - distortion and normal consistency of the main render inside the ``fits`` mask after their start iterations (image
   means, as stage 1's);
-- the dummy terms (``dummy_terms``, each stage's own) on a second render, trainable ∪ dummy;
+- the dummy terms (``dummy_terms``, each stage's own) on a second render, trainable ∪ dummy (of every
+  ``dummy_stride``-th pixel: ``dummy_view``);
 - SDS on what the stage's prompt describes (``sds_clouds``).
 
 Masks per training view from the dataset's labels (1 body, 2 outer garment, 3 inner garment): garment = label 2;
@@ -56,28 +57,56 @@ class ViewMasks:
     coverage: object = None  # mi.TensorXf (H, W, 1): the view's alpha, the segmentation targets on the rim
 
 
-def view_masks(labels: np.ndarray, dilation_px_at_1024: float = 0.0, alpha: np.ndarray | None = None) -> ViewMasks:
-    """Masks of one label map (H, W) (module docstring); ``alpha`` (H, W, 1): the view's coverage."""
-    import mitsuba as mi
+def mask_arrays(labels: np.ndarray, dilation_px_at_1024: float = 0.0, alpha: np.ndarray | None = None) -> tuple:
+    """(body, garment, background, coverage) of one label map (H, W) as numpy arrays (module docstring);
+    ``alpha`` (H, W, 1): the view's coverage (None: none)."""
     from scipy.ndimage import maximum_filter
     garment = labels == LABEL_OUTER
     subject = labels > 0
     r = int(round(0.5 * (dilation_px_at_1024 - 1) * labels.shape[1] / 1024)) if dilation_px_at_1024 > 1 else 0
     grown = maximum_filter(garment, size=2 * r + 1) if r > 0 else garment
-    body = subject & ~grown
+    cov = None if alpha is None else np.asarray(alpha, np.float32).reshape(labels.shape + (1,))
+    return subject & ~grown, garment, ~subject, cov
+
+
+def masks_of(body, garment, background, coverage=None) -> ViewMasks:
+    """``ViewMasks`` (Dr.Jit tensors) of ``mask_arrays``' arrays."""
+    import mitsuba as mi
     f = lambda m: mi.TensorXf(np.ascontiguousarray(m[..., None], np.float32))
-    cov = None if alpha is None else mi.TensorXf(np.ascontiguousarray(alpha, np.float32).reshape(labels.shape + (1,)))
-    return ViewMasks(f(body), f(garment), f(~subject), float(body.mean()), float(garment.mean()),
-                     float((~subject).mean()), mi.Bool(np.ascontiguousarray(garment.ravel())), cov)
+    cov = None if coverage is None else mi.TensorXf(np.ascontiguousarray(coverage, np.float32))
+    return ViewMasks(f(body), f(garment), f(background), float(body.mean()), float(garment.mean()),
+                     float(background.mean()), mi.Bool(np.ascontiguousarray(garment.ravel())), cov)
+
+
+def view_masks(labels: np.ndarray, dilation_px_at_1024: float = 0.0, alpha: np.ndarray | None = None) -> ViewMasks:
+    """Masks of one label map (H, W) (module docstring); ``alpha`` (H, W, 1): the view's coverage."""
+    return masks_of(*mask_arrays(labels, dilation_px_at_1024, alpha))
 
 
 def cached_masks(cache: dict, view, segmentation_targets: str, dilation_px_at_1024: float = 0.0) -> ViewMasks:
-    """``view_masks`` of a training view, kept in ``cache`` by its key (a strided view's own); the view's alpha as the coverage targets
-    when ``segmentation_targets`` is 'coverage'."""
+    """``view_masks`` of a training view, kept in ``cache`` by its key; the view's alpha as the coverage targets
+    when ``segmentation_targets`` is 'coverage'. A strided view's masks are its source view's at its pixels (the
+    garment's dilation is the whole view's, not one rounded at the strided size)."""
     if view.key not in cache:
-        alpha = view.alpha if segmentation_targets == "coverage" else None
-        cache[view.key] = view_masks(view.labels, dilation_px_at_1024, alpha)
+        cache[view.key] = masks_of(*_mask_arrays(cache, view, segmentation_targets, dilation_px_at_1024,
+                                                 keep=False))
     return cache[view.key]
+
+
+def _mask_arrays(cache: dict, view, segmentation_targets: str, dilation_px_at_1024: float, keep: bool) -> tuple:
+    """``mask_arrays`` of ``view``, a strided view's sliced from its source's; a view of the dataset's are kept in
+    ``cache`` when a strided view asked for them (``keep``: its offsets ask again)."""
+    if view.source is not None:
+        return tuple(None if a is None else view.take(a)
+                     for a in _mask_arrays(cache, view.source, segmentation_targets, dilation_px_at_1024, True))
+    k = ("arrays", view.key)
+    if k in cache:
+        return cache[k]
+    alpha = view.alpha if segmentation_targets == "coverage" else None
+    arrays = mask_arrays(view.labels, dilation_px_at_1024, alpha)
+    if keep:
+        cache[k] = arrays
+    return arrays
 
 
 class LayerStage(Stage):
@@ -167,6 +196,15 @@ class LayerStage(Stage):
     def dummy_terms(self, it, mine, view, bg, M: ViewMasks) -> dict:
         return {}
 
+    def dummy_view(self, it: int, view):
+        """The view the dummy render traces: every ``dummy_stride``-th pixel of the step's view from the offset of
+        step ``it`` (all of them in turn over ``dummy_stride``² steps), or the view itself."""
+        s = self.cfg.dummy_stride
+        if s <= 1:
+            return view
+        k = it % (s * s)
+        return view.strided(s, k % s, k // s)
+
     def photometric_cloud(self, it, mine, params, layers):
         """The trainable layer as the main render (photometric, segmentation, distortion terms) sees it."""
         return mine
@@ -194,7 +232,8 @@ class LayerStage(Stage):
             terms["normal"] = (L.normal * frac) * normal_consistency(out.normal, out.depth, out.alpha, view.camera,
                                                                       own)
         if self.dummy is not None:
-            terms.update(self.dummy_terms(it, mine, view, bg, M))
+            dv = self.dummy_view(it, view)
+            terms.update(self.dummy_terms(it, mine, dv, bg, M if dv is view else self.masks(dv)))
         clouds = self.sds_clouds(mine)
         terms.update(self.sds_terms(it, lambda cam, b, pose: ctx.render(clouds, cam, b, pose=pose)))
         out.stats_small = self.stats_small(out)
