@@ -888,11 +888,17 @@ def test_a_strided_dummy_render_gives_the_dummy_terms_on_average(decomposed, tin
                 got.append({k: float(dr.detach(v)[0]) for k, v in t.items()})
             terms[s] = {k: np.mean([g[k] for g in got]) for k in got[0]}
             if s == 2:   # each offset alone is another sample of the image: not the whole view's terms
-                assert max(abs(g["dummy_distortion"] - terms[1]["dummy_distortion"]) for g in got) \
-                    > 0.01 * terms[1]["dummy_distortion"]
+                assert abs(got[0]["dummy_distortion"] - terms[1]["dummy_distortion"]) \
+                    > 0.05 * terms[1]["dummy_distortion"]
+                _, step_terms = st.step(0, params, layers, view, (1.0, 1.0, 1.0))   # the step renders that view
+                assert float(dr.detach(step_terms["dummy_distortion"])[0]) == pytest.approx(
+                    got[0]["dummy_distortion"], rel=1e-2)
         assert set(terms[1]) == set(terms[2]) and terms[1]["dummy_distortion"] > 0, (name, terms)
         # the rays are the same, but the dummy distortion of this fixture is a few float32 depth steps per pixel
         # (its layers lie within micrometres): a pixel's value moves by up to half with the ray's last bits, their sum
         # by 0.3 %; an offset that does not cycle through all four moves the mean by 4 % or more
         for k in terms[1]:
             assert terms[2][k] == pytest.approx(terms[1][k], rel=1e-2, abs=1e-9), (name, k, terms)
+    cfg = decompose_config("quick", _overrides() + ["stage3.dummy_stride=4"]).stage3
+    with pytest.raises(ValueError, match=r"dummy_stride=4 \(stride_width=0\): training view .* on 12×12 pixels"):
+        Stage3(tiny_dataset, cfg, run / "stage1", run / "stage2")

@@ -422,6 +422,14 @@ def test_a_strided_training_view_is_the_whole_view_at_every_sth_pixel(tiny_datas
     assert cached_masks(cache, view, "coverage", dil).body.shape == (48, 48, 1)
     for k in ("body", "garment", "background", "coverage"):
         np.testing.assert_array_equal(getattr(got, k).numpy(), sv.take(getattr(whole, k).numpy()), err_msg=k)
+    # a strided view of a strided view is the view strided once by the product (camera, images, masks)
+    twice, once = view.strided(2, 1, 0).strided(2, 1, 1), view.strided(4, 3, 2)
+    for f in ("fx", "fy", "cx", "cy", "width", "height", "lowpass_scale"):
+        assert getattr(twice.camera, f) == pytest.approx(getattr(once.camera, f), rel=1e-12), f
+    np.testing.assert_array_equal(twice.rgb, once.rgb)
+    for k in ("body", "garment", "coverage"):
+        np.testing.assert_array_equal(getattr(cached_masks(cache, twice, "coverage", dil), k).numpy(),
+                                      getattr(cached_masks(cache, once, "coverage", dil), k).numpy(), err_msg=k)
     # the trainer: a stride of ceil(48 / 23) = 3 before stride_until, drawn from its rng; whole views after it
     cfg = _cfg(stride_width=view.camera.width // 2 - 1, stride_until=0.5)
     tr = Trainer(Stage1(tiny_dataset, cfg), cfg, tmp_path / "run", progress=False)

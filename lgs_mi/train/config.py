@@ -97,10 +97,6 @@ class LayerStageConfig(StageConfig):
     # its targets on the anti-aliased silhouette rim: 'coverage' (the view's alpha) or 'labels' (1 on every
     # pixel labelled subject, 0 elsewhere: the recipe); losses.segmentation
     segmentation_targets: str = ranged("coverage", choices=("coverage", "labels"))
-    # the dummy render (its terms are image means) traces every dummy_stride-th pixel of the step's view, from an
-    # offset that cycles through all dummy_stride² of them: the same terms on average at 1/dummy_stride² of its
-    # rays (docs/speed.md, "A strided dummy render"); 1 = every pixel
-    dummy_stride: int = ranged(1, lo=1, hi=8)
 
 
 @dataclass
@@ -116,6 +112,9 @@ class Stage2Config(LayerStageConfig):
     warm_start: bool = False           # the stage-1 coarse inner surfels join the new ones, trainable (not in the
                                        # recipe: its 15,000 iterations re-learn the seen body from scratch)
     dummy: bool = True                 # dummy-body guidance (the paper's ablation: false)
+    # the dummy render traces every dummy_stride-th pixel of the step's view, its offset cycling through all
+    # dummy_stride² of them (LayerStage.dummy_view; docs/speed.md, "A strided dummy render"); 1 = every pixel
+    dummy_stride: int = ranged(1, lo=1, hi=8)
     dummy_surfels: int = 0             # opaque surfels on the canonical body; 0 = 2 × surfels
     dummy_distortion: float = 30000.0  # weight of the distortion of inner ∪ dummy inside the garment mask
     hidden_coverage: float = 1.0       # mean over the garment mask of (1 − inner weight) in the inner ∪ dummy render:
@@ -141,6 +140,7 @@ class Stage3Config(LayerStageConfig):
     warm_start: bool = False           # the stage-1 coarse garment surfels join the new ones, trainable
     fit_background: bool = False       # the photometric term also covers the background pixels
     dummy: bool = True                 # dummy-garment guidance
+    dummy_stride: int = ranged(1, lo=1, hi=8)   # as stage 2's (its normal term then at the strided grid's scale)
     dummy_surfels: int = 0             # opaque surfels on the garment mesh; 0 = 2 × surfels
     dummy_distortion: float = 30000.0  # distortion of outer ∪ dummy over the whole image
     dummy_normal: float = 0.008        # normal consistency of the outer ∪ dummy render ...

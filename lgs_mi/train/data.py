@@ -42,6 +42,26 @@ class View:
         return v
 
 
+MIN_STRIDED_PX = 16     # a strided view keeps at least this many pixels on each side (D-SSIM's windows, normals)
+
+
+def stride_of(width: int, stride_width: int) -> int:
+    """The stride that leaves a view ``width`` pixels wide at most ``stride_width`` wide (1: none; 0 = off)."""
+    return -(-int(width) // int(stride_width)) if stride_width else 1
+
+
+def check_stride(views, stride_width: int, then: int = 1, setting: str = "") -> None:
+    """Refuse ``setting`` where training views strided for ``stride_width`` (``stride_of``), then every ``then``-th
+    pixel of that, keep fewer than ``MIN_STRIDED_PX`` pixels on a side."""
+    for v in views:
+        k = stride_of(v.camera.width, stride_width)
+        w, h = v.camera.width // k // then, v.camera.height // k // then
+        if k * then > 1 and min(w, h) < MIN_STRIDED_PX:
+            raise ValueError(f"{setting}: training view {v.name} ({v.camera.width}×{v.camera.height}) would be "
+                             f"rendered on {w}×{h} pixels (stride {k * then}), fewer than {MIN_STRIDED_PX} on a "
+                             f"side; use a stride that leaves more")
+
+
 def _scaled(cam: Camera, s: float) -> Camera:
     if s == 1.0:
         return cam

@@ -19,6 +19,7 @@ import numpy as np
 
 from .. import backend
 from ..timing import TIMER
+from .data import check_stride, stride_of
 from .optim import Adam, exp_schedule
 
 GROUP_LR = {"means": "position", "sh": "sh", "opacity_logits": "opacity", "log_scales": "scaling", "quats": "rotation"}
@@ -28,27 +29,14 @@ class NaNError(RuntimeError):
     pass
 
 
-MIN_STRIDED_PX = 16     # a strided training view keeps at least this many pixels on each side (D-SSIM's windows)
-
-
-def stride_of(width: int, stride_width: int) -> int:
-    """The stride that leaves a view ``width`` pixels wide at most ``stride_width`` wide (1: none; 0 = off)."""
-    return -(-int(width) // int(stride_width)) if stride_width else 1
-
-
 class Trainer:
     def __init__(self, stage, cfg, run_dir: Path, progress: bool = True):
         backend.init()
+        if cfg.stride_width:                                  # a stride that leaves too little is refused up front
+            check_stride(stage.train, cfg.stride_width, setting=f"stride_width={cfg.stride_width}")
         self.stage, self.cfg, self.run = stage, cfg, Path(run_dir)
         self.progress = progress
         self.run.mkdir(parents=True, exist_ok=True)
-        for v in stage.train if cfg.stride_width else ():     # a stride that leaves too little is refused up front
-            k = stride_of(v.camera.width, cfg.stride_width)
-            w, h = v.camera.width // k, v.camera.height // k
-            if k > 1 and min(w, h) < MIN_STRIDED_PX:
-                raise ValueError(f"stride_width={cfg.stride_width}: training view {v.name} ({v.camera.width}×"
-                                 f"{v.camera.height}) would be trained on {w}×{h} pixels (stride {k}), fewer than "
-                                 f"{MIN_STRIDED_PX} on a side; use 0 (whole views) or a larger value")
         self.rng = np.random.default_rng(cfg.seed)
         self.it = 0
         self.history: list = []

@@ -131,6 +131,10 @@ class LayerStage(Stage):
             self.dummy = dummy_cloud(*surface, n, np.random.default_rng([cfg.seed, self.dummy_seed]), cfg.init_sigma,
                                      cfg.sh_degree)
         self._masks: dict = {}
+        if self.dummy is not None and cfg.dummy_stride > 1:
+            from ..data import check_stride
+            check_stride(ctx.train, cfg.stride_width, cfg.dummy_stride,
+                         f"dummy_stride={cfg.dummy_stride} (stride_width={cfg.stride_width})")
         self.prompt = ctx.caption(self.layer_name)
         if cfg.guidance.validate().prior != "none":
             from ...guidance.hook import make_prior
