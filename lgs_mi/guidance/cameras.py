@@ -44,7 +44,7 @@ def orbit_camera(target, distance, azimuth_deg, elevation_deg, fovy_deg, resolut
     eye = np.asarray(target, np.float64) + distance * np.array(
         [np.cos(el) * np.sin(az), -np.cos(el) * np.cos(az), np.sin(el)])
     cam = Camera.look_at(eye, target, width=resolution, height=resolution, fov_y_deg=fovy_deg, name=name)
-    return dataclasses.replace(cam, lowpass_scale=lowpass_scale) if lowpass_scale != 1.0 else cam
+    return dataclasses.replace(cam, lowpass_scale=lowpass_scale)
 
 
 class SDSCameraSampler:

@@ -26,20 +26,22 @@ class View:
 
     def take(self, a: np.ndarray) -> np.ndarray:
         """An (H, W, ...) array of ``source`` at this view's pixels; ``a`` itself for a view of the dataset."""
-        if self.source is None:
-            return a
-        s, x0, y0 = self.window
-        return np.ascontiguousarray(a[y0:y0 + s * self.camera.height:s, x0:x0 + s * self.camera.width:s])
+        return a if self.source is None else _pixels(a, self.window, self.camera)
 
     def strided(self, stride: int, x0: int, y0: int) -> "View":
         """Every ``stride``-th pixel from (x0, y0) of this view: its camera (``Camera.strided``, the same rays)
         and its images at those pixels (the dataset's own pixels, not a resampled image); a size that ``stride``
         does not divide leaves the last columns or rows out."""
-        cam = self.camera.strided(stride, x0, y0)
-        v = View(cam, self.rgb, self.alpha, self.labels, self.name, f"{self.key}@{stride}:{x0},{y0}", self,
-                 (int(stride), int(x0), int(y0)))
-        v.rgb, v.alpha, v.labels = v.take(self.rgb), v.take(self.alpha), v.take(self.labels)
-        return v
+        cam, window = self.camera.strided(stride, x0, y0), (int(stride), int(x0), int(y0))
+        px = lambda a: _pixels(a, window, cam)
+        return View(cam, px(self.rgb), px(self.alpha), px(self.labels), self.name, f"{self.key}@{stride}:{x0},{y0}",
+                    self, window)
+
+
+def _pixels(a: np.ndarray, window: tuple, camera: Camera) -> np.ndarray:
+    """Pixels (x0 + s·i, y0 + s·j) of an (H, W, ...) array, (s, x0, y0) = ``window``, i, j within ``camera``."""
+    s, x0, y0 = window
+    return np.ascontiguousarray(a[y0:y0 + s * camera.height:s, x0:x0 + s * camera.width:s])
 
 
 MIN_STRIDED_PX = 16     # a strided view keeps at least this many pixels on each side (D-SSIM's windows, normals)

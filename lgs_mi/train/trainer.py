@@ -32,8 +32,8 @@ class NaNError(RuntimeError):
 class Trainer:
     def __init__(self, stage, cfg, run_dir: Path, progress: bool = True):
         backend.init()
-        if cfg.stride_width:                                  # a stride that leaves too little is refused up front
-            check_stride(stage.train, cfg.stride_width, setting=f"stride_width={cfg.stride_width}")
+        # a stride that leaves too little is refused before the run folder is made
+        check_stride(stage.train, cfg.stride_width, setting=f"stride_width={cfg.stride_width}")
         self.stage, self.cfg, self.run = stage, cfg, Path(run_dir)
         self.progress = progress
         self.run.mkdir(parents=True, exist_ok=True)

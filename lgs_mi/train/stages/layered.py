@@ -88,25 +88,20 @@ def cached_masks(cache: dict, view, segmentation_targets: str, dilation_px_at_10
     when ``segmentation_targets`` is 'coverage'. A strided view's masks are its source view's at its pixels (the
     garment's dilation is the whole view's, not one rounded at the strided size)."""
     if view.key not in cache:
-        cache[view.key] = masks_of(*_mask_arrays(cache, view, segmentation_targets, dilation_px_at_1024,
-                                                 keep=False))
+        cache[view.key] = masks_of(*_mask_arrays(cache, view, segmentation_targets, dilation_px_at_1024))
     return cache[view.key]
 
 
-def _mask_arrays(cache: dict, view, segmentation_targets: str, dilation_px_at_1024: float, keep: bool) -> tuple:
-    """``mask_arrays`` of ``view``, a strided view's sliced from its source's; a view of the dataset's are kept in
-    ``cache`` when a strided view asked for them (``keep``: its offsets ask again)."""
-    if view.source is not None:
-        return tuple(None if a is None else view.take(a)
-                     for a in _mask_arrays(cache, view.source, segmentation_targets, dilation_px_at_1024, True))
-    k = ("arrays", view.key)
-    if k in cache:
-        return cache[k]
-    alpha = view.alpha if segmentation_targets == "coverage" else None
-    arrays = mask_arrays(view.labels, dilation_px_at_1024, alpha)
-    if keep:
-        cache[k] = arrays
-    return arrays
+def _mask_arrays(cache: dict, view, segmentation_targets: str, dilation_px_at_1024: float) -> tuple:
+    """``mask_arrays`` of ``view``; a strided view's are its source's (kept in ``cache``: its other offsets ask for
+    them again) at its pixels."""
+    if view.source is None:
+        alpha = view.alpha if segmentation_targets == "coverage" else None
+        return mask_arrays(view.labels, dilation_px_at_1024, alpha)
+    k = ("arrays", view.source.key)
+    if k not in cache:
+        cache[k] = _mask_arrays(cache, view.source, segmentation_targets, dilation_px_at_1024)
+    return tuple(None if a is None else view.take(a) for a in cache[k])
 
 
 class LayerStage(Stage):
@@ -131,7 +126,7 @@ class LayerStage(Stage):
             self.dummy = dummy_cloud(*surface, n, np.random.default_rng([cfg.seed, self.dummy_seed]), cfg.init_sigma,
                                      cfg.sh_degree)
         self._masks: dict = {}
-        if self.dummy is not None and cfg.dummy_stride > 1:
+        if self.dummy is not None:
             from ..data import check_stride
             check_stride(ctx.train, cfg.stride_width, cfg.dummy_stride,
                          f"dummy_stride={cfg.dummy_stride} (stride_width={cfg.stride_width})")
