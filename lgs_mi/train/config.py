@@ -194,11 +194,13 @@ PRESETS = {
 # stages 2 and 3: the recipe's schedule (15,000 / 10,200 iterations, 50k inner / 70k outer surfels, SDS 1.5e-5 /
 # 8e-6) scaled like stage 1's presets; presets change numbers, never code paths. SDS only in 'paper': with the
 # embedded prior it painted stage 2's hidden torso and changed nothing in stage 3 but its time
-# (docs/decomposition.md, "No SDS in the quick and default presets")
+# (docs/decomposition.md, "No SDS in the quick and default presets"). quick's dummy render traces every other pixel
+# (dummy_stride=2: stages 2 / 3 1.39× / 1.47× faster at 256², 1.24× / 1.62× at 128², no score lost; the other presets
+# not measured, so whole: docs/speed.md, "A strided dummy render")
 STAGE2_PRESETS = {
     "quick": dict(iterations=600, surfels=6000, K=64, eval_every=300, checkpoint_every=300, eval_views=6,
                   lr=dict(sh=0.01), densify=dict(start=0, stop=0), loss=dict(distortion_from=300, normal_from=400),
-                  guidance=dict(prior="none", weight=1.5e-5, start=0)),
+                  dummy_stride=2, guidance=dict(prior="none", weight=1.5e-5, start=0)),
     "default": dict(iterations=1800, surfels=12000, K=64, lr=dict(sh=0.005), eval_every=600, checkpoint_every=600,
                     densify=dict(start=0, stop=0), loss=dict(distortion_from=900, normal_from=1200),
                     guidance=dict(prior="none", weight=1.5e-5, start=0)),
@@ -211,7 +213,7 @@ STAGE3_PRESETS = {
     # quick: 8,000 outer surfels (4,000 until 2026-12-22: the stripes at 256² need twice as many; docs/training.md)
     "quick": dict(iterations=600, surfels=8000, K=64, eval_every=300, checkpoint_every=300, eval_views=6,
                   lr=dict(sh=0.01), densify=dict(start=0, stop=0), loss=dict(distortion_from=300, normal_from=400),
-                  dummy_normal_from=250, prune_every=150, prune_from=150,
+                  dummy_normal_from=250, prune_every=150, prune_from=150, dummy_stride=2,
                   guidance=dict(prior="none", weight=8e-6, start=50)),
     "default": dict(iterations=1800, surfels=8000, K=64, lr=dict(sh=0.005), eval_every=600, checkpoint_every=600,
                     densify=dict(start=0, stop=0), loss=dict(distortion_from=900, normal_from=1200),
