@@ -164,6 +164,8 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--no-gif", action="store_true", help="skip the turntable and walking-cycle GIFs")
     rp.add_argument("--dino", default="", help="DINOv2 folder (transformers layout) for the DINO similarity; "
                                                "default LGS_MI_DINO_PATH, else not computed")
+    rp.add_argument("--no-relight", action="store_true", help="keep the colours as learnt in every pose (a lit "
+                                                          "generated dataset's layers are relit by its lights)")
     to = sub.add_parser("tryon", help="the garment of one decomposed run on the body of another, in any pose, scored "
                                       "against the generator's scan of that body in that garment")
     to.add_argument("--body", required=True, help="decompose run whose body and inner layer are kept")
@@ -174,6 +176,7 @@ def _parser() -> argparse.ArgumentParser:
     to.add_argument("--views", type=int, default=6, help="held-out test cameras per pose")
     to.add_argument("--no-gif", action="store_true", help="skip the turntable and walking-cycle GIFs")
     to.add_argument("--dino", default="", help="as for repose")
+    to.add_argument("--no-relight", action="store_true", help="as for repose")
 
     ba = sub.add_parser("batch", help="many subjects on Ray (local by default): datasets, decompositions, try-on "
                                       "pairs; one task per subject and step, resumable (DIR/manifest.json)")
@@ -609,8 +612,9 @@ def _print_poses(out, m) -> None:
     for r in m["poses"]:
         s, pen = r["mean"], r["penetration"]
         dn = r["dino_similarity"]
-        print(f"  {r['pose']}: PSNR {s['psnr']:.2f} dB, masked {s['psnr_masked']:.2f} dB (GT in the capture pose's "
-              f"light {s['psnr_masked_capture_light']:.2f}), IoU {s['iou']:.3f}, DINO "
+        print(f"  {r['pose']}: PSNR {s['psnr']:.2f} dB, masked {s['psnr_masked']:.2f} dB{' relit' if r['relit'] else ''} "
+              f"(colours as learnt {s['psnr_masked_baked']:.2f}, against the GT in the capture pose's light "
+              f"{s['psnr_masked_capture_light']:.2f}), IoU {s['iou']:.3f}, DINO "
               f"{f'{dn:.3f}' if isinstance(dn, float) else dn} on {r['views']} views; garment vertices inside the "
               f"body {pen['inside_before']} -> {pen['inside_after']}")
     print(f"report {out}/report.html")
@@ -619,7 +623,8 @@ def _print_poses(out, m) -> None:
 def _cmd_repose(args) -> int:
     from .pipeline.repose import parse_pose, run_repose
     poses = [parse_pose(p) for p in args.pose]
-    _print_poses(args.out, run_repose(args.run, poses, args.out, args.views, not args.no_gif, dino=args.dino))
+    _print_poses(args.out, run_repose(args.run, poses, args.out, args.views, not args.no_gif, dino=args.dino,
+                                      relight=not args.no_relight))
     return 0
 
 
@@ -627,7 +632,7 @@ def _cmd_tryon(args) -> int:
     from .pipeline.repose import parse_pose, run_tryon
     poses = [parse_pose(p) for p in args.pose]
     _print_poses(args.out, run_tryon(args.body, args.garment, poses, args.out, args.views, not args.no_gif,
-                                          dino=args.dino))
+                                     dino=args.dino, relight=not args.no_relight))
     return 0
 
 

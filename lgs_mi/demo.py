@@ -294,19 +294,21 @@ def _demo_repose(cfg, out: Path, rep, progress) -> dict:
     rows = []
     for r in m["poses"]:
         s, pen = r["mean"], r["penetration"]
-        rows.append([r["pose"], f"{s['psnr_masked']:.2f}", f"{s['psnr_masked_capture_light']:.2f}", f"{s['iou']:.3f}",
-                     pen["inside_before"], pen["inside_after"]])
+        rows.append([r["pose"], f"{s['psnr_masked']:.2f}", f"{s['psnr_masked_baked']:.2f}",
+                     f"{s['psnr_masked_capture_light']:.2f}", f"{s['iou']:.3f}", pen["inside_before"], pen["inside_after"]])
     rep.p("Against the generator's scan in the same pose, 6 test-rig views each ('capture': the dataset's own pose, "
-          "through the meshes). Full report: repose/report.html.")
-    rep.table(["pose", "PSNR masked (dB)", "the same, GT in the capture pose's light", "silhouette IoU",
+          "through the meshes); " + ("the layers relit by the dataset's lights" if m["relit"] else "not relit")
+          + ". Full report: repose/report.html.")
+    rep.table(["pose", "PSNR masked (dB)", "colours as learnt", "colours as learnt, GT in the capture pose's light",
+               "silhouette IoU",
                "garment vertices inside the body: after LBS",
                "after de-penetration"], rows)
     rep.images([out / "repose" / "turntable.gif", out / "repose" / "walk.gif"], out, ["turntable", "walking cycle"],
                width=240)
     shots = [out / "repose" / r["images"][0] for r in m["poses"]]
     rep.images(shots, out, [f"{r['pose']}: GT | ours | 4×|error|" for r in m["poses"]], width=420)
-    return {r["pose"]: {**{k: r["mean"][k] for k in ("psnr", "psnr_masked", "ssim_masked", "iou",
-                                                      "psnr_masked_capture_light")},
+    return {r["pose"]: {**{k: r["mean"][k] for k in ("psnr", "psnr_masked", "ssim_masked", "iou", "psnr_masked_baked",
+                                                      "psnr_masked_capture_light")}, "relit": r["relit"],
                         "garment_vertices_inside_before": r["penetration"]["inside_before"],
                         "garment_vertices_inside_after": r["penetration"]["inside_after"]} for r in m["poses"]}
 
@@ -337,14 +339,18 @@ def _demo_tryon(cfg, out: Path, rep, progress) -> dict:
     t = m["transfer"]
     rep.p(f"Garment carried by the canonical bodies' displacement: {t['canonical_inside_before']} garment vertices "
           f"inside the new body's inner layer before de-penetration, {t['canonical_inside_after']} after. Scored "
-          f"against the generator's scan of that body in that garment. Full report: tryon/report.html.")
-    rep.table(["pose", "PSNR masked (dB)", "silhouette IoU", "garment vertices inside after de-penetration"],
-              [[r["pose"], f"{r['mean']['psnr_masked']:.2f}", f"{r['mean']['iou']:.3f}",
-                r["penetration"]["inside_after"]] for r in m["poses"]])
+          f"against the generator's scan of that body in that garment; "
+          + ("the layers relit by the dataset's lights" if m["relit"] else "not relit")
+          + ". Full report: tryon/report.html.")
+    rep.table(["pose", "PSNR masked (dB)", "colours as learnt", "silhouette IoU",
+               "garment vertices inside after de-penetration"],
+              [[r["pose"], f"{r['mean']['psnr_masked']:.2f}", f"{r['mean']['psnr_masked_baked']:.2f}",
+                f"{r['mean']['iou']:.3f}", r["penetration"]["inside_after"]] for r in m["poses"]])
     rep.images([out / "tryon" / "turntable.gif", out / "tryon" / "walk.gif"], out, ["turntable", "walking cycle"],
                width=240)
-    return {r["pose"]: {**{k: r["mean"][k] for k in ("psnr", "psnr_masked", "ssim_masked", "iou")},
-                        "garment_vertices_inside_after": r["penetration"]["inside_after"]} for r in m["poses"]}
+    return {r["pose"]: {**{k: r["mean"][k] for k in ("psnr", "psnr_masked", "ssim_masked", "iou", "psnr_masked_baked")},
+                        "relit": r["relit"], "garment_vertices_inside_after": r["penetration"]["inside_after"]}
+            for r in m["poses"]}
 
 
 def _mesh_pictures(mesh_dir: Path) -> list:

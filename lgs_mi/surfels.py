@@ -207,6 +207,19 @@ class SurfelCloud:
         return SurfelCloud(self.means, self.quats, self.log_scales, self.opacity_logits, self.sh,
                            dr.full(mi.UInt32, int(layer), len(self)))
 
+    def with_radiance_scaled(self, ratio) -> "SurfelCloud":
+        """Every surfel's colour, SH·c + 0.5 in every direction, times ``ratio`` (N,): the DC coefficient becomes
+        r·c₀ + (r − 1)·0.5 / C₀ and the higher bands r·c (a ratio of 1 keeps the bits; ``mesh.relight``)."""
+        import mitsuba as mi
+        r = np.asarray(ratio, np.float64).reshape(-1)
+        if r.shape != (len(self),) or not (np.isfinite(r) & (r > 0)).all():
+            raise ValueError(f"SurfelCloud.with_radiance_scaled: expected {len(self)} finite positive ratios, got "
+                             f"shape {r.shape}, min {r.min() if r.size else None}")
+        sh = np.asarray(self.sh.numpy(), np.float64) * r[:, None, None]
+        sh[:, 0, :] += ((r - 1.0) * 0.5 / SH_C0)[:, None]
+        return SurfelCloud(self.means, self.quats, self.log_scales, self.opacity_logits,
+                           mi.TensorXf(np.ascontiguousarray(sh, dtype=np.float32)), self.layers)
+
     # ---- PLY I/O --------------------------------------------------------------------------------------
     def save_ply(self, path) -> None:
         from .ply import write_surfel_ply

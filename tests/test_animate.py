@@ -225,3 +225,115 @@ def test_exit_distance_is_the_back_face_exit_and_zero_without_one():
     t = body.exit_distance(pts, dirs)
     assert abs(t[0] - 0.2) < 2e-3 and abs(t[1] - 0.25) < 2e-3
     assert t[2] == 0.0          # from z = 0.5 the ray meets only the sheet's front (at 0.5) and then nothing
+
+
+def _square(centre, normal, half=0.1, n=4):
+    """An n×n-quad grid square of half-size ``half`` at ``centre`` facing ``normal`` (outward winding)."""
+    normal = np.asarray(normal, np.float64) / np.linalg.norm(normal)
+    a = np.cross(normal, [0.0, 0.0, 1.0] if abs(normal[2]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(normal, a)
+    s = np.linspace(-half, half, n + 1)
+    v = np.array([np.asarray(centre) + x * a + y * b for y in s for x in s])
+    f = []
+    for j in range(n):
+        for i in range(n):
+            k = j * (n + 1) + i
+            f += [[k, k + 1, k + n + 2], [k, k + n + 2, k + n + 1]]
+    return v, np.array(f, np.int64)
+
+
+def test_relit_colours_are_the_albedo_in_the_light_of_the_new_pose():
+    """``mesh.relight`` against the lit datasets' lights written out by hand: surfels on a square lit by both lights,
+    coloured albedo × ambient-plus-Lambert there, then the square turned and a plate put between it and the first
+    light: relit at full strength the colours are the albedo in the new light (the first light shadowed), at the
+    default strength the learnt colours times the ratio's square root, and in the pose they were learnt in every
+    surfel keeps its bits."""
+    from lgs_mi.body.poses import rotvec_matrix
+    from lgs_mi.dataset.mitsuba_gt import AMBIENT, LIGHTS
+    from lgs_mi.mesh.binding import Binding
+    from lgs_mi.mesh.relight import layer_irradiance, relight, surface_frames
+    from lgs_mi.surfels import SH_C0, SurfelCloud
+    ls = [np.asarray(d) / np.linalg.norm(d) for d, _ in LIGHTS]
+    E = lambda n: AMBIENT + sum(i * max(0.0, float(n @ l)) for l, (_, i) in zip(ls, LIGHTS))
+    n0 = (ls[0] + ls[1]) / np.linalg.norm(ls[0] + ls[1])
+    v, f = _square(np.zeros(3), n0)
+    assert (np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]) @ n0 > 0).all()
+    rng = np.random.default_rng(3)
+    c = _cloud_on(v, f, n=60, seed=3, tilt=0.3)
+    albedo = rng.uniform(0.1, 0.7, (60, 3))
+    cloud = SurfelCloud.from_numpy(c.means.numpy(), c.quats.numpy(), c.log_scales.numpy(), c.opacity_logits.numpy(),
+                                   rgb=albedo * E(n0))
+    b = Binding.bind(cloud, v, f)
+    R = rotvec_matrix([30.0, -50.0, 40.0])
+    v1 = (v - 0.02) @ R.T + np.array([0.1, 0.05, -0.2])
+    n1 = R @ n0
+    p1, nn = surface_frames(b, v1)
+    np.testing.assert_allclose(nn, np.tile(n1, (60, 1)), atol=1e-6)
+    plate = _square(p1.mean(0) + 0.5 * ls[0], -ls[0], half=0.4)       # between the square and the first light
+    learnt = layer_irradiance({"s": b}, {"s": (v, f)}, 0.005, {"s": ("s",)})
+    np.testing.assert_allclose(learnt["s"], E(n0), rtol=1e-5)
+    now = layer_irradiance({"s": b}, {"s": (v1, f), "plate": plate}, 0.005, {"s": ("s", "plate")})
+    want = AMBIENT + LIGHTS[1][1] * max(0.0, float(n1 @ ls[1]))
+    assert want < E(n1) - 0.05                                        # the plate takes a share of the light
+    np.testing.assert_allclose(now["s"], want, rtol=1e-5)
+    moved = b.deform(v1)
+    relit, q = relight({"s": moved}, now, learnt, strength=1.0)
+    rgb = SH_C0 * np.asarray(relit["s"].sh.numpy(), np.float64)[:, 0] + 0.5
+    np.testing.assert_allclose(rgb, albedo * want, atol=2e-6)
+    assert q[0] <= want / E(n0) + 1e-6 <= q[2] + 2e-6
+    half, _ = relight({"s": moved}, now, learnt)                       # the default: the ratio's square root
+    rgb = SH_C0 * np.asarray(half["s"].sh.numpy(), np.float64)[:, 0] + 0.5
+    np.testing.assert_allclose(rgb, albedo * E(n0) * np.sqrt(want / E(n0)), atol=2e-6)
+    same, q = relight({"s": moved}, learnt, learnt)                    # the pose the colours were learnt in
+    assert np.array_equal(same["s"].sh.numpy(), moved.sh.numpy()) and q == [1.0, 1.0, 1.0]
+    # SH bands above the first scale with the colour too
+    sh = np.asarray(rng.normal(0, 0.2, (60, 4, 3)))
+    c3 = SurfelCloud.from_numpy(c.means.numpy(), c.quats.numpy(), c.log_scales.numpy(), c.opacity_logits.numpy(), sh=sh)
+    r = rng.uniform(0.5, 2.0, 60)
+    out = np.asarray(c3.with_radiance_scaled(r).sh.numpy(), np.float64)
+    np.testing.assert_allclose(out[:, 1:], sh[:, 1:] * r[:, None, None], atol=1e-6)
+    np.testing.assert_allclose(SH_C0 * out[:, 0] + 0.5, r[:, None] * (SH_C0 * sh[:, 0] + 0.5), atol=1e-6)
+
+
+def test_relit_feet_and_normals_of_surfels_on_a_ball():
+    """The feet of surfels bound to a ball are their centres less their offsets along their triangles' normals (where
+    the foot lies inside the triangle), on the ball scaled twice as large twice as far out, and their interpolated
+    normals point out of it."""
+    from lgs_mi.mesh.binding import Binding, face_bases
+    from lgs_mi.mesh.relight import surface_frames
+    v, f = _sphere(subdivisions=3, radius=0.3)
+    c = _cloud_on(v, f, n=300, seed=4)
+    b = Binding.bind(c, v, f)
+    u, w = b.coords[:, 0, 0], b.coords[:, 1, 0]
+    inside = (u > 0.02) & (w > 0.02) & (u + w < 0.98)
+    assert inside.sum() > 200
+    p0, _ = surface_frames(b, v)
+    foot = np.asarray(c.means.numpy(), np.float64) - b.offsets()[:, None] * face_bases(v, f)[b.face][:, :, 2]
+    np.testing.assert_allclose(p0[inside], foot[inside], atol=1e-6)
+    p, n = surface_frames(b, 2.0 * v)
+    np.testing.assert_allclose(p, 2.0 * p0, atol=1e-9)
+    r = np.linalg.norm(p, axis=1)
+    assert 0.59 < r.min() and r.max() <= 0.6 + 1e-9
+    assert (np.einsum("ij,ij->i", n, p / r[:, None]) > np.cos(np.radians(3))).all()
+
+
+def test_relit_layers_take_the_shadows_of_the_meshes_named_for_them():
+    """``mesh.relight.SHADOWS``: the garment shades the inner layer in no pose (its colours there were not learnt in
+    that light), the inner layer shades the garment: a plate of one layer between the other's square and the first
+    light."""
+    from lgs_mi.dataset.mitsuba_gt import AMBIENT, LIGHTS
+    from lgs_mi.mesh.binding import Binding
+    from lgs_mi.mesh.relight import SHADOWS, layer_irradiance
+    ls = [np.asarray(d) / np.linalg.norm(d) for d, _ in LIGHTS]
+    n0 = (ls[0] + ls[1]) / np.linalg.norm(ls[0] + ls[1])
+    lit = AMBIENT + sum(i * float(n0 @ l) for l, (_, i) in zip(ls, LIGHTS))
+    shaded = lit - LIGHTS[0][1] * float(n0 @ ls[0])
+    v, f = _square(np.zeros(3), n0)
+    plate = _square(0.5 * ls[0], -ls[0], half=0.4)
+    b = Binding.bind(_cloud_on(v, f, n=40, seed=6, tilt=0.3), v, f)
+    pb = Binding.bind(_cloud_on(*plate, n=10, seed=7), *plate)
+    e = layer_irradiance({"inner": b, "outer": pb}, {"inner": (v, f), "outer": plate}, 0.005, SHADOWS)
+    np.testing.assert_allclose(e["inner"], lit, rtol=1e-5)                 # the garment's plate: no shadow
+    e = layer_irradiance({"outer": b, "inner": pb}, {"outer": (v, f), "inner": plate}, 0.005, SHADOWS)
+    np.testing.assert_allclose(e["outer"], shaded, rtol=1e-5)              # the inner layer's plate: its shadow

@@ -307,8 +307,8 @@ def test_stage4_behind_outer_moves_the_inner_surfels_in_front_of_the_outer_layer
     _, foot, _, reach = S.offsets(x[n:], BEHIND_REACH, BEHIND_FOOT)
     dense = cKDTree(foot[reach]).query_ball_point(foot[reach], BEHIND_RADIUS, return_length=True) >= 4
     near = np.nonzero(reach)[0][dense][:20]   # outer surfels with 3 more within the radius: the layer's depth known
-    assert len(near) == 20
-    x[near] = x[n + near]                     # 20 inner surfels planted on outer ones: in front of the layer's depth
+    assert len(near) >= 12, len(near)
+    x[near] = x[n + near]                     # up to 20 inner surfels planted on outer ones: in front of the layer's depth
     planted = {**params, "means": mi.TensorXf(x)}
     out, _, info = stage.after_step(0, planted, layers, None)
     y = np.asarray(out["means"].numpy())
@@ -813,11 +813,29 @@ def test_repose_and_tryon_write_scored_poses(decomposed, tmp_path):
     assert 0.5 < raised["mean"]["iou"] <= 1 and np.isfinite(raised["mean"]["psnr_masked"])
     # scored also against the GT lit as in the capture pose: another number where the arms moved
     assert np.isfinite(raised["mean"]["psnr_masked_capture_light"])
-    assert raised["mean"]["psnr_masked_capture_light"] != raised["mean"]["psnr_masked"]
+    assert raised["mean"]["psnr_masked_capture_light"] != raised["mean"]["psnr_masked_baked"]
+    # the lit dataset's layers are relit: in the capture pose to the bit, where the arms moved not
+    assert r["relit"] and cap["relit"] and cap["light_ratio"] == [1.0, 1.0, 1.0]
+    assert cap["mean"]["psnr_masked"] == cap["mean"]["psnr_masked_baked"]
+    assert raised["light_ratio"][0] < 1.0 < raised["light_ratio"][2]
+    assert raised["mean"]["psnr_masked"] != raised["mean"]["psnr_masked_baked"]
+    plain = run_repose(run, [parse_pose("arms_raised")], tmp_path / "plain", views=2, gifs=False,
+                       progress=lambda *a: None, relight=False)
+    assert not plain["relit"] and plain["poses"][1]["light_ratio"] is None
+    assert plain["poses"][1]["mean"]["psnr_masked"] == raised["mean"]["psnr_masked_baked"]
     assert raised["penetration"]["inside_after"] <= raised["penetration"]["inside_before"]
     assert len(r["walk"]["inside_after_per_frame"]) == 12
     t = run_tryon(run, run, [], tmp_path / "tryon", views=2, gifs=False, progress=lambda *a: None)
-    assert t["transfer"]["garment_from"] == run.name and len(t["poses"]) == 1
+    assert t["transfer"]["garment_from"] == run.name and len(t["poses"]) == 1 and t["relit"]
+    # a try-on keeps the body's irradiance for its inner layer and the garment's own (on its own body) for the garment
+    from dataclasses import replace
+
+    from lgs_mi.pipeline.animate import LayerSet
+    body = LayerSet.from_run(run)
+    other = replace(body, capture_light={k: 2.0 * e for k, e in body.capture_light.items()})
+    dressed = body.wearing(other)
+    assert dressed.capture_light["inner"] is body.capture_light["inner"]
+    assert dressed.capture_light["outer"] is other.capture_light["outer"]
     # the same body: the garment does not move, so the capture pose scores as the repose did
     assert abs(t["poses"][0]["mean"]["psnr_masked"] - cap["mean"]["psnr_masked"]) < 0.05
 

@@ -31,9 +31,10 @@ def test_demo_runs_end_to_end_and_reports(tmp_path):
     assert "Decomposition: inner and outer layer" in html and "decompose/eval/layers_" in html
     assert 0 < s["decompose"]["layers"]["outer_iou"] <= 1
     assert set(s["repose"]) == {"capture", "arms_raised"} and 0 < s["repose"]["arms_raised"]["iou"] <= 1
-    assert np.isfinite(s["repose"]["arms_raised"]["psnr_masked_capture_light"])
+    assert np.isfinite(s["repose"]["arms_raised"]["psnr_masked_capture_light"]) and s["repose"]["arms_raised"]["relit"]
     assert "Reposing" in html and "repose/walk.gif" in html
     assert set(s["tryon"]) == {"capture", "arms_raised"} and 0 < s["tryon"]["capture"]["iou"] <= 1
+    assert s["tryon"]["arms_raised"]["relit"] and np.isfinite(s["tryon"]["arms_raised"]["psnr_masked_baked"])
     assert "Try-on: the garment of scenes/tiny.yaml on scenes/tiny_female.yaml" in html
     for f in ("views/view_01_labels.png", "fit/curve.png", "humanoid_body.ply", "validation_renderer.json",
               "decompose/stage1/report.html", "decompose/stage1/mesh/posed.ply", "decompose/stage1/mesh/view_0.png",

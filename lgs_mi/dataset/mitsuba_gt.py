@@ -66,9 +66,9 @@ def _mi_mesh(m: TexturedMesh, key: str):
     return mesh
 
 
-def _light(scene, n, active, shadow_ray):
+def irradiance(scene, n, active, shadow_ray):
     """Ambient plus the directional lights at normal ``n``; ``shadow_ray(l)`` the ray each light's shadow test
-    traces in ``scene``."""
+    traces in ``scene`` (a lit dataset's shading, and what ``mesh.relight`` relights colours with)."""
     import drjit as dr
     import mitsuba as mi
     light = mi.Float(AMBIENT)
@@ -155,9 +155,9 @@ class GTScene:
         if lit_as is not None:
             x, n_there = lit_as._point(self.scene.ray_intersect_preliminary(ray), self._first_face, hit)
             n_there = dr.select(front, n_there, -n_there)
-            albedo = albedo * _light(lit_as.scene, n_there, hit, lambda l: mi.Ray3f(x + 1e-4 * n_there, l))
+            albedo = albedo * irradiance(lit_as.scene, n_there, hit, lambda l: mi.Ray3f(x + 1e-4 * n_there, l))
         elif shading == "lit":
-            albedo = albedo * _light(self.scene, n, hit, si.spawn_ray)
+            albedo = albedo * irradiance(self.scene, n, hit, si.spawn_ray)
         bg = mi.Color3f(*[op(v) for v in background])
         col = dr.select(hit, albedo, bg)
         cov = dr.select(hit, 1.0, 0.0)

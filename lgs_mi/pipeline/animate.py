@@ -10,6 +10,10 @@ the inverse-distance-weighted displacement v_B − v_A of its ``k`` nearest body
 from B's inner layer in canonical space, and skinned by B's grid like B's own layers. In every pose and on every
 body the garment keeps, vertex by vertex, at least the clearance it had over its own inner layer in canonical space
 (``mesh.deform``).
+
+On a lit generated dataset (``dataset.json`` ``shading: lit``) the layers are relit in every pose by the dataset's
+world-fixed lights (``mesh.relight``): each surfel's colour times the square root of its irradiance there over its
+irradiance in the pose its colour was learnt in (a try-on garment: on its own body in its own capture pose).
 """
 from __future__ import annotations
 
@@ -37,15 +41,21 @@ class LayerSet:
     clearance: np.ndarray | None = None   # (V_outer,) each garment vertex's depth over its own inner mesh
     K: int = 32
     transfer: dict | None = None   # what try-on did to the garment (counts), None for a run's own garment
+    # {'inner', 'outer': (N,)} each bound surfel's irradiance where its colour was learnt (``mesh.relight``);
+    # None: colours as learnt in every pose (an albedo dataset, photos, or relight=False)
+    capture_light: dict | None = None
+    shadow_offset: float = 0.0     # where the shadow rays of the relighting start above the meshes (m)
 
     @classmethod
-    def from_run(cls, run_dir) -> "LayerSet":
-        """The layers of a finished ``lgs-mi decompose`` run (``RUN/layers``)."""
+    def from_run(cls, run_dir, relight: bool = True) -> "LayerSet":
+        """The layers of a finished ``lgs-mi decompose`` run (``RUN/layers``); ``relight``: relit in every pose
+        where the run's dataset is a lit generated one (module docstring)."""
         import trimesh
 
         from ..body import body_model
         from ..body.canonical import SkinningGrid
         from ..mesh.binding import Binding
+        from ..mesh.relight import shadow_offset
         from ..surfels import SurfelCloud
         from ..train.stages.base import INNER, OUTER
         run = Path(run_dir)
@@ -74,14 +84,20 @@ class LayerSet:
         inner = SurfelCloud.load_ply(lay / "inner_canonical.ply").with_layer(INNER)
         outer = SurfelCloud.load_ply(lay / "outer_canonical.ply").with_layer(OUTER)
         clearance, _ = body_depth(meshes["outer"][0], *meshes["inner"])   # depenetrate clips it
-        return cls(run.name, data, body["phenotype"], body["pose"], can, grid, meshes["inner"], meshes["outer"],
-                   Binding.bind(inner, *meshes["inner"]), Binding.bind(outer, *meshes["outer"]), clearance,
-                   int(cfg["K"]))
+        layers = cls(run.name, data, body["phenotype"], body["pose"], can, grid, meshes["inner"], meshes["outer"],
+                     Binding.bind(inner, *meshes["inner"]), Binding.bind(outer, *meshes["outer"]), clearance,
+                     int(cfg["K"]))
+        meta_p = data / "dataset.json"
+        meta = json.loads(meta_p.read_text()) if meta_p.is_file() else {}
+        if relight and meta.get("shading", "lit") == "lit" and "spec" in meta:   # as repose scores it
+            layers.shadow_offset = shadow_offset(*meshes["inner"])
+            layers.capture_light = layers.irradiance(*layers.posed_meshes("capture")[:2])
+        return layers
 
     # ---- posing ------------------------------------------------------------------------------------------
-    def posed(self, pose, dcfg: DepenetrationConfig = DepenetrationConfig()) -> dict:
-        """{'inner', 'outer': posed SurfelClouds, 'inner_mesh', 'outer_mesh': posed meshes, 'penetration': counts}
-        for an Anny pose (a name, a dict of bone rotations, ``"capture"`` for the dataset's pose)."""
+    def posed_meshes(self, pose, dcfg: DepenetrationConfig = DepenetrationConfig()) -> tuple:
+        """(inner vertices, garment vertices after de-penetration, penetration counts) in an Anny pose (a name, a
+        dict of bone rotations, ``"capture"`` for the dataset's pose)."""
         from ..body import body_model
         from ..body.canonical import Poser
         T = body_model().instance(self.phenotype, self.capture_pose if pose == "capture" else pose).bone_transforms
@@ -89,8 +105,28 @@ class LayerSet:
         vi = P.pose_numpy(self.inner_mesh[0])
         vo = P.pose_numpy(self.outer_mesh[0])
         vo, counts = depenetrate(vo, self.outer_mesh[1], vi, self.inner_mesh[1], dcfg, self.clearance)
-        return {"inner": self.inner.deform(vi), "outer": self.outer.deform(vo), "inner_mesh": (vi, self.inner_mesh[1]),
-                "outer_mesh": (vo, self.outer_mesh[1]), "penetration": counts}
+        return vi, vo, counts
+
+    def irradiance(self, vi: np.ndarray, vo: np.ndarray) -> dict:
+        """{'inner', 'outer': (N,)} the bound surfels' irradiance on the layer meshes with these vertices."""
+        from ..mesh.relight import SHADOWS, layer_irradiance
+        return layer_irradiance({"inner": self.inner, "outer": self.outer},
+                                {"inner": (vi, self.inner_mesh[1]), "outer": (vo, self.outer_mesh[1])},
+                                self.shadow_offset, SHADOWS)
+
+    def posed(self, pose, dcfg: DepenetrationConfig = DepenetrationConfig()) -> dict:
+        """{'inner', 'outer': posed SurfelClouds, 'inner_mesh', 'outer_mesh': posed meshes, 'penetration': counts}
+        in an Anny pose (``posed_meshes``); where the layers are relit, also 'baked' ({'inner', 'outer'}: the
+        colours as learnt) and 'light_ratio' (the ratios' percentiles 5, 50, 95 over both layers)."""
+        vi, vo, counts = self.posed_meshes(pose, dcfg)
+        out = {"inner": self.inner.deform(vi), "outer": self.outer.deform(vo), "inner_mesh": (vi, self.inner_mesh[1]),
+               "outer_mesh": (vo, self.outer_mesh[1]), "penetration": counts}
+        if self.capture_light is not None:
+            from ..mesh.relight import relight
+            out["baked"] = {k: out[k] for k in ("inner", "outer")}
+            relit, out["light_ratio"] = relight(out["baked"], self.irradiance(vi, vo), self.capture_light)
+            out.update(relit)
+        return out
 
     # ---- try-on ------------------------------------------------------------------------------------------
     def wearing(self, other: "LayerSet", k: int = 8, dcfg: DepenetrationConfig = DepenetrationConfig()) -> "LayerSet":
@@ -99,8 +135,10 @@ class LayerSet:
             raise ValueError(f"try-on: the bodies of {other.name} and {self.name} have different topologies")
         v = transfer_points(other.outer_mesh[0], other.can.vertices, self.can.vertices, k)
         v, counts = depenetrate(v, other.outer_mesh[1], *self.inner_mesh, dcfg, other.clearance)
+        light = None if self.capture_light is None or other.capture_light is None else \
+            {"inner": self.capture_light["inner"], "outer": other.capture_light["outer"]}
         return replace(self, name=f"{self.name}+{other.name}", outer_mesh=(v, other.outer_mesh[1]), outer=other.outer,
-                       clearance=other.clearance,
+                       clearance=other.clearance, capture_light=light,
                        transfer={"garment_from": other.name, **{f"canonical_{a}": b for a, b in counts.items()}})
 
 

@@ -8,12 +8,13 @@ garment definition (try-on; its wrinkles take B's seed) — and rendered by Mits
 dataset's shading and samples, from ``views`` cameras of the dataset's test rig framed on the posed GT scan
 (the held-out views' spacing: ``np.linspace`` over the 72 test cameras). Scores per pose: PSNR / SSIM over the
 full image and inside the GT subject (alpha > 0.5), the silhouette IoU of the alphas, and the DINO similarity to
-the GT render of the same camera when a DINOv2 folder is given (``dino_score``); and, for a lit dataset, the masked
-PSNR / SSIM against the GT with each surface point lit as in the capture pose (``*_capture_light``): the lights are
-fixed in the world, so a moved surface is shaded anew, which colours learnt in the capture pose cannot follow. For a
-try-on that GT is body B wearing A's garment in B's capture pose, while the garment's colours were learnt on A, so
-it removes only part of the lighting change there; in the capture pose, and for an albedo dataset, they are the
-plain scores. The same is computed in
+the GT render of the same camera when a DINOv2 folder is given (``dino_score``). The lights of a lit dataset are
+fixed in the world, so a moved surface is shaded anew: the layers are relit by them (``mesh.relight``; the scores
+above), and the colours as learnt are scored too, against the GT (``*_baked``) and against the GT with each surface
+point lit as in the capture pose (``*_capture_light``), which leaves out the shading change they cannot follow. For
+a try-on that GT is body B wearing A's garment in B's capture pose, while the garment's colours were learnt on A, so
+it removes only part of the lighting change there; in a repose's capture pose, and for an albedo dataset, all three
+are the plain scores. The same is computed in
 the dataset's own pose (``capture``), which separates what meshing and binding cost from what the new pose costs.
 
 ```
@@ -173,18 +174,21 @@ def evaluate_pose(layers, label: str, pose, spec: dict, meta: dict, views: int, 
     # the GT lit as in the capture pose (what a colour baked there carries): differs only for a moved, lit subject
     carried = gts if pose == "capture" or meta.get("shading", "lit") != "lit" else \
         render_gt(gt, cams, meta, lit_in=capture_scan)
-    preds = render_clouds([posed["inner"], posed["outer"]], cams, layers.K, np.concatenate(
-        [m.vertices for m in gt.meshes()]).mean(0))
+    centre = np.concatenate([m.vertices for m in gt.meshes()]).mean(0)
+    preds = render_clouds([posed["inner"], posed["outer"]], cams, layers.K, centre)
+    baked = preds if "baked" not in posed else \
+        render_clouds([posed["baked"]["inner"], posed["baked"]["outer"]], cams, layers.K, centre)
     rows = []
-    for c, p, g, gc in zip(cams, preds, gts, carried):
-        sc = scores(p, gc)
-        rows.append({"view": c.name, **scores(p, g), "psnr_masked_capture_light": sc["psnr_masked"],
+    for c, p, b, g, gc in zip(cams, preds, baked, gts, carried):
+        sb, sc = scores(b, g), scores(b, gc)
+        rows.append({"view": c.name, **scores(p, g), "psnr_masked_baked": sb["psnr_masked"],
+                     "ssim_masked_baked": sb["ssim_masked"], "psnr_masked_capture_light": sc["psnr_masked"],
                      "ssim_masked_capture_light": sc["ssim_masked"]})
         save_png(d / f"{c.name}.png", np.concatenate([g[0], p[0], 4 * np.abs(g[0] - p[0])], 1))
     mean = {k: float(np.mean([r[k] for r in rows])) for k in rows[0] if k != "view"}
     dino_s = dino_similarity([p[0] for p in preds], [g[0] for g in gts], dino)
     return {"pose": label, "views": len(rows), "mean": mean, "dino_similarity": dino_s, "per_view": rows,
-            "penetration": posed["penetration"],
+            "relit": "baked" in posed, "light_ratio": posed.get("light_ratio"), "penetration": posed["penetration"],
             "gt_penetration": {k: v for k, v in gt.checks.items() if "penetration" in k},
             "images": [f"{label}/{c.name}.png" for c in cams], "seconds": time.perf_counter() - t0}, posed
 
@@ -243,7 +247,7 @@ def run_poses(layers, poses, spec: dict, meta: dict, out: Path, views: int = 6, 
         r, p = evaluate_pose(layers, label, pose, spec, meta, views, out, dcfg, capture_scan, dino)
         results.append(r)
         posed.append(p)
-    metrics = {"subject": layers.name, "poses": results, "transfer": layers.transfer, "baseline": baseline or {},
+    metrics = {"subject": layers.name, "relit": layers.capture_light is not None, "poses": results, "transfer": layers.transfer, "baseline": baseline or {},
                "sequences": {}}
     for label, seq in [p for p in poses if isinstance(p[1], list)]:
         progress(f"  sequence {label}: {len(seq)} frames")
@@ -257,10 +261,11 @@ def run_poses(layers, poses, spec: dict, meta: dict, out: Path, views: int = 6, 
     return metrics
 
 
-def run_repose(run_dir, poses, out_dir, views: int = 6, gifs: bool = True, progress=print, dino: str = "") -> dict:
+def run_repose(run_dir, poses, out_dir, views: int = 6, gifs: bool = True, progress=print, dino: str = "",
+               relight: bool = True) -> dict:
     from .animate import LayerSet
     run, out = Path(run_dir), Path(out_dir)
-    layers = LayerSet.from_run(run)
+    layers = LayerSet.from_run(run, relight)
     meta = _generated_meta(layers.data_dir)
     held = json.loads((run / "metrics.json").read_text()).get("composite", {}) if (run / "metrics.json").is_file() else {}
     return run_poses(layers, poses, meta["spec"], meta, out, views, gifs, f"lgs-mi repose: {run.name}",
@@ -268,9 +273,9 @@ def run_repose(run_dir, poses, out_dir, views: int = 6, gifs: bool = True, progr
 
 
 def run_tryon(body_run, garment_run, poses, out_dir, views: int = 6, gifs: bool = True, progress=print,
-              dino: str = "") -> dict:
+              dino: str = "", relight: bool = True) -> dict:
     from .animate import LayerSet
-    body, garment = LayerSet.from_run(body_run), LayerSet.from_run(garment_run)
+    body, garment = LayerSet.from_run(body_run, relight), LayerSet.from_run(garment_run, relight)
     mb, mg = _generated_meta(body.data_dir), _generated_meta(garment.data_dir)
     progress(f"  transferring {garment.name}'s garment onto {body.name}")
     dressed = body.wearing(garment)
@@ -295,15 +300,19 @@ def _report(out: Path, title: str, m: dict, gifs: bool) -> None:
         s, pen = r["mean"], r["penetration"]
         dn = r["dino_similarity"]
         rows.append([r["pose"], f"{s['psnr']:.2f}", f"{s['psnr_masked']:.2f}", f"{s['ssim_masked']:.4f}",
-                     f"{s['psnr_masked_capture_light']:.2f}", f"{s['iou']:.3f}", f"{dn:.3f}" if isinstance(dn, float) else dn, pen["inside_before"], pen["inside_after_laplacian"], pen["inside_after"],
+                     f"{s['psnr_masked_baked']:.2f}", f"{s['psnr_masked_capture_light']:.2f}", f"{s['iou']:.3f}", f"{dn:.3f}" if isinstance(dn, float) else dn, pen["inside_before"], pen["inside_after_laplacian"], pen["inside_after"],
                      pen["body_self_overlap_vertices"], f"{1000 * pen['mean_displacement_m']:.1f}"])
-    rep.table(["pose", "PSNR", "PSNR masked", "SSIM masked", "PSNR masked, GT in the capture pose's light",
+    rep.table(["pose", "PSNR", "PSNR masked", "SSIM masked", "PSNR masked, colours as learnt",
+               "the same against the GT in the capture pose's light",
                "silhouette IoU", "DINO similarity", "garment vertices inside: after LBS",
                "after Laplacian", "after projection", "inner-mesh vertices inside itself", "mean garment move (mm)"], rows)
-    rep.p("The dataset's lights are fixed in the world, so a moved surface is shaded anew in the ground truth while "
-          "the layers keep the colours they learnt in the capture pose; the column on the capture pose's light scores "
-          "against the ground truth with each surface point lit where it was in the capture pose (the same "
-          "triangle and barycentrics), which leaves out that shading change.")
+    rep.p("The dataset's lights are fixed in the world, so a moved surface is shaded anew in the ground truth. "
+          + ("The layers are relit by them: each surfel's colour times the square root of its irradiance on the "
+             "posed layer meshes over its irradiance where the colour was learnt. " if m.get("relit") else
+             "The layers are not relit (an albedo dataset, or --no-relight). ")
+          + "The columns on the colours as learnt score them unrelit, against the ground truth and against the "
+          "ground truth with each surface point lit where it was in the capture pose (the same triangle and "
+          "barycentrics), which leaves out that shading change.")
     rep.p("Garment vertices left inside the body sit where the posed inner-layer mesh overlaps itself (skinning folds "
           "at raised shoulders or a bent hip): there no short move leads out of both sheets.")
     if gifs:

@@ -1,0 +1,93 @@
+"""Colours learnt under a lit dataset's world-fixed lights, relit where a deformation moved the surface.
+
+A generated dataset is lit by ambient light plus two directional lights with ray-traced shadows, fixed in the world
+(``dataset.mitsuba_gt``: Lambertian, no view dependence). A surfel's colour learnt there is its albedo times the
+irradiance E at its point of the capture pose, so the same surfel on a moved mesh shows albedo · E' = colour · E'/E
+(what the generator's scan shows when it is re-posed and lit again). Both irradiances are computed on the layer
+meshes the surfels are bound to (``mesh.binding``): at the surfel's foot on its triangle, with the posed mesh's
+area-weighted vertex normal interpolated there, each light's shadow ray traced from ``offset`` along the normal (so
+a faceted marching-cubes surface does not shadow itself). The ratio is applied at ``STRENGTH`` = ½ in log space,
+(E'/E)^½: the irradiance on the layer meshes is about as uncertain as the change it predicts (on the 256² run's
+raised arms, mean |E'/E − the GT's| 0.03–0.05 per view against a GT change |E'/E − 1| of 0.08–0.15, its worst
+errors at the hands, the armpits and the rims, where the posed meshes and the scan part): the full ratio scored
+below the colours as learnt on every raised-arms case measured, the square root above them in all 13 moved poses
+(docs/animation.md, "Relit by the dataset's lights"). In the pose the irradiance was computed in the ratio is 1
+exactly and every surfel keeps its bits.
+
+Which meshes cast the shadows (``SHADOWS``): on the garment both layers (an arm shades the shirt), on the inner layer
+its own mesh alone. The inner layer's colours under the garment were not learnt in the capture pose's light at all
+(stage 2 completes them from the skin it saw), so the garment's shadow there, the ambient term alone, made ratios of
+up to 3.3 wherever a pose or another garment uncovered them: a t-shirt tried on a body whose long sleeves had
+covered its arms scored 22.75 dB masked in the capture pose against 25.46 for the colours as learnt, 25.48 with the
+garment casting no shadow on the inner layer (docs/animation.md, "Relit by the dataset's lights").
+"""
+from __future__ import annotations
+
+import numpy as np
+
+# the layer meshes that cast the shadows on each layer, and the exponent of the irradiance ratio (module docstring)
+SHADOWS = {"inner": ("inner",), "outer": ("inner", "outer")}
+STRENGTH = 0.5
+
+
+def surface_frames(binding, vertices: np.ndarray) -> tuple:
+    """(points, unit normals) of the bound surfels' feet on the mesh with ``vertices`` (same faces as at binding):
+    the barycentric point of each surfel's triangle (clamped into it) and the area-weighted vertex normal there."""
+    v = np.asarray(vertices, np.float64)
+    f = binding.faces
+    tri = f[binding.face]
+    u = np.clip(binding.coords[:, 0, 0], 0.0, 1.0)
+    w = np.clip(binding.coords[:, 1, 0], 0.0, 1.0)
+    over = u + w > 1.0
+    u[over], w[over] = u[over] / (u + w)[over], w[over] / (u + w)[over]
+    bary = np.stack([1.0 - u - w, u, w], 1)
+    points = np.einsum("nk,nkj->nj", bary, v[tri])
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])        # area-weighted face normals
+    vn = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(vn, f[:, k], fn)
+    n = np.einsum("nk,nkj->nj", bary, vn[tri])
+    bad = np.linalg.norm(n, axis=1) < 1e-20
+    n[bad] = fn[binding.face[bad]]
+    return points, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+
+
+def irradiance_at(meshes, points: np.ndarray, normals: np.ndarray, offset: float) -> np.ndarray:
+    """(N,) the lit datasets' irradiance (``dataset.mitsuba_gt.irradiance``) at ``points`` with ``normals``, the
+    shadows those of ``meshes`` ((V,3), (F,3) pairs), each shadow ray starting ``offset`` along the normal."""
+    from .. import backend
+    backend.init()
+    import drjit as dr
+    import mitsuba as mi
+
+    from ..dataset.mitsuba_gt import GTScene, irradiance
+    from ..scan.mesh import TexturedMesh
+    scene = GTScene([TexturedMesh(f"m{i}", v, f, 1, vertex_colors=np.zeros_like(v))
+                     for i, (v, f) in enumerate(meshes)]).scene
+    x = mi.Point3f(*[mi.Float(np.ascontiguousarray(points[:, i], np.float32)) for i in range(3)])
+    n = mi.Vector3f(*[mi.Float(np.ascontiguousarray(normals[:, i], np.float32)) for i in range(3)])
+    e = irradiance(scene, n, dr.full(mi.Bool, True, len(points)), lambda l: mi.Ray3f(x + offset * n, l))
+    return np.asarray(e.numpy(), np.float64)
+
+
+def layer_irradiance(bindings: dict, meshes: dict, offset: float, shadows: dict) -> dict:
+    """{layer: (N,) irradiance of its bound surfels on ``meshes[layer]``}, the meshes (posed alike) named in
+    ``shadows[layer]`` casting the shadows (``SHADOWS`` for the two layers)."""
+    return {k: irradiance_at([meshes[m] for m in shadows[k]], *surface_frames(b, meshes[k][0]), offset)
+            for k, b in bindings.items()}
+
+
+def shadow_offset(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Half the mesh's median edge length: where a shadow ray starts above the surface."""
+    v = np.asarray(vertices, np.float64)
+    e = np.linalg.norm(v[faces[:, [1, 2, 0]]] - v[faces], axis=2)
+    return 0.5 * float(np.median(e))
+
+
+def relight(clouds: dict, light: dict, learnt: dict, strength: float = STRENGTH) -> tuple:
+    """({layer: cloud relit}, the ratios' percentiles 5, 50, 95 over all layers): each cloud's colours times its
+    irradiance ``light[layer]`` over ``learnt[layer]``, the irradiance where they were learnt, to the power
+    ``strength``."""
+    ratio = {k: (light[k] / learnt[k]) ** strength for k in clouds}
+    return ({k: c.with_radiance_scaled(ratio[k]) for k, c in clouds.items()},
+            [float(q) for q in np.percentile(np.concatenate(list(ratio.values())), [5, 50, 95])])
