@@ -65,3 +65,15 @@ def nearest_point_to_lines(origins: np.ndarray, directions: np.ndarray) -> np.nd
         A += P
         b += P @ o
     return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, unit: bool = True) -> np.ndarray:
+    """Area-weighted vertex normals of a triangle mesh: the sums of the faces' cross products at each vertex,
+    scaled to unit length (``unit``; a vertex without face area keeps a zero normal)."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12) if unit else n

@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..geometry import vertex_normals
+
 # the layer meshes that cast the shadows on each layer, and the exponent of the irradiance ratio (module docstring)
 SHADOWS = {"inner": ("inner",), "outer": ("inner", "outer")}
 STRENGTH = 0.5
@@ -42,13 +44,10 @@ def surface_frames(binding, vertices: np.ndarray) -> tuple:
     u[over], w[over] = u[over] / (u + w)[over], w[over] / (u + w)[over]
     bary = np.stack([1.0 - u - w, u, w], 1)
     points = np.einsum("nk,nkj->nj", bary, v[tri])
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])        # area-weighted face normals
-    vn = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(vn, f[:, k], fn)
-    n = np.einsum("nk,nkj->nj", bary, vn[tri])
+    n = np.einsum("nk,nkj->nj", bary, vertex_normals(v, f, unit=False)[tri])
     bad = np.linalg.norm(n, axis=1) < 1e-20
-    n[bad] = fn[binding.face[bad]]
+    a, b, c = (v[tri[bad, k]] for k in range(3))
+    n[bad] = np.cross(b - a, c - a)
     return points, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
 

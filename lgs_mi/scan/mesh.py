@@ -64,12 +64,8 @@ class TexturedMesh:
         return self.vertices[uniq[:, 0]], np.asarray(self.uv)[uniq[:, 1]], inv.reshape(-1, 3), uniq[:, 0]
 
     def vertex_normals(self) -> np.ndarray:
-        v, f = self.vertices, self.faces
-        fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-        n = np.zeros_like(v)
-        for k in range(3):
-            np.add.at(n, f[:, k], fn)
-        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        from ..geometry import vertex_normals
+        return vertex_normals(self.vertices, self.faces)
 
     def with_vertices(self, vertices) -> "TexturedMesh":
         return TexturedMesh(self.name, vertices, self.faces, self.face_labels, self.vertex_colors, self.uv,
