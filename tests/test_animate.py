@@ -337,3 +337,55 @@ def test_relit_layers_take_the_shadows_of_the_meshes_named_for_them():
     np.testing.assert_allclose(e["inner"], lit, rtol=1e-5)                 # the garment's plate: no shadow
     e = layer_irradiance({"outer": b, "inner": pb}, {"outer": (v, f), "inner": plate}, 0.005, SHADOWS)
     np.testing.assert_allclose(e["outer"], shaded, rtol=1e-5)              # the inner layer's plate: its shadow
+
+
+def _arm_beside_torso():
+    """A 'torso' box (bone 0) and an 'arm' cylinder (bone 1) 5 cm beside it, and a loose 'sleeve' tube round the
+    arm whose underside lies 2 cm from the torso but 3 cm from the arm."""
+    import trimesh
+    torso = trimesh.creation.box(extents=[0.3, 0.2, 0.8])                    # x in [-0.15, 0.15]
+    arm = trimesh.creation.cylinder(radius=0.04, height=0.6, sections=32)
+    arm.apply_translation([0.24, 0, 0])                                    # x in [0.20, 0.28]
+    bv = np.concatenate([torso.vertices, arm.vertices])
+    bf = np.concatenate([torso.faces, arm.faces + len(torso.vertices)])
+    bw = np.zeros((len(bv), 3))
+    bw[:len(torso.vertices), 0] = 1
+    bw[len(torso.vertices):, 1] = 1
+    sleeve = trimesh.creation.cylinder(radius=0.07, height=0.3, sections=48)
+    sleeve = sleeve.subdivide().subdivide()
+    sleeve.apply_translation([0.24, 0, 0])                                 # underside at x = 0.17
+    return bv, bf, bw, np.asarray(sleeve.vertices, np.float64), np.asarray(sleeve.faces, np.int64)
+
+
+def test_transferred_weights_keep_a_sleeve_off_the_torso_beside_it():
+    """The closest body point of the sleeve's underside is the torso; the normal test refuses it and the
+    inpainting gives the underside the arm's weights, as the accepted rest of the sleeve has."""
+    from lgs_mi.mesh.skinning import WeightTransfer, transfer_weights
+    bv, bf, bw, sv, sf = _arm_beside_torso()
+    nearest = transfer_weights(sv, sf, bv, bf, bw, WeightTransfer(max_angle=180.0)).dense(3)
+    torso = nearest[:, 0] > 0.99                           # closest points alone: the torso's weights there
+    assert torso.sum() > 50 and (sv[torso, 0] < 0.19).all()
+    s = transfer_weights(sv, sf, bv, bf, bw)
+    W = s.dense(3)
+    assert not s.accepted[torso].any() and s.accepted.mean() > 0.5
+    assert np.allclose(W.sum(1), 1) and W[:, 1].min() > 0.999
+    far = transfer_weights(sv, sf, bv, bf, bw, WeightTransfer(max_distance=0.001))
+    assert not far.accepted.any()                         # nothing that near: every vertex is its closest point's
+
+
+def test_lbs_moves_a_mesh_between_two_poses_with_its_bones():
+    from lgs_mi.mesh.skinning import SkinnedMesh, SkinWeights, lbs
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(60, 3))
+    rot = lambda a, t: np.array([[np.cos(a), -np.sin(a), 0, t[0]], [np.sin(a), np.cos(a), 0, t[1]],
+                                 [0, 0, 1, t[2]], [0, 0, 0, 1]])
+    T0 = np.stack([rot(0.3, [0, 0, 0]), rot(-0.4, [0.5, 0, 1])])
+    T1 = np.stack([rot(1.1, [0.2, 0.1, 0]), rot(0.2, [0, -1, 0])])
+    one = SkinWeights(np.ones((60, 2), np.int32) * [1, 0], np.ones((60, 2), np.float32) * [1, 0], np.ones(60, bool))
+    assert np.allclose(lbs(x, one, T0, T1), (T1[1] @ np.linalg.inv(T0[1]) @ np.c_[x, np.ones(60)].T).T[:, :3])
+    half = SkinWeights(np.ones((60, 2), np.int32) * [0, 1], np.full((60, 2), 0.5, np.float32), np.ones(60, bool))
+    A0, A1 = 0.5 * (T0[0] + T0[1]), 0.5 * (T1[0] + T1[1])
+    assert np.allclose(lbs(x, half, T0, T1), (A1 @ np.linalg.inv(A0) @ np.c_[x, np.ones(60)].T).T[:, :3])
+    assert np.allclose(lbs(x, half, T0, T0), x, atol=1e-12)
+    m = SkinnedMesh(x, half, "capture", T0)
+    assert m.posed("capture", T1) is x and np.allclose(m.posed("arms_raised", T1), lbs(x, half, T0, T1))

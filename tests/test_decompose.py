@@ -830,14 +830,46 @@ def test_repose_and_tryon_write_scored_poses(decomposed, tmp_path):
     # a try-on keeps the body's irradiance for its inner layer and the garment's own (on its own body) for the garment
     from dataclasses import replace
 
+    from lgs_mi.mesh.skinning import SkinWeights
     from lgs_mi.pipeline.animate import LayerSet
     body = LayerSet.from_run(run)
+    # the weights the run wrote for its meshes are the ones reposing poses them with (from the meshes before their
+    # PLY's float32 vertices)
+    for n in ("inner", "outer"):
+        skin = np.load(run / "layers" / f"{n}_mesh_skin.npz")
+        nb = len(skin["bone_labels"])
+        written = SkinWeights(skin["bones"], skin["weights"], skin["accepted"]).dense(nb)
+        assert np.allclose(written, body.skinned[n].skin.dense(nb), atol=1e-4)
+        assert skin["accepted"].mean() > (0.99 if n == "inner" else 0.5), n
     other = replace(body, capture_light={k: 2.0 * e for k, e in body.capture_light.items()})
     dressed = body.wearing(other)
     assert dressed.capture_light["inner"] is body.capture_light["inner"]
     assert dressed.capture_light["outer"] is other.capture_light["outer"]
     # the same body: the garment does not move, so the capture pose scores as the repose did
     assert abs(t["poses"][0]["mean"]["psnr_masked"] - cap["mean"]["psnr_masked"]) < 0.05
+
+
+def test_reposing_starts_from_where_the_training_posed_the_layers(decomposed):
+    """The layer meshes are posed from the capture pose, where the training's grid puts them: there the bound
+    surfels lie where that grid poses the surfels themselves (the tiny run's capture pose is the canonical one, so
+    the run is given another)."""
+    from dataclasses import replace
+
+    from lgs_mi.body import body_model
+    from lgs_mi.body.canonical import Poser
+    from lgs_mi.pipeline.animate import LayerSet
+    run, _ = decomposed
+    body = LayerSet.from_run(run, relight=False)
+    seen = replace(body, capture_pose="arms_raised")
+    seen.skinned = {n: seen.skinned_mesh(n, *m) for n, m in (("inner", seen.inner_mesh), ("outer", seen.outer_mesh))}
+    posed = seen.posed("capture")
+    grid = Poser(body.grid, body.can.bone_transforms, body_model().instance(body.phenotype, "arms_raised").bone_transforms)
+    for n in ("inner", "outer"):
+        rest = np.asarray(getattr(body, n).cloud.means.numpy())
+        want = np.asarray(grid.pose_cloud(getattr(body, n).cloud).means.numpy())
+        moved = np.linalg.norm(want - rest, axis=1) > 0.05
+        d = np.linalg.norm(np.asarray(posed[n].means.numpy()) - want, axis=1)
+        assert moved.sum() > 20 and np.median(d[moved]) < 0.01, n
 
 
 def test_segmentation_targets_are_the_views_coverage(decomposed, tiny_dataset):

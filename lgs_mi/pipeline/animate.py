@@ -1,13 +1,19 @@
 """A decomposed run's layers made animatable: each layer's canonical mesh with its surfels bound to it
-(``mesh.binding``), skinned into any Anny pose through the subject's skinning grid, with the garment mesh
+(``mesh.binding``), skinned into any Anny pose (``mesh.skinning``), with the garment mesh
 de-penetrated from the posed inner-layer mesh by a Laplacian deformation (``mesh.deform``); and the transfer of a
 garment onto another subject's body (try-on).
 
-A :class:`LayerSet` is one body (phenotype, canonical body, skinning grid, inner layer) wearing one garment. For
+The garment mesh is skinned by weights transferred from the canonical body (``mesh.skinning``: a vertex takes its
+closest body point's weights where the body's normal there agrees with its own, the rest are inpainted), the inner
+mesh by the training's skinning grid; both are posed by LBS from the capture pose, where they are the canonical
+meshes moved by that grid (what the surfels were fitted in), so that the capture pose is those meshes exactly.
+
+A :class:`LayerSet` is one body (phenotype, canonical body, skinned inner layer) wearing one garment. For
 try-on the garment of run A is carried into body B's canonical space by the displacement of the canonical Anny
 bodies (same topology: vertex i of A's canonical body corresponds to vertex i of B's): a garment vertex moves by
 the inverse-distance-weighted displacement v_B − v_A of its ``k`` nearest body vertices. It is then de-penetrated
-from B's inner layer in canonical space, and skinned by B's grid like B's own layers. In every pose and on every
+from B's inner layer in canonical space, takes its weights from B's canonical body and is posed like B's own
+garment would be. In every pose and on every
 body the garment keeps, vertex by vertex, at least the clearance it had over its own inner layer in canonical space
 (``mesh.deform``).
 
@@ -33,7 +39,7 @@ class LayerSet:
     phenotype: dict
     capture_pose: object     # the dataset's pose
     can: object              # canonical BodyInstance
-    grid: object             # SkinningGrid of the canonical body
+    grid: object             # SkinningGrid of the canonical body (the training's)
     inner_mesh: tuple        # (V,3), (F,3) canonical
     outer_mesh: tuple        # canonical, in this body's space (transferred for try-on)
     inner: object            # Binding of the inner surfels to the inner mesh
@@ -45,6 +51,7 @@ class LayerSet:
     # None: colours as learnt in every pose (an albedo dataset, photos, or relight=False)
     capture_light: dict | None = None
     shadow_offset: float = 0.0     # where the shadow rays of the relighting start above the meshes (m)
+    skinned: dict | None = None    # {'inner', 'outer': SkinnedMesh} each mesh in the capture pose with its weights
 
     @classmethod
     def from_run(cls, run_dir, relight: bool = True) -> "LayerSet":
@@ -87,6 +94,7 @@ class LayerSet:
         layers = cls(run.name, data, body["phenotype"], body["pose"], can, grid, meshes["inner"], meshes["outer"],
                      Binding.bind(inner, *meshes["inner"]), Binding.bind(outer, *meshes["outer"]), clearance,
                      int(cfg["K"]))
+        layers.skinned = {n: layers.skinned_mesh(n, *meshes[n]) for n in meshes}
         meta_p = data / "dataset.json"
         meta = json.loads(meta_p.read_text()) if meta_p.is_file() else {}
         if relight and meta.get("shading", "lit") == "lit" and "spec" in meta:   # as repose scores it
@@ -95,15 +103,22 @@ class LayerSet:
         return layers
 
     # ---- posing ------------------------------------------------------------------------------------------
+    def skinned_mesh(self, layer: str, vertices: np.ndarray, faces: np.ndarray):
+        """A canonical mesh of one of this body's layers in the capture pose, where the training's grid puts it,
+        with its weights (``mesh.skinning.layer_weights``)."""
+        from ..body import body_model
+        from ..body.canonical import Poser
+        from ..mesh.skinning import SkinnedMesh, layer_weights
+        T_cap = body_model().instance(self.phenotype, self.capture_pose).bone_transforms
+        return SkinnedMesh(Poser(self.grid, self.can.bone_transforms, T_cap).pose_numpy(vertices),
+                           layer_weights(layer, vertices, faces, self.can, self.grid), "capture", T_cap)
+
     def posed_meshes(self, pose, dcfg: DepenetrationConfig = DepenetrationConfig()) -> tuple:
         """(inner vertices, garment vertices after de-penetration, penetration counts) in an Anny pose (a name, a
         dict of bone rotations, ``"capture"`` for the dataset's pose)."""
         from ..body import body_model
-        from ..body.canonical import Poser
         T = body_model().instance(self.phenotype, self.capture_pose if pose == "capture" else pose).bone_transforms
-        P = Poser(self.grid, self.can.bone_transforms, T)
-        vi = P.pose_numpy(self.inner_mesh[0])
-        vo = P.pose_numpy(self.outer_mesh[0])
+        vi, vo = (self.skinned[n].posed(pose, T) for n in ("inner", "outer"))
         vo, counts = depenetrate(vo, self.outer_mesh[1], vi, self.inner_mesh[1], dcfg, self.clearance)
         return vi, vo, counts
 
@@ -135,10 +150,11 @@ class LayerSet:
             raise ValueError(f"try-on: the bodies of {other.name} and {self.name} have different topologies")
         v = transfer_points(other.outer_mesh[0], other.can.vertices, self.can.vertices, k)
         v, counts = depenetrate(v, other.outer_mesh[1], *self.inner_mesh, dcfg, other.clearance)
+        skinned = {"inner": self.skinned["inner"], "outer": self.skinned_mesh("outer", v, other.outer_mesh[1])}
         light = None if self.capture_light is None or other.capture_light is None else \
             {"inner": self.capture_light["inner"], "outer": other.capture_light["outer"]}
         return replace(self, name=f"{self.name}+{other.name}", outer_mesh=(v, other.outer_mesh[1]), outer=other.outer,
-                       clearance=other.clearance, capture_light=light,
+                       skinned=skinned, clearance=other.clearance, capture_light=light,
                        transfer={"garment_from": other.name, **{f"canonical_{a}": b for a, b in counts.items()}})
 
 

@@ -10,7 +10,7 @@ RUN/stage2/  RUN/stage3/           the inner and the outer stage (checkpoint, me
 RUN/stage4/                        both layers refined together (when enabled)
 RUN/layers/{inner,outer,composite}_{canonical,posed}.ply   surfels (2DGS layout + layer)
 RUN/layers/{inner,outer}_mesh.ply  canonical meshes: TSDF of the inner surfels; the garment sheet of the composite's TSDF
-RUN/layers/{inner,outer}_mesh_skin.npz   their skinning weights from the canonical body (top 8 bones per vertex)
+RUN/layers/{inner,outer}_mesh_skin.npz   their skinning weights as reposing uses them (top 8 bones per vertex; mesh.skinning)
 RUN/metrics.json  RUN/report.html  RUN/eval/   RUN/timings.json (wall seconds per step)
 ```
 A stage counts as finished when its ``metrics.json`` exists (``step_done``); ``--resume`` skips finished stages and

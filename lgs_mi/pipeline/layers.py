@@ -85,14 +85,13 @@ def layer_meshes(inner, composite, resolution: int) -> dict:
     return {"inner": (vi, fi), "outer": submesh(vc, fc, keep)}
 
 
-def skin_weights(grid, vertices, bone_labels, top: int = 8) -> dict:
-    """Per mesh vertex the ``top`` largest skinning weights of the canonical body's grid (``bones`` indices into
-    ``bone_labels``, ``weights`` rows summing to 1): what any LBS tool needs to pose the layer mesh."""
-    W = grid.lookup_numpy(vertices, len(bone_labels))
-    bones = np.argsort(-W, axis=1)[:, :top]
-    w = np.take_along_axis(W, bones, 1)
-    return {"bones": bones.astype(np.int32), "weights": (w / np.maximum(w.sum(1, keepdims=True), 1e-12)).astype(
-        np.float32), "bone_labels": np.array(bone_labels)}
+def skin_weights(layer: str, can, grid, vertices, faces) -> dict:
+    """A layer mesh's skinning weights (``mesh.skinning.layer_weights``, what ``lgs-mi repose`` poses it with): per
+    vertex the 8 largest (``bones`` indices into ``bone_labels``, ``weights`` rows summing to 1) and whether it took
+    its closest body point's weights (``accepted``; else inpainted; all true for the inner layer's grid weights)."""
+    from ..mesh.skinning import layer_weights
+    s = layer_weights(layer, vertices, faces, can, grid)
+    return {"bones": s.bones, "weights": s.weights, "accepted": s.accepted, "bone_labels": np.array(can.bone_labels)}
 
 
 def write_layers(data, run: Path, cfg, progress=print) -> dict:
@@ -119,7 +118,7 @@ def write_layers(data, run: Path, cfg, progress=print) -> dict:
     meshes = layer_meshes(inner, comp, cfg.mesh_resolution)
     for name, (v, f) in meshes.items():
         trimesh.Trimesh(v, f, process=False).export(out / f"{name}_mesh.ply")
-        np.savez_compressed(out / f"{name}_mesh_skin.npz", **skin_weights(ctx.grid, v, ctx.can.bone_labels))
+        np.savez_compressed(out / f"{name}_mesh_skin.npz", **skin_weights(name, ctx.can, ctx.grid, v, f))
     progress("  held-out evaluation of the composite and of each layer")
     ev = run / "eval"
     composite = evaluate_composite(ctx, [inner, outer], ev)
