@@ -371,6 +371,7 @@ def test_transferred_weights_keep_a_sleeve_off_the_torso_beside_it():
     assert np.allclose(W.sum(1), 1) and W[:, 1].min() > 0.999
     far = transfer_weights(sv, sf, bv, bf, bw, WeightTransfer(max_distance=0.001))
     assert not far.accepted.any()                         # nothing that near: every vertex is its closest point's
+    assert np.allclose(far.dense(3), nearest)
 
 
 def test_lbs_moves_a_mesh_between_two_poses_with_its_bones():
@@ -387,5 +388,6 @@ def test_lbs_moves_a_mesh_between_two_poses_with_its_bones():
     A0, A1 = 0.5 * (T0[0] + T0[1]), 0.5 * (T1[0] + T1[1])
     assert np.allclose(lbs(x, half, T0, T1), (A1 @ np.linalg.inv(A0) @ np.c_[x, np.ones(60)].T).T[:, :3])
     assert np.allclose(lbs(x, half, T0, T0), x, atol=1e-12)
-    m = SkinnedMesh(x, half, "capture", T0)
-    assert m.posed("capture", T1) is x and np.allclose(m.posed("arms_raised", T1), lbs(x, half, T0, T1))
+    m = SkinnedMesh(x, half, T0)
+    assert np.array_equal(m.posed(T0.copy()), x) and m.posed(T0) is not x
+    assert np.allclose(m.posed(T1), lbs(x, half, T0, T1))

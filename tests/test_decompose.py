@@ -840,11 +840,13 @@ def test_repose_and_tryon_write_scored_poses(decomposed, tmp_path):
         nb = len(skin["bone_labels"])
         written = SkinWeights(skin["bones"], skin["weights"], skin["accepted"]).dense(nb)
         assert np.allclose(written, body.skinned[n].skin.dense(nb), atol=1e-4)
-        assert skin["accepted"].mean() > (0.99 if n == "inner" else 0.5), n
+    assert np.load(run / "layers" / "outer_mesh_skin.npz")["accepted"].mean() > 0.5
     other = replace(body, capture_light={k: 2.0 * e for k, e in body.capture_light.items()})
     dressed = body.wearing(other)
     assert dressed.capture_light["inner"] is body.capture_light["inner"]
     assert dressed.capture_light["outer"] is other.capture_light["outer"]
+    assert dressed.skinned["outer"] is not body.skinned["outer"] and dressed.skinned["inner"] is body.skinned["inner"]
+    assert dressed.skinned["outer"].vertices.shape == dressed.outer_mesh[0].shape
     # the same body: the garment does not move, so the capture pose scores as the repose did
     assert abs(t["poses"][0]["mean"]["psnr_masked"] - cap["mean"]["psnr_masked"]) < 0.05
 
@@ -870,6 +872,10 @@ def test_reposing_starts_from_where_the_training_posed_the_layers(decomposed):
         moved = np.linalg.norm(want - rest, axis=1) > 0.05
         d = np.linalg.norm(np.asarray(posed[n].means.numpy()) - want, axis=1)
         assert moved.sum() > 20 and np.median(d[moved]) < 0.01, n
+    # and posed from there back to canonical space, the inner mesh (grid weights) comes back to where it was
+    vi, _, _ = seen.posed_meshes("canonical")
+    back = np.linalg.norm(vi - seen.inner_mesh[0], axis=1)
+    assert np.percentile(back, 99) < 0.003, np.percentile(back, 99)
 
 
 def test_segmentation_targets_are_the_views_coverage(decomposed, tiny_dataset):

@@ -4,8 +4,8 @@
 a vertex of the layer mesh takes the weights of its closest point on the body surface (the barycentric blend of
 that triangle's vertex weights) when that point lies within ``max_distance`` and the body's normal there is within
 ``max_angle`` of the vertex normal; every other vertex gets weights inpainted from the accepted ones, the harmonic
-solution L_uu W_u = −L_uk W_k of the mesh's uniform graph Laplacian (a component with no accepted vertex keeps its
-closest-point weights through a 1e-6 pull towards them). The normal test is what separates a sleeve from the torso
+solution L_uu W_u = −L_uk W_k of the mesh's uniform graph Laplacian (the vertices of a connected piece with no
+accepted vertex keep their closest points' weights). The normal test is what separates a sleeve from the torso
 beside it: under the arm the sleeve faces the torso, whose surface faces the other way. The skinning grid of
 training (``body.canonical.SkinningGrid``: a blend of the 4 nearest body vertices per voxel, trilinear) gives a
 loose sleeve's underside the torso's weights too: the generator's t-shirt of ``male_tshirt_trousers``, posed from
@@ -58,7 +58,7 @@ def transfer_weights(vertices, faces, body_vertices, body_faces, body_weights,
                      cfg: WeightTransfer = WeightTransfer()) -> SkinWeights:
     """Skinning weights of the mesh (``vertices``, ``faces``) from the body's dense (V_body, B) ``body_weights``,
     both in the same pose (module docstring)."""
-    import scipy.sparse as sp
+    import scipy.sparse.csgraph as csgraph
     import scipy.sparse.linalg as spl
     import trimesh
     v = np.asarray(vertices, np.float64)
@@ -79,27 +79,28 @@ def transfer_weights(vertices, faces, body_vertices, body_faces, body_weights,
     reach = cfg.max_distance * float(np.linalg.norm(np.ptp(bv, 0)))
     ok = (np.linalg.norm(cp - v, axis=1) <= reach) & \
          (np.einsum("vi,vi->v", vertex_normals(v, f), nb) >= np.cos(np.radians(cfg.max_angle)))
-    u, k = np.nonzero(~ok)[0], np.nonzero(ok)[0]
+    L = uniform_laplacian(len(v), f)
+    _, piece = csgraph.connected_components(L != 0, directed=False)
+    anchored = np.isin(piece, np.unique(piece[ok]))          # pieces that hold an accepted vertex
+    u, k = np.nonzero(~ok & anchored)[0], np.nonzero(ok)[0]
     if len(u):
-        L = uniform_laplacian(len(v), f)
-        eps = 1e-6
-        Luu = (L[u][:, u] + eps * sp.eye(len(u))).tocsc()
-        W[u] = spl.splu(Luu).solve(np.ascontiguousarray(-(L[u][:, k] @ W[k]) + eps * W[u]))
-    W = np.clip(W, 0, None)
-    bones = np.argsort(-W, axis=1)[:, :cfg.top]
+        W[u] = spl.splu(L[u][:, u].tocsc()).solve(np.ascontiguousarray(-(L[u][:, k] @ W[k])))
+    return _top(np.clip(W, 0, None), cfg.top, ok)
+
+
+def _top(W: np.ndarray, top: int, accepted: np.ndarray) -> SkinWeights:
+    """The ``top`` largest of dense (V, B) weights per vertex, renormalised."""
+    bones = np.argsort(-W, axis=1)[:, :top]
     w = np.take_along_axis(W, bones, 1)
     w /= np.maximum(w.sum(1, keepdims=True), 1e-12)
-    return SkinWeights(bones.astype(np.int32), w.astype(np.float32), ok)
+    return SkinWeights(bones.astype(np.int32), w.astype(np.float32), accepted)
 
 
 def grid_weights(grid, vertices, n_bones: int, top: int = 8) -> SkinWeights:
     """The training's skinning grid (``body.canonical.SkinningGrid``) at the vertices, as per-vertex weights: posed
-    by :func:`lbs` from any pose the grid posed them to, they land where the grid (its 8 largest bones) puts them."""
-    W = grid.lookup_numpy(vertices, n_bones)
-    bones = np.argsort(-W, axis=1)[:, :top]
-    w = np.take_along_axis(W, bones, 1)
-    w /= np.maximum(w.sum(1, keepdims=True), 1e-12)
-    return SkinWeights(bones.astype(np.int32), w.astype(np.float32), np.ones(len(bones), bool))
+    by :func:`lbs` from any pose the grid posed them to, they land about where the grid puts them (exactly where a
+    vertex's trilinear blend holds at most ``top`` bones)."""
+    return _top(grid.lookup_numpy(vertices, n_bones), top, np.ones(len(vertices), bool))
 
 
 def layer_weights(layer: str, vertices, faces, body, grid) -> SkinWeights:
@@ -124,14 +125,13 @@ def lbs(vertices, skin: SkinWeights, T_from: np.ndarray, T_to: np.ndarray) -> np
 
 @dataclass
 class SkinnedMesh:
-    """A mesh's vertices in a reference pose (``pose``: a name such as ``"capture"`` or a bone dict, with its bone
-    transforms) and their skinning weights; posed to another pose by :func:`lbs`, to its own pose unchanged."""
+    """A mesh's vertices in a reference pose (its bone ``transforms``) and their skinning weights; posed to other
+    bone transforms by :func:`lbs`, to its own unchanged (a copy)."""
     vertices: np.ndarray       # (V,3) in the reference pose
     skin: SkinWeights
-    pose: object
     transforms: np.ndarray     # (B,4,4)
 
-    def posed(self, pose, transforms: np.ndarray) -> np.ndarray:
-        if isinstance(pose, str) and pose == self.pose:
-            return self.vertices
+    def posed(self, transforms: np.ndarray) -> np.ndarray:
+        if np.array_equal(transforms, self.transforms):
+            return self.vertices.copy()
         return lbs(self.vertices, self.skin, self.transforms, transforms)

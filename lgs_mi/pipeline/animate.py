@@ -111,14 +111,16 @@ class LayerSet:
         from ..mesh.skinning import SkinnedMesh, layer_weights
         T_cap = body_model().instance(self.phenotype, self.capture_pose).bone_transforms
         return SkinnedMesh(Poser(self.grid, self.can.bone_transforms, T_cap).pose_numpy(vertices),
-                           layer_weights(layer, vertices, faces, self.can, self.grid), "capture", T_cap)
+                           layer_weights(layer, vertices, faces, self.can, self.grid), T_cap)
 
     def posed_meshes(self, pose, dcfg: DepenetrationConfig = DepenetrationConfig()) -> tuple:
         """(inner vertices, garment vertices after de-penetration, penetration counts) in an Anny pose (a name, a
         dict of bone rotations, ``"capture"`` for the dataset's pose)."""
         from ..body import body_model
         T = body_model().instance(self.phenotype, self.capture_pose if pose == "capture" else pose).bone_transforms
-        vi, vo = (self.skinned[n].posed(pose, T) for n in ("inner", "outer"))
+        if self.skinned is None:
+            raise ValueError(f"LayerSet {self.name}: no skinned meshes (build it with LayerSet.from_run)")
+        vi, vo = (self.skinned[n].posed(T) for n in ("inner", "outer"))
         vo, counts = depenetrate(vo, self.outer_mesh[1], vi, self.inner_mesh[1], dcfg, self.clearance)
         return vi, vo, counts
 

@@ -86,7 +86,8 @@ def layer_meshes(inner, composite, resolution: int) -> dict:
 
 
 def skin_weights(layer: str, can, grid, vertices, faces) -> dict:
-    """A layer mesh's skinning weights (``mesh.skinning.layer_weights``, what ``lgs-mi repose`` poses it with): per
+    """A layer mesh's skinning weights (``mesh.skinning.layer_weights``, which ``lgs-mi repose`` computes again from the
+    saved mesh and applies to it in the capture pose, where the training's grid puts it): per
     vertex the 8 largest (``bones`` indices into ``bone_labels``, ``weights`` rows summing to 1) and whether it took
     its closest body point's weights (``accepted``; else inpainted; all true for the inner layer's grid weights)."""
     from ..mesh.skinning import layer_weights
