@@ -1,7 +1,7 @@
 """Where a reposed run's error lies: in pixels made by surfels the training views saw well, or by the others.
 
 Every surfel of the run's layers (bound to their meshes, in the capture pose) gets its largest blending weight over
-every other training view; a surfel is *seen* when that weight exceeds ``--seen`` (0.5: it made at least half of
+the training views (every second one); a surfel is *seen* when that weight exceeds ``--seen`` (0.5: it made at least half of
 some pixel's colour). In a pose, each GT-masked pixel of the test views goes to the *seen* part when at least half
 of its colour comes from seen surfels (a render with the seen surfels white and the others black), else to the
 *unseen* part; per part, its share of the pixels and of the squared error and its pooled PSNR (the repose scores
