@@ -96,7 +96,7 @@ def _top(W: np.ndarray, top: int, accepted: np.ndarray) -> SkinWeights:
     return SkinWeights(bones.astype(np.int32), w.astype(np.float32), accepted)
 
 
-def grid_weights(grid, vertices, n_bones: int, top: int = 8) -> SkinWeights:
+def grid_weights(grid, vertices, n_bones: int, top: int = WeightTransfer.top) -> SkinWeights:
     """The training's skinning grid (``body.canonical.SkinningGrid``) at the vertices, as per-vertex weights: posed
     by :func:`lbs` from any pose the grid posed them to, they land about where the grid puts them (exactly where a
     vertex's trilinear blend holds at most ``top`` bones)."""

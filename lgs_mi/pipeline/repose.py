@@ -247,8 +247,8 @@ def run_poses(layers, poses, spec: dict, meta: dict, out: Path, views: int = 6, 
         r, p = evaluate_pose(layers, label, pose, spec, meta, views, out, dcfg, capture_scan, dino)
         results.append(r)
         posed.append(p)
-    metrics = {"subject": layers.name, "relit": layers.capture_light is not None, "poses": results, "transfer": layers.transfer, "baseline": baseline or {},
-               "sequences": {}}
+    metrics = {"subject": layers.name, "relit": layers.capture_light is not None, "poses": results,
+               "transfer": layers.transfer, "baseline": baseline or {}, "sequences": {}}
     for label, seq in [p for p in poses if isinstance(p[1], list)]:
         progress(f"  sequence {label}: {len(seq)} frames")
         metrics["sequences"][label] = sequence(layers, seq, out / f"{label}.gif", dcfg=dcfg)
