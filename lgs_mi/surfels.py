@@ -156,6 +156,10 @@ class SurfelCloud:
     def scales_numpy(self) -> np.ndarray:
         return np.exp(np.asarray(self.log_scales.numpy(), dtype=np.float64))
 
+    def rgb_numpy(self) -> np.ndarray:
+        """(N,3) each surfel's view-independent colour, SH_C0·c₀ + 0.5 (not clipped)."""
+        return SH_C0 * np.asarray(self.sh.numpy(), np.float64)[:, 0, :] + 0.5
+
     def opacities_numpy(self) -> np.ndarray:
         return 1.0 / (1.0 + np.exp(-np.asarray(self.opacity_logits.numpy(), dtype=np.float64)))
 
@@ -208,15 +212,17 @@ class SurfelCloud:
                            dr.full(mi.UInt32, int(layer), len(self)))
 
     def with_radiance_scaled(self, ratio) -> "SurfelCloud":
-        """Every surfel's colour, SH·c + 0.5 in every direction, times ``ratio`` (N,): the DC coefficient becomes
-        r·c₀ + (r − 1)·0.5 / C₀ and the higher bands r·c (a ratio of 1 keeps the bits; ``mesh.relight``)."""
+        """Every surfel's colour, SH·c + 0.5 in every direction, times ``ratio`` ((N,) or per channel (N,3)): the DC
+        coefficient becomes r·c₀ + (r − 1)·0.5 / C₀ and the higher bands r·c (a ratio of 1 keeps the bits;
+        ``mesh.relight``)."""
         import mitsuba as mi
-        r = np.asarray(ratio, np.float64).reshape(-1)
-        if r.shape != (len(self),) or not (np.isfinite(r) & (r > 0)).all():
-            raise ValueError(f"SurfelCloud.with_radiance_scaled: expected {len(self)} finite positive ratios, got "
-                             f"shape {r.shape}, min {r.min() if r.size else None}")
-        sh = np.asarray(self.sh.numpy(), np.float64) * r[:, None, None]
-        sh[:, 0, :] += ((r - 1.0) * 0.5 / SH_C0)[:, None]
+        r = np.asarray(ratio, np.float64)
+        r = r.reshape(-1, 1) if r.ndim == 1 else r
+        if r.shape not in ((len(self), 1), (len(self), 3)) or not (np.isfinite(r) & (r > 0)).all():
+            raise ValueError(f"SurfelCloud.with_radiance_scaled: expected {len(self)} finite positive ratios (or "
+                             f"{len(self)}×3), got shape {np.shape(ratio)}, min {r.min() if r.size else None}")
+        sh = np.asarray(self.sh.numpy(), np.float64) * r[:, None, :]
+        sh[:, 0, :] += (r - 1.0) * 0.5 / SH_C0
         return SurfelCloud(self.means, self.quats, self.log_scales, self.opacity_logits,
                            mi.TensorXf(np.ascontiguousarray(sh, dtype=np.float32)), self.layers)
 

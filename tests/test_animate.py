@@ -245,12 +245,13 @@ def _square(centre, normal, half=0.1, n=4):
 
 def test_relit_colours_are_the_albedo_in_the_light_of_the_new_pose():
     """``mesh.relight`` against the lit datasets' lights written out by hand: surfels on a square lit by both lights,
-    coloured albedo × ambient-plus-Lambert there, then the square turned and a plate put between it and the first
-    light: relit at full strength the colours are the albedo in the new light (the first light shadowed), at the
-    default strength the learnt colours times the ratio's square root, and in the pose they were learnt in every
-    surfel keeps its bits."""
+    coloured as a dataset image shows them there (the sRGB encoding of albedo × ambient-plus-Lambert), then the
+    square turned and a plate put between it and the first light: relit, the colours are the encoded albedo in the
+    new light (the first light shadowed), channel by channel, and in the pose they were learnt in every surfel keeps
+    its bits."""
     from lgs_mi.body.poses import rotvec_matrix
     from lgs_mi.dataset.mitsuba_gt import AMBIENT, LIGHTS
+    from lgs_mi.dataset.writer import linear_to_srgb
     from lgs_mi.mesh.binding import Binding
     from lgs_mi.mesh.relight import layer_irradiance, relight, surface_frames
     from lgs_mi.surfels import SH_C0, SurfelCloud
@@ -261,9 +262,9 @@ def test_relit_colours_are_the_albedo_in_the_light_of_the_new_pose():
     assert (np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]) @ n0 > 0).all()
     rng = np.random.default_rng(3)
     c = _cloud_on(v, f, n=60, seed=3, tilt=0.3)
-    albedo = rng.uniform(0.1, 0.7, (60, 3))
+    albedo = rng.uniform(0.002, 0.7, (60, 3))                            # dark ones in the encoding's linear toe
     cloud = SurfelCloud.from_numpy(c.means.numpy(), c.quats.numpy(), c.log_scales.numpy(), c.opacity_logits.numpy(),
-                                   rgb=albedo * E(n0))
+                                   rgb=linear_to_srgb(albedo * E(n0)))
     b = Binding.bind(cloud, v, f)
     R = rotvec_matrix([30.0, -50.0, 40.0])
     v1 = (v - 0.02) @ R.T + np.array([0.1, 0.05, -0.2])
@@ -278,22 +279,19 @@ def test_relit_colours_are_the_albedo_in_the_light_of_the_new_pose():
     assert want < E(n1) - 0.05                                        # the plate takes a share of the light
     np.testing.assert_allclose(now["s"], want, rtol=1e-5)
     moved = b.deform(v1)
-    relit, q = relight({"s": moved}, now, learnt, strength=1.0)
-    rgb = SH_C0 * np.asarray(relit["s"].sh.numpy(), np.float64)[:, 0] + 0.5
-    np.testing.assert_allclose(rgb, albedo * want, atol=2e-6)
+    relit, q = relight({"s": moved}, now, learnt)
+    np.testing.assert_allclose(relit["s"].rgb_numpy(), linear_to_srgb(albedo * want), atol=2e-6)
     assert q[0] <= want / E(n0) + 1e-6 <= q[2] + 2e-6
-    half, _ = relight({"s": moved}, now, learnt)                       # the default: the ratio's square root
-    rgb = SH_C0 * np.asarray(half["s"].sh.numpy(), np.float64)[:, 0] + 0.5
-    np.testing.assert_allclose(rgb, albedo * E(n0) * np.sqrt(want / E(n0)), atol=2e-6)
     same, q = relight({"s": moved}, learnt, learnt)                    # the pose the colours were learnt in
     assert np.array_equal(same["s"].sh.numpy(), moved.sh.numpy()) and q == [1.0, 1.0, 1.0]
     # SH bands above the first scale with the colour too
     sh = np.asarray(rng.normal(0, 0.2, (60, 4, 3)))
     c3 = SurfelCloud.from_numpy(c.means.numpy(), c.quats.numpy(), c.log_scales.numpy(), c.opacity_logits.numpy(), sh=sh)
-    r = rng.uniform(0.5, 2.0, 60)
-    out = np.asarray(c3.with_radiance_scaled(r).sh.numpy(), np.float64)
-    np.testing.assert_allclose(out[:, 1:], sh[:, 1:] * r[:, None, None], atol=1e-6)
-    np.testing.assert_allclose(SH_C0 * out[:, 0] + 0.5, r[:, None] * (SH_C0 * sh[:, 0] + 0.5), atol=1e-6)
+    for r in (rng.uniform(0.5, 2.0, 60), rng.uniform(0.5, 2.0, (60, 3))):   # one ratio per surfel, or per channel
+        rc = r.reshape(60, -1)
+        out = np.asarray(c3.with_radiance_scaled(r).sh.numpy(), np.float64)
+        np.testing.assert_allclose(out[:, 1:], sh[:, 1:] * rc[:, None, :], atol=1e-6)
+        np.testing.assert_allclose(SH_C0 * out[:, 0] + 0.5, rc * (SH_C0 * sh[:, 0] + 0.5), atol=1e-6)
 
 
 def test_relit_feet_and_normals_of_surfels_on_a_ball():
@@ -323,6 +321,7 @@ def test_relit_layers_take_the_shadows_of_the_meshes_named_for_them():
     that light), the inner layer shades the garment: a plate of one layer between the other's square and the first
     light."""
     from lgs_mi.dataset.mitsuba_gt import AMBIENT, LIGHTS
+    from lgs_mi.dataset.writer import linear_to_srgb
     from lgs_mi.mesh.binding import Binding
     from lgs_mi.mesh.relight import SHADOWS, layer_irradiance
     ls = [np.asarray(d) / np.linalg.norm(d) for d, _ in LIGHTS]

@@ -1,18 +1,17 @@
 """Colours learnt under a lit dataset's world-fixed lights, relit where a deformation moved the surface.
 
 A generated dataset is lit by ambient light plus two directional lights with ray-traced shadows, fixed in the world
-(``dataset.mitsuba_gt``: Lambertian, no view dependence). A surfel's colour learnt there is its albedo times the
-irradiance E at its point of the capture pose, so the same surfel on a moved mesh shows albedo · E' = colour · E'/E
-(what the generator's scan shows when it is re-posed and lit again). Both irradiances are computed on the layer
-meshes the surfels are bound to (``mesh.binding``): at the surfel's foot on its triangle, with the posed mesh's
-area-weighted vertex normal interpolated there, each light's shadow ray traced from ``offset`` along the normal (so
-a faceted marching-cubes surface does not shadow itself). The ratio is applied at ``STRENGTH`` = ½ in log space,
-(E'/E)^½: the irradiance on the layer meshes is about as uncertain as the change it predicts (on the 256² run's
-raised arms, mean |E'/E − the GT's| 0.03–0.05 per view against a GT change |E'/E − 1| of 0.08–0.15, its worst
-errors at the hands, the armpits and the rims, where the posed meshes and the scan part): the full ratio scored
-below the colours as learnt on every raised-arms case measured, the square root above them in all 13 moved poses
-(docs/animation.md, "Relit by the dataset's lights"). In the pose the irradiance was computed in the ratio is 1
-exactly and every surfel keeps its bits.
+(``dataset.mitsuba_gt``: Lambertian, no view dependence), and its images are sRGB-encoded (``dataset.writer``). A
+surfel's colour learnt there is therefore the encoding of its albedo times the irradiance E at its point of the
+capture pose, c = srgb(ρ·E), so the same surfel on a moved mesh shows srgb(ρ·E') = srgb(srgb⁻¹(c)·E'/E) (what the
+generator's scan shows when it is re-posed and lit again): the ratio applies in linear RGB, per channel, and every
+SH band is scaled by the factor it gives the colour. Both irradiances are computed on the layer meshes the surfels
+are bound to (``mesh.binding``): at the surfel's foot on its triangle, with the posed mesh's area-weighted vertex
+normal interpolated there, each light's shadow ray traced from ``offset`` along the normal (so a faceted
+marching-cubes surface does not shadow itself). In the pose the irradiance was computed in the ratio is 1 exactly and
+every surfel keeps its bits. (Until 2026-12-24 the ratio's square root multiplied the encoded colour, an exponent
+fitted on the raised arms that stood in for the encoding; the linear rule scores the same or up to 0.07 dB higher on
+every pose measured: docs/animation.md, "Relit in linear RGB".)
 
 Which meshes cast the shadows (``SHADOWS``): on the garment both layers (an arm shades the shirt), on the inner layer
 its own mesh alone. The inner layer's colours under the garment were not learnt in the capture pose's light at all
@@ -27,9 +26,8 @@ import numpy as np
 
 from ..geometry import vertex_normals
 
-# the layer meshes that cast the shadows on each layer, and the exponent of the irradiance ratio (module docstring)
+# the layer meshes that cast the shadows on each layer (module docstring)
 SHADOWS = {"inner": ("inner",), "outer": ("inner", "outer")}
-STRENGTH = 0.5
 
 
 def surface_frames(binding, vertices: np.ndarray) -> tuple:
@@ -83,10 +81,22 @@ def shadow_offset(vertices: np.ndarray, faces: np.ndarray) -> float:
     return 0.5 * float(np.median(e))
 
 
-def relight(clouds: dict, light: dict, learnt: dict, strength: float = STRENGTH) -> tuple:
-    """({layer: cloud relit}, the ratios' percentiles 5, 50, 95 over all layers): each cloud's colours times its
-    irradiance ``light[layer]`` over ``learnt[layer]``, the irradiance where they were learnt, to the power
-    ``strength``."""
-    ratio = {k: (light[k] / learnt[k]) ** strength for k in clouds}
-    return ({k: c.with_radiance_scaled(ratio[k]) for k, c in clouds.items()},
+def relight(clouds: dict, light: dict, learnt: dict) -> tuple:
+    """({layer: cloud relit}, the irradiance ratios' percentiles 5, 50, 95 over all layers): each cloud's sRGB colours
+    re-lit from ``learnt[layer]``, the irradiance where they were learnt, to ``light[layer]``, in linear RGB
+    (module docstring)."""
+    ratio = {k: light[k] / learnt[k] for k in clouds}
+    return ({k: c.with_radiance_scaled(encoded_gain(c.rgb_numpy(), ratio[k])) for k, c in clouds.items()},
             [float(q) for q in np.percentile(np.concatenate(list(ratio.values())), [5, 50, 95])])
+
+
+def encoded_gain(rgb: np.ndarray, ratio: np.ndarray) -> np.ndarray:
+    """(N,3) the factors that take sRGB colours ``rgb`` (N,3) to srgb(srgb⁻¹(rgb)·ratio), ``ratio`` (N,): exactly
+    the ratio where the encoding is linear (dark colours) and 1 where the ratio is 1."""
+    from ..dataset.writer import linear_to_srgb
+    from ..scan.textures import srgb_to_linear
+    c = np.clip(np.asarray(rgb, np.float64), 0.0, 1.0)
+    r = np.asarray(ratio, np.float64).reshape(-1, 1)
+    lit = linear_to_srgb(srgb_to_linear(c) * r)
+    gain = np.where(c > 1e-6, lit / np.maximum(c, 1e-6), r)
+    return np.where(r == 1.0, 1.0, gain)        # the round trip through the encoding is not bit-exact

@@ -18,7 +18,7 @@ body the garment keeps, vertex by vertex, at least the clearance it had over its
 (``mesh.deform``).
 
 On a lit generated dataset (``dataset.json`` ``shading: lit``) the layers are relit in every pose by the dataset's
-world-fixed lights (``mesh.relight``): each surfel's colour times the square root of its irradiance there over its
+world-fixed lights (``mesh.relight``): each surfel's colour, in linear RGB, times its irradiance there over its
 irradiance in the pose its colour was learnt in (a try-on garment: on its own body in its own capture pose).
 """
 from __future__ import annotations

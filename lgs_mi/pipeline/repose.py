@@ -307,7 +307,7 @@ def _report(out: Path, title: str, m: dict, gifs: bool) -> None:
                "silhouette IoU", "DINO similarity", "garment vertices inside: after LBS",
                "after Laplacian", "after projection", "inner-mesh vertices inside itself", "mean garment move (mm)"], rows)
     rep.p("The dataset's lights are fixed in the world, so a moved surface is shaded anew in the ground truth. "
-          + ("The layers are relit by them: each surfel's colour times the square root of its irradiance on the "
+          + ("The layers are relit by them: each surfel's colour, in linear RGB, times its irradiance on the "
              "posed layer meshes over its irradiance where the colour was learnt. " if m.get("relit") else
              "The layers are not relit (an albedo dataset, or --no-relight). ")
           + "The columns on the colours as learnt score them unrelit, against the ground truth and against the "
