@@ -33,6 +33,24 @@ def _frames(cloud):
     return quat_matrix(np.asarray(cloud.quats.numpy(), np.float64))
 
 
+def _flipped_halves(cloud):
+    """The cloud with every second surfel turned over (its normal reversed: a surfel has no front side)."""
+    from lgs_mi.geometry import rotmat_to_quat
+    from lgs_mi.surfels import SurfelCloud
+    d = cloud.to_numpy()
+    R = _frames(cloud)
+    R[::2] = R[::2] * np.array([1.0, -1.0, -1.0])         # 180° about the surfel's first axis
+    return SurfelCloud.from_numpy(d["means"], rotmat_to_quat(R), d["log_scales"], d["opacity_logits"], d["sh"],
+                                  d["layers"])
+
+
+def _lambert(normals, unshadowed=(0, 1)):
+    """(N,) a lit dataset's irradiance at unit ``normals``: ambient plus the lights numbered in ``unshadowed``."""
+    from lgs_mi.dataset.mitsuba_gt import AMBIENT, LIGHTS
+    return AMBIENT + sum(LIGHTS[j][1] * np.maximum(0.0, normals @ (np.asarray(LIGHTS[j][0]) /
+                                                                  np.linalg.norm(LIGHTS[j][0]))) for j in unshadowed)
+
+
 def _render(cloud):
     from lgs_mi.render import Camera, RenderOptions, render
     cam = Camera.look_at([0.2, -1.4, 0.3], [0, 0, 0], width=48, height=48, fov_y_deg=40)
@@ -244,27 +262,29 @@ def _square(centre, normal, half=0.1, n=4):
 
 
 def test_relit_colours_are_the_albedo_in_the_light_of_the_new_pose():
-    """``mesh.relight`` against the lit datasets' lights written out by hand: surfels on a square lit by both lights,
-    coloured as a dataset image shows them there (the sRGB encoding of albedo × ambient-plus-Lambert), then the
-    square turned and a plate put between it and the first light: relit, the colours are the encoded albedo in the
-    new light (the first light shadowed), channel by channel, and in the pose they were learnt in every surfel keeps
-    its bits."""
+    """``mesh.relight`` against the lit datasets' lights written out by hand: tilted surfels on a square (every second
+    one turned over) lit by both lights, coloured as a dataset image shows them there (the sRGB encoding of albedo ×
+    ambient-plus-Lambert at each surfel's own normal), then the square turned and a plate put between it and the first
+    light: relit, the colours are the encoded albedo in the new light (the first light shadowed), channel by channel,
+    and in the pose they were learnt in every surfel keeps its bits."""
     from lgs_mi.body.poses import rotvec_matrix
-    from lgs_mi.dataset.mitsuba_gt import AMBIENT, LIGHTS
+    from lgs_mi.dataset.mitsuba_gt import LIGHTS
     from lgs_mi.dataset.writer import linear_to_srgb
     from lgs_mi.mesh.binding import Binding
     from lgs_mi.mesh.relight import layer_irradiance, relight, surface_frames
     from lgs_mi.surfels import SH_C0, SurfelCloud
     ls = [np.asarray(d) / np.linalg.norm(d) for d, _ in LIGHTS]
-    E = lambda n: AMBIENT + sum(i * max(0.0, float(n @ l)) for l, (_, i) in zip(ls, LIGHTS))
     n0 = (ls[0] + ls[1]) / np.linalg.norm(ls[0] + ls[1])
     v, f = _square(np.zeros(3), n0)
     assert (np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]) @ n0 > 0).all()
     rng = np.random.default_rng(3)
-    c = _cloud_on(v, f, n=60, seed=3, tilt=0.3)
+    c = _flipped_halves(_cloud_on(v, f, n=60, seed=3, tilt=0.3))
+    z = _frames(c)[:, :, 2]
+    assert (z @ n0 < 0).sum() == 30 and np.degrees(np.arccos(np.abs(z @ n0))).max() > 15
+    ns = z * np.sign(z @ n0)[:, None]                                  # the surfels' normals on the square's side
     albedo = rng.uniform(0.002, 0.7, (60, 3))                            # dark ones in the encoding's linear toe
     cloud = SurfelCloud.from_numpy(c.means.numpy(), c.quats.numpy(), c.log_scales.numpy(), c.opacity_logits.numpy(),
-                                   rgb=linear_to_srgb(albedo * E(n0)))
+                                   rgb=linear_to_srgb(albedo * _lambert(ns)[:, None]))
     b = Binding.bind(cloud, v, f)
     R = rotvec_matrix([30.0, -50.0, 40.0])
     v1 = (v - 0.02) @ R.T + np.array([0.1, 0.05, -0.2])
@@ -273,15 +293,16 @@ def test_relit_colours_are_the_albedo_in_the_light_of_the_new_pose():
     np.testing.assert_allclose(nn, np.tile(n1, (60, 1)), atol=1e-6)
     plate = _square(p1.mean(0) + 0.5 * ls[0], -ls[0], half=0.4)       # between the square and the first light
     learnt = layer_irradiance({"s": b}, {"s": (v, f)}, 0.005, {"s": ("s",)})
-    np.testing.assert_allclose(learnt["s"], E(n0), rtol=1e-5)
+    np.testing.assert_allclose(learnt["s"], _lambert(ns), rtol=1e-5)
     now = layer_irradiance({"s": b}, {"s": (v1, f), "plate": plate}, 0.005, {"s": ("s", "plate")})
-    want = AMBIENT + LIGHTS[1][1] * max(0.0, float(n1 @ ls[1]))
-    assert want < E(n1) - 0.05                                        # the plate takes a share of the light
+    want = _lambert(ns @ R.T, unshadowed=(1,))
+    assert (want < _lambert(ns @ R.T) - 0.05).mean() > 0.5            # the plate takes a share of the light
     np.testing.assert_allclose(now["s"], want, rtol=1e-5)
     moved = b.deform(v1)
     relit, q = relight({"s": moved}, now, learnt)
-    np.testing.assert_allclose(relit["s"].rgb_numpy(), linear_to_srgb(albedo * want), atol=2e-6)
-    assert q[0] <= want / E(n0) + 1e-6 <= q[2] + 2e-6
+    np.testing.assert_allclose(relit["s"].rgb_numpy(), linear_to_srgb(albedo * want[:, None]), atol=2e-6)
+    ratio = want / _lambert(ns)
+    assert q[0] <= np.percentile(ratio, 5) + 1e-6 and np.percentile(ratio, 95) <= q[2] + 2e-6
     same, q = relight({"s": moved}, learnt, learnt)                    # the pose the colours were learnt in
     assert np.array_equal(same["s"].sh.numpy(), moved.sh.numpy()) and q == [1.0, 1.0, 1.0]
     # SH bands above the first scale with the colour too
@@ -326,11 +347,13 @@ def test_relit_layers_take_the_shadows_of_the_meshes_named_for_them():
     from lgs_mi.mesh.relight import SHADOWS, layer_irradiance
     ls = [np.asarray(d) / np.linalg.norm(d) for d, _ in LIGHTS]
     n0 = (ls[0] + ls[1]) / np.linalg.norm(ls[0] + ls[1])
-    lit = AMBIENT + sum(i * float(n0 @ l) for l, (_, i) in zip(ls, LIGHTS))
-    shaded = lit - LIGHTS[0][1] * float(n0 @ ls[0])
     v, f = _square(np.zeros(3), n0)
     plate = _square(0.5 * ls[0], -ls[0], half=0.4)
-    b = Binding.bind(_cloud_on(v, f, n=40, seed=6, tilt=0.3), v, f)
+    c = _flipped_halves(_cloud_on(v, f, n=40, seed=6, tilt=0.3))
+    z = _frames(c)[:, :, 2]
+    ns = z * np.sign(z @ n0)[:, None]
+    lit, shaded = _lambert(ns), _lambert(ns, unshadowed=(1,))
+    b = Binding.bind(c, v, f)
     pb = Binding.bind(_cloud_on(*plate, n=10, seed=7), *plate)
     e = layer_irradiance({"inner": b, "outer": pb}, {"inner": (v, f), "outer": plate}, 0.005, SHADOWS)
     np.testing.assert_allclose(e["inner"], lit, rtol=1e-5)                 # the garment's plate: no shadow

@@ -6,9 +6,12 @@ surfel's colour learnt there is therefore the encoding of its albedo times the i
 capture pose, c = srgb(ρ·E), so the same surfel on a moved mesh shows srgb(ρ·E') = srgb(srgb⁻¹(c)·E'/E) (what the
 generator's scan shows when it is re-posed and lit again): the ratio applies in linear RGB, per channel, and every
 SH band is scaled by the factor it gives the colour. Both irradiances are computed on the layer meshes the surfels
-are bound to (``mesh.binding``): at the surfel's foot on its triangle, with the posed mesh's area-weighted vertex
-normal interpolated there, each light's shadow ray traced from ``offset`` along the normal (so a faceted
-marching-cubes surface does not shadow itself). In the pose the irradiance was computed in the ratio is 1 exactly and
+are bound to (``mesh.binding``): at the surfel's foot on its triangle, each light's shadow ray traced from ``offset``
+along the posed mesh's area-weighted vertex normal interpolated there (so a faceted marching-cubes surface does not
+shadow itself), the light's cosine taken with the surfel's own normal as the mesh carries it, turned to the mesh's
+side (``shading_normals``): the surfels' normals were fitted to the images, the TSDF mesh's are smoothed over
+centimetres, and on the 256² run's raised arms the surfels' normals scored 0.13 dB more (docs/animation.md,
+"Relit in linear RGB"). In the pose the irradiance was computed in the ratio is 1 exactly and
 every surfel keeps its bits. (Until 2026-12-24 the ratio's square root multiplied the encoded colour, an exponent
 fitted on the raised arms that stood in for the encoding; the linear rule scores the same or up to 0.07 dB higher on
 every pose measured: docs/animation.md, "Relit in linear RGB".)
@@ -49,9 +52,20 @@ def surface_frames(binding, vertices: np.ndarray) -> tuple:
     return points, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
 
-def irradiance_at(meshes, points: np.ndarray, normals: np.ndarray, offset: float) -> np.ndarray:
+def shading_normals(binding, vertices: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(N,3) the bound surfels' own unit normals on the mesh with ``vertices`` (the third axis of their rotation as
+    ``binding.deform`` carries it), each turned to the side of ``normals`` (a surfel has no front side)."""
+    from ..geometry import quat_matrix
+    z = quat_matrix(np.asarray(binding.deform(vertices).quats.numpy(), np.float64))[:, :, 2]
+    z /= np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-30)
+    return np.where((np.einsum("ij,ij->i", z, normals) < 0)[:, None], -z, z)
+
+
+def irradiance_at(meshes, points: np.ndarray, normals: np.ndarray, offset: float,
+                  shading: np.ndarray | None = None) -> np.ndarray:
     """(N,) the lit datasets' irradiance (``dataset.mitsuba_gt.irradiance``) at ``points`` with ``normals``, the
-    shadows those of ``meshes`` ((V,3), (F,3) pairs), each shadow ray starting ``offset`` along the normal."""
+    shadows those of ``meshes`` ((V,3), (F,3) pairs), each shadow ray starting ``offset`` along the normal;
+    ``shading``: other unit normals to take the lights' cosines with."""
     from .. import backend
     backend.init()
     import drjit as dr
@@ -62,16 +76,24 @@ def irradiance_at(meshes, points: np.ndarray, normals: np.ndarray, offset: float
     scene = GTScene([TexturedMesh(f"m{i}", v, f, 1, vertex_colors=np.zeros_like(v))
                      for i, (v, f) in enumerate(meshes)]).scene
     x = mi.Point3f(*[mi.Float(np.ascontiguousarray(points[:, i], np.float32)) for i in range(3)])
-    n = mi.Vector3f(*[mi.Float(np.ascontiguousarray(normals[:, i], np.float32)) for i in range(3)])
-    e = irradiance(scene, n, dr.full(mi.Bool, True, len(points)), lambda l: mi.Ray3f(x + offset * n, l))
+    vec = lambda a: mi.Vector3f(*[mi.Float(np.ascontiguousarray(a[:, i], np.float32)) for i in range(3)])
+    n = vec(normals)
+    e = irradiance(scene, n if shading is None else vec(shading), dr.full(mi.Bool, True, len(points)),
+                   lambda l: mi.Ray3f(x + offset * n, l))
     return np.asarray(e.numpy(), np.float64)
 
 
 def layer_irradiance(bindings: dict, meshes: dict, offset: float, shadows: dict) -> dict:
     """{layer: (N,) irradiance of its bound surfels on ``meshes[layer]``}, the meshes (posed alike) named in
-    ``shadows[layer]`` casting the shadows (``SHADOWS`` for the two layers)."""
-    return {k: irradiance_at([meshes[m] for m in shadows[k]], *surface_frames(b, meshes[k][0]), offset)
-            for k, b in bindings.items()}
+    ``shadows[layer]`` casting the shadows (``SHADOWS`` for the two layers), the cosines with the surfels' own
+    normals (module docstring)."""
+    out = {}
+    for k, b in bindings.items():
+        v = meshes[k][0]
+        points, normals = surface_frames(b, v)
+        out[k] = irradiance_at([meshes[m] for m in shadows[k]], points, normals, offset,
+                               shading_normals(b, v, normals))
+    return out
 
 
 def shadow_offset(vertices: np.ndarray, faces: np.ndarray) -> float:
