@@ -230,6 +230,30 @@ def test_binding_skips_zero_area_triangles():
     assert np.abs(b.deform(v2).means.numpy() - c.means.numpy()).max() < 1e-6
 
 
+def test_bound_surfels_stretch_at_most_to_their_bound():
+    """``Binding.deform(max_log_scales=...)``: on a square stretched 3× along x, a surfel's tangent scales grow as
+    without a bound up to it and stop there, on each tangent alone; a square shrunk to half keeps them as they
+    would be without one."""
+    from lgs_mi.mesh.binding import Binding
+    v, f = _square(np.zeros(3), np.array([0.0, 0.0, 1.0]), half=0.3)
+    c = _cloud_on(v, f, n=200, seed=8, tilt=0.0)
+    b = Binding.bind(c, v, f)
+    ls0 = np.asarray(c.log_scales.numpy(), np.float64)
+    top = ls0 + np.log(1.5)
+    wide = v * np.array([3.0, 1.0, 1.0])
+    free = np.asarray(b.deform(wide).log_scales.numpy(), np.float64)
+    capped = np.asarray(b.deform(wide, top).log_scales.numpy(), np.float64)
+    over = free > top
+    assert over[:, 0].sum() > 20 and over[:, 1].sum() > 20 and (~over).sum() > 20     # both tangents, and some not
+    np.testing.assert_allclose(capped[over], top[over], atol=1e-6)
+    np.testing.assert_array_equal(capped[~over], free[~over].astype(np.float32))
+    assert (np.exp(free - ls0).max(0) > 2.5).all()                                       # the stretch was there
+    small = v * 0.5
+    np.testing.assert_array_equal(b.deform(small, top).log_scales.numpy(), b.deform(small).log_scales.numpy())
+    with pytest.raises(ValueError, match="max_log_scales"):
+        b.deform(wide, top[:5])
+
+
 def test_exit_distance_is_the_back_face_exit_and_zero_without_one():
     """Inside a ball the exit is the distance to the sphere along the ray; a ray that crosses an open sheet from
     its front and then leaves every surface has no exit (0), not the distance to the sheet."""

@@ -876,6 +876,20 @@ def test_reposing_starts_from_where_the_training_posed_the_layers(decomposed):
     vi, _, _ = seen.posed_meshes("canonical")
     back = np.linalg.norm(vi - seen.inner_mesh[0], axis=1)
     assert np.percentile(back, 99) < 0.003, np.percentile(back, 99)
+    # no pose grows a surfel's scales past max_stretch of those it was fitted with in the capture pose (where the
+    # inner layer keeps them to the bit; the garment is de-penetrated there too, so its mesh may move a little)
+    away = seen.posed("canonical")
+    capped = 0
+    for n in ("inner", "outer"):
+        b = getattr(seen, n)
+        fitted = np.asarray(b.deform(seen.skinned[n].vertices).log_scales.numpy(), np.float64)
+        top = fitted + np.log(seen.max_stretch)
+        for p in (posed, away):
+            assert (np.asarray(p[n].log_scales.numpy()) <= top + 1e-6).all(), n
+        capped += int((np.asarray(b.deform(away[f"{n}_mesh"][0]).log_scales.numpy()) > top + 1e-6).sum())
+        if n == "inner":
+            np.testing.assert_array_equal(posed[n].log_scales.numpy(), fitted.astype(np.float32))
+    assert capped > 0
 
 
 def test_segmentation_targets_are_the_views_coverage(decomposed, tiny_dataset):

@@ -10,7 +10,8 @@ unit normal) and orthonormal frame F = (ê₁, n̂ × ê₁, n̂). It is stored 
 - rotation q' = quat(Q) ⊗ q with Q = I + (F' − F)Fᵀ, the triangle's rotation F'Fᵀ;
 - scales s_u' = s_u·|D t_u| / |t_u| and s_v' = s_v·|(D t_v)⊥| / |t_v⊥| with D t = t + (B' − B)α the triangle's
   deformation gradient applied to the tangent (⊥: orthogonal to the first tangent): a surfel stretches with its
-  triangle and keeps its offset from it.
+  triangle and keeps its offset from it; ``max_log_scales`` bounds that growth (``pipeline.animate``: at most
+  ``LayerSet.max_stretch`` over the capture pose).
 
 Written as differences from the rest mesh, the identity deformation returns every surfel bit for bit (the
 differences are exact zeros; in absolute form, p = a + Bc and q = quat(F'·Fᵀ R) carry float32 rounding of ~1e-6,
@@ -80,9 +81,10 @@ class Binding:
         rhs = np.stack([p - v[faces[face, 0]], R[:, :, 0], R[:, :, 1]], 2)
         return cls(v, faces, face, np.linalg.solve(B, rhs), cloud)
 
-    def deform(self, vertices):
+    def deform(self, vertices, max_log_scales: np.ndarray | None = None):
         """The bound surfels on the mesh with ``vertices`` ((V,3) array, or a flat ``mi.Float`` of V·3 values to
-        differentiate through) as a new SurfelCloud."""
+        differentiate through) as a new SurfelCloud; ``max_log_scales`` (N,2): the most each surfel's log scales
+        may grow to (a stretched surfel is clipped there, a shrunk one keeps its scales)."""
         backend.init()
         import drjit as dr
         import mitsuba as mi
@@ -124,6 +126,12 @@ class Binding:
         ls = mi.Vector2f(ls.x + dr.log(dr.norm(du)) - dr.log(dr.norm(tu)),
                          ls.y + dr.log(dr.norm(perp(dv, du))) - dr.log(dr.norm(perp(tv, tu))))
         m = len(self.face)
+        if max_log_scales is not None:
+            top = np.asarray(max_log_scales, np.float32)
+            if top.shape != (m, 2):
+                raise ValueError(f"Binding.deform: max_log_scales must be ({m}, 2), got {top.shape}")
+            top = dr.unravel(mi.Vector2f, mi.Float(np.ascontiguousarray(top.ravel())))
+            ls = mi.Vector2f(dr.minimum(ls.x, top.x), dr.minimum(ls.y, top.y))
         return SurfelCloud(mi.TensorXf(dr.ravel(p), shape=(m, 3)), mi.TensorXf(dr.ravel(q), shape=(m, 4)),
                            mi.TensorXf(dr.ravel(ls), shape=(m, 2)), self.cloud.opacity_logits, self.cloud.sh,
                            self.cloud.layers)

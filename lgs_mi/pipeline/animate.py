@@ -17,6 +17,12 @@ garment would be. In every pose and on every
 body the garment keeps, vertex by vertex, at least the clearance it had over its own inner layer in canonical space
 (``mesh.deform``).
 
+A surfel stretches with its triangle (``mesh.binding``), but at most ``max_stretch`` (1.5×) along each tangent over
+its scale in the capture pose, where it was fitted: where a pose pulls the garment mesh apart (the armpits of raised
+arms, where the capture pose's mesh bridged sleeve and torso) a surfel stretched 3–7× along one tangent is a needle
+sticking out of the silhouette. On four runs' raised arms the cap of 1.5 moved masked PSNR by −0.07 to +0.70 dB and
+raised the whole image's by 0.06–1.68 dB (docs/animation.md, "Stretched surfels capped").
+
 On a lit generated dataset (``dataset.json`` ``shading: lit``) the layers are relit in every pose by the dataset's
 world-fixed lights (``mesh.relight``): each surfel's colour, in linear RGB, times its irradiance there over its
 irradiance in the pose its colour was learnt in (a try-on garment: on its own body in its own capture pose).
@@ -52,6 +58,7 @@ class LayerSet:
     capture_light: dict | None = None
     shadow_offset: float = 0.0     # where the shadow rays of the relighting start above the meshes (m)
     skinned: dict | None = None    # {'inner', 'outer': SkinnedMesh} each mesh in the capture pose with its weights
+    max_stretch: float = 1.5       # a posed surfel's scales grow at most this much over its capture pose's (docstring)
 
     @classmethod
     def from_run(cls, run_dir, relight: bool = True) -> "LayerSet":
@@ -136,8 +143,10 @@ class LayerSet:
         in an Anny pose (``posed_meshes``); where the layers are relit, also 'baked' ({'inner', 'outer'}: the
         colours as learnt) and 'light_ratio' (the ratios' percentiles 5, 50, 95 over both layers)."""
         vi, vo, counts = self.posed_meshes(pose, dcfg)
-        out = {"inner": self.inner.deform(vi), "outer": self.outer.deform(vo), "inner_mesh": (vi, self.inner_mesh[1]),
-               "outer_mesh": (vo, self.outer_mesh[1]), "penetration": counts}
+        top = {n: np.asarray(getattr(self, n).deform(self.skinned[n].vertices).log_scales.numpy(), np.float64)
+               + np.log(self.max_stretch) for n in ("inner", "outer")}
+        out = {"inner": self.inner.deform(vi, top["inner"]), "outer": self.outer.deform(vo, top["outer"]),
+               "inner_mesh": (vi, self.inner_mesh[1]), "outer_mesh": (vo, self.outer_mesh[1]), "penetration": counts}
         if self.capture_light is not None:
             from ..mesh.relight import relight
             out["baked"] = {k: out[k] for k in ("inner", "outer")}
