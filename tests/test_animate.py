@@ -327,6 +327,10 @@ def test_relit_colours_are_the_albedo_in_the_light_of_the_new_pose():
     np.testing.assert_allclose(relit["s"].rgb_numpy(), linear_to_srgb(albedo * want[:, None]), atol=2e-6)
     ratio = want / _lambert(ns)
     assert q[0] <= np.percentile(ratio, 5) + 1e-6 and np.percentile(ratio, 95) <= q[2] + 2e-6
+    # a colour of 0 takes the ratio itself (the encoding is linear there), one above 1 the factor of 1
+    from lgs_mi.mesh.relight import encoded_gain
+    g = encoded_gain(np.array([[0.0, 1.0, 1.4]]), np.array([0.6]))
+    np.testing.assert_allclose(g, [[0.6, float(linear_to_srgb(0.6)), float(linear_to_srgb(0.6))]], rtol=1e-12)
     same, q = relight({"s": moved}, learnt, learnt)                    # the pose the colours were learnt in
     assert np.array_equal(same["s"].sh.numpy(), moved.sh.numpy()) and q == [1.0, 1.0, 1.0]
     # SH bands above the first scale with the colour too
@@ -365,8 +369,7 @@ def test_relit_layers_take_the_shadows_of_the_meshes_named_for_them():
     """``mesh.relight.SHADOWS``: the garment shades the inner layer in no pose (its colours there were not learnt in
     that light), the inner layer shades the garment: a plate of one layer between the other's square and the first
     light."""
-    from lgs_mi.dataset.mitsuba_gt import AMBIENT, LIGHTS
-    from lgs_mi.dataset.writer import linear_to_srgb
+    from lgs_mi.dataset.mitsuba_gt import LIGHTS
     from lgs_mi.mesh.binding import Binding
     from lgs_mi.mesh.relight import SHADOWS, layer_irradiance
     ls = [np.asarray(d) / np.linalg.norm(d) for d, _ in LIGHTS]

@@ -8,9 +8,9 @@ generator's scan shows when it is re-posed and lit again): the ratio applies in 
 SH band is scaled by the factor it gives the colour. Both irradiances are computed on the layer meshes the surfels
 are bound to (``mesh.binding``): at the surfel's foot on its triangle, each light's shadow ray traced from ``offset``
 along the posed mesh's area-weighted vertex normal interpolated there (so a faceted marching-cubes surface does not
-shadow itself), the light's cosine taken with the surfel's own normal as the mesh carries it, turned to the mesh's
-side (``shading_normals``): the surfels' normals were fitted to the images, the TSDF mesh's are smoothed over
-centimetres, and on the 256² run's raised arms the surfels' normals scored 0.13 dB more (docs/animation.md,
+shadow itself), the light's cosine taken with the surfel's own normal as the mesh carries it, turned to its
+triangle's outer side (``shading_normals``): the surfels' normals were fitted to the images, the TSDF mesh's are smoothed over
+centimetres, and on the 256² run's raised arms the surfels' normals scored 0.12 dB more (docs/animation.md,
 "Relit in linear RGB"). In the pose the irradiance was computed in the ratio is 1 exactly and
 every surfel keeps its bits. (Until 2026-12-24 the ratio's square root multiplied the encoded colour, an exponent
 fitted on the raised arms that stood in for the encoding; the linear rule scores the same or up to 0.07 dB higher on
@@ -52,13 +52,16 @@ def surface_frames(binding, vertices: np.ndarray) -> tuple:
     return points, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
 
-def shading_normals(binding, vertices: np.ndarray, normals: np.ndarray) -> np.ndarray:
+def shading_normals(binding, vertices: np.ndarray) -> np.ndarray:
     """(N,3) the bound surfels' own unit normals on the mesh with ``vertices`` (the third axis of their rotation as
-    ``binding.deform`` carries it), each turned to the side of ``normals`` (a surfel has no front side)."""
+    ``binding.deform`` carries it), each turned to its triangle's outer side (a surfel has no front side). The side is
+    the same in every pose: ``deform`` turns a surfel and its triangle by one rotation."""
     from ..geometry import quat_matrix
+    from .binding import face_bases
     z = quat_matrix(np.asarray(binding.deform(vertices).quats.numpy(), np.float64))[:, :, 2]
     z /= np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-30)
-    return np.where((np.einsum("ij,ij->i", z, normals) < 0)[:, None], -z, z)
+    n = face_bases(vertices, binding.faces[binding.face])[:, :, 2]
+    return np.where((np.einsum("ij,ij->i", z, n) < 0)[:, None], -z, z)
 
 
 def irradiance_at(meshes, points: np.ndarray, normals: np.ndarray, offset: float,
@@ -91,8 +94,7 @@ def layer_irradiance(bindings: dict, meshes: dict, offset: float, shadows: dict)
     for k, b in bindings.items():
         v = meshes[k][0]
         points, normals = surface_frames(b, v)
-        out[k] = irradiance_at([meshes[m] for m in shadows[k]], points, normals, offset,
-                               shading_normals(b, v, normals))
+        out[k] = irradiance_at([meshes[m] for m in shadows[k]], points, normals, offset, shading_normals(b, v))
     return out
 
 
@@ -114,7 +116,8 @@ def relight(clouds: dict, light: dict, learnt: dict) -> tuple:
 
 def encoded_gain(rgb: np.ndarray, ratio: np.ndarray) -> np.ndarray:
     """(N,3) the factors that take sRGB colours ``rgb`` (N,3) to srgb(srgb⁻¹(rgb)·ratio), ``ratio`` (N,): exactly
-    the ratio where the encoding is linear (dark colours) and 1 where the ratio is 1."""
+    the ratio where the encoding is linear (dark colours, and a colour of 0), 1 where the ratio is 1; a colour above 1
+    (an SH colour is not bounded) takes the factor of 1, where the encoding ends."""
     from ..dataset.writer import linear_to_srgb
     from ..scan.textures import srgb_to_linear
     c = np.clip(np.asarray(rgb, np.float64), 0.0, 1.0)
