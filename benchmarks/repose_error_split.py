@@ -1,8 +1,8 @@
 """Where a reposed run's error lies: by the GT's label under each pixel and by the silhouette band, against the best
 a relighting of the same surfels could do.
 
-For each pose, the run's layers are posed as ``lgs-mi repose`` poses them and rendered from the test cameras it uses;
-the generator's GT is rendered as it scores them, with its per-pixel labels (body, garment, inner garment), and once
+For each pose, the run's layers are posed and rendered with the generator's GT as ``lgs-mi repose`` scores them
+(``pipeline.repose.render_pose``), the GT with its per-pixel labels (body, garment, inner garment), and once
 more lit as in the capture pose. Each GT-masked pixel (alpha > 0.5) goes with its label and with the *band* (within
 ``--band`` pixels of the GT mask's edge) or the inside. Per region: its share of the pixels, its mean squared error
 per pixel, its share of the pose's error, and the same error for the *oracle*: the colours as learnt times the GT's
@@ -29,21 +29,14 @@ NAMES = {1: "body", 2: "garment", 3: "inner garment"}
 def renders(layers, pose: str, meta: dict, capture_scan, views: int) -> dict:
     """The posed layers (relit and as learnt), the GT, the GT lit as in the capture pose, its labels; (K,H,W,·)."""
     from lgs_mi.dataset.mitsuba_gt import GTScene
+    from lgs_mi.mesh.deform import DepenetrationConfig
     from lgs_mi.pipeline import repose as R
-    posed = layers.posed(pose)
-    gt = capture_scan if pose == "capture" else R.gt_scan(meta["spec"], pose)
-    cams = R.test_cameras(gt, meta["rig"], views)
-    centre = np.concatenate([m.vertices for m in gt.meshes()]).mean(0)
-    g = R.render_gt(gt, cams, meta)
-    gc = g if pose == "capture" else R.render_gt(gt, cams, meta, lit_in=capture_scan)
-    pred = R.render_clouds([posed["inner"], posed["outer"]], cams, layers.K, centre)
-    baked = pred if "baked" not in posed else \
-        R.render_clouds([posed["baked"]["inner"], posed["baked"]["outer"]], cams, layers.K, centre)
-    scene = GTScene(gt.combined_meshes())
+    r = R.render_pose(layers, pose, meta["spec"], meta, views, DepenetrationConfig(), capture_scan)
+    scene = GTScene(r["gt_scan"].combined_meshes())
     stack = lambda xs, i: np.stack([x[i] for x in xs])
-    return {"gt": stack(g, 0), "alpha": stack(g, 1)[..., 0], "gt_capture_light": stack(gc, 0),
-            "pred": stack(pred, 0), "baked": stack(baked, 0),
-            "labels": np.stack([scene.render(c, 1, "albedo").labels for c in cams])}
+    return {"gt": stack(r["gt"], 0), "alpha": stack(r["gt"], 1)[..., 0], "gt_capture_light": stack(r["carried"], 0),
+            "pred": stack(r["pred"], 0), "baked": stack(r["baked"], 0),
+            "labels": np.stack([scene.render(c, 1, "albedo").labels for c in r["cameras"]])}
 
 
 def split(r: dict, band: int) -> dict:

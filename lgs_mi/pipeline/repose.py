@@ -151,6 +151,25 @@ def scores(pred, gt) -> dict:
             "iou": float((a & b).sum() / max((a | b).sum(), 1))}
 
 
+def render_pose(layers, pose, spec: dict, meta: dict, views: int, dcfg: DepenetrationConfig, capture_scan) -> dict:
+    """``layers`` posed and rendered from the test cameras with the generator's GT, as :func:`evaluate_pose` scores
+    them: {'posed' (``LayerSet.posed``), 'gt_scan', 'cameras', and per camera (rgb over white, alpha): 'gt', 'carried'
+    (the GT lit as in the capture pose), 'pred', 'baked' (the colours as learnt)}."""
+    posed = layers.posed(pose, dcfg)
+    gt = capture_scan if pose == "capture" else gt_scan(spec, pose)
+    cams = test_cameras(gt, meta["rig"], views)
+    gts = render_gt(gt, cams, meta)
+    # the GT lit as in the capture pose (what a colour baked there carries): differs only for a moved, lit subject
+    carried = gts if pose == "capture" or meta.get("shading", "lit") != "lit" else \
+        render_gt(gt, cams, meta, lit_in=capture_scan)
+    centre = np.concatenate([m.vertices for m in gt.meshes()]).mean(0)
+    preds = render_clouds([posed["inner"], posed["outer"]], cams, layers.K, centre)
+    baked = preds if "baked" not in posed else \
+        render_clouds([posed["baked"]["inner"], posed["baked"]["outer"]], cams, layers.K, centre)
+    return {"posed": posed, "gt_scan": gt, "cameras": cams, "gt": gts, "carried": carried, "pred": preds,
+            "baked": baked}
+
+
 def evaluate_pose(layers, label: str, pose, spec: dict, meta: dict, views: int, out: Path,
                   dcfg: DepenetrationConfig, capture_scan, dino: str = "") -> tuple:
     """Pose ``layers``, write its PLYs, meshes and comparison images under ``out/label``; (the scores, the posed
@@ -163,21 +182,13 @@ def evaluate_pose(layers, label: str, pose, spec: dict, meta: dict, views: int, 
     t0 = time.perf_counter()
     d = out / label
     d.mkdir(parents=True, exist_ok=True)
-    posed = layers.posed(pose, dcfg)
+    r = render_pose(layers, pose, spec, meta, views, dcfg, capture_scan)
+    posed, gt, cams = r["posed"], r["gt_scan"], r["cameras"]
+    gts, carried, preds, baked = r["gt"], r["carried"], r["pred"], r["baked"]
     for n in ("inner", "outer"):
         posed[n].save_ply(d / f"{n}_posed.ply")
         trimesh.Trimesh(*posed[f"{n}_mesh"], process=False).export(d / f"{n}_mesh.ply")
     SurfelCloud.concat([posed["inner"], posed["outer"]]).save_ply(d / "composite_posed.ply")
-    gt = capture_scan if pose == "capture" else gt_scan(spec, pose)
-    cams = test_cameras(gt, meta["rig"], views)
-    gts = render_gt(gt, cams, meta)
-    # the GT lit as in the capture pose (what a colour baked there carries): differs only for a moved, lit subject
-    carried = gts if pose == "capture" or meta.get("shading", "lit") != "lit" else \
-        render_gt(gt, cams, meta, lit_in=capture_scan)
-    centre = np.concatenate([m.vertices for m in gt.meshes()]).mean(0)
-    preds = render_clouds([posed["inner"], posed["outer"]], cams, layers.K, centre)
-    baked = preds if "baked" not in posed else \
-        render_clouds([posed["baked"]["inner"], posed["baked"]["outer"]], cams, layers.K, centre)
     rows = []
     for c, p, b, g, gc in zip(cams, preds, baked, gts, carried):
         sb, sc = scores(b, g), scores(b, gc)
