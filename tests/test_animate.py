@@ -192,6 +192,48 @@ def test_garment_transfer_follows_the_body_displacement():
     assert np.allclose(transfer_points(pts, body, body + [0.1, 0, -0.2]), pts + [0.1, 0, -0.2])
 
 
+def test_tryon_ground_truth_keeps_the_bodys_inner_garments_and_takes_the_outer_one():
+    from pathlib import Path
+
+    from lgs_mi.pipeline.repose import tryon_spec
+    from lgs_mi.scan.layered import load_spec
+    scenes = Path(__file__).resolve().parents[1] / "scenes"
+    suit, bare, male = (load_spec(scenes / f"{n}.yaml") for n in
+                        ("female_makehuman_sportsuit", "female_tall_tshirt_only", "male_tshirt_trousers"))
+    s = tryon_spec(bare, suit)                         # the MakeHuman suit on a body with nothing under its t-shirt
+    assert s["name"] == "female_tall_tshirt_only_wearing_female_makehuman_sportsuit"
+    assert s["subject"] == bare["subject"] and s["garments"] == suit["garments"]
+    assert Path(s["garments"][0]["path"]).is_file()    # resolved when the garment's spec was read
+    s = tryon_spec(male, bare)
+    assert [g["kind"] for g in s["garments"]] == ["trousers", "tshirt"]
+    assert s["garments"][1] == bare["garments"][0] and s["garments"][0] == male["garments"][0]
+    inner_only = {**male, "garments": [male["garments"][0]]}
+    with pytest.raises(ValueError, match="no outer garment"):
+        tryon_spec(bare, inner_only)
+    with pytest.raises(ValueError, match=r"try-on male_tshirt_trousers_wearing_.*MakeHuman outer garment"):
+        tryon_spec(male, suit)                         # trousers would hide the suit's pants in the GT
+
+
+def test_tryon_the_generator_cannot_dress_is_refused_before_the_layers_load(tmp_path):
+    import json
+    from pathlib import Path
+
+    from lgs_mi.pipeline.repose import run_tryon
+    from lgs_mi.scan.layered import load_spec
+    scenes = Path(__file__).resolve().parents[1] / "scenes"
+    runs = []
+    for n in ("male_tshirt_trousers", "female_makehuman_sportsuit"):     # runs without layers: only their specs
+        (tmp_path / f"d_{n}").mkdir()
+        (tmp_path / f"d_{n}" / "dataset.json").write_text(json.dumps({"spec": load_spec(scenes / f"{n}.yaml")}))
+        (tmp_path / n).mkdir()
+        (tmp_path / n / "decompose.json").write_text(json.dumps({"data": str(tmp_path / f"d_{n}")}))
+        runs.append(tmp_path / n)
+    with pytest.raises(ValueError, match="cannot be worn over inner garments"):
+        run_tryon(*runs, [], tmp_path / "out", progress=lambda *a: None)
+    with pytest.raises(ValueError, match="not a finished 'lgs-mi decompose' run"):   # the other way round: posed
+        run_tryon(*runs[::-1], [], tmp_path / "out", progress=lambda *a: None)
+
+
 def test_walk_cycle_and_pose_arguments(tmp_path):
     from lgs_mi.body.poses import POSES, walk_cycle
     from lgs_mi.pipeline.repose import parse_pose

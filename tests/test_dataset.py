@@ -47,6 +47,16 @@ def test_bad_specs_fail_before_work(patch, msg):
         validate_spec(spec)
 
 
+def test_a_makehuman_outer_garment_over_inner_garments_is_refused():
+    """The suit is fitted to the bare body, so trousers would hide its pants and shorts poke through them (a try-on
+    of it onto a body with inner garments would be scored against that); alone on the body it is accepted."""
+    suit = {"kind": "makehuman", "layer": "outer",
+            "path": str(ROOT / "scenes/assets/makehuman_cc0/female_sportsuit01/female_sportsuit01.mhclo")}
+    validate_spec({"name": "x", "garments": [suit]})
+    with pytest.raises(ValueError, match=r"garments\[1\]: a MakeHuman outer garment .*\(garments \[0\]\)"):
+        validate_spec({"name": "x", "garments": [{"kind": "shorts"}, suit]})
+
+
 def test_texture_orientation_in_mitsuba():
     """v = 1 is the top row of a texture (OBJ convention) in the GT renderer."""
     tex = np.zeros((4, 4, 3))

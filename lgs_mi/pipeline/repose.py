@@ -80,6 +80,14 @@ def _generated_meta(data: Path) -> dict:
     return meta
 
 
+def _spec_of(run) -> dict | None:
+    """The scene spec of a decomposition's generated dataset, read without loading its layers (None without one)."""
+    p = Path(run) / "decompose.json"
+    data = json.loads(p.read_text()).get("data") if p.is_file() else None
+    meta = Path(data) / "dataset.json" if data else None
+    return json.loads(meta.read_text()).get("spec") if meta is not None and meta.is_file() else None
+
+
 def gt_scan(spec: dict, pose):
     """The generator's scan of a scene spec with the subject in ``pose``."""
     from ..scan.layered import build_scan
@@ -98,7 +106,8 @@ def tryon_spec(body_spec: dict, garment_spec: dict) -> dict:
     s = json.loads(json.dumps(body_spec))
     s["name"] = f"{body_spec['name']}_wearing_{garment_spec['name']}"
     s["garments"] = [g for g in body_spec["garments"] if not outer(g)] + worn
-    return s
+    from ..scan.layered import validate_spec
+    return validate_spec(s, f"try-on {s['name']}")     # e.g. a MakeHuman suit over trousers is refused
 
 
 def test_cameras(scan, rig: dict, views: int) -> list:
@@ -286,6 +295,9 @@ def run_repose(run_dir, poses, out_dir, views: int = 6, gifs: bool = True, progr
 def run_tryon(body_run, garment_run, poses, out_dir, views: int = 6, gifs: bool = True, progress=print,
               dino: str = "", relight: bool = True) -> dict:
     from .animate import LayerSet
+    specs = [_spec_of(r) for r in (body_run, garment_run)]
+    if None not in specs:
+        tryon_spec(*specs)          # a pair the generator cannot dress is refused before the layers load
     body, garment = LayerSet.from_run(body_run, relight), LayerSet.from_run(garment_run, relight)
     mb, mg = _generated_meta(body.data_dir), _generated_meta(garment.data_dir)
     progress(f"  transferring {garment.name}'s garment onto {body.name}")

@@ -254,6 +254,13 @@ def validate_spec(spec: dict, where: str = "scene spec") -> dict:
         layers.append(KINDS[g["kind"]][0])
     if layers.count("outer") > 1:
         raise ValueError(f"{where}: garments: at most one outer garment, got {layers.count('outer')}")
+    mh_outer = [i for i, g in enumerate(gs) if g.get("kind") == "makehuman" and g.get("layer", "outer") == "outer"]
+    if mh_outer and "inner" in layers:
+        # a .mhclo garment is fitted to the body alone, so procedural inner garments (built around the body
+        # too) would cut through it or cover it: trousers hide a suit's pants, shorts poke through them
+        raise ValueError(f"{where}: garments[{mh_outer[0]}]: a MakeHuman outer garment is fitted to the bare body, "
+                         f"so it cannot be worn over inner garments (garments "
+                         f"{[i for i, x in enumerate(layers) if x == 'inner']}); drop them")
     out["garments"] = gs
     if not isinstance(spec.get("render", {}), dict):
         raise ValueError(f"{where}: render: expected a mapping of camera-rig settings (dataset.rig.RigConfig)")
