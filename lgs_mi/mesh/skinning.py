@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import vertex_normals
-from .binding import nearest_faces
+from .binding import face_bases, nearest_faces
 from .deform import uniform_laplacian
 
 
@@ -74,8 +74,7 @@ def transfer_weights(vertices, faces, body_vertices, body_faces, body_weights,
     bary = trimesh.triangles.points_to_barycentric(corners, cp)
     W = np.einsum("vk,vkb->vb", np.clip(bary, 0, 1), np.asarray(body_weights, np.float64)[bf[tri]])
     W /= np.maximum(W.sum(1, keepdims=True), 1e-12)
-    nb = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    nb /= np.maximum(np.linalg.norm(nb, axis=1, keepdims=True), 1e-20)
+    nb = face_bases(bv, bf[tri])[:, :, 2]                  # the unit normals of those body triangles
     reach = cfg.max_distance * float(np.linalg.norm(np.ptp(bv, 0)))
     ok = (np.linalg.norm(cp - v, axis=1) <= reach) & \
          (np.einsum("vi,vi->v", vertex_normals(v, f), nb) >= np.cos(np.radians(cfg.max_angle)))
