@@ -243,6 +243,17 @@ def test_fixed_point_sum_is_order_free_and_exact_to_float32():
     bad[np.flatnonzero(valid & (ids == 7))[0]] = np.nan
     nan = np.asarray(fixed_point_sum([mi.Float(bad)], mi.UInt32(ids), mi.Bool(valid), n)[0].numpy())
     assert np.isnan(nan[7]) and np.isfinite(np.delete(nan, 7)).all()   # NaN stays visible to the NaN stop
+    # several components share each surfel's scale, taken from its peak over all of them: a component 1e4× the
+    # first must neither overflow nor cost the first its precision; a NaN in one component shows in every one
+    big = vals * np.float32(1e4)
+    two = [np.asarray(x.numpy()) for x in fixed_point_sum([mi.Float(vals), mi.Float(big)], mi.UInt32(ids),
+                                                          mi.Bool(valid), n)]
+    assert (np.abs(two[0] - ref) <= 1e-6 * size).all(), np.max(np.abs(two[0] - ref) / size)
+    assert (np.abs(two[1] - 1e4 * ref) <= 1e-6 * 1e4 * size).all(), np.max(np.abs(two[1] - 1e4 * ref) / size / 1e4)
+    two = [np.asarray(x.numpy()) for x in fixed_point_sum([mi.Float(bad), mi.Float(vals)], mi.UInt32(ids),
+                                                          mi.Bool(valid), n)]
+    assert np.isnan(two[0][7]) and np.isnan(two[1][7])
+    assert np.isfinite(np.delete(two[0], 7)).all() and np.isfinite(np.delete(two[1], 7)).all()
 
 
 def test_a_pixel_mask_traces_those_pixels_to_the_same_bits_and_misses_the_rest():

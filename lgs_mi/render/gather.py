@@ -9,8 +9,8 @@ per gradient component and surfel, every slot's value is scaled by a power of tw
 |value| and its number of slots (so that no partial sum can pass 2^62), rounded to a 64-bit integer and added with
 integer atomics, which are exact and so independent of the order; the sum is scaled back. The result is within
 float32's own rounding of the exact sum, relative to each surfel's own gradients, and it is the same on every run,
-at any thread count, on either backend. A surfel that gets a NaN/inf gradient gets NaN, so the trainer's NaN stop
-still sees it.
+at any thread count, on either backend. A surfel that gets a NaN/inf gradient in any component gets NaN in all of
+them, so the trainer's NaN stop still sees it.
 
 Cost: a per-surfel maximum and count, and 64-bit atomics in place of 32-bit ones, all on the device
 (``docs/training.md`` gives the measured ratio; ``RenderOptions.deterministic=False`` keeps the float atomics).
@@ -56,27 +56,33 @@ def fixed_point_sum(values: list, ids: mi.UInt32, valid: mi.Bool, n: int) -> lis
     dr.scatter_reduce(dr.ReduceOp.Add, count, mi.UInt32(1), ids, valid)
     finite = [valid & dr.isfinite(v) for v in values]
     # each surfel's peak exponent over all its components: the float32 exponent bits of |v| (an integer max, so
-    # order-free; one scale per surfel is gathered once per slot for every component); peak < 2^(bits - 126)
-    pk = dr.zeros(mi.UInt32, n)
+    # order-free; one scale per surfel is gathered once per slot for every component); peak < 2^(bits - 126).
+    # The max over a slot's components is taken first, so one atomic max per slot, not one per component (an
+    # atomic max is a compare-and-swap loop; the same peaks)
+    top = None
     for v, f in zip(values, finite):
-        dr.scatter_reduce(dr.ReduceOp.Max, pk, dr.reinterpret_array(mi.UInt32, dr.abs(v)) >> 23, ids, f)
+        b = dr.select(f, dr.reinterpret_array(mi.UInt32, dr.abs(v)) >> 23, 0)
+        top = b if top is None else dr.maximum(top, b)
+    pk = dr.zeros(mi.UInt32, n)
+    dr.scatter_reduce(dr.ReduceOp.Max, pk, top, ids, valid & (top > 0))
     dr.eval(count, pk)
     cbits = dr.reinterpret_array(mi.UInt64, mi.Float64(count))
     E = mi.Int64(pk) - 126 + mi.Int64((cbits >> 52) & 0x7FF) - 1022     # peak · count < 2^E
     e = dr.select(pk > 0, dr.clip(HEADROOM_BITS - E, -1000, 1000), 0)
     scale_s = dr.gather(mi.Float64, _pow2(e), ids, valid)
     unscale = _pow2(-e)
-    out = []
+    sums, all_finite = [], None
     for v, f in zip(values, finite):
         q = mi.Int64(dr.round(mi.Float64(v) * scale_s))
         iacc = dr.zeros(mi.Int64, n)
         dr.scatter_reduce(dr.ReduceOp.Add, iacc, q, ids, f)
-        acc = mi.Float(mi.Float64(iacc) * unscale)
-        # NaN where a surfel got a NaN/inf gradient, so the trainer's NaN stop sees it (a float scatter-add was
-        # seen to drop a NaN addend on the llvm backend)
-        hit = dr.zeros(mi.Bool, n)
-        dr.scatter(hit, True, ids, valid & ~f)
-        out.append(dr.select(hit, dr.nan, acc))
+        sums.append(mi.Float(mi.Float64(iacc) * unscale))
+        all_finite = f if all_finite is None else all_finite & f
+    # NaN in every component of a surfel that got a NaN/inf gradient in any, so the trainer's NaN stop sees it (a
+    # float scatter-add was seen to drop a NaN addend on the llvm backend); one scatter for all components
+    hit = dr.zeros(mi.Bool, n)
+    dr.scatter(hit, True, ids, valid & ~all_finite)
+    out = [dr.select(hit, dr.nan, acc) for acc in sums]
     dr.eval(*out)      # together: left lazy, each sum was traced into the later kernels separately (7× slower)
     return out
 
