@@ -152,6 +152,25 @@ def test_depenetration_pushes_a_dented_garment_out_and_keeps_the_rest():
     assert c2["body_self_overlap_vertices"] > 50
 
 
+def test_a_garment_keeps_its_clearance_over_the_body_where_its_inner_layer_has_a_hole():
+    """A skin-tight garment (1 cm out) over an inner layer that lost its lower half (as the MakeHuman suit's lost
+    its legs): over the inner mesh the lower garment lies 10+ cm from anything, over the body 1 cm. The clearance
+    is the smaller; on another body (2 cm wider) the de-penetrated garment then sits 1 cm out, not 3."""
+    from lgs_mi.mesh.deform import DepenetrationConfig, body_depth, depenetrate, garment_clearance
+    bv, bf = _sphere(subdivisions=4, radius=0.3)
+    gv, gf = _sphere(subdivisions=4, radius=0.31)
+    iv = bv.copy()
+    iv[iv[:, 2] < 0, 2] *= 0.05                 # the inner mesh: the upper half, its lower half squashed flat
+    c = garment_clearance(gv, (iv, bf), (bv, bf))
+    assert np.allclose(c, 0.01, atol=1.5e-3), np.abs(c - 0.01).max()
+    low = gv[:, 2] < -0.15
+    assert body_depth(gv[low], iv, bf)[0].min() > 0.1          # what the inner mesh alone would have given
+    wider = (bv * (0.32 / 0.3), bf)
+    x, counts = depenetrate(gv, gf, *wider, DepenetrationConfig(), c)
+    d = body_depth(x, *wider)[0]
+    assert counts["inside_after"] == 0 and np.median(d) < 0.013 and d.min() > 0.008
+
+
 def test_points_in_a_fold_of_the_body_escape_by_the_shortest_confirmed_exit():
     """Where the body overlaps itself (two interpenetrating spheres, as an LBS fold), a point in the lens is inside
     both: the ray along its normal leaves one sphere into the other. ``escape`` takes the shortest of 28 exits that

@@ -151,6 +151,14 @@ def body_depth(points, vertices, faces):
     return BodyMesh(vertices, faces).depth(points)
 
 
+def garment_clearance(garment_v, inner_mesh: tuple, body_mesh: tuple) -> np.ndarray:
+    """(V,) each garment vertex's clearance over its own inner layer (``depenetrate`` keeps it in every pose and on
+    every body): its signed depth over the inner mesh, but never more than over the body model (``body_mesh``,
+    the canonical body): an inner layer that lost its legs under a skin-tight suit left the suit's legs
+    centimetres from the inner mesh, and that clearance pushed the suit out on every other body."""
+    return np.minimum(body_depth(garment_v, *inner_mesh)[0], body_depth(garment_v, *body_mesh)[0])
+
+
 def uniform_laplacian(n_vertices: int, faces: np.ndarray):
     """Sparse (V,V) L = I − D⁻¹A over the mesh's edges (isolated vertices: a zero row)."""
     import scipy.sparse as sp

@@ -14,8 +14,8 @@ bodies (same topology: vertex i of A's canonical body corresponds to vertex i of
 the inverse-distance-weighted displacement v_B − v_A of its ``k`` nearest body vertices. It is then de-penetrated
 from B's inner layer in canonical space, takes its weights from B's canonical body and is posed like B's own
 garment would be. In every pose and on every
-body the garment keeps, vertex by vertex, at least the clearance it had over its own inner layer in canonical space
-(``mesh.deform``).
+body the garment keeps, vertex by vertex, at least the clearance it had over its own inner layer in canonical space,
+but never more than over its canonical body (``mesh.deform.garment_clearance``).
 
 A surfel stretches with its triangle (``mesh.binding``), but at most ``max_stretch`` (1.5×) along each tangent over
 its scale in the capture pose, where it was fitted: where a pose pulls the garment mesh apart (the armpits of raised
@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..mesh.deform import DepenetrationConfig, body_depth, depenetrate
+from ..mesh.deform import DepenetrationConfig, depenetrate, garment_clearance
 
 
 @dataclass
@@ -50,7 +50,8 @@ class LayerSet:
     outer_mesh: tuple        # canonical, in this body's space (transferred for try-on)
     inner: object            # Binding of the inner surfels to the inner mesh
     outer: object            # Binding of the outer surfels to the outer mesh (as it was bound)
-    clearance: np.ndarray | None = None   # (V_outer,) each garment vertex's depth over its own inner mesh
+    clearance: np.ndarray | None = None   # (V_outer,) each garment vertex's depth over its own inner mesh (at most
+                                          # over the canonical body's)
     K: int = 32
     transfer: dict | None = None   # what try-on did to the garment (counts), None for a run's own garment
     # {'inner', 'outer': (N,)} each bound surfel's irradiance where its colour was learnt (``mesh.relight``);
@@ -97,7 +98,7 @@ class LayerSet:
             meshes[n] = (np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64))
         inner = SurfelCloud.load_ply(lay / "inner_canonical.ply").with_layer(INNER)
         outer = SurfelCloud.load_ply(lay / "outer_canonical.ply").with_layer(OUTER)
-        clearance, _ = body_depth(meshes["outer"][0], *meshes["inner"])   # depenetrate clips it
+        clearance = garment_clearance(meshes["outer"][0], meshes["inner"], (can.vertices, can.faces))
         layers = cls(run.name, data, body["phenotype"], body["pose"], can, grid, meshes["inner"], meshes["outer"],
                      Binding.bind(inner, *meshes["inner"]), Binding.bind(outer, *meshes["outer"]), clearance,
                      int(cfg["K"]))
