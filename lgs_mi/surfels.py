@@ -211,6 +211,15 @@ class SurfelCloud:
         return SurfelCloud(self.means, self.quats, self.log_scales, self.opacity_logits, self.sh,
                            dr.full(mi.UInt32, int(layer), len(self)))
 
+    def with_means(self, means) -> "SurfelCloud":
+        """The cloud with its centres replaced by ``means`` ((N,3)); everything else shared."""
+        import mitsuba as mi
+        m = np.asarray(means, np.float32)
+        if m.shape != (len(self), 3):
+            raise ValueError(f"SurfelCloud.with_means: expected ({len(self)}, 3) centres, got {m.shape}")
+        return SurfelCloud(mi.TensorXf(np.ascontiguousarray(m)), self.quats, self.log_scales, self.opacity_logits,
+                           self.sh, self.layers)
+
     def with_radiance_scaled(self, ratio) -> "SurfelCloud":
         """Every surfel's colour, SH·c + 0.5 in every direction, times ``ratio`` ((N,) or per channel (N,3)): the DC
         coefficient becomes r·c₀ + (r − 1)·0.5 / C₀ and the higher bands r·c (a ratio of 1 keeps the bits;

@@ -171,6 +171,31 @@ def test_a_garment_keeps_its_clearance_over_the_body_where_its_inner_layer_has_a
     assert counts["inside_after"] == 0 and np.median(d) < 0.013 and d.min() > 0.008
 
 
+def test_points_under_a_garment_sheet_go_behind_its_surfels_and_no_others_move():
+    """A garment sheet (the upper half of a 31 cm sphere, open at the equator) whose surfels lie 5 mm inside it;
+    points scattered 28–32 cm out: those under the sheet end 2 mm behind the surfels along the normal, those past
+    its hem (the lower half) and those already deep enough stay where they are."""
+    from lgs_mi.mesh.deform import behind_garment
+    gv, gf = _sphere(subdivisions=4, radius=0.31)
+    keep = gv[gf].mean(1)[:, 2] > 0.0
+    gf = gf[keep]
+    rng = np.random.default_rng(3)
+    u = rng.normal(size=(3000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    surf = u[u[:, 2] > 0][:800] * 0.305                       # the garment's surfels
+    r = rng.uniform(0.28, 0.32, len(u))
+    pts = u * r[:, None]
+    move = behind_garment(pts, gv, gf, surf, margin=0.002)
+    new_r = np.linalg.norm(pts + move, axis=1)
+    under = u[:, 2] > 0.2                                      # well inside the sheet, away from its hem
+    assert (new_r[under] <= 0.303 + 1e-3).all()
+    deep = under & (r < 0.298)       # (the nearest surfels a few cm away lie ~0.5 mm deeper on the flat triangle)
+    assert np.allclose(new_r[deep], r[deep])                   # deep enough already: not moved
+    assert (move[u[:, 2] < 0] == 0).all()                      # past the hem: not under the garment
+    radial = np.einsum("ij,ij->i", move, u)
+    assert (radial <= 1e-9).all() and (radial[under & (r > 0.305)] < -0.002).all()   # inwards only
+
+
 def test_points_in_a_fold_of_the_body_escape_by_the_shortest_confirmed_exit():
     """Where the body overlaps itself (two interpenetrating spheres, as an LBS fold), a point in the lens is inside
     both: the ray along its normal leaves one sphere into the other. ``escape`` takes the shortest of 28 exits that

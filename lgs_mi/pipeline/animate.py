@@ -15,7 +15,10 @@ the inverse-distance-weighted displacement v_B − v_A of its ``k`` nearest body
 from B's inner layer in canonical space, takes its weights from B's canonical body and is posed like B's own
 garment would be. In every pose and on every
 body the garment keeps, vertex by vertex, at least the clearance it had over its own inner layer in canonical space,
-but never more than over its canonical body (``mesh.deform.garment_clearance``).
+but never more than over its canonical body (``mesh.deform.garment_clearance``). B's inner surfels under the
+garment are then moved 2 mm behind the garment's own surfels along its normal (``mesh.deform.behind_garment``):
+they were never fitted to stay behind a garment that close (on the MakeHuman suit 2,630 of 6,000 moved, median 6
+mm, and the suit's masked PSNR rose 1.2–2.0 dB; docs/animation.md).
 
 A surfel stretches with its triangle (``mesh.binding``), but at most ``max_stretch`` (1.5×) along each tangent over
 its scale in the capture pose, where it was fitted: where a pose pulls the garment mesh apart (the armpits of raised
@@ -35,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..mesh.deform import DepenetrationConfig, depenetrate, garment_clearance
+from ..mesh.deform import DepenetrationConfig, behind_garment, depenetrate, garment_clearance
 
 
 @dataclass
@@ -160,14 +163,23 @@ class LayerSet:
         """This body and inner layer wearing ``other``'s garment (module docstring)."""
         if len(other.can.vertices) != len(self.can.vertices):
             raise ValueError(f"try-on: the bodies of {other.name} and {self.name} have different topologies")
+        from ..mesh.binding import Binding
         v = transfer_points(other.outer_mesh[0], other.can.vertices, self.can.vertices, k)
         v, counts = depenetrate(v, other.outer_mesh[1], *self.inner_mesh, dcfg, other.clearance)
         skinned = {"inner": self.skinned["inner"], "outer": self.skinned_mesh("outer", v, other.outer_mesh[1])}
         light = None if self.capture_light is None or other.capture_light is None else \
             {"inner": self.capture_light["inner"], "outer": other.capture_light["outer"]}
+        # this body's inner surfels under the new garment go behind its surfels (module docstring)
+        p = np.asarray(self.inner.cloud.means.numpy(), np.float64)
+        move = behind_garment(p, v, other.outer_mesh[1], other.outer.deform(v).means.numpy())
+        moved = np.linalg.norm(move, axis=1) > 0
+        inner = Binding.bind(self.inner.cloud.with_means(p + move), *self.inner_mesh) if moved.any() else self.inner
         return replace(self, name=f"{self.name}+{other.name}", outer_mesh=(v, other.outer_mesh[1]), outer=other.outer,
-                       skinned=skinned, clearance=other.clearance, capture_light=light,
-                       transfer={"garment_from": other.name, **{f"canonical_{a}": b for a, b in counts.items()}})
+                       inner=inner, skinned=skinned, clearance=other.clearance, capture_light=light,
+                       transfer={"garment_from": other.name, **{f"canonical_{a}": b for a, b in counts.items()},
+                                 "inner_surfels_moved_behind": int(moved.sum()),
+                                 "inner_surfels_moved_mean_m": float(np.linalg.norm(move[moved], axis=1).mean())
+                                 if moved.any() else 0.0})
 
 
 def transfer_points(points, src_body, dst_body, k: int = 8) -> np.ndarray:
