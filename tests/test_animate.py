@@ -196,6 +196,25 @@ def test_points_under_a_garment_sheet_go_behind_its_surfels_and_no_others_move()
     assert (radial <= 1e-9).all() and (radial[under & (r > 0.305)] < -0.002).all()   # inwards only
 
 
+def test_an_escape_whose_clearance_lands_in_another_part_takes_the_least_gap():
+    """A ball inside a hollow shell 12 mm out: a garment 3 mm deep in the ball with 2 cm of clearance would land in
+    the shell's wall at every exit; it escapes into the space between with the least gap instead (the Laplacian and
+    projection rounds off, so the escape alone is tested)."""
+    import trimesh
+
+    from lgs_mi.mesh.deform import DepenetrationConfig, depenetrate
+    sph = lambda r: (lambda m: (np.asarray(m.vertices), np.asarray(m.faces)))(trimesh.creation.icosphere(3, r))
+    (av, af), (ov, of), (iv, if_) = sph(0.10), sph(0.13), sph(0.112)
+    body_v = np.concatenate([av, ov, iv])
+    body_f = np.concatenate([af, of + len(av), if_[:, ::-1] + len(av) + len(ov)])   # the inner wall faces in
+    gv, gf = sph(0.097)
+    x, c = depenetrate(gv, gf, body_v, body_f, DepenetrationConfig(iterations=0, project_rounds=0),
+                       np.full(len(gv), 0.02))
+    r = np.linalg.norm(x, axis=1)
+    assert c["inside_before"] == len(gv) and c["escaped"] == len(gv) and c["inside_after"] == 0
+    assert (r > 0.1).all() and (r < 0.112).all()
+
+
 def test_points_in_a_fold_of_the_body_escape_by_the_shortest_confirmed_exit():
     """Where the body overlaps itself (two interpenetrating spheres, as an LBS fold), a point in the lens is inside
     both: the ray along its normal leaves one sphere into the other. ``escape`` takes the shortest of 28 exits that

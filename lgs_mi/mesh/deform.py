@@ -26,7 +26,10 @@ moves of up to 0.56 m without the limit); ``project_rounds`` rounds, re-tested i
 then sits where the posed body overlaps itself (an LBS fold), where the closest point and the garment normal both
 lead into the other sheet (measured at arms_raised: 69 vertices 0–4 mm deep whose garment-normal exits lay
 10–84 cm away): each escapes along the shortest of 28 directions (the 26 of a 3×3×3 grid and ± the garment normal)
-whose exit, within ``max_push``, the inside test itself confirms (``escape``). The counts are returned.
+whose exit, within ``max_push``, the inside test itself confirms (``escape``); one whose exit plus its clearance lands
+in another part of the body (the raised arm beside the torso) escapes with the least gap instead, and what is still
+inside goes round again with the garment's normals taken anew (``escape_rounds``: on a 256² run's raised arms 3
+vertices were left inside before these two steps). The counts are returned.
 """
 from __future__ import annotations
 
@@ -236,6 +239,7 @@ class DepenetrationConfig:
     anchor_weight: float = 0.05
     project_rounds: int = 3     # then move what is left inside out (module docstring; re-tested each round)
     max_push: float = 0.02      # m: the longest move along the garment's normal (longer rays cross a whole limb)
+    escape_rounds: int = 3      # rounds of ``escape`` for what is still inside (module docstring)
 
 
 def depenetrate(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray, body_f: np.ndarray,
@@ -279,12 +283,18 @@ def depenetrate(garment_v: np.ndarray, garment_f: np.ndarray, body_v: np.ndarray
             t = np.where((t > 0) & (t <= cfg.max_push), t + g[inside], 0.0)  # not through a whole limb
             x[inside] += t[:, None] * gn
         depth, nrm = body.depth(x)
-    inside = depth < 0
     counts["escaped"] = 0
-    if inside.any():
+    for _ in range(cfg.escape_rounds):   # the garment's normals are taken anew each round
+        inside = depth < 0
+        if not inside.any():
+            break
         gn = trimesh.Trimesh(x, garment_f, process=False).vertex_normals[inside]
-        x[inside], escaped = escape(body, x[inside], gn, g[inside], cfg.max_push)
-        counts["escaped"] = int(escaped.sum())
+        out, escaped = escape(body, x[inside], gn, g[inside], cfg.max_push)
+        if not escaped.all():   # the exit plus a vertex's clearance lands in another part: the least gap then
+            out[~escaped], escaped[~escaped] = escape(body, x[inside][~escaped], gn[~escaped],
+                                                      np.full(int((~escaped).sum()), cfg.gap), cfg.max_push)
+        x[inside] = out
+        counts["escaped"] += int(escaped.sum())
         depth, nrm = body.depth(x)
     counts["inside_after"] = int((depth < 0).sum())
     # where a posed body overlaps itself (LBS folds at raised shoulders, at the hip when seated) "inside" has no
