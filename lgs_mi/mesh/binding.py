@@ -64,7 +64,8 @@ class Binding:
     cloud: object          # the SurfelCloud as bound
 
     @classmethod
-    def bind(cls, cloud, vertices: np.ndarray, faces: np.ndarray) -> "Binding":
+    def bind(cls, cloud, vertices: np.ndarray, faces: np.ndarray, face: np.ndarray | None = None) -> "Binding":
+        """Each surfel bound to its nearest usable triangle (``face``: to these triangles instead, one per surfel)."""
         from ..geometry import quat_matrix
         faces = np.asarray(faces, np.int64)
         if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
@@ -76,7 +77,10 @@ class Binding:
         usable = np.nonzero(np.abs(np.linalg.det(bases)) > 1e-14)[0]   # marching cubes leaves zero-area triangles
         if len(usable) == 0:
             raise ValueError("Binding.bind: every triangle of the mesh has zero area")
-        face = usable[nearest_faces(p, v, faces[usable])]
+        if face is None:
+            face = usable[nearest_faces(p, v, faces[usable])]
+        elif np.shape(face) != (len(p),):
+            raise ValueError(f"Binding.bind: face must give one triangle per surfel ({len(p)}), got {np.shape(face)}")
         B = bases[face]
         rhs = np.stack([p - v[faces[face, 0]], R[:, :, 0], R[:, :, 1]], 2)
         return cls(v, faces, face, np.linalg.solve(B, rhs), cloud)

@@ -163,7 +163,7 @@ class LayerSet:
         """This body and inner layer wearing ``other``'s garment (module docstring)."""
         if len(other.can.vertices) != len(self.can.vertices):
             raise ValueError(f"try-on: the bodies of {other.name} and {self.name} have different topologies")
-        from ..mesh.binding import Binding
+        from ..mesh.binding import Binding, face_bases
         v = transfer_points(other.outer_mesh[0], other.can.vertices, self.can.vertices, k)
         v, counts = depenetrate(v, other.outer_mesh[1], *self.inner_mesh, dcfg, other.clearance)
         skinned = {"inner": self.skinned["inner"], "outer": self.skinned_mesh("outer", v, other.outer_mesh[1])}
@@ -171,9 +171,13 @@ class LayerSet:
             {"inner": self.capture_light["inner"], "outer": other.capture_light["outer"]}
         # this body's inner surfels under the new garment go behind its surfels (module docstring)
         p = np.asarray(self.inner.cloud.means.numpy(), np.float64)
-        move = behind_garment(p, v, other.outer_mesh[1], other.outer.deform(v).means.numpy())
+        facing = face_bases(self.inner.vertices, self.inner.faces[self.inner.face])[:, :, 2]
+        move = behind_garment(p, v, other.outer_mesh[1], other.outer.deform(v).means.numpy(), facing)
         moved = np.linalg.norm(move, axis=1) > 0
-        inner = Binding.bind(self.inner.cloud.with_means(p + move), *self.inner_mesh) if moved.any() else self.inner
+        # each surfel stays on its triangle (only its offset changes), so its foot, shading normal and learnt light
+        # stay where the capture pose had them
+        inner = Binding.bind(self.inner.cloud.with_means(p + move), *self.inner_mesh, face=self.inner.face) \
+            if moved.any() else self.inner
         return replace(self, name=f"{self.name}+{other.name}", outer_mesh=(v, other.outer_mesh[1]), outer=other.outer,
                        inner=inner, skinned=skinned, clearance=other.clearance, capture_light=light,
                        transfer={"garment_from": other.name, **{f"canonical_{a}": b for a, b in counts.items()},

@@ -10,7 +10,8 @@ per gradient component and surfel, every slot's value is scaled by a power of tw
 integer atomics, which are exact and so independent of the order; the sum is scaled back. The result is within
 float32's own rounding of the exact sum, relative to each surfel's own gradients, and it is the same on every run,
 at any thread count, on either backend. A surfel that gets a NaN/inf gradient in any component gets NaN in all of
-them, so the trainer's NaN stop still sees it.
+them, so the trainer's NaN stop still sees it (it may then name another of the surfel's parameters than the one
+that went wrong first).
 
 Cost: a per-surfel maximum and count, and 64-bit atomics in place of 32-bit ones, all on the device
 (``docs/training.md`` gives the measured ratio; ``RenderOptions.deterministic=False`` keeps the float atomics).
