@@ -254,7 +254,7 @@ def validate_spec(spec: dict, where: str = "scene spec") -> dict:
         layers.append(KINDS[g["kind"]][0])
     if layers.count("outer") > 1:
         raise ValueError(f"{where}: garments: at most one outer garment, got {layers.count('outer')}")
-    mh_outer = [i for i, g in enumerate(gs) if g.get("kind") == "makehuman" and g.get("layer", "outer") == "outer"]
+    mh_outer = [i for i, (g, x) in enumerate(zip(gs, layers)) if g.get("kind") == "makehuman" and x == "outer"]
     if mh_outer and "inner" in layers:
         # a .mhclo garment is fitted to the body alone, so procedural inner garments (built around the body
         # too) would cut through it or cover it: trousers hide a suit's pants, shorts poke through them
