@@ -172,35 +172,40 @@ def test_a_garment_keeps_its_clearance_over_the_body_where_its_inner_layer_has_a
 
 
 def test_points_under_a_garment_sheet_go_behind_its_surfels_and_no_others_move():
-    """A garment sheet (the upper half of a 31 cm sphere, open at the equator) whose surfels lie 5 mm inside it;
-    points scattered 28–32 cm out: those under the sheet end 2 mm behind the surfels along the normal, those past
-    its hem (the lower half), beyond its reach (2.5 cm out), facing away from it and already deep enough stay where
-    they are."""
-    from lgs_mi.mesh.deform import behind_garment
+    """Try-on's rule (stage 4's ``SurfaceSamples.keep_behind`` with the points' own normals): a garment sheet (the
+    upper half of a 31 cm sphere, open at the equator) whose surfels lie 5 mm inside it, 7 mm apart; points scattered 28–32 cm
+    out: those under the sheet end 2 mm behind the surfels along the normal, those past its hem (the lower half),
+    beyond its reach (3.5 cm out), facing away from it and already deep enough stay where they are."""
+    from lgs_mi.mesh.garment import BEHIND_REACH, SurfaceSamples
+    from lgs_mi.pipeline.animate import BEHIND_GARMENT
     gv, gf = _sphere(subdivisions=4, radius=0.31)
     keep = gv[gf].mean(1)[:, 2] > 0.0
     gf = gf[keep]
     rng = np.random.default_rng(3)
     u = rng.normal(size=(3000, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
-    surf = u[u[:, 2] > 0][:800] * 0.305                       # the garment's surfels
+    i = np.arange(12000) + 0.5                                 # the garment's surfels: a Fibonacci lattice, 7 mm apart
+    z, a = 1.0 - i / 12000, np.pi * (3.0 - np.sqrt(5.0)) * i
+    surf = 0.305 * np.c_[np.sqrt(1 - z * z) * np.cos(a), np.sqrt(1 - z * z) * np.sin(a), z]
     r = rng.uniform(0.28, 0.32, len(u))
-    r[:40] = 0.335                                             # 2.5 cm out: beyond the sheet's reach
+    r[:40] = 0.31 + BEHIND_REACH + 0.005                       # beyond the sheet's reach
     pts = u * r[:, None]
     facing = u.copy()
     facing[40:80] *= -1                                        # a surface facing away (another limb before it)
-    move = behind_garment(pts, gv, gf, surf, facing, margin=0.002)
-    assert (move[:80] == 0).all()
+    y, moved = SurfaceSamples(gv, gf).keep_behind(pts, surf, BEHIND_GARMENT, facing=facing)
+    move = y - pts
+    assert not moved[:80].any() and (move[:80] == 0).all()
+    assert (np.linalg.norm(move, axis=1) > 0).tolist() == moved.tolist()
     rest = np.arange(len(u)) >= 80                             # the checks below are for the others
-    new_r = np.linalg.norm(pts + move, axis=1)
+    new_r = np.linalg.norm(y, axis=1)
     under = (u[:, 2] > 0.2) & rest                             # well inside the sheet, away from its hem
     assert (new_r[under] <= 0.303 + 1e-3).all()
-    deep = under & (r < 0.298)       # (the nearest surfels a few cm away lie ~0.5 mm deeper on the flat triangle)
-    assert np.allclose(new_r[deep], r[deep])                   # deep enough already: not moved
-    assert (move[u[:, 2] < 0] == 0).all()                      # past the hem: not under the garment
+    deep = under & (r < 0.298)       # (the surfels' median depth along a flat triangle's normal lies ~0.5 mm deeper)
+    assert np.array_equal(y[deep], pts[deep])                  # deep enough already: not moved
+    assert not moved[u[:, 2] < -0.02].any()                    # past the hem: not under the garment
     radial = np.einsum("ij,ij->i", move, u)
-    assert (radial <= 1e-9).all() and (radial[under & (r > 0.305)] < -0.002).all()   # inwards only
-    assert behind_garment(pts[:0], gv, gf, surf).shape == (0, 3)
+    assert (radial <= 1e-9).all() and (radial[under & (r > 0.306)] < -0.002).all()   # inwards only
+    assert SurfaceSamples(gv, gf).keep_behind(pts[:0], surf, BEHIND_GARMENT, facing=facing[:0])[0].shape == (0, 3)
 
 
 def test_an_escape_whose_clearance_lands_in_another_part_takes_the_least_gap():

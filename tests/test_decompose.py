@@ -292,9 +292,9 @@ def test_stage4_refines_both_layers_holds_the_unseen_inner_surfels_and_resumes_b
 
 def test_stage4_behind_outer_moves_the_inner_surfels_in_front_of_the_outer_layer_only(decomposed, tiny_dataset):
     import mitsuba as mi
-    from lgs_mi.mesh.garment import SurfaceSamples
+    from lgs_mi.mesh.garment import BEHIND_FOOT, BEHIND_RADIUS, BEHIND_REACH, SurfaceSamples
     from lgs_mi.pipeline.decompose import decompose_config
-    from lgs_mi.train.stages.joint import BEHIND_FOOT, BEHIND_RADIUS, BEHIND_REACH, Stage4
+    from lgs_mi.train.stages.joint import Stage4
     from lgs_mi.train.stages.layered import load_garment_mesh
     run, _ = decomposed
     cfg = decompose_config("quick", _overrides(iterations=12) + ["stage4.behind_outer=0.003"]).stage4

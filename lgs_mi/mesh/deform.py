@@ -162,43 +162,6 @@ def garment_clearance(garment_v, inner_mesh: tuple, body_mesh: tuple) -> np.ndar
     return np.minimum(body_depth(garment_v, *inner_mesh)[0], body_depth(garment_v, *body_mesh)[0])
 
 
-def behind_garment(points, garment_v, garment_f, garment_points, facing=None, margin: float = 0.002,
-                   reach: float = 0.02, k: int = 8) -> np.ndarray:
-    """(N,3) the moves that put each point under a garment sheet at least ``margin`` behind the garment's own
-    surfels there, along the garment's face normal (outwards, as a TSDF sheet's are); zeros elsewhere.
-
-    A point is under the sheet where its closest garment point lies within ``reach`` on a triangle without a
-    boundary vertex (not past a hem or a sleeve's opening). "Behind the surfels" is measured along that triangle's
-    normal from the closest point: the point must lie ``margin`` deeper than the deepest of its ``k`` nearest
-    ``garment_points``; ``facing`` ((N,3), optional): the points' own outward normals, and a point whose normal faces
-    away from the garment's (another limb in front of it) is left alone. For try-on: a skin-tight garment on another body lies within millimetres of that body's inner
-    surfels, which were never fitted to stay behind it, and 15–20 % of the garment's pixels showed them through."""
-    import trimesh
-    from scipy.spatial import cKDTree
-
-    from .binding import face_bases, nearest_faces
-    p = np.asarray(points, np.float64)
-    if len(p) == 0:
-        return np.zeros((0, 3))
-    gv, gf = np.asarray(garment_v, np.float64), np.asarray(garment_f, np.int64)
-    fid = nearest_faces(p, gv, gf)
-    cp = trimesh.triangles.closest_point(gv[gf[fid]], p)
-    ng = face_bases(gv, gf[fid])[:, :, 2]
-    edges, uses = np.unique(np.sort(gf[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0, return_counts=True)
-    boundary = np.zeros(len(gv), bool)
-    boundary[edges[uses == 1].ravel()] = True
-    under = ~boundary[gf[fid]].any(1) & (np.linalg.norm(p - cp, axis=1) < reach)
-    if facing is not None:      # the points' own outward normals: a surface facing the other way is not under it
-        under &= np.einsum("ij,ij->i", np.asarray(facing, np.float64), ng) > 0.0
-    q = np.asarray(garment_points, np.float64)
-    _, nn = cKDTree(q).query(p, k=min(k, len(q)))
-    nn = nn.reshape(len(p), -1)
-    deepest = np.einsum("ikj,ij->ik", q[nn] - cp[:, None, :], ng).min(1)
-    s = np.einsum("ij,ij->i", p - cp, ng)
-    delta = np.where(under, np.maximum(s - (deepest - margin), 0.0), 0.0)
-    return -delta[:, None] * ng
-
-
 def uniform_laplacian(n_vertices: int, faces: np.ndarray):
     """Sparse (V,V) L = I − D⁻¹A over the mesh's edges (isolated vertices: a zero row)."""
     import scipy.sparse as sp

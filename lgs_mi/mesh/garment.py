@@ -61,6 +61,12 @@ def vote_garment(vertices, faces, views, garment_label: int = 2, min_faces: int 
 
 
 PUSH_EPS = 1e-6         # SurfaceSamples.push_under: a point this close to the depth is at it (m)
+# SurfaceSamples.keep_behind (stage 4's behind_outer, try-on's new body under its garment): points within this of
+# the garment mesh (m) ... whose offset from the nearest sample is along its normal but for this (m) ... and the
+# covering layer's depth over such a point: that layer's footprints within this of the point's (m)
+BEHIND_REACH = 0.03
+BEHIND_FOOT = 0.005
+BEHIND_RADIUS = 0.01
 
 
 class SurfaceSamples:
@@ -118,17 +124,21 @@ class SurfaceSamples:
         foot_pt = np.where(near[:, None], x - s[:, None] * n, np.inf)
         return s, foot_pt, n, near
 
-    def keep_behind(self, x: np.ndarray, over: np.ndarray, margin: float, reach: float, foot: float, radius: float,
-                    min_over: int = 3, k: int = 16) -> tuple:
+    def keep_behind(self, x: np.ndarray, over: np.ndarray, margin: float, reach: float = BEHIND_REACH,
+                    foot: float = BEHIND_FOOT, radius: float = BEHIND_RADIUS, min_over: int = 3, k: int = 16,
+                    facing: np.ndarray | None = None) -> tuple:
         """Points ``x`` kept ``margin`` behind the layer ``over`` (both as ``offsets`` counts them): where at least
         ``min_over`` of the ``k`` points of ``over`` nearest a point's footprint have their footprints within
         ``radius`` of it, the median of their offsets along the normal is that layer's depth there, and a point less
         than ``margin`` under that depth is moved along the normal to ``margin`` under it. The depths are the layer's
-        own, so the rule holds wherever that layer lies against this surface (over it or under it). One pass (a
-        moved point may lie over another sample then; the next call moves it again). Returns (points, which
-        moved)."""
+        own, so the rule holds wherever that layer lies against this surface (over it or under it). ``facing``
+        ((N,3), optional): the points' own outward normals; a point whose normal faces away from the surface's
+        (another limb in front of it, seen from inside) stays. One pass (a moved point may lie over another sample
+        then; the next call moves it again). Returns (points, which moved)."""
         out = np.array(x, np.float64)
         s, fp, n, near = self.offsets(out, reach, foot)
+        if facing is not None:
+            near &= np.einsum("ij,ij->i", np.asarray(facing, np.float64), n) > 0.0
         so, fo, _, near_o = self.offsets(over, reach, foot)
         moved = np.zeros(len(out), bool)
         if not near.any() or near_o.sum() < min_over:

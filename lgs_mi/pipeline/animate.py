@@ -16,9 +16,10 @@ from B's inner layer in canonical space, takes its weights from B's canonical bo
 garment would be. In every pose and on every
 body the garment keeps, vertex by vertex, at least the clearance it had over its own inner layer in canonical space,
 but never more than over its canonical body (``mesh.deform.garment_clearance``). B's inner surfels under the
-garment are then moved 2 mm behind the garment's own surfels along its normal (``mesh.deform.behind_garment``):
-they were never fitted to stay behind a garment that close (on the MakeHuman suit 2,630 of 6,000 moved, median 6
-mm, and the suit's masked PSNR rose 1.2–2.0 dB; docs/animation.md).
+garment are then kept ``BEHIND_GARMENT`` (2 mm) behind the garment's own surfels along its normal, by the rule stage
+4 keeps its inner layer behind its outer one with (``mesh.garment.SurfaceSamples.keep_behind``, with each surfel's
+own normal: one facing away from the garment stays): they were never fitted to stay behind a garment that close (on
+the MakeHuman suit the masked PSNR rose 1.2–2.0 dB with it; docs/animation.md).
 
 A surfel stretches with its triangle (``mesh.binding``), but at most ``max_stretch`` (1.5×) along each tangent over
 its scale in the capture pose, where it was fitted: where a pose pulls the garment mesh apart (the armpits of raised
@@ -34,11 +35,15 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, replace
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
-from ..mesh.deform import DepenetrationConfig, behind_garment, depenetrate, garment_clearance
+from ..mesh.deform import DepenetrationConfig, depenetrate, garment_clearance
+from ..mesh.garment import SurfaceSamples
+
+BEHIND_GARMENT = 0.002   # m: try-on, the new body's inner surfels under the garment end this far behind its surfels
 
 
 @dataclass
@@ -147,8 +152,7 @@ class LayerSet:
         in an Anny pose (``posed_meshes``); where the layers are relit, also 'baked' ({'inner', 'outer'}: the
         colours as learnt) and 'light_ratio' (the ratios' percentiles 5, 50, 95 over both layers)."""
         vi, vo, counts = self.posed_meshes(pose, dcfg)
-        top = {n: np.asarray(getattr(self, n).deform(self.skinned[n].vertices).log_scales.numpy(), np.float64)
-               + np.log(self.max_stretch) for n in ("inner", "outer")}
+        top = self.max_log_scales
         out = {"inner": self.inner.deform(vi, top["inner"]), "outer": self.outer.deform(vo, top["outer"]),
                "inner_mesh": (vi, self.inner_mesh[1]), "outer_mesh": (vo, self.outer_mesh[1]), "penetration": counts}
         if self.capture_light is not None:
@@ -157,6 +161,14 @@ class LayerSet:
             relit, out["light_ratio"] = relight(out["baked"], self.irradiance(vi, vo), self.capture_light)
             out.update(relit)
         return out
+
+    @cached_property
+    def max_log_scales(self) -> dict:
+        """{'inner', 'outer': (N,2)} the most log-scales a posed surfel takes: its scales as the binding gives them in
+        the capture pose, grown ``max_stretch`` times (module docstring). Once per LayerSet (``replace`` makes a new
+        one, which computes its own)."""
+        return {n: np.asarray(getattr(self, n).deform(self.skinned[n].vertices).log_scales.numpy(), np.float64)
+                + np.log(self.max_stretch) for n in ("inner", "outer")}
 
     # ---- try-on ------------------------------------------------------------------------------------------
     def wearing(self, other: "LayerSet", k: int = 8, dcfg: DepenetrationConfig = DepenetrationConfig()) -> "LayerSet":
@@ -172,17 +184,17 @@ class LayerSet:
         # this body's inner surfels under the new garment go behind its surfels (module docstring)
         p = np.asarray(self.inner.cloud.means.numpy(), np.float64)
         facing = face_bases(self.inner.vertices, self.inner.faces[self.inner.face])[:, :, 2]
-        move = behind_garment(p, v, other.outer_mesh[1], other.outer.deform(v).means.numpy(), facing)
-        moved = np.linalg.norm(move, axis=1) > 0
+        q, moved = SurfaceSamples(v, other.outer_mesh[1]).keep_behind(
+            p, np.asarray(other.outer.deform(v).means.numpy(), np.float64), BEHIND_GARMENT, facing=facing)
         # each surfel stays on its triangle (only its offset changes), so its foot, shading normal and learnt light
         # stay where the capture pose had them
-        inner = Binding.bind(self.inner.cloud.with_means(p + move), *self.inner_mesh, face=self.inner.face) \
+        inner = Binding.bind(self.inner.cloud.with_means(q), *self.inner_mesh, face=self.inner.face) \
             if moved.any() else self.inner
         return replace(self, name=f"{self.name}+{other.name}", outer_mesh=(v, other.outer_mesh[1]), outer=other.outer,
                        inner=inner, skinned=skinned, clearance=other.clearance, capture_light=light,
                        transfer={"garment_from": other.name, **{f"canonical_{a}": b for a, b in counts.items()},
                                  "inner_surfels_moved_behind": int(moved.sum()),
-                                 "inner_surfels_moved_mean_m": float(np.linalg.norm(move[moved], axis=1).mean())
+                                 "inner_surfels_moved_mean_m": float(np.linalg.norm((q - p)[moved], axis=1).mean())
                                  if moved.any() else 0.0})
 
 

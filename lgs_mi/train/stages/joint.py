@@ -17,7 +17,7 @@ changed after it (docs/decomposition.md, "Where the recomposition's 3 dB go"). T
 - After every step, each layer's scales are clipped as its own stage clipped them (``scale_clip`` read from the
   stage 2 and stage 3 run folders' ``config.json``, so the rule stays where the stage defines it); then, with
   ``behind_outer`` > 0, every inner surfel under the outer layer (offsets and footprints along the voted garment
-  mesh of stage 1's ``lgs-mi mesh``: within ``BEHIND_REACH`` of it and over it, not past its boundary) that lies
+  mesh of stage 1's ``lgs-mi mesh``: within ``mesh.garment.BEHIND_REACH`` of it and over it, not past its boundary) that lies
   less than ``behind_outer`` under the outer layer's local depth there (the median offset of the outer surfels,
   of the 16 nearest, whose footprints are within ``BEHIND_RADIUS``; at least 3) is moved along the mesh normal to
   ``behind_outer`` under that depth (``SurfaceSamples.keep_behind``; not the held rows when ``hold_unseen`` holds
@@ -37,10 +37,6 @@ from ..config import HOLD_UNSEEN
 from ..context import SubjectContext
 from .base import INNER, INNER_LABELS, OUTER, Stage, clip_log_scales, detach_rows, seen_where_they_are
 from .layered import cached_masks, load_garment_mesh
-
-BEHIND_REACH = 0.03     # behind_outer: surfels (inner and outer) within this of the voted garment mesh (m) ...
-BEHIND_FOOT = 0.005     # ... whose offset from the nearest sample is along its normal but for this (m) ...
-BEHIND_RADIUS = 0.01    # ... the outer layer's depth over an inner surfel: the outer footprints within this (m)
 
 
 def _stage_file(stage_dir, name: str, needed: str) -> Path:
@@ -161,8 +157,7 @@ class Stage4(Stage):
         import mitsuba as mi
         x = params["means"].numpy()
         n = len(self.inner)
-        inner, m = self._garment.keep_behind(x[:n], x[n:], self.cfg.behind_outer, BEHIND_REACH, BEHIND_FOOT,
-                                             BEHIND_RADIUS)
+        inner, m = self._garment.keep_behind(x[:n], x[n:], self.cfg.behind_outer)
         if "means" in HOLD_UNSEEN[self.cfg.hold_unseen]:
             m &= ~self.held_rows[:n]        # held in place ('all'): they keep every bit
         if not m.any():
