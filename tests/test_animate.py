@@ -173,9 +173,10 @@ def test_a_garment_keeps_its_clearance_over_the_body_where_its_inner_layer_has_a
 
 def test_points_under_a_garment_sheet_go_behind_its_surfels_and_no_others_move():
     """Try-on's rule (stage 4's ``SurfaceSamples.keep_behind`` with the points' own normals): a garment sheet (the
-    upper half of a 31 cm sphere, open at the equator) whose surfels lie 5 mm inside it, 7 mm apart; points scattered 28–32 cm
-    out: those under the sheet end 2 mm behind the surfels along the normal, those past its hem (the lower half),
-    beyond its reach (3.5 cm out), facing away from it and already deep enough stay where they are."""
+    upper half of a 31 cm sphere, open at the equator) whose surfels lie 5 mm inside it, 7 mm apart; points
+    scattered 28–32 cm out: those under the sheet end 2 mm behind the surfels along the normal, those past its hem
+    (the lower half), beyond its reach (3.5 cm out), facing away from it and already deep enough stay where they
+    are."""
     from lgs_mi.mesh.garment import BEHIND_REACH, SurfaceSamples
     from lgs_mi.pipeline.animate import BEHIND_GARMENT
     gv, gf = _sphere(subdivisions=4, radius=0.31)
@@ -192,7 +193,7 @@ def test_points_under_a_garment_sheet_go_behind_its_surfels_and_no_others_move()
     pts = u * r[:, None]
     facing = u.copy()
     facing[40:80] *= -1                                        # a surface facing away (another limb before it)
-    y, moved = SurfaceSamples(gv, gf).keep_behind(pts, surf, BEHIND_GARMENT, facing=facing)
+    y, moved = SurfaceSamples(gv, gf).keep_behind(pts, surf, **BEHIND_GARMENT, facing=facing)
     move = y - pts
     assert not moved[:80].any() and (move[:80] == 0).all()
     assert (np.linalg.norm(move, axis=1) > 0).tolist() == moved.tolist()
@@ -205,7 +206,7 @@ def test_points_under_a_garment_sheet_go_behind_its_surfels_and_no_others_move()
     assert not moved[u[:, 2] < -0.02].any()                    # past the hem: not under the garment
     radial = np.einsum("ij,ij->i", move, u)
     assert (radial <= 1e-9).all() and (radial[under & (r > 0.306)] < -0.002).all()   # inwards only
-    assert SurfaceSamples(gv, gf).keep_behind(pts[:0], surf, BEHIND_GARMENT, facing=facing[:0])[0].shape == (0, 3)
+    assert SurfaceSamples(gv, gf).keep_behind(pts[:0], surf, **BEHIND_GARMENT, facing=facing[:0])[0].shape == (0, 3)
 
 
 def test_an_escape_whose_clearance_lands_in_another_part_takes_the_least_gap():

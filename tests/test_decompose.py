@@ -465,6 +465,12 @@ def test_keep_behind_moves_points_in_front_of_the_outer_layer_behind_its_local_d
     # the outer layer's depth is the median of its surfels there: a stray one in front and one behind change nothing
     stray = np.r_[outer, [[0.2, 0.5, 0.02], [0.2, 0.5, -0.02]]]
     np.testing.assert_allclose(S.keep_behind(x, stray, 0.003, 0.03, 0.005, 0.01)[0], y, atol=1e-9)
+    # the deepest instead (try-on): every one of them in front, the one behind included
+    z, m = S.keep_behind(x, stray, 0.003, 0.03, 0.005, 0.01, depth="deepest")
+    np.testing.assert_allclose(z[0], [0.2, 0.5, -0.023], atol=1e-9)
+    np.testing.assert_allclose(z[1:], y[1:], atol=1e-9)
+    with pytest.raises(ValueError, match="depth"):
+        S.keep_behind(x, outer, 0.003, depth="mean")
 
 
 def test_stage2_keeps_inner_surfels_under_the_garment_mesh(decomposed, tiny_dataset):

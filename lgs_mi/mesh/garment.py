@@ -126,15 +126,19 @@ class SurfaceSamples:
 
     def keep_behind(self, x: np.ndarray, over: np.ndarray, margin: float, reach: float = BEHIND_REACH,
                     foot: float = BEHIND_FOOT, radius: float = BEHIND_RADIUS, min_over: int = 3, k: int = 16,
-                    facing: np.ndarray | None = None) -> tuple:
+                    facing: np.ndarray | None = None, depth: str = "median") -> tuple:
         """Points ``x`` kept ``margin`` behind the layer ``over`` (both as ``offsets`` counts them): where at least
         ``min_over`` of the ``k`` points of ``over`` nearest a point's footprint have their footprints within
-        ``radius`` of it, the median of their offsets along the normal is that layer's depth there, and a point less
-        than ``margin`` under that depth is moved along the normal to ``margin`` under it. The depths are the layer's
-        own, so the rule holds wherever that layer lies against this surface (over it or under it). ``facing``
-        ((N,3), optional): the points' own outward normals; a point whose normal faces away from the surface's
-        (another limb in front of it, seen from inside) stays. One pass (a moved point may lie over another sample
-        then; the next call moves it again). Returns (points, which moved)."""
+        ``radius`` of it, their offsets along the normal give that layer's depth there, and a point less than
+        ``margin`` under that depth is moved along the normal to ``margin`` under it. ``depth``: ``"median"`` of those
+        offsets (stage 4: a stray surfel in front or behind changes nothing) or the ``"deepest"`` (try-on: every one
+        of them then lies in front of the point). The depths are the layer's own, so the rule holds wherever that
+        layer lies against this surface (over it or under it). ``facing`` ((N,3), optional): the points' own outward
+        normals; a point whose normal faces away from the surface's (another limb in front of it, seen from inside)
+        stays. One pass (a moved point may lie over another sample then; the next call moves it again). Returns
+        (points, which moved)."""
+        if depth not in ("median", "deepest"):
+            raise ValueError(f"SurfaceSamples.keep_behind: depth 'median' or 'deepest', got {depth!r}")
         out = np.array(x, np.float64)
         s, fp, n, near = self.offsets(out, reach, foot)
         if facing is not None:
@@ -148,10 +152,10 @@ class SurfaceSamples:
         d, j = nearest(fo, fp[idx], k=min(k, len(fo)), distance_upper_bound=radius)
         d, j = d.reshape(len(idx), -1), j.reshape(len(idx), -1)
         hit = d < radius
-        depth = np.where(hit, so[np.minimum(j, len(so) - 1)], np.nan)
+        offs = np.where(hit, so[np.minimum(j, len(so) - 1)], np.nan)
         enough = hit.sum(1) >= min_over
         ref = np.full(len(idx), np.inf)
-        ref[enough] = np.nanmedian(depth[enough], axis=1) - margin
+        ref[enough] = (np.nanmedian if depth == "median" else np.nanmin)(offs[enough], axis=1) - margin
         sel = s[idx] > ref + PUSH_EPS
         idx = idx[sel]
         out[idx] -= (s[idx] - ref[sel])[:, None] * n[idx]

@@ -16,10 +16,10 @@ from B's inner layer in canonical space, takes its weights from B's canonical bo
 garment would be. In every pose and on every
 body the garment keeps, vertex by vertex, at least the clearance it had over its own inner layer in canonical space,
 but never more than over its canonical body (``mesh.deform.garment_clearance``). B's inner surfels under the
-garment are then kept ``BEHIND_GARMENT`` (2 mm) behind the garment's own surfels along its normal, by the rule stage
-4 keeps its inner layer behind its outer one with (``mesh.garment.SurfaceSamples.keep_behind``, with each surfel's
-own normal: one facing away from the garment stays): they were never fitted to stay behind a garment that close (on
-the MakeHuman suit the masked PSNR rose 1.2–2.0 dB with it; docs/animation.md).
+garment are then kept 2 mm behind the deepest of the garment's nearby surfels along its normal, by the rule stage 4
+keeps its inner layer behind its outer one with (``mesh.garment.SurfaceSamples.keep_behind``; ``BEHIND_GARMENT``,
+and each surfel's own normal: one facing away from the garment stays): they were never fitted to stay behind a
+garment that close (on the MakeHuman suit the masked PSNR rose 1.2–2.0 dB with it; docs/animation.md).
 
 A surfel stretches with its triangle (``mesh.binding``), but at most ``max_stretch`` (1.5×) along each tangent over
 its scale in the capture pose, where it was fitted: where a pose pulls the garment mesh apart (the armpits of raised
@@ -43,7 +43,11 @@ import numpy as np
 from ..mesh.deform import DepenetrationConfig, depenetrate, garment_clearance
 from ..mesh.garment import SurfaceSamples
 
-BEHIND_GARMENT = 0.002   # m: try-on, the new body's inner surfels under the garment end this far behind its surfels
+# try-on: the new body's inner surfels under the garment end ``margin`` (m) behind the deepest of the garment's ``k``
+# surfels whose footprints lie within ``radius`` (m) of theirs (``SurfaceSamples.keep_behind``; a garment's surfels
+# lie about 1 cm apart, stage 4's radius of 1 cm found 3 of them for few inner surfels: on the MakeHuman suit's try-on
+# 493 moved and it scored 1.3-1.5 dB lower than with this, docs/animation.md)
+BEHIND_GARMENT = dict(margin=0.002, radius=0.02, k=8, depth="deepest")
 
 
 @dataclass
@@ -165,8 +169,9 @@ class LayerSet:
     @cached_property
     def max_log_scales(self) -> dict:
         """{'inner', 'outer': (N,2)} the most log-scales a posed surfel takes: its scales as the binding gives them in
-        the capture pose, grown ``max_stretch`` times (module docstring). Once per LayerSet (``replace`` makes a new
-        one, which computes its own)."""
+        the capture pose, grown ``max_stretch`` times (module docstring). Once per LayerSet, on the first ``posed``
+        (``replace`` makes a new one, which computes its own): set ``skinned`` before that, and change none of
+        ``inner``, ``outer``, ``skinned``, ``max_stretch`` after it."""
         return {n: np.asarray(getattr(self, n).deform(self.skinned[n].vertices).log_scales.numpy(), np.float64)
                 + np.log(self.max_stretch) for n in ("inner", "outer")}
 
@@ -185,9 +190,9 @@ class LayerSet:
         p = np.asarray(self.inner.cloud.means.numpy(), np.float64)
         facing = face_bases(self.inner.vertices, self.inner.faces[self.inner.face])[:, :, 2]
         q, moved = SurfaceSamples(v, other.outer_mesh[1]).keep_behind(
-            p, np.asarray(other.outer.deform(v).means.numpy(), np.float64), BEHIND_GARMENT, facing=facing)
-        # each surfel stays on its triangle (only its offset changes), so its foot, shading normal and learnt light
-        # stay where the capture pose had them
+            p, np.asarray(other.outer.deform(v).means.numpy(), np.float64), **BEHIND_GARMENT, facing=facing)
+        # each surfel stays bound to its triangle (moved along the garment's normal, its foot shifts a little within
+        # it), so its shading normal and learnt light stay those of the capture pose
         inner = Binding.bind(self.inner.cloud.with_means(q), *self.inner_mesh, face=self.inner.face) \
             if moved.any() else self.inner
         return replace(self, name=f"{self.name}+{other.name}", outer_mesh=(v, other.outer_mesh[1]), outer=other.outer,
