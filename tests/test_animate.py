@@ -201,7 +201,7 @@ def test_points_under_a_garment_sheet_go_behind_its_surfels_and_no_others_move()
     new_r = np.linalg.norm(y, axis=1)
     under = (u[:, 2] > 0.2) & rest                             # well inside the sheet, away from its hem
     assert (new_r[under] <= 0.303 + 1e-3).all()
-    deep = under & (r < 0.298)       # (the surfels' median depth along a flat triangle's normal lies ~0.5 mm deeper)
+    deep = under & (r < 0.298)       # (the deepest surfels nearby lie ~0.5 mm deeper along a flat triangle's normal)
     assert np.array_equal(y[deep], pts[deep])                  # deep enough already: not moved
     assert not moved[u[:, 2] < -0.02].any()                    # past the hem: not under the garment
     radial = np.einsum("ij,ij->i", move, u)

@@ -37,6 +37,7 @@ import json
 from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 
@@ -46,8 +47,8 @@ from ..mesh.garment import SurfaceSamples
 # try-on: the new body's inner surfels under the garment end ``margin`` (m) behind the deepest of the garment's ``k``
 # surfels whose footprints lie within ``radius`` (m) of theirs (``SurfaceSamples.keep_behind``; a garment's surfels
 # lie about 1 cm apart, stage 4's radius of 1 cm found 3 of them for few inner surfels: on the MakeHuman suit's try-on
-# 493 moved and it scored 1.3-1.5 dB lower than with this, docs/animation.md)
-BEHIND_GARMENT = dict(margin=0.002, radius=0.02, k=8, depth="deepest")
+# 493 moved and it scored 0.9-1.5 dB lower than with this, docs/animation.md)
+BEHIND_GARMENT = MappingProxyType(dict(margin=0.002, radius=0.02, k=8, depth="deepest"))
 
 
 @dataclass
