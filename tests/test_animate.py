@@ -193,7 +193,8 @@ def test_points_under_a_garment_sheet_go_behind_its_surfels_and_no_others_move()
     pts = u * r[:, None]
     facing = u.copy()
     facing[40:80] *= -1                                        # a surface facing away (another limb before it)
-    y, moved = SurfaceSamples(gv, gf).keep_behind(pts, surf, **BEHIND_GARMENT, facing=facing)
+    S = SurfaceSamples(gv, gf)
+    y, moved = S.keep_behind(pts, surf, **BEHIND_GARMENT, facing=facing)
     move = y - pts
     assert not moved[:80].any() and (move[:80] == 0).all()
     assert (np.linalg.norm(move, axis=1) > 0).tolist() == moved.tolist()
@@ -206,7 +207,7 @@ def test_points_under_a_garment_sheet_go_behind_its_surfels_and_no_others_move()
     assert not moved[u[:, 2] < -0.02].any()                    # past the hem: not under the garment
     radial = np.einsum("ij,ij->i", move, u)
     assert (radial <= 1e-9).all() and (radial[under & (r > 0.306)] < -0.002).all()   # inwards only
-    assert SurfaceSamples(gv, gf).keep_behind(pts[:0], surf, **BEHIND_GARMENT, facing=facing[:0])[0].shape == (0, 3)
+    assert S.keep_behind(pts[:0], surf, **BEHIND_GARMENT, facing=facing[:0])[0].shape == (0, 3)
 
 
 def test_an_escape_whose_clearance_lands_in_another_part_takes_the_least_gap():
