@@ -81,7 +81,7 @@ def main(argv=None) -> int:
         t2 = T()
         o, d, pix = v.camera.rays()
         fwd = tuple(dr.opaque(mi.Float, float(x)) for x in v.camera.forward)
-        kb = record(px.scene, S, o, d, pix, fwd, opts)
+        kb = record(px, S, o, d, pix, fwd, opts)
         t2b = T()
         if px.margin > 0 and not built:
             kb, _ = resort(kb, S, o, d, pix, fwd, opts)

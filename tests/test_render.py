@@ -109,7 +109,7 @@ def test_random_background_is_reported_and_seeded():
 
 @pytest.mark.parametrize("kw", [dict(K=0), dict(alpha_min=0.995), dict(T_min=0), dict(background="white"),
                                 dict(background=(1, 1)), dict(near=-1), dict(max_steps=2),
-                                dict(support_rule="exact")])
+                                dict(support_rule="exact"), dict(proxy_shape="circle")])
 def test_bad_options(kw):
     with pytest.raises(ValueError, match="RenderOptions"):
         render(_cloud(), CAM, RenderOptions(**kw))
@@ -155,11 +155,13 @@ def test_margin_proxies_are_reused_while_surfels_stay_inside_and_render_exactly(
     CACHE.clear()
     exact, g_exact = _grads(moved, RenderOptions(K=128))
     assert exact.stats["proxy_built"]
-    # the one remaining difference: a ray stops once T < T_min (1e-4) in the order it traced, so the last few
-    # recorded hits of an opaque ray can differ; that changes pixels by O(T_min)
+    # two differences remain: a ray stops once T < T_min (1e-4) in the order it traced, so the last few recorded
+    # hits of an opaque ray can differ (O(T_min)); and a hit within ``eval_hits``' support tolerance (1e-3 of E)
+    # outside the octagon counts when a larger stale proxy brings it, while the exact proxy's edge misses it: a
+    # hit at the support's edge, α a little over α_min (one pixel's normal moves by 1.8e-3 here)
     for k in ("rgb", "alpha", "depth", "normal", "distortion"):
         d = np.abs(fast.numpy(k) - exact.numpy(k))
-        assert d.max() < 1e-3 and (d > 2e-6).mean() < 0.005, (k, d.max(), (d > 2e-6).mean())
+        assert d.max() < 5e-3 and (d > 2e-6).mean() < 0.005, (k, d.max(), (d > 2e-6).mean())
     rel = np.linalg.norm(g_fast - g_exact) / np.linalg.norm(g_exact)
     assert rel < 1e-3, rel
     # a move beyond the margin is not reused
@@ -306,6 +308,59 @@ def test_opacity_sized_proxies_cast_less_and_render_the_same_bits():
         np.testing.assert_array_equal(outs[0].numpy(k), outs[1].numpy(k), err_msg=k)
     assert outs[1].stats["casts_per_ray"] < 0.9 * outs[0].stats["casts_per_ray"]
     assert outs[0].stats["hits_per_ray"] == outs[1].stats["hits_per_ray"] > 2
+
+
+def test_octagon_and_square_proxies_find_the_same_hits():
+    """The support is the octagon |ξ| ≤ E_u, |η| ≤ E_v, |ξ|/E_u + |η|/E_v ≤ √2 whichever polygon the rays are cast
+    against: the octagon itself or the square around it (whose corners a cast meets for nothing) give the same
+    image and gradients, the octagon with fewer casts; ``"auto"`` picks by traced rays per surfel."""
+    rng = np.random.default_rng(11)
+    n = 120
+    # surfels about as large as the camera's pixels' footprint and tilted every way, so many low-pass blobs and
+    # grazing hits reach the support's edge
+    cloud = SurfelCloud.from_numpy(rng.normal(0, 0.25, (n, 3)), rng.normal(size=(n, 4)),
+                                   np.log(rng.uniform(0.01, 0.12, (n, 2))), rng.normal(1, 1.5, n), rgb=rng.random((n, 3)))
+    outs, grads = [], []
+    for shape in ("square", "octagon"):
+        CACHE.clear()
+        out, g = _grads(cloud, RenderOptions(proxy_shape=shape))
+        assert out.stats["proxy_shape"] == shape
+        outs.append(out)
+        grads.append(g)
+    for k in ("rgb", "alpha", "depth", "normal", "distortion", "labels"):
+        d = np.abs(outs[0].numpy(k) - outs[1].numpy(k))
+        # a hit within eval_hits' 1e-3 support tolerance past the octagon's slanted edge is found by the square only
+        assert d.max() < 2e-3 and (d > 1e-6).mean() < 0.002, (k, d.max(), (d > 1e-6).mean())
+    rel = np.linalg.norm(grads[0] - grads[1]) / np.linalg.norm(grads[0])
+    assert rel < 1e-3, rel
+    assert outs[0].stats["hits_per_ray"] > 1
+    assert outs[1].stats["casts_per_ray"] < 0.9 * outs[0].stats["casts_per_ray"]
+    # "auto": the octagon where a render traces at least 2 rays per surfel (64·48 rays, 120 surfels), the square
+    # where it traces fewer (a 4-pixel mask)
+    assert render(cloud, CAM64).stats["proxy_shape"] == "octagon"
+    mask = np.zeros((48, 64), bool)
+    mask[20:22, 30:32] = True
+    assert render(cloud, CAM64, pixels=mask).stats["proxy_shape"] == "square"
+
+
+def test_a_move_out_through_a_stale_octagons_slanted_edge_rebuilds_the_proxies():
+    """Margin reuse checks the current support octagon against the stale octagon, not only against its box: a
+    face-on surfel moved diagonally by 0.17 of its support stays inside the stale box (margin 0.2) but leaves the
+    stale octagon at a corner, so the proxies are rebuilt; a move of 0.1 is reused and renders as an exact build."""
+    cam = Camera.look_at([0, 0, 3], [0, 0, 0], up=(0, 1, 0), width=48, height=48, fov_y_deg=20)
+    mk = lambda dxy: SurfelCloud.from_numpy(np.array([[dxy, dxy, 0.0]]), np.array([[1.0, 0, 0, 0]]),
+                                            np.log(np.full((1, 2), 0.1)), np.array([8.0]), rgb=np.full((1, 3), 0.8))
+    m = RenderOptions(proxy_margin=0.2, proxy_max_age=5, proxy_shape="octagon")
+    E = 0.1 * np.sqrt(2 * np.log(255.0))          # the support of an opaque surfel of scale 0.1 (k = 3.33)
+    CACHE.clear()
+    assert render(mk(0.0), cam, m).stats["proxy_built"]
+    near = render(mk(0.1 * E), cam, m)
+    assert near.stats["proxy_reused"]
+    CACHE.clear()
+    np.testing.assert_allclose(near.numpy("alpha"), render(mk(0.1 * E), cam).numpy("alpha"), atol=1e-6)
+    CACHE.clear()
+    render(mk(0.0), cam, m)
+    assert render(mk(0.17 * E), cam, m).stats["proxy_built"]
 
 
 def test_margin_proxies_keep_their_slack_for_faint_surfels():

@@ -10,6 +10,9 @@ or a pixel convention with the renderer it checks, or a wrong value would change
 - the distortion's NDC-like depth m = f/(f − n)·(1 − n/z) with n = 0.2, f = 100;
 - the support of a surfel in σ units: k(o) = sqrt(2 ln(o / ALPHA_MIN)) (beyond it o·G < ALPHA_MIN), at most
   SUPPORT_SIGMAS = sqrt(2 ln 255), 0 for o ≤ ALPHA_MIN (SUPPORT_RULE "opacity"; "fixed": SUPPORT_SIGMAS always);
+- the support's shape, with half-extents E = k·max(s, ℓ): the octagon |ξ| ≤ E_u, |η| ≤ E_v, |ξ|/E_u + |η|/E_v ≤
+  OCTAGON_DIAMOND = √2, the regular octagon around the ellipse of half-axes E (our choice, not 2DGS's: its
+  rasteriser cuts a screen-space square);
 - the low-pass floor ℓ of the support: σ_lp pixels at the distance from the eye to the centre of the cloud's
   bounding box, with the mean of the two focal lengths, and at least NEAR.
 
@@ -32,6 +35,7 @@ FILTER_INV_SQUARE = 2.0
 LOWPASS_SIGMA_PX = 1.0 / math.sqrt(FILTER_INV_SQUARE)
 SUPPORT_SIGMAS = math.sqrt(2.0 * math.log(255.0))
 SUPPORT_RULE = "opacity"
+OCTAGON_DIAMOND = math.sqrt(2.0)
 DIST_NEAR = 0.2
 DIST_FAR = 100.0
 

@@ -132,6 +132,8 @@ RENDERER = (
     M("max_weight_summed", "stats", "render/composite.py", "dr.scatter_reduce(dr.ReduceOp.Max, max_w,",
       "dr.scatter_reduce(dr.ReduceOp.Add, max_w,"),
     # the training render path
+    M("octagon_proxy_inside_its_support", "forward", "render/proxies.py",
+      "_TAN8 = 0.41421356237309503    # tan(π/8)", "_TAN8 = 0.2"),
     M("margin_proxies_not_resorted", "training", "render/__init__.py", "if proxy.margin > 0 and not built:",
       "if False:"),
 )
@@ -236,6 +238,12 @@ PIECES = (
       "if it == self.cfg.iterations - 1 and self.recolours_at_end():",
       "if it == self.cfg.iterations and self.recolours_at_end():",
       ("tests/test_decompose.py::test_after_the_last_step_unseen_inner_surfels_take_the_prior_colour",)),
+    M("support_box_not_octagon", "piece", "render/surfel_math.py",
+      " & (au * ext.y + av * ext.x <= OCTAGON_DIAMOND * ext.x * ext.y * tol)", "",
+      ("tests/test_render.py::test_octagon_and_square_proxies_find_the_same_hits",)),
+    M("margin_octagon_checked_as_its_box", "piece", "render/proxies.py",
+      "        ok &= x * e.y + y * e.x <= OCTAGON_DIAMOND * e.x * e.y", "        pass",
+      ("tests/test_render.py::test_a_move_out_through_a_stale_octagons_slanted_edge_rebuilds_the_proxies",)),
     M("pixel_mask_ignored", "piece", "render/tracer.py",
       "dr.full(mi.Bool, True, R) if traced is None else mi.Bool(traced)", "dr.full(mi.Bool, True, R)",
       ("tests/test_render.py::test_a_pixel_mask_traces_those_pixels_to_the_same_bits_and_misses_the_rest",)),

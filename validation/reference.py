@@ -130,8 +130,11 @@ def render_reference(params: dict, layers, camera: RefCamera, *, K: int = 32, ba
         ext = k_o[:, None] * torch.clamp(s.detach(), min=lowpass_extent)
     else:
         raise ValueError(f"render_reference: support_rule {support_rule!r}: 'opacity' or 'fixed'")
-    listed = ok & ((u * s[None, :, 0]).detach().abs() <= ext[None, :, 0]) \
-        & ((v * s[None, :, 1]).detach().abs() <= ext[None, :, 1]) & (z.detach() >= near)
+    xi, eta = (u * s[None, :, 0]).detach().abs(), (v * s[None, :, 1]).detach().abs()
+    eu, ev = ext[None, :, 0], ext[None, :, 1]
+    # the support octagon: the box |ξ| ≤ E_u, |η| ≤ E_v cut by the diamond |ξ|/E_u + |η|/E_v ≤ √2
+    listed = ok & (xi <= eu) & (eta <= ev) & (xi * ev + eta * eu <= contract.OCTAGON_DIAMOND * eu * ev) \
+        & (z.detach() >= near)
 
     # only entries that can contribute take one of the K places (α ≥ α_min)
     listed = listed & (alpha.detach() >= alpha_min)

@@ -1,6 +1,6 @@
 """The ray-traced 2D Gaussian surfel renderer. One public entry point: :func:`render`.
 
-Algorithm (DESIGN §3): every surfel is a proxy quad in one Mitsuba mesh (``proxies``); pass 1 gathers, without
+Algorithm (DESIGN §3): every surfel is a proxy polygon in one Mitsuba mesh (``proxies``); pass 1 gathers, without
 AD, a K-buffer of surfel ids per ray in depth order (``tracer``); pass 2 recomputes the exact ray–plane
 intersection of every recorded hit from the parameters and composites front to back in vectorised form with
 Dr.Jit AD (``composite``).
@@ -14,11 +14,15 @@ sub-pixel or steeply tilted surfel still answers with at least a σ = 0.7 px blo
 position gets gradients through ρ2D. The ray must find the surfel: the proxy half-extents are
 E = k(o)·max(s, ℓ) with k(o) = sqrt(2 ln(o/α_min)), at most ``support_sigmas`` = sqrt(2 ln 255) = 3.33 (beyond
 k(o) σ, o·exp(−ρ/2) < α_min: the hit could not contribute), and 0 for o ≤ α_min; ``support_rule="fixed"`` keeps
-3.33 for every opacity (more casts; the image differs only where a low-pass blob reaches past the k(o) quad: the
+3.33 for every opacity (more casts; the image differs only where a low-pass blob reaches past the k(o) support: the
 rims of steeply tilted surfels and of sub-pixel ones behind the cloud's centre, see ``docs/speed.md``).
 ℓ = ``lowpass_extent`` is a world-space floor (default: σ_lp pixels at the distance from the camera to the cloud's
-centre), so a face-on sub-pixel surfel's whole blob is inside its proxy. A hit counts only inside the proxy
-rectangle |ξ| ≤ E_u, |η| ≤ E_v; the torch reference applies the same rule. What stays out of reach: a surfel seen
+centre), so a face-on sub-pixel surfel's whole blob is inside its proxy. A hit counts only inside the support
+octagon |ξ| ≤ E_u, |η| ≤ E_v, |ξ|/E_u + |η|/E_v ≤ √2, the regular octagon around the ellipse of half-axes E (the
+box before 2026-12-24; a cast that meets the box's corners finds nothing there, and an octagon's fan of triangles
+traverses faster); the torch reference applies the same rule. The proxy is the octagon itself, or the box around
+it where few rays are traced per surfel (``RenderOptions.proxy_shape``): the box has a quarter of the triangles to
+build. Either gives the same hits. What stays out of reach: a surfel seen
 exactly edge-on has no area and is not hit at all (a rasteriser would still show its 0.7 px blob), and at
 grazing angles the blob is cut to the pixels whose ray meets the plane inside the proxy.
 
@@ -148,17 +152,19 @@ def _lowpass_floor(cloud, camera: Camera, opts: RenderOptions) -> float:
     return opts.lowpass_floor(dist, 0.5 * (camera.fx + camera.fy))
 
 
-def proxies_for(S, floor: float, opts: RenderOptions):
+def proxies_for(S, floor: float, opts: RenderOptions, rays: int | None = None):
     """(proxy scene, built now) for the surfel frame ``S`` (``surfel_frame`` with low-pass floor ``floor``): exact
-    proxies, or with ``opts.proxy_margin`` > 0 margin proxies whose slack is the opaque support (``proxies``)."""
+    proxies, or with ``opts.proxy_margin`` > 0 margin proxies whose slack is the opaque support (``proxies``), of
+    the shape ``opts.shape_for(rays, surfels)`` (``rays``: how many the render traces; None: octagons)."""
     import drjit as dr
     import mitsuba as mi
 
     from .proxies import CACHE
     from .surfel_math import proxy_extent
     slack = proxy_extent(dr.detach(S.s), dr.opaque(mi.Float, floor), opts) if opts.proxy_margin > 0 else None
+    shape = opts.shape_for(rays, dr.width(S.p))
     return CACHE.get(S, opts.proxy_margin, opts.proxy_max_age, key=(opts.lowpass_extent, opts.support_rule),
-                     slack=slack)
+                     slack=slack, shape=shape)
 
 
 def render(clouds, camera: Camera, options: RenderOptions | None = None, pixels=None) -> RenderOutput:
@@ -211,12 +217,14 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None, pixels=
     with TIMER.phase("proxies"):
         floor = _lowpass_floor(cloud, camera, opts)
         S = surfel_frame(cloud, camera, floor, opts, probe)
-        proxy, built = proxies_for(S, floor, opts)
+        traced = _pixel_mask(pixels, camera)
+        rays = camera.width * camera.height if traced is None else int(dr.count(traced)[0])
+        proxy, built = proxies_for(S, floor, opts, rays)
 
     with TIMER.phase("trace"):
         o, d, pix = camera.rays()
         fwd = tuple(dr.opaque(mi.Float, float(v)) for v in camera.forward)
-        kb = record(proxy.scene, S, o, d, pix, fwd, opts, _pixel_mask(pixels, camera))
+        kb = record(proxy, S, o, d, pix, fwd, opts, traced)
         resorted = 0
         if proxy.margin > 0 and not built:
             kb, resorted = resort(kb, S, o, d, pix, fwd, opts)
@@ -273,6 +281,7 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None, pixels=
             "proxy_built": bool(built),
             "proxy_build_ms": proxy.build_ms if built else 0.0,
             "proxy_reused": bool(proxy.margin > 0 and not built),
+            "proxy_shape": proxy.shape,
             "resorted_rays": resorted,
             "lowpass_extent": floor,
         }

@@ -6,6 +6,10 @@ from dataclasses import dataclass
 from typing import Optional, Sequence, Union
 
 
+# ``proxy_shape="auto"``: octagons from this many traced rays per surfel (below it the box's cheaper build wins)
+OCTAGON_RAYS_PER_SURFEL = 2.0
+
+
 @dataclass
 class RenderOptions:
     """Options of :func:`lgs_mi.render.render`.
@@ -33,6 +37,12 @@ class RenderOptions:
     proxy_margin / proxy_max_age: training speed-up; with margin m > 0 the proxies are built (1 + m) times larger
         and reused for up to ``proxy_max_age`` renders while the moved surfels stay inside them (``proxies``
         docstring); hits are still evaluated exactly and re-sorted by depth. 0 (default) = exact proxies.
+    proxy_shape: the polygon the rays are cast against (``proxies``; the support octagon is the same either way, so
+        is every hit): ``"octagon"`` (its fan of 8 triangles casts about 0.65× as long as the box on the 256²
+        layers), ``"square"`` (the box around it, 2 triangles: a quarter of the build), or ``"auto"``: the octagon
+        when the render traces at least ``OCTAGON_RAYS_PER_SURFEL`` rays per surfel, the square below that
+        (``docs/speed.md``, 2026-12-24 late: a stage's strided second render of both layers traces 0.7 rays per
+        surfel, its main render 4.7).
     seed: seed for ``background="random"``.
     deterministic: the backward pass sums each surfel's gradients in fixed point (``gather``), so gradients are
         the same bits at any thread count; False keeps Dr.Jit's float atomics (order set by the thread schedule).
@@ -58,7 +68,14 @@ class RenderOptions:
     seed: int = 0
     proxy_margin: float = 0.0
     proxy_max_age: int = 20
+    proxy_shape: str = "auto"
     deterministic: bool = True
+
+    def shape_for(self, rays: int | None, surfels: int) -> str:
+        """The proxy shape of a render that traces ``rays`` rays (None: octagons) through ``surfels`` surfels."""
+        if self.proxy_shape != "auto":
+            return self.proxy_shape
+        return "octagon" if rays is None or rays >= OCTAGON_RAYS_PER_SURFEL * surfels else "square"
 
     @property
     def lowpass_inv_square(self) -> float:
@@ -87,6 +104,8 @@ class RenderOptions:
             raise ValueError("RenderOptions.lowpass_sigma_px: must be > 0")
         if self.lowpass_extent is not None and not (self.lowpass_extent >= 0 and math.isfinite(self.lowpass_extent)):
             raise ValueError("RenderOptions.lowpass_extent: must be None or a finite value >= 0")
+        if self.proxy_shape not in ("auto", "octagon", "square"):
+            raise ValueError(f"RenderOptions.proxy_shape: 'auto', 'octagon' or 'square', got {self.proxy_shape!r}")
         if self.support_rule not in ("opacity", "fixed"):
             raise ValueError(f"RenderOptions.support_rule: 'opacity' or 'fixed', got {self.support_rule!r}")
         if self.support_sigmas <= 0:

@@ -4,7 +4,8 @@ and the exact ray–plane evaluation of a batch of (ray, surfel) hits.
 Notation (DESIGN §3): centre p, tangents t_u, t_v (first two columns of R(q)), normal n, scales s_u, s_v,
 opacity o. For a ray o + t·d: t = ((p − o)·n)/(d·n), x = o + t·d, ξ = (x − p)·t_u, η = (x − p)·t_v,
 ρ3D = (ξ/s_u)² + (η/s_v)², ρ2D = 2‖π(p) − pixel‖² (screen-space low-pass), ρ = min(ρ3D, ρ2D),
-α = min(α_max, o·exp(−ρ/2)), kept where α ≥ α_min, |ξ| ≤ E_u, |η| ≤ E_v and z ≥ near.
+α = min(α_max, o·exp(−ρ/2)), kept where α ≥ α_min, (ξ, η) lies in the support octagon (|ξ| ≤ E_u, |η| ≤ E_v,
+|ξ|/E_u + |η|/E_v ≤ √2) and z ≥ near.
 """
 from __future__ import annotations
 
@@ -12,6 +13,9 @@ from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
+
+# the support octagon: |ξ| ≤ E_u, |η| ≤ E_v and |ξ|/E_u + |η|/E_v ≤ √2 (it circumscribes the ellipse of half-axes E)
+OCTAGON_DIAMOND = 1.4142135623730951
 
 SH_C0 = 0.28209479177387814
 SH_C1 = 0.4886025119029199
@@ -154,7 +158,8 @@ def eval_hits(Sg: SurfelFrame, valid: mi.Bool, o: mi.Point3f, d: mi.Vector3f, pi
         rho = dr.minimum(rho, dr.select(cz > 1e-6, rho2d, 1e30))
     alpha = dr.minimum(opts.alpha_max, op * dr.exp(-0.5 * rho))
     z = t * (d.x * fwd[0] + d.y * fwd[1] + d.z * fwd[2])
-    inside = (dr.abs(dr.detach(xi)) <= ext.x * (1 + support_tol)) & (dr.abs(dr.detach(eta)) <= ext.y * (1 + support_tol))
+    au, av, tol = dr.abs(dr.detach(xi)), dr.abs(dr.detach(eta)), 1 + support_tol
+    inside = (au <= ext.x * tol) & (av <= ext.y * tol) & (au * ext.y + av * ext.x <= OCTAGON_DIAMOND * ext.x * ext.y * tol)
     contrib = ok & inside & (t > 0) & (dr.detach(z) >= opts.near) & (dr.detach(alpha) >= opts.alpha_min)
     alpha = dr.select(contrib, alpha, 0.0)
     n_facing = dr.select(denom < 0, n, -n)

@@ -33,9 +33,11 @@ class KBuffer:
     casts: int              # ray casts in all (recorded, non-contributing and skipped re-hits, misses)
 
 
-def record(scene: mi.Scene, S: SurfelFrame, o: mi.Point3f, d: mi.Vector3f, pix: mi.Point2f, fwd: tuple,
+def record(proxy, S: SurfelFrame, o: mi.Point3f, d: mi.Vector3f, pix: mi.Point2f, fwd: tuple,
            opts, traced=None) -> KBuffer:
-    """The K-buffer of every ray (of the rays where ``traced``, an mi.Bool of R, is set: the others cast none)."""
+    """The K-buffer of every ray (of the rays where ``traced``, an mi.Bool of R, is set: the others cast none)
+    through the proxies of ``proxy`` (a ``proxies.ProxyScene``)."""
+    scene, shift = proxy.scene, proxy.shift
     R = dr.width(d)
     K = int(opts.K)
     steps = int(opts.max_steps or 4 * K)
@@ -52,7 +54,7 @@ def record(scene: mi.Scene, S: SurfelFrame, o: mi.Point3f, d: mi.Vector3f, pix: 
             # find the next proxy along the ray
             pi = scene.ray_intersect_preliminary(mi.Ray3f(o + t_acc * d, d), active=active)
             hit = active & pi.is_valid()
-            sid = pi.prim_index >> 1
+            sid = pi.prim_index >> shift
             fresh = hit & (sid != last)          # not a float32 re-hit of the surfel just seen
             # evaluate it exactly; only contributing hits take a slot
             he = eval_hits(slot_frame(Sd, dr.select(fresh, sid, 0), fresh), fresh, o, d, pix, fwd, opts)
