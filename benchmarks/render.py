@@ -74,14 +74,15 @@ def run_one(n: int, res: int, reps: int, K: int = 32) -> dict:
             bwd.append(1e3 * (t2 - t1))
     with dr.suspend_grad():
         S = surfel_frame(cloud, cam, 0.002, opts)
-        verts = proxy_vertices(S)
+        shape = opts.shape_for(res * res, len(cloud))     # the proxies the render above cast against
+        verts = proxy_vertices(S, shape=shape)
         dr.eval(verts)
         o, d, _ = cam.rays()
         dr.eval(o, d)
         casts_bare = 0
         for i in range(reps + 1):
             t0 = _timer()
-            ps = ProxyScene(mi.Float(verts), len(cloud))
+            ps = ProxyScene(mi.Float(verts), len(cloud), shape=shape)
             t1 = _timer()
             casts_bare = bare_loop(ps.scene, o, d, K, opts.advance_eps)
             t2 = _timer()

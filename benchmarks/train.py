@@ -76,7 +76,7 @@ def main(argv=None) -> int:
         dr.eval(posed.means.array, posed.quats.array)
         t1 = T()
         S = surfel_frame(posed, v.camera, stage.ctx.lowpass_extent, opts, None)
-        px, built = proxies_for(S, stage.ctx.lowpass_extent, opts)
+        px, built = proxies_for(S, stage.ctx.lowpass_extent, opts, v.camera.width * v.camera.height)
         builds += built
         t2 = T()
         o, d, pix = v.camera.rays()

@@ -30,6 +30,8 @@ def test_render_options_defaults_are_the_reference_contract():
     assert o.lowpass_sigma_px == pytest.approx(contract.LOWPASS_SIGMA_PX, abs=0)
     assert o.support_sigmas == pytest.approx(contract.SUPPORT_SIGMAS, abs=0)
     assert o.support_rule == contract.SUPPORT_RULE
+    from lgs_mi.render.surfel_math import OCTAGON_DIAMOND
+    assert OCTAGON_DIAMOND == pytest.approx(contract.OCTAGON_DIAMOND, abs=0)
     assert (o.dist_near, o.dist_far) == (contract.DIST_NEAR, contract.DIST_FAR)
     assert o.lowpass and o.proxy_margin == 0
 

@@ -364,12 +364,12 @@ def test_a_move_out_through_a_stale_octagons_slanted_edge_rebuilds_the_proxies()
 
 
 def test_margin_proxies_keep_their_slack_for_faint_surfels():
-    """With opacity-sized proxies a surfel below α_min has a zero quad; the margin's slack is the opaque support's,
+    """With opacity-sized proxies a surfel below α_min has a zero proxy; the margin's slack is the opaque support's,
     so a small move of such a surfel (or a faint one whose opacity rises) reuses the proxies instead of
     rebuilding at every step."""
     base = _cloud(n=60, seed=9)
     logits = base.opacity_logits.numpy().copy()
-    logits[:10] = np.log(0.002 / 0.998)      # below 1/255: a zero quad
+    logits[:10] = np.log(0.002 / 0.998)      # below 1/255: a zero proxy
     logits[10:20] = np.log(0.02 / 0.98)      # faint: k(o) ≈ 1.6 σ
     mk = lambda dx, dl: SurfelCloud.from_numpy(base.means.numpy() + dx, base.quats.numpy(), base.log_scales.numpy(),
                                                logits + dl, rgb=None, sh=base.sh.numpy(), layer=0)

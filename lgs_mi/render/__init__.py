@@ -22,7 +22,8 @@ octagon |ξ| ≤ E_u, |η| ≤ E_v, |ξ|/E_u + |η|/E_v ≤ √2, the regular oc
 box before 2026-12-24; a cast that meets the box's corners finds nothing there, and an octagon's fan of triangles
 traverses faster); the torch reference applies the same rule. The proxy is the octagon itself, or the box around
 it where few rays are traced per surfel (``RenderOptions.proxy_shape``): the box has a quarter of the triangles to
-build. Either gives the same hits. What stays out of reach: a surfel seen
+build. Either gives the same hits (but for one within ``eval_hits``' 1e-3 support tolerance past the octagon's
+slanted edges, which only the box can bring). What stays out of reach: a surfel seen
 exactly edge-on has no area and is not hit at all (a rasteriser would still show its 0.7 px blob), and at
 grazing angles the blob is cut to the pixels whose ray meets the plane inside the proxy.
 

@@ -38,7 +38,7 @@ class RenderOptions:
         and reused for up to ``proxy_max_age`` renders while the moved surfels stay inside them (``proxies``
         docstring); hits are still evaluated exactly and re-sorted by depth. 0 (default) = exact proxies.
     proxy_shape: the polygon the rays are cast against (``proxies``; the support octagon is the same either way, so
-        is every hit): ``"octagon"`` (its fan of 8 triangles casts about 0.65× as long as the box on the 256²
+        is every hit but one within the support tolerance past the octagon's slanted edges): ``"octagon"`` (its fan of 8 triangles casts about 0.65× as long as the box on the 256²
         layers), ``"square"`` (the box around it, 2 triangles: a quarter of the build), or ``"auto"``: the octagon
         when the render traces at least ``OCTAGON_RAYS_PER_SURFEL`` rays per surfel, the square below that
         (``docs/speed.md``, 2026-12-24 late: a stage's strided second render of both layers traces 0.7 rays per

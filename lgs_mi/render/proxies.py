@@ -5,9 +5,11 @@ The proxy of surfel k lies in its plane, centred at p, scaled by the half-extent
 faces 8k…8k+7) or the square around it (faces 2k, 2k+1). A hit on a proxy lies exactly on the surfel plane, so
 the BVH returns hits in exact depth order along each ray. The proxies carry no derivatives: the compositor
 recomputes every intersection from the parameters, and counts it only inside the octagon, so the two shapes give
-the same hits. On the 256² layers the octagons cast 0.65× as long as the squares (0.85× the casts: the square's
-corners are 21.5 % of its area and hold nothing; Mitsuba builds Embree's BVH at high quality, and the fan's
-small triangles bound the surfel more tightly than two half-squares), but take 3.5× as long to build.
+the same hits (but for a hit within ``eval_hits``' 1e-3 support tolerance past the octagon's slanted edges, which
+only the square can bring). On the 256² layers the octagons cast 0.65× as long as the squares (0.85× the casts: a
+cast that meets the square outside the ellipse, 21.5 % of its area, finds α below α_min there, and the octagon
+leaves 5.2 %; Mitsuba builds Embree's BVH at high quality, and the fan's small triangles bound the surfel more
+tightly than two half-squares), but take 3.7× as long to build.
 
 Embree (llvm) / OptiX (cuda) rebuild the whole BVH on every update (no refit in Mitsuba 3.9), which costs more
 than a render at 100k surfels on 2 cores. ``ProxyCache`` therefore keeps the last few proxy scenes and reuses one
@@ -49,7 +51,7 @@ class ProxyShape:
     shift: int
 
 
-# the square around the support (the cast meets its corners for nothing: 21.5 % of its area) and the octagon
+# the square around the support (its corners, 17.2 % of its area, lie outside the octagon) and the octagon
 # that is the support: its centre, then (±1, ±tan π/8), (±tan π/8, ±1), a fan of 8 triangles from the centre
 SHAPES = {
     "square": ProxyShape(((-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)), ((0, 1, 2), (0, 2, 3)), 1),
