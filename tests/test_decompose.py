@@ -839,8 +839,8 @@ def test_repose_and_tryon_write_scored_poses(decomposed, tmp_path):
     from lgs_mi.mesh.skinning import SkinWeights
     from lgs_mi.pipeline.animate import LayerSet
     body = LayerSet.from_run(run)
-    # the weights the run wrote for its meshes are the ones reposing poses them with (from the meshes before their
-    # PLY's float32 vertices)
+    # the weights the run wrote for its meshes are the ones reposing poses them with (both from the float32 vertices
+    # the PLY keeps)
     for n in ("inner", "outer"):
         skin = np.load(run / "layers" / f"{n}_mesh_skin.npz")
         nb = len(skin["bone_labels"])
@@ -972,9 +972,12 @@ def test_a_strided_dummy_render_gives_the_dummy_terms_on_average(decomposed, tin
         assert set(terms[1]) == set(terms[2]) and terms[1]["dummy_distortion"] > 0, (name, terms)
         # the rays are the same, but the dummy distortion of this fixture is a few float32 depth steps per pixel
         # (its layers lie within micrometres): a pixel's value moves by up to half with the ray's last bits, their sum
-        # by 0.3 %; an offset that does not cycle through all four moves the mean by 4 % or more
+        # by 0.3 % on the fixture of the box support, 1.5 % on that of the octagon support (2026-12-24); stage 2's
+        # hidden coverage agrees to 7 digits, and an offset that does not cycle through all four moves it (and
+        # moved the distortion by 4 % or more on the box's fixture)
         for k in terms[1]:
-            assert terms[2][k] == pytest.approx(terms[1][k], rel=1e-2, abs=1e-9), (name, k, terms)
+            rel = 2e-2 if k == "dummy_distortion" else 1e-5
+            assert terms[2][k] == pytest.approx(terms[1][k], rel=rel, abs=1e-9), (name, k, terms)
     cfg = decompose_config("quick", _overrides() + ["stage3.dummy_stride=4"]).stage3
     with pytest.raises(ValueError, match=r"dummy_stride=4 \(stride_width=0\): training view .* on 12×12 pixels"):
         Stage3(tiny_dataset, cfg, run / "stage1", run / "stage2")

@@ -118,6 +118,9 @@ def write_layers(data, run: Path, cfg, progress=print) -> dict:
     progress("  layer meshes (TSDF of the inner surfels; the garment's sheet of the composite's TSDF)")
     meshes = layer_meshes(inner, comp, cfg.mesh_resolution)
     for name, (v, f) in meshes.items():
+        # the PLY keeps float32 vertices: the weights are those of the vertices it keeps, as reposing reads them
+        # (the nearest body point can switch within a float32 step)
+        v = np.asarray(v, np.float32).astype(np.float64)
         trimesh.Trimesh(v, f, process=False).export(out / f"{name}_mesh.ply")
         np.savez_compressed(out / f"{name}_mesh_skin.npz", **skin_weights(name, ctx.can, ctx.grid, v, f))
     progress("  held-out evaluation of the composite and of each layer")
