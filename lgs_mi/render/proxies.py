@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
-from .surfel_math import OCTAGON_DIAMOND, SurfelFrame
+from .surfel_math import SurfelFrame, in_support
 
 
 _TAN8 = 0.41421356237309503    # tan(π/8)
@@ -44,20 +44,27 @@ _TAN8 = 0.41421356237309503    # tan(π/8)
 
 @dataclass(frozen=True)
 class ProxyShape:
-    """One surfel's proxy polygon: vertices in units of (E_u, E_v) along (t_u, t_v), a triangle list over them,
-    and ``shift``: a hit's surfel is its face index >> shift (each surfel has 2**shift faces)."""
+    """One surfel's proxy polygon: vertices in units of (E_u, E_v) along (t_u, t_v) and a triangle list over them,
+    a power of two of triangles, so that a hit's surfel is its face index >> ``shift``."""
     vertices: tuple
     faces: tuple
-    shift: int
+
+    def __post_init__(self):
+        if len(self.faces) & (len(self.faces) - 1):
+            raise ValueError(f"ProxyShape: {len(self.faces)} faces, not a power of two")
+
+    @property
+    def shift(self) -> int:
+        return len(self.faces).bit_length() - 1
 
 
 # the square around the support (its corners, 17.2 % of its area, lie outside the octagon) and the octagon
 # that is the support: its centre, then (±1, ±tan π/8), (±tan π/8, ±1), a fan of 8 triangles from the centre
 SHAPES = {
-    "square": ProxyShape(((-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)), ((0, 1, 2), (0, 2, 3)), 1),
+    "square": ProxyShape(((-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)), ((0, 1, 2), (0, 2, 3))),
     "octagon": ProxyShape(((0.0, 0.0), (1.0, -_TAN8), (1.0, _TAN8), (_TAN8, 1.0), (-_TAN8, 1.0), (-1.0, _TAN8),
                            (-1.0, -_TAN8), (-_TAN8, -1.0), (_TAN8, -1.0)),
-                          tuple((0, 1 + i, 1 + (i + 1) % 8) for i in range(8)), 3),
+                          tuple((0, 1 + i, 1 + (i + 1) % 8) for i in range(8))),
 }
 
 
@@ -91,6 +98,11 @@ def proxy_faces(n: int, shape: str = "octagon") -> mi.UInt32:
 class ProxyScene:
     """A Mitsuba scene holding the proxy mesh of one set of surfels."""
 
+    @property
+    def shift(self) -> int:
+        """A hit's surfel is its face index >> shift."""
+        return SHAPES[self.shape].shift
+
     def __init__(self, vertices: mi.Float, n: int, frame: SurfelFrame | None = None, margin: float = 0.0,
                  extent: mi.Vector2f | None = None, shape: str = "octagon"):
         """``frame`` and ``extent`` (margin entries only): the surfels and the half-extents the proxies were built
@@ -107,7 +119,6 @@ class ProxyScene:
         self.vertices = vertices
         self.n = n
         self.shape = shape
-        self.shift = sh.shift
         self.margin = margin
         self.key = None
         self.age = 0
@@ -187,11 +198,8 @@ def contains(entry: ProxyScene, support: mi.Float, n: int) -> bool:
     r = c - g(p0)
     off = 2.0 * dr.abs(dr.dot(r, g(n0)))
     e = g(e0)
-    x = dr.abs(dr.dot(r, g(tu0))) + off
-    y = dr.abs(dr.dot(r, g(tv0))) + off
-    ok = (x <= e.x) & (y <= e.y)
-    if entry.shape == "octagon":
-        ok &= x * e.y + y * e.x <= OCTAGON_DIAMOND * e.x * e.y
+    ok = in_support(dr.abs(dr.dot(r, g(tu0))) + off, dr.abs(dr.dot(r, g(tv0))) + off, e.x, e.y,
+                    octagon=entry.shape == "octagon")
     return bool(dr.all(ok))
 
 

@@ -17,6 +17,16 @@ import mitsuba as mi
 # the support octagon: |ξ| ≤ E_u, |η| ≤ E_v and |ξ|/E_u + |η|/E_v ≤ √2 (it circumscribes the ellipse of half-axes E)
 OCTAGON_DIAMOND = 1.4142135623730951
 
+
+def in_support(a, b, eu, ev, tol: float = 1.0, octagon: bool = True):
+    """Whether in-plane offsets a = |ξ|, b = |η| lie in the support octagon of half-extents (eu, ev), grown by the
+    factor ``tol`` (``octagon=False``: in its box only). The one rule of ``eval_hits`` and of margin reuse
+    (``proxies.contains``); written without division, so a zero extent (a surfel below α_min) admits only its centre."""
+    ok = (a <= eu * tol) & (b <= ev * tol)
+    if octagon:
+        ok &= a * ev + b * eu <= OCTAGON_DIAMOND * eu * ev * tol
+    return ok
+
 SH_C0 = 0.28209479177387814
 SH_C1 = 0.4886025119029199
 SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792, 0.5462742152960396)
@@ -158,8 +168,7 @@ def eval_hits(Sg: SurfelFrame, valid: mi.Bool, o: mi.Point3f, d: mi.Vector3f, pi
         rho = dr.minimum(rho, dr.select(cz > 1e-6, rho2d, 1e30))
     alpha = dr.minimum(opts.alpha_max, op * dr.exp(-0.5 * rho))
     z = t * (d.x * fwd[0] + d.y * fwd[1] + d.z * fwd[2])
-    au, av, tol = dr.abs(dr.detach(xi)), dr.abs(dr.detach(eta)), 1 + support_tol
-    inside = (au <= ext.x * tol) & (av <= ext.y * tol) & (au * ext.y + av * ext.x <= OCTAGON_DIAMOND * ext.x * ext.y * tol)
+    inside = in_support(dr.abs(dr.detach(xi)), dr.abs(dr.detach(eta)), ext.x, ext.y, 1 + support_tol)
     contrib = ok & inside & (t > 0) & (dr.detach(z) >= opts.near) & (dr.detach(alpha) >= opts.alpha_min)
     alpha = dr.select(contrib, alpha, 0.0)
     n_facing = dr.select(denom < 0, n, -n)
