@@ -2,7 +2,9 @@
 
 For N in {10k, 30k, 100k} surfels and 256² / 512² images, each configuration in its own process (so peak
 memory is its own): forward ms (render with gradients enabled, proxies cached), backward ms (L1 loss), proxy
-rebuild ms, peak RSS, hits per ray, and the ratios measured in the same process:
+rebuild ms (exact proxies, high quality, as forward casts through; and ``proxy_rebuild_margin_ms``, the same
+polygons built as training builds its margin proxies), peak RSS, hits per ray, and the ratios measured in the same
+process:
   (a) forward / bare K-layer ray_intersect_preliminary loop on the same proxies (the machine's ray-casting limit),
   (b) backward / forward,
   (v) Mitsuba's volprim_rf_basic (ellipsoids, forward + backward) / ours (forward + backward) on the same
@@ -80,21 +82,26 @@ def run_one(n: int, res: int, reps: int, K: int = 32) -> dict:
         o, d, _ = cam.rays()
         dr.eval(o, d)
         casts_bare = 0
+        rebuild_margin = []
         for i in range(reps + 1):
             t0 = _timer()
             ps = ProxyScene(mi.Float(verts), len(cloud), shape=shape)
             t1 = _timer()
             casts_bare = bare_loop(ps.scene, o, d, K, opts.advance_eps)
             t2 = _timer()
+            # the same polygons as training builds its margin proxies (a shape group on llvm: lgs_mi.render.proxies;
+            # any margin > 0, the vertices are given), timed by the scene itself: its build, not the freeing after
+            built_margin = ProxyScene(mi.Float(verts), len(cloud), margin=0.05, shape=shape).build_ms
             if i:
                 rebuild.append(1e3 * (t1 - t0))
                 bare.append(1e3 * (t2 - t1))
+                rebuild_margin.append(built_margin)
     med = statistics.median
     st = out.stats
     vp = volprim_ms(cloud, cam, K, reps)
     ours = med(fwd) + med(bwd)
     return {"surfels": len(cloud), "resolution": res, "K": K, "forward_ms": med(fwd), "backward_ms": med(bwd),
-            "proxy_rebuild_ms": med(rebuild), "bare_loop_ms": med(bare),
+            "proxy_rebuild_ms": med(rebuild), "proxy_rebuild_margin_ms": med(rebuild_margin), "bare_loop_ms": med(bare),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "hits_per_ray": st["hits_per_ray"], "hits_per_hit_ray": st["hits_per_hit_ray"],
             "casts_per_ray": st["casts_per_ray"], "bare_casts_per_ray": casts_bare / (res * res),
@@ -168,7 +175,7 @@ def main(argv=None) -> int:
         row = json.loads(r.stdout.strip().splitlines()[-1])
         rows.append(row)
         print(f"N={row['surfels']:>6} {res}²: fwd {row['forward_ms']:7.1f} ms  bwd {row['backward_ms']:6.1f} ms  "
-              f"rebuild {row['proxy_rebuild_ms']:6.1f} ms  bare {row['bare_loop_ms']:6.1f} ms  "
+              f"rebuild {row['proxy_rebuild_ms']:6.1f} ms (margin {row['proxy_rebuild_margin_ms']:5.1f})  bare {row['bare_loop_ms']:6.1f} ms  "
               f"peak {row['peak_rss_mb']:6.0f} MB  hits/ray {row['hits_per_ray']:.2f}  "
               f"(a) {row['ratio_a_forward_over_bare']:.2f}  (b) {row['ratio_b_backward_over_forward']:.2f}  "
               f"volprim fwd {row['volprim_forward_ms']:.0f} + bwd {row['volprim_backward_ms']:.0f} ms: "

@@ -343,6 +343,35 @@ def test_octagon_and_square_proxies_find_the_same_hits():
     assert render(cloud, CAM64, pixels=mask).stats["proxy_shape"] == "square"
 
 
+def test_margin_proxies_are_built_fast_and_find_the_hits_of_the_high_quality_build():
+    """On llvm a margin proxy scene (training replaces it every few renders) is a shape group under one identity
+    instance, which Embree builds at its medium quality, without spatial splits; cast through it, the K-buffer of
+    every ray holds the same surfels in the same order as through the high-quality scene of the same polygons."""
+    from lgs_mi.render.proxies import ProxyScene, proxy_vertices
+    from lgs_mi.render.surfel_math import surfel_frame
+    from lgs_mi.render.tracer import record
+    rng = np.random.default_rng(5)
+    n = 1500
+    cloud = SurfelCloud.from_numpy(rng.normal(0, 0.25, (n, 3)), rng.normal(size=(n, 4)),
+                                   np.log(rng.uniform(0.005, 0.08, (n, 2))), rng.normal(1, 1.5, n), rgb=rng.random((n, 3)))
+    cam = Camera.look_at([0, -2.0, 0.2], [0, 0, 0], width=64, height=48, fov_y_deg=40)
+    opts = RenderOptions(K=32, lowpass_extent=0.002)
+    with dr.suspend_grad():
+        S = surfel_frame(cloud, cam, 0.002, opts)
+        verts = proxy_vertices(S)
+        dr.eval(verts)
+        o, d, pix = cam.rays()
+        fwd = tuple(dr.opaque(mi.Float, float(v)) for v in cam.forward)
+        kbs = []
+        for margin in (0.0, 0.1):
+            ps = ProxyScene(verts, n, margin=margin)
+            assert ps.fast == (margin > 0 and mi.variant().startswith("llvm"))
+            kbs.append(record(ps, S, o, d, pix, fwd, opts))
+    assert kbs[0].casts > 20_000 and kbs[0].casts == kbs[1].casts
+    np.testing.assert_array_equal(kbs[0].rays.numpy(), kbs[1].rays.numpy())
+    np.testing.assert_array_equal(kbs[0].ids.numpy(), kbs[1].ids.numpy())
+
+
 def test_a_move_out_through_a_stale_octagons_slanted_edge_rebuilds_the_proxies():
     """Margin reuse checks the current support octagon against the stale octagon, not only against its box: a
     face-on surfel moved diagonally by 0.17 of its support stays inside the stale box (margin 0.2) but leaves the

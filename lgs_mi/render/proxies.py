@@ -14,7 +14,12 @@ tightly than two half-squares), but take 3.7× as long to build.
 Embree (llvm) / OptiX (cuda) rebuild the whole BVH on every update (no refit in Mitsuba 3.9), which costs more
 than a render at 100k surfels on 2 cores. ``ProxyCache`` therefore keeps the last few proxy scenes and reuses one
 whenever the proxy vertices it would build are bit-identical (parameters unchanged), so repeated views of an
-unchanged cloud — evaluation, validation, several cameras per step — pay for one build only.
+unchanged cloud — evaluation, validation, several cameras per step — pay for one build only. Mitsuba builds a
+scene's BVH at Embree's high quality (spatial splits). Margin proxies, which training replaces every few renders,
+are built on llvm as a shape group (whose Embree scene gets the default, medium quality) under one identity
+instance instead: 5.5–7× faster to build (14,000 octagons of the 256² layers: 36 against 215 ms), casts 0.98–1.08×
+as long (docs/speed.md, "Margin proxies built fast"). Exact proxies, which evaluation and validation reuse over
+many views, keep the high quality.
 
 **Margin reuse** (training; ``RenderOptions.proxy_margin`` m > 0, DESIGN cost model). Proxies are then built with
 half-extents E + m·E₁ (E₁ the support of an opaque surfel, so the slack does not vanish with the opacity) and
@@ -115,7 +120,15 @@ class ProxyScene:
         params["vertex_positions"] = vertices
         params["faces"] = proxy_faces(n, shape)
         params.update()
-        self.scene = mi.load_dict({"type": "scene", "surfels": mesh})
+        self.fast = margin > 0 and mi.variant().startswith("llvm")
+        if self.fast:
+            # Embree builds a shape group's BVH at its default (medium) quality, without the spatial splits of
+            # the high quality Mitsuba gives a scene: the group and its one identity instance (module docstring)
+            group = mi.load_dict({"type": "shapegroup", "surfels": mesh})
+            self.scene = mi.load_dict({"type": "scene", "group": group,
+                                       "instance": mi.load_dict({"type": "instance", "group": group})})
+        else:
+            self.scene = mi.load_dict({"type": "scene", "surfels": mesh})
         self.vertices = vertices
         self.n = n
         self.shape = shape
