@@ -66,7 +66,7 @@ class StageConfig:
     stride_width: int = ranged(0, lo=0)
     stride_until: float = ranged(1.0, lo=0.0, hi=1.0)
     K: int = ranged(32, lo=1, hi=1024)
-    proxy_margin: float = ranged(0.1, hi=1.0)  # training renders reuse (1 + margin)-sized proxies (lgs_mi.render.proxies)
+    proxy_margin: float = ranged(0.05, hi=1.0)  # training renders reuse (1 + margin)-sized proxies (lgs_mi.render.proxies; docs/speed.md, "Margin proxies built fast")
     proxy_max_age: int = 20            # ... for at most this many iterations before a rebuild
     background: str = ranged("random", choices=("white", "black", "random"))  # 'white', 'black' or 'random' (per step)
     sh_degree: int = ranged(0, hi=3)
