@@ -336,11 +336,18 @@ def test_octagon_and_square_proxies_find_the_same_hits():
     assert outs[0].stats["hits_per_ray"] > 1
     assert outs[1].stats["casts_per_ray"] < 0.9 * outs[0].stats["casts_per_ray"]
     # "auto": the octagon where a render traces at least 2 rays per surfel (64·48 rays, 120 surfels), the square
-    # where it traces fewer (a 4-pixel mask)
+    # where it traces fewer (a 4-pixel mask); margin proxies built fast (llvm) take octagons from 0.02 rays per
+    # surfel (the 4 pixels: 0.033; one pixel: 0.008)
     assert render(cloud, CAM64).stats["proxy_shape"] == "octagon"
     mask = np.zeros((48, 64), bool)
     mask[20:22, 30:32] = True
     assert render(cloud, CAM64, pixels=mask).stats["proxy_shape"] == "square"
+    fast = mi.variant().startswith("llvm")
+    margin = RenderOptions(proxy_margin=0.1)
+    assert render(cloud, CAM64, margin, pixels=mask).stats["proxy_shape"] == ("octagon" if fast else "square")
+    one = np.zeros((48, 64), bool)
+    one[20, 30] = True
+    assert render(cloud, CAM64, margin, pixels=one).stats["proxy_shape"] == "square"
 
 
 def test_margin_proxies_are_built_fast_and_find_the_hits_of_the_high_quality_build():

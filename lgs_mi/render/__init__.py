@@ -156,14 +156,15 @@ def _lowpass_floor(cloud, camera: Camera, opts: RenderOptions) -> float:
 def proxies_for(S, floor: float, opts: RenderOptions, rays: int | None = None):
     """(proxy scene, built now) for the surfel frame ``S`` (``surfel_frame`` with low-pass floor ``floor``): exact
     proxies, or with ``opts.proxy_margin`` > 0 margin proxies whose slack is the opaque support (``proxies``), of
-    the shape ``opts.shape_for(rays, surfels)`` (``rays``: how many the render traces; None: octagons)."""
+    the shape ``opts.shape_for(rays, surfels, fast)`` (``rays``: how many the render traces, None: octagons;
+    ``fast``: margin proxies built fast, ``proxies.builds_fast``)."""
     import drjit as dr
     import mitsuba as mi
 
-    from .proxies import CACHE
+    from .proxies import CACHE, builds_fast
     from .surfel_math import proxy_extent
     slack = proxy_extent(dr.detach(S.s), dr.opaque(mi.Float, floor), opts) if opts.proxy_margin > 0 else None
-    shape = opts.shape_for(rays, dr.width(S.p))
+    shape = opts.shape_for(rays, dr.width(S.p), builds_fast(opts.proxy_margin))
     return CACHE.get(S, opts.proxy_margin, opts.proxy_max_age, key=(opts.lowpass_extent, opts.support_rule),
                      slack=slack, shape=shape)
 

@@ -6,8 +6,11 @@ from dataclasses import dataclass
 from typing import Optional, Sequence, Union
 
 
-# ``proxy_shape="auto"``: octagons from this many traced rays per surfel (below it the box's cheaper build wins)
+# ``proxy_shape="auto"``: octagons from this many traced rays per surfel (below it the box's cheaper build wins):
+# for proxies built at Embree's high quality (exact proxies), and for margin proxies built fast on llvm, whose
+# octagons cost a quarter of that to build (lgs_mi.render.proxies; docs/speed.md, "Which polygon, built fast")
 OCTAGON_RAYS_PER_SURFEL = 2.0
+OCTAGON_RAYS_PER_SURFEL_FAST = 0.02
 
 
 @dataclass
@@ -40,9 +43,10 @@ class RenderOptions:
     proxy_shape: the polygon the rays are cast against (``proxies``; the support octagon is the same either way, so
         is every hit but one within the support tolerance past the octagon's slanted edges): ``"octagon"`` (its fan of 8 triangles casts about 0.65× as long as the box on the 256²
         layers), ``"square"`` (the box around it, 2 triangles: a quarter of the build), or ``"auto"``: the octagon
-        when the render traces at least ``OCTAGON_RAYS_PER_SURFEL`` rays per surfel, the square below that
-        (``docs/speed.md``, 2026-12-24 late: a stage's strided second render of both layers traces 0.7 rays per
-        surfel, its main render 4.7).
+        when the render traces at least ``OCTAGON_RAYS_PER_SURFEL`` rays per surfel (2; proxies built at high
+        quality), or ``OCTAGON_RAYS_PER_SURFEL_FAST`` (0.02) where margin proxies are built fast, the square below
+        that (``docs/speed.md``, "Which polygon, built fast": stage 2's garment-pixel dummy render at 256² traces
+        0.04 rays per surfel and casts octagons 0.76× as long as boxes, for 31 ms more build).
     seed: seed for ``background="random"``.
     deterministic: the backward pass sums each surfel's gradients in fixed point (``gather``), so gradients are
         the same bits at any thread count; False keeps Dr.Jit's float atomics (order set by the thread schedule).
@@ -71,11 +75,13 @@ class RenderOptions:
     proxy_shape: str = "auto"
     deterministic: bool = True
 
-    def shape_for(self, rays: int | None, surfels: int) -> str:
-        """The proxy shape of a render that traces ``rays`` rays (None: octagons) through ``surfels`` surfels."""
+    def shape_for(self, rays: int | None, surfels: int, fast: bool = False) -> str:
+        """The proxy shape of a render that traces ``rays`` rays (None: octagons) through ``surfels`` surfels;
+        ``fast``: its proxies are built fast (``proxies.builds_fast``)."""
         if self.proxy_shape != "auto":
             return self.proxy_shape
-        return "octagon" if rays is None or rays >= OCTAGON_RAYS_PER_SURFEL * surfels else "square"
+        per_surfel = OCTAGON_RAYS_PER_SURFEL_FAST if fast else OCTAGON_RAYS_PER_SURFEL
+        return "octagon" if rays is None or rays >= per_surfel * surfels else "square"
 
     @property
     def lowpass_inv_square(self) -> float:

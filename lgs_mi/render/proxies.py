@@ -100,6 +100,11 @@ def proxy_faces(n: int, shape: str = "octagon") -> mi.UInt32:
     return dr.ravel(mi.Vector3u(corner(0), corner(1), corner(2)))
 
 
+def builds_fast(margin: float) -> bool:
+    """Whether proxies of ``margin`` are built fast (module docstring): margin proxies on llvm."""
+    return margin > 0 and mi.variant().startswith("llvm")
+
+
 class ProxyScene:
     """A Mitsuba scene holding the proxy mesh of one set of surfels."""
 
@@ -120,7 +125,7 @@ class ProxyScene:
         params["vertex_positions"] = vertices
         params["faces"] = proxy_faces(n, shape)
         params.update()
-        self.fast = margin > 0 and mi.variant().startswith("llvm")
+        self.fast = builds_fast(margin)
         if self.fast:
             # Embree builds a shape group's BVH at its default (medium) quality, without the spatial splits of
             # the high quality Mitsuba gives a scene: the group and its one identity instance (module docstring)
