@@ -2,8 +2,8 @@
 
 For N in {10k, 30k, 100k} surfels and 256² / 512² images, each configuration in its own process (so peak
 memory is its own): forward ms (render with gradients enabled, proxies cached), backward ms (L1 loss), proxy
-rebuild ms (exact proxies, high quality, as forward casts through; and ``proxy_rebuild_margin_ms``, the same
-polygons built as training builds its margin proxies), peak RSS, hits per ray, and the ratios measured in the same
+rebuild ms (exact proxies, high quality, as forward casts through; and ``proxy_rebuild_margin_ms``, the proxies
+built as training builds its margin proxies: the default margin, their own polygon rule, ``proxy_shape_margin``), peak RSS, hits per ray, and the ratios measured in the same
 process:
   (a) forward / bare K-layer ray_intersect_preliminary loop on the same proxies (the machine's ray-casting limit),
   (b) backward / forward,
@@ -49,10 +49,11 @@ def run_one(n: int, res: int, reps: int, K: int = 32) -> dict:
     from lgs_mi import backend
     backend.init()
     from lgs_mi.render import Camera, RenderOptions, render
-    from lgs_mi.render.proxies import ProxyScene, proxy_vertices
+    from lgs_mi.render.proxies import ProxyScene, builds_fast, proxy_vertices
     from lgs_mi.render.surfel_math import surfel_frame
     from lgs_mi.shapes import humanoid
     from lgs_mi.surfels import SurfelCloud
+    from lgs_mi.train.config import StageConfig
 
     cloud = SurfelCloud.concat(humanoid(n))
     for t in cloud.parameters().values():
@@ -78,7 +79,11 @@ def run_one(n: int, res: int, reps: int, K: int = 32) -> dict:
         S = surfel_frame(cloud, cam, 0.002, opts)
         shape = opts.shape_for(res * res, len(cloud))     # the proxies the render above cast against
         verts = proxy_vertices(S, shape=shape)
-        dr.eval(verts)
+        # the polygons training builds as its margin proxies (their own threshold where they are built fast)
+        margin = StageConfig().proxy_margin
+        shape_margin = opts.shape_for(res * res, len(cloud), builds_fast(margin))
+        verts_margin = verts if shape_margin == shape else proxy_vertices(S, shape=shape_margin)
+        dr.eval(verts, verts_margin)
         o, d, _ = cam.rays()
         dr.eval(o, d)
         casts_bare = 0
@@ -89,9 +94,9 @@ def run_one(n: int, res: int, reps: int, K: int = 32) -> dict:
             t1 = _timer()
             casts_bare = bare_loop(ps.scene, o, d, K, opts.advance_eps)
             t2 = _timer()
-            # the same polygons as training builds its margin proxies (a shape group on llvm: lgs_mi.render.proxies;
-            # any margin > 0, the vertices are given), timed by the scene itself: its build, not the freeing after
-            built_margin = ProxyScene(mi.Float(verts), len(cloud), margin=0.05, shape=shape).build_ms
+            # built as training builds its margin proxies (a shape group on llvm: lgs_mi.render.proxies; the
+            # vertices are given), timed by the scene itself: its build, not the freeing after
+            built_margin = ProxyScene(mi.Float(verts_margin), len(cloud), margin=margin, shape=shape_margin).build_ms
             if i:
                 rebuild.append(1e3 * (t1 - t0))
                 bare.append(1e3 * (t2 - t1))
@@ -101,7 +106,8 @@ def run_one(n: int, res: int, reps: int, K: int = 32) -> dict:
     vp = volprim_ms(cloud, cam, K, reps)
     ours = med(fwd) + med(bwd)
     return {"surfels": len(cloud), "resolution": res, "K": K, "forward_ms": med(fwd), "backward_ms": med(bwd),
-            "proxy_rebuild_ms": med(rebuild), "proxy_rebuild_margin_ms": med(rebuild_margin), "bare_loop_ms": med(bare),
+            "proxy_rebuild_ms": med(rebuild), "proxy_rebuild_margin_ms": med(rebuild_margin),
+            "proxy_shape": shape, "proxy_shape_margin": shape_margin, "bare_loop_ms": med(bare),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "hits_per_ray": st["hits_per_ray"], "hits_per_hit_ray": st["hits_per_hit_ray"],
             "casts_per_ray": st["casts_per_ray"], "bare_casts_per_ray": casts_bare / (res * res),
