@@ -113,6 +113,11 @@ class ProxyScene:
         """A hit's surfel is its face index >> shift."""
         return SHAPES[self.shape].shift
 
+    @property
+    def fast(self) -> bool:
+        """Whether this scene was built fast (``builds_fast``: a shape group under one instance)."""
+        return builds_fast(self.margin)
+
     def __init__(self, vertices: mi.Float, n: int, frame: SurfelFrame | None = None, margin: float = 0.0,
                  extent: mi.Vector2f | None = None, shape: str = "octagon"):
         """``frame`` and ``extent`` (margin entries only): the surfels and the half-extents the proxies were built
@@ -125,8 +130,7 @@ class ProxyScene:
         params["vertex_positions"] = vertices
         params["faces"] = proxy_faces(n, shape)
         params.update()
-        self.fast = builds_fast(margin)
-        if self.fast:
+        if builds_fast(margin):
             # Embree builds a shape group's BVH at its default (medium) quality, without the spatial splits of
             # the high quality Mitsuba gives a scene: the group and its one identity instance (module docstring)
             group = mi.load_dict({"type": "shapegroup", "surfels": mesh})
