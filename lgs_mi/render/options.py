@@ -42,12 +42,12 @@ class RenderOptions:
         and reused for up to ``proxy_max_age`` renders while the moved surfels stay inside them (``proxies``
         docstring); hits are still evaluated exactly and re-sorted by depth. 0 (default) = exact proxies.
     proxy_shape: the polygon the rays are cast against (``proxies``; the support octagon is the same either way, so
-        is every hit but one within the support tolerance past the octagon's slanted edges): ``"octagon"`` (its fan of 8 triangles casts about 0.65× as long as the box on the 256²
-        layers), ``"square"`` (the box around it, 2 triangles: a quarter of the build at high quality, a third built fast), or ``"auto"``: the octagon
-        when the render traces at least ``OCTAGON_RAYS_PER_SURFEL`` rays per surfel (2; proxies built at high
-        quality), or ``OCTAGON_RAYS_PER_SURFEL_FAST`` (0.02) where margin proxies are built fast, the square below
-        that (``docs/speed.md``, "Which polygon, built fast": stage 2's garment-pixel dummy render at 256² traces
-        0.04 rays per surfel, and its reused renders take 0.68–0.76× as long with octagons, for 27–31 ms more build).
+        is every hit but one within the support tolerance past the octagon's slanted edges): ``"octagon"`` (its fan
+        of 8 triangles casts about 0.65× as long as the box on the 256² layers), ``"square"`` (the box around it, 2
+        triangles: a quarter of the build at high quality, a third built fast), or ``"auto"``: the octagon when the
+        render traces at least ``OCTAGON_RAYS_PER_SURFEL`` rays per surfel (proxies built at high quality), or
+        ``OCTAGON_RAYS_PER_SURFEL_FAST`` where margin proxies are built fast, the square below that
+        (``docs/speed.md``, "Which polygon, built fast").
     seed: seed for ``background="random"``.
     deterministic: the backward pass sums each surfel's gradients in fixed point (``gather``), so gradients are
         the same bits at any thread count; False keeps Dr.Jit's float atomics (order set by the thread schedule).
