@@ -51,7 +51,8 @@ def _parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="run everything that exists on the built-in scene (renderer cross-check, "
                                     "surfel renders, smoke fit, dataset, the decomposition: stage 1, mesh, "
-                                    "stages 2 and 3) and write a report")
+                                    "stages 2 to 4, the layers scored, reposed; --tryon: a try-on) and write "
+                                    "a report")
     d.add_argument("-o", "--out", default="runs/demo", help="output folder (default: runs/demo)")
     d.add_argument("--quick", action="store_true", help="smaller scenes, one validation seed, the tiny dataset")
     d.add_argument("--config", help="demo scene YAML (default: scenes/demo.yaml when present)")
