@@ -102,6 +102,40 @@ def ring_cameras(count, distance, resolution, fov, height=1.0, look_z=0.95, phas
     return cams
 
 
+def _glance(summary: dict, out: Path):
+    """The report's first section: the overview strip (``lgs_mi.overview``) and the headline numbers of the run."""
+    from .overview import draw_overview
+    from .report import HtmlReport
+    top = HtmlReport("")
+    top.h2("At a glance")
+    strip = draw_overview(out, out / "overview.png")
+    if strip is not None:
+        top.images([strip], out, ["input views → inner and outer layers → reposed" +
+                                  (" | tried on" if "tryon" in summary else "")], width=820)
+    xc, fit = summary["validation"], summary["fit"]
+    rows = [["overall", f"{'PASS' if summary['pass'] else 'FAIL'} in {summary['elapsed_s'] / 60:.1f} min"],
+            ["renderer cross-check", f"{'PASS' if xc['pass'] else 'FAIL'} in {xc['elapsed_s']:.0f} s"],
+            ["smoke fit, PSNR", f"{fit['psnr'][0]:.1f} → {fit['psnr'][-1]:.1f} dB"]]
+    if "decompose" in summary:
+        d, lay = summary["decompose"], summary["decompose"]["layers"]
+        rows += [["stage 1, held-out masked PSNR", f"{summary['stage1']['final']['psnr_masked']:.2f} dB"],
+                 ["inner + outer recomposed, held-out masked PSNR", f"{d['composite']['psnr_masked']:.2f} dB"],
+                 ["inner layer where the garment hid it, PSNR", f"{lay['inner_psnr_hidden']:.2f} dB"],
+                 ["outer layer against the GT garment, IoU", f"{lay['outer_iou']:.3f}"]]
+        if "body_under_garment" in d:
+            rows.append(["body under the garment against the GT, mean",
+                         f"{1e3 * d['body_under_garment']['mean_m']:.1f} mm"])
+    for pose, r in summary.get("repose", {}).items():
+        rows.append([f"reposed, {pose}: masked PSNR; garment vertices inside the body",
+                     f"{r['psnr_masked']:.2f} dB; {r['garment_vertices_inside_after']}"])
+    for pose, r in summary.get("tryon", {}).items():
+        rows.append([f"tried on, {pose}: masked PSNR; silhouette IoU", f"{r['psnr_masked']:.2f} dB; {r['iou']:.3f}"])
+    top.table(["", "this run"], rows)
+    top.p("The scores are against the generator's ground truth (its scans and their Mitsuba renders); the sections "
+          "below hold the pictures, the conditions and the details.")
+    return top
+
+
 def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     import drjit as dr
     import mitsuba as mi
@@ -227,6 +261,7 @@ def run_demo(out_dir, cfg: DemoConfig, progress=print) -> dict:
     rep.table(["step"] + list(steps), [["wall seconds"] + [f"{v:.0f}" for v in steps.values()]])
     summary["pass"] = bool(xc["pass"] and fit["psnr"][-1] > fit["psnr"][0] + 3.0 and ds_ok)
     rep.p(f"Total {summary['elapsed_s']:.0f} s. Overall: {'PASS' if summary['pass'] else 'FAIL'}.")
+    rep.insert(1, _glance(summary, out))
     rep.write(out / "report.html")
     write_json(out / "summary.json", summary)
     return summary

@@ -86,6 +86,10 @@ class HtmlReport:
             cells.append(f"<figure><img src='{rel}' width={width}><figcaption>{cap}</figcaption></figure>")
         self.parts.append("<div class='row'>" + "".join(cells) + "</div>")
 
+    def insert(self, index: int, other: "HtmlReport") -> None:
+        """``other``'s parts placed before this report's part ``index`` (0: right under the title)."""
+        self.parts[index:index] = other.parts
+
     def write(self, path) -> None:
         css = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto}table{border-collapse:collapse}"
                "td,th{border:1px solid #ccc;padding:2px 8px;font-size:90%}figure{display:inline-block;margin:4px}"

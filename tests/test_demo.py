@@ -20,6 +20,7 @@ def test_demo_runs_end_to_end_and_reports(tmp_path):
     html = (tmp_path / "report.html").read_text()
     assert "Renderer cross-check" in html and "view_00_rgb.png" in html and "contact_sheet.png" in html
     assert "Where the time went" in html
+    assert html.index("At a glance") < html.index("Renderer cross-check") and "overview.png" in html
     assert s["dataset"]["check_ok"] and s["dataset"]["checks"] == {"shorts_body_penetrations": 0,
                                                                 "tshirt_body_penetrations": 0}
     assert json.loads((tmp_path / "summary.json").read_text())["pass"] is True
@@ -39,5 +40,5 @@ def test_demo_runs_end_to_end_and_reports(tmp_path):
     for f in ("views/view_01_labels.png", "fit/curve.png", "humanoid_body.ply", "validation_renderer.json",
               "decompose/stage1/report.html", "decompose/stage1/mesh/posed.ply", "decompose/stage1/mesh/view_0.png",
               "decompose/report.html", "decompose/layers/composite_posed.ply", "repose/turntable.gif",
-              "repose/arms_raised/test_000.png", "tryon/report.html", "tryon/walk.gif"):
+              "repose/arms_raised/test_000.png", "tryon/report.html", "tryon/walk.gif", "overview.png"):
         assert (tmp_path / f).is_file(), f
