@@ -19,13 +19,13 @@ def main(argv=None) -> int:
     ap.add_argument("demo", help="an 'lgs-mi demo --tryon' output folder")
     ap.add_argument("-o", "--out", default=str(Path(__file__).with_name("overview.png")))
     a = ap.parse_args(argv)
-    out = draw_overview(Path(a.demo), Path(a.out))
-    if out is None:
+    drawn = draw_overview(Path(a.demo), Path(a.out))
+    if drawn is None:
         print(f"{a.demo}: no decomposition in this demo folder", file=sys.stderr)
         return 2
     from PIL import Image
-    w, h = Image.open(out).size
-    print(f"wrote {out} ({w}x{h})")
+    w, h = Image.open(drawn[0]).size
+    print(f"wrote {drawn[0]} ({w}x{h})")
     return 0
 
 

@@ -10,9 +10,11 @@
    contact sheet;
 5. stage 1 on that dataset (quick preset), evaluated on the held-out test views;
 6. the mesh of stage 1 (TSDF), the garment vote and the coarse garment layer, evaluated against the GT scan;
-   stages 2 and 3, the layers, evaluated against the GT layer renders;
+   stages 2 to 4, the layers, evaluated against the GT layer renders;
 7. the layers bound to their meshes and reposed (``lgs-mi repose``: arms raised, seated), scored against the
-   generator's re-posed scan, with a turntable and a walking-cycle GIF.
+   generator's re-posed scan, with a turntable and a walking-cycle GIF; with ``--tryon``, a second subject
+   decomposed at a small resolution and dressed in the first one's garment.
+The report opens with the overview strip and the headline scores (``_glance``).
 """
 from __future__ import annotations
 
@@ -103,28 +105,33 @@ def ring_cameras(count, distance, resolution, fov, height=1.0, look_z=0.95, phas
 
 
 def _glance(summary: dict, out: Path):
-    """The report's first section: the overview strip (``lgs_mi.overview``) and the headline numbers of the run."""
+    """The report's first section: the overview strip (``lgs_mi.overview``, of this run's own steps) and the
+    headline numbers of the run (a score the run has no ground truth for is left out)."""
     from .overview import draw_overview
     from .report import HtmlReport
     top = HtmlReport("")
     top.h2("At a glance")
-    strip = draw_overview(out, out / "overview.png")
-    if strip is not None:
-        top.images([strip], out, ["input views → inner and outer layers → reposed" +
-                                  (" | tried on" if "tryon" in summary else "")], width=820)
+    poses = [p for p in summary.get("repose", {}) if p != "capture"]
+    if "decompose" in summary:
+        drawn = draw_overview(out, out / "overview.png", pose=poses[0] if poses else None,
+                              tryon="tryon" in summary)
+        if drawn is not None:
+            top.images([drawn[0]], out, [drawn[1]], width=820)
     xc, fit = summary["validation"], summary["fit"]
     rows = [["overall", f"{'PASS' if summary['pass'] else 'FAIL'} in {summary['elapsed_s'] / 60:.1f} min"],
             ["renderer cross-check", f"{'PASS' if xc['pass'] else 'FAIL'} in {xc['elapsed_s']:.0f} s"],
             ["smoke fit, PSNR", f"{fit['psnr'][0]:.1f} → {fit['psnr'][-1]:.1f} dB"]]
     if "decompose" in summary:
-        d, lay = summary["decompose"], summary["decompose"]["layers"]
-        rows += [["stage 1, held-out masked PSNR", f"{summary['stage1']['final']['psnr_masked']:.2f} dB"],
-                 ["inner + outer recomposed, held-out masked PSNR", f"{d['composite']['psnr_masked']:.2f} dB"],
-                 ["inner layer where the garment hid it, PSNR", f"{lay['inner_psnr_hidden']:.2f} dB"],
-                 ["outer layer against the GT garment, IoU", f"{lay['outer_iou']:.3f}"]]
-        if "body_under_garment" in d:
-            rows.append(["body under the garment against the GT, mean",
-                         f"{1e3 * d['body_under_garment']['mean_m']:.1f} mm"])
+        d, lay = summary["decompose"], summary["decompose"].get("layers", {})
+        body = d.get("body_under_garment") or {}
+        for label, value, fmt in (
+                ("stage 1, held-out masked PSNR", summary["stage1"]["final"].get("psnr_masked"), "{:.2f} dB"),
+                ("inner + outer recomposed, held-out masked PSNR", d["composite"].get("psnr_masked"), "{:.2f} dB"),
+                ("inner layer where the garment hid it, PSNR", lay.get("inner_psnr_hidden"), "{:.2f} dB"),
+                ("outer layer against the GT garment, IoU", lay.get("outer_iou"), "{:.3f}"),
+                ("body under the garment against the GT, mean", body.get("mean_m"), "{:.4f} m")):
+            if value is not None:
+                rows.append([label, fmt.format(value)])
     for pose, r in summary.get("repose", {}).items():
         rows.append([f"reposed, {pose}: masked PSNR; garment vertices inside the body",
                      f"{r['psnr_masked']:.2f} dB; {r['garment_vertices_inside_after']}"])

@@ -9,6 +9,10 @@ from pathlib import Path
 import numpy as np
 
 H = 150            # tile height, px
+# the panels of the pictures the strip cuts from: the layers step's tiles (``pipeline.layers``, RUN/eval/layers_*.png)
+# and a reposed view (``pipeline.repose``, OUT/<pose>/test_NNN.png)
+LAYER_PANELS = ("gt inner", "inner", "hidden region", "gt garment", "outer")
+POSE_PANELS = ("gt", "ours", "error")
 
 
 def _panel(path: Path, i: int, n: int):
@@ -53,9 +57,10 @@ def _views(dataset: Path, azimuths=(20.0, 100.0, 180.0)) -> list:
     return [dataset / frames[i]["file_path"] for i in pick]
 
 
-def draw_overview(demo: Path, out: Path, pose: str = "arms_raised") -> Path | None:
-    """The strip of an ``lgs-mi demo`` folder written to ``out`` (PNG); None when the demo made no decomposition.
-    The last group shows the repose in ``pose`` and, after ``--tryon``, the try-on in it."""
+def draw_overview(demo: Path, out: Path, pose: str | None = "arms_raised", tryon: bool = True):
+    """The strip of an ``lgs-mi demo`` folder written to ``out`` (PNG): (path, caption), or None when the folder
+    holds no decomposition. The last group shows the repose in ``pose`` (None: no repose group) and, with ``tryon``,
+    the try-on in it, where those pictures exist."""
     from PIL import Image, ImageDraw
     demo = Path(demo)
     n_views = len(list((demo / "dataset" / "images").glob("train_*.png")))
@@ -63,12 +68,14 @@ def draw_overview(demo: Path, out: Path, pose: str = "arms_raised") -> Path | No
     if not n_views or not layers:
         return None
     groups = [(f"{n_views} input views (3 shown)", [_panel(v, 0, 1) for v in _views(demo / "dataset")]),
-              ("inner layer | outer layer", [_panel(layers[0], 1, 5), _panel(layers[0], 4, 5)])]
-    posed = [(p, name) for p, name in ((demo / "repose" / pose / "test_000.png", "reposed"),
-                                       (demo / "tryon" / pose / "test_000.png", "tried on another body"))
-             if p.is_file()]
+              ("inner layer | outer layer", [_panel(layers[0], LAYER_PANELS.index("inner"), len(LAYER_PANELS)),
+                                             _panel(layers[0], LAYER_PANELS.index("outer"), len(LAYER_PANELS))])]
+    wanted = [] if pose is None else [(demo / "repose" / pose / "test_000.png", "reposed")] + (
+        [(demo / "tryon" / pose / "test_000.png", "tried on another body")] if tryon else [])
+    posed = [(p, name) for p, name in wanted if p.is_file()]
     if posed:
-        groups.append((" | ".join(name for _, name in posed), [_panel(p, 1, 3) for p, _ in posed]))
+        groups.append((" | ".join(name for _, name in posed),
+                       [_panel(p, POSE_PANELS.index("ours"), len(POSE_PANELS)) for p, _ in posed]))
     tiles = [_fit_same(ts) if g == 1 else [_fit(t) for t in ts] for g, (_, ts) in enumerate(groups)]
     gap, arrow, top = 6, 40, 22
     width = sum(sum(t.width for t in ts) + gap * (len(ts) - 1) for ts in tiles) + arrow * (len(tiles) - 1) + 2 * gap
@@ -89,4 +96,4 @@ def draw_overview(demo: Path, out: Path, pose: str = "arms_raised") -> Path | No
             x += arrow
     out = Path(out)
     canvas.save(out, optimize=True)
-    return out
+    return out, " → ".join(label.split(" (")[0] for label, _ in groups)

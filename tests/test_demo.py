@@ -42,3 +42,19 @@ def test_demo_runs_end_to_end_and_reports(tmp_path):
               "decompose/report.html", "decompose/layers/composite_posed.ply", "repose/turntable.gif",
               "repose/arms_raised/test_000.png", "tryon/report.html", "tryon/walk.gif", "overview.png"):
         assert (tmp_path / f).is_file(), f
+
+
+def test_the_glance_section_takes_what_the_run_has(tmp_path):
+    """The report's first section from a summary without a decomposition (``decompose_preset: ''``), and from one
+    without the GT scores a photo dataset would lack: no error, no row for what the run did not measure, no
+    overview picture where there is no decomposition."""
+    from lgs_mi.demo import _glance
+    base = {"validation": {"pass": True, "elapsed_s": 30.0}, "fit": {"psnr": [20.0, 30.0]}, "pass": True,
+            "elapsed_s": 120.0}
+    html = "".join(_glance(base, tmp_path).parts)
+    assert "At a glance" in html and "PASS in 2.0 min" in html and "recomposed" not in html
+    assert not (tmp_path / "overview.png").exists()
+    bare = {**base, "stage1": {"final": {"psnr_masked": 29.0}}, "mesh": {},
+            "decompose": {"composite": {"psnr_masked": 28.5}, "layers": {}, "body_under_garment": {}}}
+    html = "".join(_glance(bare, tmp_path).parts)
+    assert "28.50 dB" in html and "hid it" not in html and "body under" not in html
