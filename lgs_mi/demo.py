@@ -129,7 +129,8 @@ def _glance(summary: dict, out: Path):
                 ("inner + outer recomposed, held-out masked PSNR", d["composite"].get("psnr_masked"), "{:.2f} dB"),
                 ("inner layer where the garment hid it, PSNR", lay.get("inner_psnr_hidden"), "{:.2f} dB"),
                 ("outer layer against the GT garment, IoU", lay.get("outer_iou"), "{:.3f}"),
-                ("body under the garment against the GT, mean", body.get("mean_m"), "{:.4f} m")):
+                ("body under the garment against the GT, mean",
+                 None if body.get("mean_m") is None else 1e3 * body["mean_m"], "{:.1f} mm")):
             if value is not None:
                 rows.append([label, fmt.format(value)])
     for pose, r in summary.get("repose", {}).items():
