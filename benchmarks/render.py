@@ -3,8 +3,8 @@
 For N in {10k, 30k, 100k} surfels and 256² / 512² images, each configuration in its own process (so peak
 memory is its own): forward ms (render with gradients enabled, proxies cached), backward ms (L1 loss), proxy
 rebuild ms (exact proxies, high quality, as forward casts through; and ``proxy_rebuild_margin_ms``, the proxies
-built as training builds its margin proxies: the default margin, their own polygon rule, ``proxy_shape_margin``), peak RSS, hits per ray, and the ratios measured in the same
-process:
+built as training builds its margin proxies: the default margin, their own polygon rule, ``proxy_shape_margin``),
+peak RSS, hits per ray, and the ratios measured in the same process:
   (a) forward / bare K-layer ray_intersect_preliminary loop on the same proxies (the machine's ray-casting limit),
   (b) backward / forward,
   (v) Mitsuba's volprim_rf_basic (ellipsoids, forward + backward) / ours (forward + backward) on the same
