@@ -196,10 +196,12 @@ PRESETS = {
 # embedded prior it painted stage 2's hidden torso and changed nothing in stage 3 but its time
 # (docs/decomposition.md, "No SDS in the quick and default presets"). quick's dummy render traces every other pixel
 # (dummy_stride=2: stages 2 / 3 1.39× / 1.47× faster at 256², 1.24× / 1.62× at 128², no score lost; the other presets
-# not measured, so whole: docs/speed.md, "A strided dummy render")
+# not measured, so whole: docs/speed.md, "A strided dummy render"). quick runs 400 iterations in each, its schedule
+# scaled to them (600 until 2026-12-25: at 256² the last third moved the recomposition by 0.05 dB or less on both
+# scenes, and cost a sixth of the decomposition's time: docs/decomposition.md, "Stages 2 and 3 at 400 iterations")
 STAGE2_PRESETS = {
-    "quick": dict(iterations=600, surfels=6000, K=64, eval_every=300, checkpoint_every=300, eval_views=6,
-                  lr=dict(sh=0.01), densify=dict(start=0, stop=0), loss=dict(distortion_from=300, normal_from=400),
+    "quick": dict(iterations=400, surfels=6000, K=64, eval_every=300, checkpoint_every=300, eval_views=6,
+                  lr=dict(sh=0.01), densify=dict(start=0, stop=0), loss=dict(distortion_from=200, normal_from=270),
                   dummy_stride=2, guidance=dict(prior="none", weight=1.5e-5, start=0)),
     "default": dict(iterations=1800, surfels=12000, K=64, lr=dict(sh=0.005), eval_every=600, checkpoint_every=600,
                     densify=dict(start=0, stop=0), loss=dict(distortion_from=900, normal_from=1200),
@@ -211,9 +213,9 @@ STAGE2_PRESETS = {
 }
 STAGE3_PRESETS = {
     # quick: 8,000 outer surfels (4,000 until 2026-12-22: the stripes at 256² need twice as many; docs/training.md)
-    "quick": dict(iterations=600, surfels=8000, K=64, eval_every=300, checkpoint_every=300, eval_views=6,
-                  lr=dict(sh=0.01), densify=dict(start=0, stop=0), loss=dict(distortion_from=300, normal_from=400),
-                  dummy_normal_from=250, prune_every=150, prune_from=150, dummy_stride=2,
+    "quick": dict(iterations=400, surfels=8000, K=64, eval_every=300, checkpoint_every=300, eval_views=6,
+                  lr=dict(sh=0.01), densify=dict(start=0, stop=0), loss=dict(distortion_from=200, normal_from=270),
+                  dummy_normal_from=170, prune_every=100, prune_from=100, dummy_stride=2,
                   guidance=dict(prior="none", weight=8e-6, start=50)),
     "default": dict(iterations=1800, surfels=8000, K=64, lr=dict(sh=0.005), eval_every=600, checkpoint_every=600,
                     densify=dict(start=0, stop=0), loss=dict(distortion_from=900, normal_from=1200),
@@ -225,9 +227,9 @@ STAGE3_PRESETS = {
                   loss=dict(distortion_from=2000, normal_from=3000), guidance=dict(weight=8e-6, start=300)),
 }
 
-# stage 4: quick runs half of stage 3's iterations (a quarter until 2026-12-22: with 8,000 outer surfels and the inner
-# layer kept behind the outer one, 300 instead of 150 gained 0.6 dB on both 256² scenes and kept the hidden region),
-# the others a quarter (only 'quick' measured: docs/decomposition.md, "Stage 4")
+# stage 4: quick runs 300 iterations (150 until 2026-12-22: with 8,000 outer surfels and the inner layer kept behind
+# the outer one, 300 gained 0.6 dB on both 256² scenes and kept the hidden region), the others a quarter of stage 3's
+# (only 'quick' measured: docs/decomposition.md, "Stage 4")
 STAGE4_PRESETS = {
     "quick": dict(iterations=300, K=64, eval_every=300, checkpoint_every=300, eval_views=6, lr=dict(sh=0.01),
                   densify=dict(start=0, stop=0), guidance=dict(prior="none")),
