@@ -6,7 +6,9 @@ pose two ways and compared vertex by vertex (its outer sheet) with the generator
 - ``grid``: the training's skinning grid from canonical space (how ``lgs-mi repose`` posed the layers until
   2026-12-24);
 - ``transfer``: weights transferred from the canonical body (``mesh.skinning.transfer_weights``), posed by LBS
-  from the capture pose (how it poses them now).
+  from the capture pose (how it poses them now);
+- ``generator``: the generator's own weights of each vertex (every bone), posed by LBS from the capture pose: what
+  a perfect transfer would reach.
 RMS, 99th percentile and maximum of the distances in mm, and the share of vertices that took their closest body
 point's weights. Not a test: the generator's own fix-up of each pose (``scan.garments.fix_penetration``) moves a
 few vertices that no skinning follows.
@@ -31,7 +33,7 @@ def distances(spec: dict, poses: list[str]) -> dict:
     backend.init()
     from lgs_mi.body import body_model
     from lgs_mi.body.canonical import Poser, SkinningGrid
-    from lgs_mi.mesh.skinning import lbs, transfer_weights
+    from lgs_mi.mesh.skinning import SkinWeights, lbs, transfer_weights
     from lgs_mi.pipeline.repose import gt_scan
     cap, ph = spec["subject"]["pose"], spec["subject"]["phenotype"]
     bm = body_model()
@@ -49,12 +51,14 @@ def distances(spec: dict, poses: list[str]) -> dict:
         for _ in range(30):
             x -= to_cap.pose_numpy(x) - x_cap
         skin = transfer_weights(x, faces, can.vertices, can.faces, can.weights)
+        nb = g.weights.shape[1]
+        own = SkinWeights(np.tile(np.arange(nb), (nv, 1)), g.weights[:nv], np.ones(nv, bool))
         rows = {"accepted": float(skin.accepted.mean()),
                 "unposed_residual_mm": float(1000 * np.linalg.norm(to_cap.pose_numpy(x) - x_cap, axis=1).max())}
         for p in poses:
             gt = scans[p].garments[gi].vertices[:nv]
             for how, y in (("grid", Poser(grid, can.bone_transforms, T[p]).pose_numpy(x)),
-                           ("transfer", lbs(x_cap, skin, T[cap], T[p]))):
+                           ("transfer", lbs(x_cap, skin, T[cap], T[p])), ("generator", lbs(x_cap, own, T[cap], T[p]))):
                 d = 1000 * np.linalg.norm(y - gt, axis=1)
                 rows[f"{p}_{how}"] = {"rms_mm": float(np.sqrt((d ** 2).mean())),
                                       "p99_mm": float(np.percentile(d, 99)), "max_mm": float(d.max())}
@@ -75,7 +79,7 @@ def main(argv=None):
         for p in a.poses:
             print("  " + p + ": " + "; ".join(
                 f"{how} rms {rows[f'{p}_{how}']['rms_mm']:.2f} p99 {rows[f'{p}_{how}']['p99_mm']:.2f} "
-                f"max {rows[f'{p}_{how}']['max_mm']:.2f} mm" for how in ("grid", "transfer")))
+                f"max {rows[f'{p}_{how}']['max_mm']:.2f} mm" for how in ("grid", "transfer", "generator")))
     if a.json:
         Path(a.json).write_text(json.dumps(r, indent=1))
 
