@@ -15,6 +15,6 @@ fit_iterations: 60
 dataset_scene: male_tshirt_trousers   # scenes/<name>.yaml rendered as a dataset by the demo (empty to skip)
 dataset_resolution: 128
 decompose_preset: quick     # the decomposition of that dataset: stage 1, mesh, stages 2 to 4 ("" skips it)
-decompose_set: [stage2.iterations=300, stage3.iterations=300]   # quick has 400 each (docs/decomposition.md)
+decompose_set: [stage2.iterations=300, stage3.iterations=300]   # quick's 400-iteration schedule, cut at 300
 mesh_resolution: 192
 repose: [arms_raised, seated_bend]   # step 7: the layers reposed (lgs-mi repose); [] skips it
