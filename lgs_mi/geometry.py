@@ -4,6 +4,13 @@ from __future__ import annotations
 import numpy as np
 
 
+def azimuth_deg(offset: np.ndarray) -> np.ndarray:
+    """Degrees around the subject of (…,3) offsets from its centre: 0 = in front (−Y, where the rig's azimuth 0
+    stands), counter-clockwise seen from above (+Z)."""
+    d = np.asarray(offset, np.float64)
+    return np.degrees(np.arctan2(d[..., 0], -d[..., 1]))
+
+
 def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     """(…,3,3) rotation matrices → (…,4) unit quaternions w x y z (Shepperd's method, w ≥ 0)."""
     R = np.asarray(R, dtype=np.float64)

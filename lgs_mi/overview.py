@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .geometry import azimuth_deg
+
 H = 150            # tile height, px
 # the panels of the pictures the strip cuts from: the layers step's tiles (``pipeline.layers``, RUN/eval/layers_*.png)
 # and a reposed view (``pipeline.repose``, OUT/<pose>/test_NNN.png)
@@ -52,7 +54,7 @@ def _views(dataset: Path, azimuths=(20.0, 100.0, 180.0)) -> list:
     c = np.array([np.array(f["transform_matrix"])[:3, 3] for f in frames])
     mid = c[np.argmin(np.abs(c[:, 2] - np.median(c[:, 2]))), 2]
     ring = np.abs(c[:, 2] - mid) < 1e-3
-    az = np.degrees(np.arctan2(c[:, 0], -c[:, 1]))
+    az = azimuth_deg(c - c[ring].mean(0))   # a ring's cameras are spaced evenly around the subject
     pick = [int(np.argmin(np.where(ring, np.abs((az - a + 180) % 360 - 180), np.inf))) for a in azimuths]
     return [dataset / frames[i]["file_path"] for i in pick]
 

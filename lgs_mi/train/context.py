@@ -71,8 +71,8 @@ class SubjectContext:
     # ---- views -----------------------------------------------------------------------------------------
     def azimuth(self, view) -> float:
         """Degrees of the view's camera around the subject, 0 = in front (−Y), counter-clockwise from above."""
-        d = view.camera.center - self.scene_centre
-        return float(np.degrees(np.arctan2(d[0], -d[1])))
+        from ..geometry import azimuth_deg
+        return float(azimuth_deg(view.camera.center - self.scene_centre))
 
     def covered(self, view) -> bool:
         return abs(self.azimuth(view)) <= self.cfg.train_azimuth
