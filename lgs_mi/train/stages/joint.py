@@ -19,9 +19,9 @@ changed after it (docs/decomposition.md, "Where the recomposition's 3 dB go"). T
   ``behind_outer`` > 0, every inner surfel under the outer layer (offsets and footprints along the voted garment
   mesh of stage 1's ``lgs-mi mesh``: within ``mesh.garment.BEHIND_REACH`` of it and over it, not past its
   boundary) that lies less than ``behind_outer`` under the outer layer's local depth there (the median offset of
-  the outer surfels, of the 16 nearest, whose footprints are within ``BEHIND_RADIUS``; at least 3) is moved along
-  the mesh normal to ``behind_outer`` under that depth (``SurfaceSamples.keep_behind``; not the held rows when
-  ``hold_unseen`` holds their means). Against the outer layer itself, not the voted mesh: the outer surfels end
+  the outer surfels whose footprints lie near its own, as ``SurfaceSamples.keep_behind``'s defaults count them) is
+  moved along the mesh normal to ``behind_outer`` under that depth (not the held rows when ``hold_unseen`` holds
+  their means). Against the outer layer itself, not the voted mesh: the outer surfels end
   millimetres under that mesh in places, and an inner layer pushed under the mesh still showed in front of them
   (docs/decomposition.md, "The inner layer kept behind the outer one").
 """
