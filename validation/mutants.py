@@ -46,6 +46,7 @@ class Mutant:
 
 
 M = Mutant
+SCORED_RAYS = "tests/test_render.py::test_scored_renders_average_n_by_n_rays_per_pixel_with_the_pixels_low_pass"
 RENDERER = (
     # shared-mode: a default or convention the reference used to receive from lgs_mi
     M("default_T_min", "shared", "render/options.py", "    T_min: float = 1e-4", "    T_min: float = 1e-3"),
@@ -348,6 +349,18 @@ PIECES = (
     M("strided_dummy_offset_not_cycling", "piece", "train/stages/layered.py",
       "return view.strided(s, k % s, k // s)", "return view.strided(s, k % s, k % s)",
       ("tests/test_decompose.py::test_a_strided_dummy_render_gives_the_dummy_terms_on_average",)),
+    M("supersampled_camera_with_its_own_low_pass", "piece", "render/camera.py",
+      "name=self.name, lowpass_scale=self.lowpass_scale / n)", "name=self.name, lowpass_scale=self.lowpass_scale)",
+      (SCORED_RAYS,)),
+    M("supersampled_camera_centred_like_a_strided_one", "piece", "render/camera.py",
+      "self.cx * n, self.cy * n, self.width * n", "(self.cx + 0.5) * n - 0.5, (self.cy + 0.5) * n - 0.5, self.width * n",
+      (SCORED_RAYS,)),
+    M("box_average_of_the_wrong_rays", "piece", "render/__init__.py",
+      "a.reshape(a.shape[0] // n, n, a.shape[1] // n, n, *a.shape[2:])",
+      "a.reshape(n, a.shape[0] // n, a.shape[1] // n, n, *a.shape[2:]).swapaxes(0, 1)", (SCORED_RAYS,)),
+    M("scored_render_low_pass_of_its_rays", "piece", "pipeline/repose.py",
+      "lowpass_sigma_px=rule.lowpass_sigma_px / fine.lowpass_scale", "lowpass_sigma_px=rule.lowpass_sigma_px",
+      (SCORED_RAYS,)),
 )
 MITSUBA = (
     M("pixel_centre_at_corner_vs_mitsuba", "camera", "render/camera.py", "px = mi.Float(idx % w) + 0.5",

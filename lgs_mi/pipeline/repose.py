@@ -135,19 +135,23 @@ def render_gt(scan, cams, meta: dict, lit_in=None) -> list:
 
 
 def render_clouds(clouds, cams, K: int, centre) -> list:
-    """(rgb over white, alpha) of posed clouds per camera (exact renders, the low-pass rule at ``centre``)."""
+    """(rgb over white, alpha) of posed clouds per camera: exact renders, the low-pass rule of each camera at
+    ``centre``, as many rays per pixel as the held-out evaluation casts (``train.evaluate.RAYS_PER_SIDE``)."""
     import drjit as dr
 
-    from ..render import RenderOptions, render
+    from ..render import RenderOptions, box_average, render
     from ..surfels import SurfelCloud
+    from ..train.evaluate import RAYS_PER_SIDE as n
     cloud = SurfelCloud.concat(clouds)
     rule = RenderOptions()
     out = []
     with dr.suspend_grad():
         for c in cams:
             ell = rule.lowpass_floor(np.linalg.norm(c.center - centre), c.fx)
-            o = render(cloud, c, RenderOptions(K=K, background=WHITE, lowpass_extent=ell))
-            out.append((np.clip(o.numpy("rgb"), 0, 1), o.numpy("alpha")))
+            fine = c.supersampled(n)
+            o = render(cloud, fine, RenderOptions(K=K, background=WHITE, lowpass_extent=ell,
+                                                  lowpass_sigma_px=rule.lowpass_sigma_px / fine.lowpass_scale))
+            out.append((np.clip(box_average(o.numpy("rgb"), n), 0, 1), box_average(o.numpy("alpha"), n)))
     return out
 
 

@@ -41,7 +41,7 @@ from ..timing import TIMER
 from .camera import Camera
 from .options import RenderOptions
 
-__all__ = ["render", "RenderOutput", "RenderOptions", "Camera", "SurfelStatistics"]
+__all__ = ["render", "RenderOutput", "RenderOptions", "Camera", "SurfelStatistics", "box_average"]
 
 
 @dataclass
@@ -123,6 +123,18 @@ class SurfelStatistics:
         st.grad2d_sum, st.max_weight, st.views_seen = (np.asarray(s[k]) for k in ("grad2d_sum", "max_weight",
                                                                                   "views_seen"))
         return st
+
+
+def box_average(image: np.ndarray, n: int) -> np.ndarray:
+    """An (H·n, W·n, ...) image of a ``Camera.supersampled(n)`` camera taken back to (H, W, ...): the mean of each
+    pixel's n × n rays (a box filter over the pixel, as the dataset's renders filter theirs)."""
+    n = int(n)
+    if n == 1:
+        return image
+    a = np.asarray(image)
+    if a.shape[0] % n or a.shape[1] % n:
+        raise ValueError(f"box_average: an image of {a.shape[1]}×{a.shape[0]} is not {n} × n rays per pixel")
+    return a.reshape(a.shape[0] // n, n, a.shape[1] // n, n, *a.shape[2:]).mean(axis=(1, 3))
 
 
 def _check_cloud(cloud, check_finite: bool) -> None:

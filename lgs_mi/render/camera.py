@@ -8,7 +8,9 @@ follow the NeRF / instant-ngp ``transforms.json`` convention (OpenGL camera-to-w
 
 ``lowpass_scale`` (default 1): the camera samples the image plane of a camera that many times finer, so the
 trainer renders its screen-space low-pass (σ in pixels) at that finer camera's size: σ / ``lowpass_scale`` of its own
-pixels. ``strided`` makes such a camera from every s-th pixel of this one (its rays are the same rays).
+pixels. ``strided`` makes such a camera from every s-th pixel of this one (its rays are the same rays);
+``supersampled`` one with n × n rays in each pixel of this one (``lowpass_scale`` 1/n: the low-pass stays this
+camera's), whose image ``render.box_average`` takes back to this camera's pixels.
 """
 from __future__ import annotations
 
@@ -43,8 +45,8 @@ class Camera:
             setattr(self, nm, v)
         if self.fx <= 0 or self.fy <= 0:
             raise ValueError(f"Camera.fx/fy: focal lengths must be > 0, got fx={self.fx}, fy={self.fy}")
-        if not (np.isfinite(float(self.lowpass_scale)) and float(self.lowpass_scale) >= 1.0):
-            raise ValueError(f"Camera.lowpass_scale: must be a finite number >= 1, got {self.lowpass_scale!r}")
+        if not (np.isfinite(float(self.lowpass_scale)) and float(self.lowpass_scale) > 0.0):
+            raise ValueError(f"Camera.lowpass_scale: must be a finite number > 0, got {self.lowpass_scale!r}")
         self.lowpass_scale = float(self.lowpass_scale)
         for nm in ("width", "height"):
             v = getattr(self, nm)
@@ -140,6 +142,19 @@ class Camera:
         return Camera(self.fx / s, self.fy / s, (self.cx - x0 - 0.5) / s + 0.5, (self.cy - y0 - 0.5) / s + 0.5,
                       self.width // s, self.height // s, self.c2w, name=self.name,
                       lowpass_scale=self.lowpass_scale * s)
+
+    def supersampled(self, n: int) -> "Camera":
+        """The camera of n × n rays in each pixel of this one, at the centres of its n × n sub-pixels (pixel (i, j)'s
+        are pixels (n·i + a, n·j + b), a, b < n, of the returned camera), with this camera's low-pass
+        (``lowpass_scale`` / n); this camera itself for n = 1."""
+        n = int(n)
+        if n < 1:
+            raise ValueError(f"Camera.supersampled: n must be a positive integer, got {n}")
+        if n == 1:
+            return self
+        # sub-pixel centre (n·i + a + 0.5) / n of this camera's image plane is pixel centre n·i + a + 0.5 there
+        return Camera(self.fx * n, self.fy * n, self.cx * n, self.cy * n, self.width * n, self.height * n, self.c2w,
+                      name=self.name, lowpass_scale=self.lowpass_scale / n)
 
     # ---- conversions ----------------------------------------------------------------------------------
     def to_nerf(self) -> dict:

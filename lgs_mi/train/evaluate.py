@@ -1,7 +1,11 @@
 """Held-out evaluation: the composite against the test images, and each layer alone against the dataset's GT
 layer renders (``gt/body``: the inner layer including what the outer garment hides; ``gt/garment``).
 
-All renders are exact (no margin proxies) over white, in the observed pose, from the held-out cameras.
+All renders are exact (no margin proxies) over white, in the observed pose, from the held-out cameras, with
+``RAYS_PER_SIDE`` × ``RAYS_PER_SIDE`` rays in each pixel at the centres of its sub-pixels, averaged
+(``Camera.supersampled``, ``render.box_average``; the low-pass stays the pixel's), as the dataset box-filters its
+own renders (3 × 3 samples): one ray per pixel scored 0.3–0.7 dB lower against the same images
+(docs/animation.md, "Rays per pixel").
 
 Regions of a held-out view, from its label mask and the GT inner-layer render:
 - ``visible``: pixels the test view labels inner (body or inner garment), which the training views saw too;
@@ -17,6 +21,16 @@ import numpy as np
 
 WHITE = (1.0, 1.0, 1.0)
 LABEL_OUTER = 2
+RAYS_PER_SIDE = 2      # every scored render: n × n rays per pixel (module docstring; also pipeline.repose)
+
+
+def render_scored(ctx, clouds, camera, **kw) -> tuple:
+    """(rgb clipped to [0, 1], alpha) of ``ctx.render(clouds, camera, WHITE, exact=True, **kw)`` with
+    ``RAYS_PER_SIDE``² rays per pixel."""
+    from ..render import box_average
+    o = ctx.render(clouds, camera.supersampled(RAYS_PER_SIDE), WHITE, exact=True, **kw)
+    return (np.clip(box_average(o.numpy("rgb"), RAYS_PER_SIDE), 0, 1),
+            box_average(o.numpy("alpha"), RAYS_PER_SIDE))
 
 
 def _gt_layer(ctx, view, which: str):
@@ -58,8 +72,7 @@ def evaluate_composite(ctx, clouds, out_dir: Path | None = None, deltas: dict | 
     with dr.suspend_grad():
         for v in ctx.test:
             d = mi.Float(deltas[v.name].astype(np.float32)) if deltas else None
-            o = ctx.render(clouds, v.camera, WHITE, exact=True, delta=d)
-            pred = np.clip(o.numpy("rgb"), 0, 1)
+            pred, _ = render_scored(ctx, clouds, v.camera, delta=d)
             gt = v.rgb * v.alpha + (1 - v.alpha)
             mask = (v.alpha > 0.5).astype(np.float64)
             rows.append({"view": v.name, **_scores(pred, gt, {"masked": mask})})
@@ -83,8 +96,7 @@ def evaluate_layers(ctx, inner, outer=None, out_dir: Path | None = None, prefix:
             if gb is None:
                 continue
             row = {"view": v.name}
-            o = ctx.render(inner, v.camera, WHITE, exact=True)
-            pred = np.clip(o.numpy("rgb"), 0, 1)
+            pred, _ = render_scored(ctx, inner, v.camera)
             inner_lab = (v.labels > 0) & (v.labels != LABEL_OUTER)
             hidden = (gb[1][..., 0] > 0.5) & (v.labels == LABEL_OUTER)
             s = _scores(pred, gb[0], {"visible": inner_lab[..., None].astype(float),
@@ -94,11 +106,10 @@ def evaluate_layers(ctx, inner, outer=None, out_dir: Path | None = None, prefix:
             tiles = [gb[0], pred, np.where(hidden[..., None], np.array([1.0, 0.2, 0.2]), gb[0] * 0.5 + 0.5)]
             gg = _gt_layer(ctx, v, "garment") if outer is not None else None
             if gg is not None:
-                oo = ctx.render(outer, v.camera, WHITE, exact=True)
-                po = np.clip(oo.numpy("rgb"), 0, 1)
+                po, ao = render_scored(ctx, outer, v.camera)
                 s = _scores(po, gg[0], {})
                 row.update({f"outer_{k}": val for k, val in s.items()})
-                a_pred = oo.numpy("alpha")[..., 0] > 0.5
+                a_pred = ao[..., 0] > 0.5
                 a_gt = gg[1][..., 0] > 0.5
                 row["outer_iou"] = float((a_pred & a_gt).sum() / max((a_pred | a_gt).sum(), 1))
                 tiles += [gg[0], po]
