@@ -8,16 +8,9 @@ more lit as in the capture pose. Each GT-masked pixel (alpha > 0.5) goes with it
 per pixel, its share of the pose's error, and the same error for the *oracle*: the colours as learnt times the GT's
 own per-pixel ratio (its render over its render lit as in the capture pose), what a perfect relighting of the same
 surfels would give. The pooled masked PSNR of each and the one the pose would reach at the capture pose's per-pixel
-errors of band and inside (``--pose`` must list ``capture`` first for that).
+errors of band and inside (``--pose`` must list ``capture`` first for that). Not a test.
 
-``--seen N``: a second split, by what the capture saw. Each surfel's count of the dataset's training views in which
-it had a blending weight over ``SEEN_WEIGHT`` somewhere (the layers posed into the capture pose through their meshes,
-both layers rendered together, as the training views show them); a pixel of a pose is *unseen* where over half of
-its opacity comes from surfels seen in fewer than N views. Per pose: the unseen pixels' share, their share of the
-error, and the masked PSNR of the seen and the unseen pixels apart. Not a test.
-
-  .venv/bin/python benchmarks/repose_error_split.py RUN --pose capture arms_raised [--views 6] [--band 2] [--seen 16]
-      [--json OUT]
+  .venv/bin/python benchmarks/repose_error_split.py RUN --pose capture arms_raised [--views 6] [--band 2] [--json OUT]
 """
 from __future__ import annotations
 
@@ -31,53 +24,19 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 NAMES = {1: "body", 2: "garment", 3: "inner garment"}
-SEEN_WEIGHT = 0.05   # a surfel is seen in a view where its largest blending weight there exceeds this
 
 
-def seen_counts(layers) -> np.ndarray:
-    """(N_inner + N_outer,) in how many of the dataset's training views each posed surfel (inner first) was seen."""
-    import drjit as dr
-
-    from lgs_mi.render import RenderOptions, render
-    from lgs_mi.surfels import SurfelCloud
-    from lgs_mi.train.data import load_views
-    posed = layers.posed("capture")
-    cloud = SurfelCloud.concat([posed["inner"], posed["outer"]])
-    seen = np.zeros(len(cloud), np.int64)
-    with dr.suspend_grad():
-        for v in load_views(layers.data_dir, "train"):
-            seen += render(cloud, v.camera, RenderOptions(K=layers.K)).max_weights() > SEEN_WEIGHT
-    return seen
-
-
-def unseen_share(r: dict, unseen: np.ndarray, K: int) -> np.ndarray:
-    """(K_views,H,W) per pixel of a pose's renders, the share of its opacity from surfels flagged ``unseen``."""
-    from lgs_mi.pipeline.repose import render_clouds
-    from lgs_mi.surfels import SurfelCloud
-    cloud = SurfelCloud.concat([r["posed"]["inner"], r["posed"]["outer"]]).to_numpy()
-    flag = SurfelCloud.from_numpy(cloud["means"], cloud["quats"], cloud["log_scales"], cloud["opacity_logits"],
-                                  rgb=np.repeat(unseen[:, None].astype(np.float64), 3, 1), layers=cloud["layers"])
-    centre = np.concatenate([m.vertices for m in r["gt_scan"].meshes()]).mean(0)
-    # rendered over white: rgb = 1 − α + Σ w·flag, so Σ w·flag = rgb − 1 + α
-    return np.stack([(rgb[..., 0] - 1 + a[..., 0]) / np.maximum(a[..., 0], 1e-6)
-                     for rgb, a in render_clouds([flag], r["cameras"], K, centre)])
-
-
-def renders(layers, pose: str, meta: dict, capture_scan, views: int, unseen: np.ndarray | None = None) -> dict:
-    """The posed layers (relit and as learnt), the GT, the GT lit as in the capture pose, its labels; (K,H,W,·);
-    with ``unseen`` (per surfel), also 'unseen_share' (``unseen_share``)."""
+def renders(layers, pose: str, meta: dict, capture_scan, views: int) -> dict:
+    """The posed layers (relit and as learnt), the GT, the GT lit as in the capture pose, its labels; (K,H,W,·)."""
     from lgs_mi.dataset.mitsuba_gt import GTScene
     from lgs_mi.mesh.deform import DepenetrationConfig
     from lgs_mi.pipeline import repose as R
     r = R.render_pose(layers, pose, meta["spec"], meta, views, DepenetrationConfig(), capture_scan)
     scene = GTScene(r["gt_scan"].combined_meshes())
     stack = lambda xs, i: np.stack([x[i] for x in xs])
-    out = {"gt": stack(r["gt"], 0), "alpha": stack(r["gt"], 1)[..., 0], "gt_capture_light": stack(r["carried"], 0),
-           "pred": stack(r["pred"], 0), "baked": stack(r["baked"], 0),
-           "labels": np.stack([scene.render(c, 1, "albedo").labels for c in r["cameras"]])}
-    if unseen is not None:
-        out["unseen_share"] = unseen_share(r, unseen, layers.K)
-    return out
+    return {"gt": stack(r["gt"], 0), "alpha": stack(r["gt"], 1)[..., 0], "gt_capture_light": stack(r["carried"], 0),
+            "pred": stack(r["pred"], 0), "baked": stack(r["baked"], 0),
+            "labels": np.stack([scene.render(c, 1, "albedo").labels for c in r["cameras"]])}
 
 
 def split(r: dict, band: int) -> dict:
@@ -96,13 +55,8 @@ def split(r: dict, band: int) -> dict:
                 rows.append({"label": name, "part": part, "pixel_share": float(s.sum() / n),
                              "error_per_pixel": float(err[s].mean()), "error_share": float(err[s].sum() / err[m].sum()),
                              "oracle_error_per_pixel": float(oracle[s].mean())})
-    psnr = lambda e: float(10 * np.log10(1.0 / e)) if e > 0 else float("inf")
-    by_seen = {}
-    if "unseen_share" in r:
-        u = m & (r["unseen_share"] > 0.5)
-        by_seen = {"unseen_pixel_share": float(u.sum() / n), "unseen_error_share": float(err[u].sum() / err[m].sum()),
-                   "psnr_seen": psnr(err[m & ~u].mean()), "psnr_unseen": psnr(err[u].mean()) if u.any() else None}
-    return {**by_seen, "pixels": n, "psnr_pooled": psnr(err[m].mean()), "oracle_psnr_pooled": psnr(oracle[m].mean()),
+    psnr = lambda e: float(10 * np.log10(1.0 / e))
+    return {"pixels": n, "psnr_pooled": psnr(err[m].mean()), "oracle_psnr_pooled": psnr(oracle[m].mean()),
             "band_share": float((m & edge).sum() / n), "band_error_per_pixel": float(err[m & edge].mean()),
             "inside_error_per_pixel": float(err[m & ~edge].mean()), "regions": rows}
 
@@ -113,7 +67,6 @@ def main(argv=None) -> int:
     ap.add_argument("--pose", nargs="+", default=["capture", "arms_raised"])
     ap.add_argument("--views", type=int, default=6)
     ap.add_argument("--band", type=int, default=2)
-    ap.add_argument("--seen", type=int, default=0, help="split by surfels seen in fewer than N training views")
     ap.add_argument("--json", default="")
     a = ap.parse_args(argv)
     from lgs_mi.pipeline import repose as R
@@ -121,24 +74,15 @@ def main(argv=None) -> int:
     layers = LayerSet.from_run(Path(a.run))
     meta = json.loads((layers.data_dir / "dataset.json").read_text())
     capture_scan = R.gt_scan(meta["spec"], layers.capture_pose)
-    unseen = None
-    if a.seen:
-        count = seen_counts(layers)
-        unseen = count < a.seen
-        print(f"surfels seen in fewer than {a.seen} training views: {unseen.sum()} of {len(count)}")
     out = {}
     for pose in a.pose:
-        out[pose] = s = split(renders(layers, pose, meta, capture_scan, a.views, unseen), a.band)
+        out[pose] = s = split(renders(layers, pose, meta, capture_scan, a.views), a.band)
         print(f"{pose}: pooled masked PSNR {s['psnr_pooled']:.2f} dB (oracle relighting {s['oracle_psnr_pooled']:.2f}), "
               f"band {100 * s['band_share']:.1f} % of the pixels")
         for q in s["regions"]:
             print(f"  {q['label']:14s} {q['part']:6s} {100 * q['pixel_share']:5.1f} % px  error/px "
                   f"{1e4 * q['error_per_pixel']:7.2f}e-4 (oracle {1e4 * q['oracle_error_per_pixel']:7.2f}e-4)  "
                   f"{100 * q['error_share']:5.1f} % of the error")
-        if "unseen_pixel_share" in s:
-            print(f"  unseen: {100 * s['unseen_pixel_share']:.2f} % of the pixels, {100 * s['unseen_error_share']:.1f} % "
-                  f"of the error; masked PSNR of the seen pixels {s['psnr_seen']:.2f} dB, of the unseen "
-                  f"{s['psnr_unseen'] if s['psnr_unseen'] is None else round(s['psnr_unseen'], 2)}")
         if "capture" in out and pose != "capture":
             c = out["capture"]
             e = s["band_share"] * c["band_error_per_pixel"] + (1 - s["band_share"]) * c["inside_error_per_pixel"]
