@@ -1,14 +1,16 @@
 """Where a reposed run's error lies: in pixels made by surfels the training views saw well, or by the others.
 
-Every surfel of the run's layers (bound to their meshes, in the capture pose) gets its largest blending weight over
-the training views (every second one); a surfel is *seen* when that weight exceeds ``--seen`` (0.5: it made at least half of
-some pixel's colour). In a pose, each GT-masked pixel of the test views goes to the *seen* part when at least half
+Every surfel of the run's layers (bound to their meshes, in the capture pose) gets its blending weights over the
+training views (every second one); a surfel is *seen* when its largest weight exceeds ``--seen`` (0.5: it made at
+least half of some pixel's colour) in at least ``--min-views`` of those views (1: in any; more asks whether a pose
+shows surfaces the capture saw from few directions only). In a pose, each GT-masked pixel of the test views goes to the *seen* part when at least half
 of its colour comes from seen surfels (a render with the seen surfels white and the others black), else to the
 *unseen* part; per part, its share of the pixels and of the squared error and its pooled PSNR (the repose scores
 average per-view PSNRs, so they read a little higher). Run it for the capture pose too: its split is the baseline
 the pose is compared with. Not a test.
 
-  .venv/bin/python benchmarks/repose_regions.py RUN --pose walking arms_raised [--seen 0.5] [--views 6] [--json OUT]
+  .venv/bin/python benchmarks/repose_regions.py RUN --pose walking arms_raised [--seen 0.5] [--min-views 1] [--views 6]
+      [--json OUT]
 """
 from __future__ import annotations
 
@@ -22,8 +24,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def seen_surfels(layers, threshold: float, every: int = 2) -> np.ndarray:
-    """(N,) bool over the inner then the outer surfels: seen by the training views in the capture pose."""
+def seen_surfels(layers, threshold: float, min_views: int = 1, every: int = 2) -> np.ndarray:
+    """(N,) bool over the inner then the outer surfels: seen by at least ``min_views`` of the training views in the
+    capture pose."""
     import drjit as dr
 
     from lgs_mi.render import RenderOptions, render
@@ -31,11 +34,11 @@ def seen_surfels(layers, threshold: float, every: int = 2) -> np.ndarray:
     from lgs_mi.train.data import load_views
     cap = layers.posed("capture")
     cloud = SurfelCloud.concat([cap["inner"], cap["outer"]])
-    best = np.zeros(len(cloud))
+    views = np.zeros(len(cloud), np.int64)
     with dr.suspend_grad():
         for v in load_views(layers.data_dir, "train")[::every]:
-            best = np.maximum(best, render(cloud, v.camera, RenderOptions(K=32, background=(1, 1, 1))).max_weights())
-    return best > threshold
+            views += render(cloud, v.camera, RenderOptions(K=32, background=(1, 1, 1))).max_weights() > threshold
+    return views >= min_views
 
 
 def split(layers, pose: str, seen: np.ndarray, views: int) -> dict:
@@ -77,16 +80,17 @@ def main(argv=None):
     ap.add_argument("run")
     ap.add_argument("--pose", nargs="+", default=["arms_raised"])
     ap.add_argument("--seen", type=float, default=0.5)
+    ap.add_argument("--min-views", type=int, default=1)
     ap.add_argument("--views", type=int, default=6)
     ap.add_argument("--json", default="")
     a = ap.parse_args(argv)
     backend.init()
     from lgs_mi.pipeline.animate import LayerSet
     layers = LayerSet.from_run(a.run)
-    seen = seen_surfels(layers, a.seen)
+    seen = seen_surfels(layers, a.seen, a.min_views)
     n_in = len(layers.inner.face)
     r = {"seen_inner": float(seen[:n_in].mean()), "seen_outer": float(seen[n_in:].mean())}
-    print(f"seen (max weight > {a.seen}): {100 * r['seen_inner']:.1f} % of the inner surfels, "
+    print(f"seen (max weight > {a.seen} in {a.min_views} views or more): {100 * r['seen_inner']:.1f} % of the inner surfels, "
           f"{100 * r['seen_outer']:.1f} % of the outer")
     for p in a.pose:
         r[p] = s = split(layers, p, seen, a.views)
