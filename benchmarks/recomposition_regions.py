@@ -8,7 +8,8 @@ For stage 1, stages 2 + 3 and stage 4 of a decomposition (and any other stage-4 
 per region, its PSNR and its share of the masked squared error. Then, inside the outer garment eroded by 2 px, the
 outer layer's transmittance and its PSNR alone over white (is the gap there see-through, or the layer's own fit?).
 PSNRs here pool the squared error of all views (the decomposition's scores average per-view PSNRs, after a
-test-time camera alignment), so they read a little lower than ``metrics.json``'s. Not a test.
+test-time camera alignment), so they read a little lower than ``metrics.json``'s; renders cast as many rays per
+pixel as the scores (``render.render_scored``). Not a test.
 
   .venv/bin/python benchmarks/recomposition_regions.py RUN [--stage4 DIR ...] [--json OUT]
 """
@@ -49,6 +50,7 @@ def main(argv=None) -> int:
     import drjit as dr
 
     from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.render import render_scored
     from lgs_mi.train.config import restore_config
     from lgs_mi.surfels import SurfelCloud
     from lgs_mi.train.context import SubjectContext
@@ -79,14 +81,15 @@ def main(argv=None) -> int:
                 px[r] += int(R[r].sum())
             gt = v.rgb * v.alpha + (1 - v.alpha)
             for k, cl in clouds.items():
-                err = ((np.clip(ctx.render(cl, v.camera, white, exact=True).numpy("rgb"), 0, 1) - gt) ** 2).mean(-1)
+                scored = lambda c: render_scored(lambda cam: ctx.render(c, cam, white, exact=True), v.camera)
+                err = ((scored(cl)[0] - gt) ** 2).mean(-1)
                 for r in px:
                     sse[k][r] += float(err[R[r]].sum())
                 thru[k]["sse"] += float(err[inside].sum())
                 if len(cl) == 2:
-                    o = ctx.render(cl[1], v.camera, white, exact=True)
-                    alone = ((np.clip(o.numpy("rgb"), 0, 1) - gt) ** 2).mean(-1)
-                    thru[k]["transmittance"].append(1 - o.numpy("alpha")[..., 0][inside])
+                    rgb, alpha = scored(cl[1])
+                    alone = ((rgb - gt) ** 2).mean(-1)
+                    thru[k]["transmittance"].append(1 - alpha[..., 0][inside])
                     thru[k]["sse_alone"] += float(alone[inside].sum())
     db = lambda n, e: float(10 * np.log10(max(n, 1) / max(e, 1e-12)))
     table = {k: {"masked_psnr": db(px["subject"], s["subject"]),

@@ -419,33 +419,38 @@ def test_margin_proxies_keep_their_slack_for_faint_surfels():
 
 
 def test_scored_renders_average_n_by_n_rays_per_pixel_with_the_pixels_low_pass():
-    """``pipeline.repose.render_clouds`` (every scored render: ``train.evaluate.RAYS_PER_SIDE``² rays per pixel on
-    ``Camera.supersampled``, ``box_average``) is the mean of n² one-ray renders whose cameras are shifted to the
-    sub-pixel centres, each with the pixel's own low-pass: the same rays, the same filter. Small surfels, so the
-    low-pass decides their footprint."""
+    """``render.render_scored`` (every score: n × n rays per pixel on ``Camera.supersampled``, ``box_average``; the
+    renderer divides σ by the finer camera's ``lowpass_scale``) is the mean of n² one-ray renders whose cameras are
+    shifted to the sub-pixel centres, each with the pixel's own low-pass: the same rays, the same filter. Small
+    surfels, so the low-pass decides their footprint. ``pipeline.repose.render_clouds`` renders through it."""
     from lgs_mi.pipeline.repose import render_clouds
-    from lgs_mi.render import box_average
-    from lgs_mi.train.evaluate import RAYS_PER_SIDE as n
+    from lgs_mi.render import SCORED_RAYS_PER_SIDE, box_average, render_scored
     rng = np.random.default_rng(3)
     cloud = SurfelCloud.from_numpy(rng.normal(0, 0.15, (40, 3)), rng.normal(size=(40, 4)),
                                    np.log(rng.uniform(0.002, 0.05, (40, 2))), rng.normal(0.5, 1, 40),
                                    rgb=rng.random((40, 3)))
     centre = np.zeros(3)
-    fine = CAM.supersampled(n)
-    assert (fine.width, fine.height, fine.lowpass_scale) == (n * CAM.width, n * CAM.height, 1.0 / n)
-    assert CAM.supersampled(1) is CAM
-    rgb, alpha = render_clouds([cloud], [CAM], 16, centre)[0]
     ell = RenderOptions().lowpass_floor(np.linalg.norm(CAM.center - centre), CAM.fx)
-    acc = []
-    for a in range(n):
-        for b in range(n):
-            dx, dy = (a + 0.5) / n - 0.5, (b + 0.5) / n - 0.5   # the sub-pixel centre's offset from the pixel's
-            shifted = Camera(CAM.fx, CAM.fy, CAM.cx - dx, CAM.cy - dy, CAM.width, CAM.height, CAM.c2w)
-            o = render(cloud, shifted, RenderOptions(K=16, background=(1.0, 1.0, 1.0), lowpass_extent=ell))
-            acc.append(np.concatenate([o.numpy("rgb"), o.numpy("alpha")], -1))
-    ref = np.mean(acc, 0)
-    assert alpha.max() > 0.3 and (alpha > 0.01).mean() > 0.05        # the surfels are in view
-    np.testing.assert_allclose(alpha, ref[..., 3:], atol=2e-5)
-    np.testing.assert_allclose(rgb, np.clip(ref[..., :3], 0, 1), atol=2e-5)
+    opts = RenderOptions(K=16, background=(1.0, 1.0, 1.0), lowpass_extent=ell)
+    assert CAM.supersampled(1) is CAM
+    for n in (2, 3):
+        fine = CAM.supersampled(n)
+        assert (fine.width, fine.height, fine.lowpass_scale) == (n * CAM.width, n * CAM.height, 1.0 / n)
+        rgb, alpha = render_scored(lambda cam: render(cloud, cam, opts), CAM, n)
+        acc = []
+        for a in range(n):
+            for b in range(n):
+                dx, dy = (a + 0.5) / n - 0.5, (b + 0.5) / n - 0.5   # the sub-pixel centre's offset from the pixel's
+                shifted = Camera(CAM.fx, CAM.fy, CAM.cx - dx, CAM.cy - dy, CAM.width, CAM.height, CAM.c2w)
+                o = render(cloud, shifted, opts)
+                acc.append(np.concatenate([o.numpy("rgb"), o.numpy("alpha")], -1))
+        ref = np.mean(acc, 0)
+        assert alpha.max() > 0.3 and (alpha > 0.01).mean() > 0.05        # the surfels are in view
+        np.testing.assert_allclose(alpha, ref[..., 3:], atol=2e-5)
+        np.testing.assert_allclose(rgb, np.clip(ref[..., :3], 0, 1), atol=2e-5)
+        if n == SCORED_RAYS_PER_SIDE:
+            rc = render_clouds([cloud], [CAM], 16, centre)[0]
+            np.testing.assert_array_equal(rc[0], rgb)
+            np.testing.assert_array_equal(rc[1], alpha)
     with pytest.raises(ValueError, match="not 2 × n rays"):
         box_average(np.zeros((5, 4, 3)), 2)

@@ -136,22 +136,19 @@ def render_gt(scan, cams, meta: dict, lit_in=None) -> list:
 
 def render_clouds(clouds, cams, K: int, centre) -> list:
     """(rgb over white, alpha) of posed clouds per camera: exact renders, the low-pass rule of each camera at
-    ``centre``, as many rays per pixel as the held-out evaluation casts (``train.evaluate.RAYS_PER_SIDE``)."""
+    ``centre``, as many rays per pixel as every score casts (``render.render_scored``)."""
     import drjit as dr
 
-    from ..render import RenderOptions, box_average, render
+    from ..render import RenderOptions, render, render_scored
     from ..surfels import SurfelCloud
-    from ..train.evaluate import RAYS_PER_SIDE as n
     cloud = SurfelCloud.concat(clouds)
     rule = RenderOptions()
     out = []
     with dr.suspend_grad():
         for c in cams:
             ell = rule.lowpass_floor(np.linalg.norm(c.center - centre), c.fx)
-            fine = c.supersampled(n)
-            o = render(cloud, fine, RenderOptions(K=K, background=WHITE, lowpass_extent=ell,
-                                                  lowpass_sigma_px=rule.lowpass_sigma_px / fine.lowpass_scale))
-            out.append((np.clip(box_average(o.numpy("rgb"), n), 0, 1), box_average(o.numpy("alpha"), n)))
+            out.append(render_scored(lambda cam: render(cloud, cam, RenderOptions(K=K, background=WHITE,
+                                                                                    lowpass_extent=ell)), c))
     return out
 
 
@@ -291,9 +288,11 @@ def run_repose(run_dir, poses, out_dir, views: int = 6, gifs: bool = True, progr
     run, out = Path(run_dir), Path(out_dir)
     layers = LayerSet.from_run(run, relight)
     meta = _generated_meta(layers.data_dir)
-    held = json.loads((run / "metrics.json").read_text()).get("composite", {}) if (run / "metrics.json").is_file() else {}
-    return run_poses(layers, poses, meta["spec"], meta, out, views, gifs, f"lgs-mi repose: {run.name}",
-                     {"heldout_capture_pose": held}, progress, dino)
+    m = json.loads((run / "metrics.json").read_text()) if (run / "metrics.json").is_file() else {}
+    # a run scored before held-out views cast several rays per pixel has no 'rays_per_side': one ray
+    base = {"heldout_capture_pose": m.get("composite", {}), "heldout_rays_per_side": m.get("rays_per_side", 1)}
+    return run_poses(layers, poses, meta["spec"], meta, out, views, gifs, f"lgs-mi repose: {run.name}", base,
+                     progress, dino)
 
 
 def run_tryon(body_run, garment_run, poses, out_dir, views: int = 6, gifs: bool = True, progress=print,
@@ -315,8 +314,12 @@ def _report(out: Path, title: str, m: dict, gifs: bool) -> None:
     rep = HtmlReport(title)
     b = (m.get("baseline") or {}).get("heldout_capture_pose", {})
     if b:
+        from ..render import SCORED_RAYS_PER_SIDE as n
+        rays = m["baseline"]["heldout_rays_per_side"]
         rep.p(f"The decomposition's own held-out score in the capture pose (surfels posed directly, no meshes): "
-              f"masked PSNR {b.get('psnr_masked', float('nan')):.2f} dB, PSNR {b.get('psnr', float('nan')):.2f} dB.")
+              f"masked PSNR {b.get('psnr_masked', float('nan')):.2f} dB, PSNR {b.get('psnr', float('nan')):.2f} dB"
+              + ("." if rays == n else f", scored with {rays}² rays per pixel where the poses below cast {n}²: "
+                 f"not comparable."))
     if m.get("transfer"):
         t = m["transfer"]
         rep.p(f"Garment from {t['garment_from']}: moved by the canonical bodies' displacement; "

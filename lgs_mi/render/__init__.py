@@ -9,7 +9,8 @@ Dr.Jit AD (``composite``).
 G = exp(−ρ/2) with ρ = min(ρ3D, ρ2D): ρ3D = (ξ/s_u)² + (η/s_v)² at the exact ray–plane hit (ξ, η in-plane
 offsets from the centre, metres), and ρ2D = 2‖π(p) − pixel‖², the squared distance in pixels between the ray's
 pixel and the projected centre, i.e. a screen-space Gaussian of σ = 1/√2 px (2DGS FilterInvSquare = 2; ρ2D =
-‖π(p) − pixel‖²/σ² with σ = ``lowpass_sigma_px``, which also sets the floor ℓ below). So a
+‖π(p) − pixel‖²/σ² with σ = ``lowpass_sigma_px`` / ``camera.lowpass_scale``, which also sets the floor ℓ below:
+a strided or supersampled camera keeps the low-pass of the camera whose image plane it samples). So a
 sub-pixel or steeply tilted surfel still answers with at least a σ = 0.7 px blob around its centre, and its
 position gets gradients through ρ2D. The ray must find the surfel: the proxy half-extents are
 E = k(o)·max(s, ℓ) with k(o) = sqrt(2 ln(o/α_min)), at most ``support_sigmas`` = sqrt(2 ln 255) = 3.33 (beyond
@@ -32,7 +33,7 @@ expected and median depth and the distortion all use the same per-ray hit.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -41,7 +42,10 @@ from ..timing import TIMER
 from .camera import Camera
 from .options import RenderOptions
 
-__all__ = ["render", "RenderOutput", "RenderOptions", "Camera", "SurfelStatistics", "box_average"]
+__all__ = ["render", "RenderOutput", "RenderOptions", "Camera", "SurfelStatistics", "box_average", "render_scored",
+           "SCORED_RAYS_PER_SIDE"]
+# every render scored against ground truth casts n × n rays per pixel (``render_scored``)
+SCORED_RAYS_PER_SIDE = 2
 
 
 @dataclass
@@ -123,6 +127,18 @@ class SurfelStatistics:
         st.grad2d_sum, st.max_weight, st.views_seen = (np.asarray(s[k]) for k in ("grad2d_sum", "max_weight",
                                                                                   "views_seen"))
         return st
+
+
+def render_scored(render_view, camera: Camera, n: int | None = None) -> tuple:
+    """(rgb clipped to [0, 1], alpha) of ``camera``'s view with n × n rays per pixel (``SCORED_RAYS_PER_SIDE`` by
+    default): ``render_view(cam)`` (a ``RenderOutput``) on ``camera.supersampled(n)``, its rays averaged per pixel
+    (``box_average``). The low-pass stays the pixel's: ``render`` divides σ by the finer camera's
+    ``lowpass_scale``; ``render_view`` passes the floor ℓ of ``camera`` itself, where it sets one. What every score
+    against ground truth renders (held-out views, reposed and tried-on layers), as the dataset box-filters its own
+    renders."""
+    n = SCORED_RAYS_PER_SIDE if n is None else int(n)
+    o = render_view(camera.supersampled(n))
+    return np.clip(box_average(o.numpy("rgb"), n), 0, 1), box_average(o.numpy("alpha"), n)
 
 
 def box_average(image: np.ndarray, n: int) -> np.ndarray:
@@ -208,6 +224,8 @@ def render(clouds, camera: Camera, options: RenderOptions | None = None, pixels=
     opts.validate()
     if not isinstance(camera, Camera):
         raise ValueError(f"render: camera must be a lgs_mi.render.Camera, got {type(camera).__name__}")
+    if camera.lowpass_scale != 1.0:   # the low-pass of the camera whose image plane this one samples (module doc)
+        opts = replace(opts, lowpass_sigma_px=opts.lowpass_sigma_px / camera.lowpass_scale)
     if isinstance(clouds, SurfelCloud):
         clouds = [clouds]
     clouds = list(clouds)

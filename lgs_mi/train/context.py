@@ -13,8 +13,9 @@ The low-pass floor is fixed per context so proxies can be reused: the first trai
 centre, and for SDS views the widest, farthest SDS camera (``RenderOptions.lowpass_floor``, the one rule), at
 ``guidance.cameras.lowpass_scale`` times the SDS view's size: a view rendered at half that size keeps its floor
 and its screen-space low-pass (σ halved), so it finds the same surfels with a quarter of the rays. The σ of every
-render is the camera's: ``RenderOptions.lowpass_sigma_px / camera.lowpass_scale`` (the SDS sampler's cameras carry
-``lowpass_scale``; a strided training view's camera carries its stride), one rule for both.
+render is the camera's: ``render`` divides ``RenderOptions.lowpass_sigma_px`` by ``camera.lowpass_scale`` (the SDS
+sampler's cameras carry ``lowpass_scale``; a strided training view's camera carries its stride, a supersampled one
+1/n), one rule for all.
 """
 from __future__ import annotations
 
@@ -127,8 +128,7 @@ class SubjectContext:
         c = self.cfg
         observed = pose == "observed"
         ell = self.lowpass_extent if observed else self.sds_lowpass_extent
-        sigma = RenderOptions.lowpass_sigma_px / camera.lowpass_scale
-        return render(posed, camera, RenderOptions(K=c.K, background=bg, lowpass_extent=ell, lowpass_sigma_px=sigma,
+        return render(posed, camera, RenderOptions(K=c.K, background=bg, lowpass_extent=ell,
                                                    proxy_margin=0.0 if exact else c.proxy_margin,
                                                    proxy_max_age=c.proxy_max_age, num_labels=num_labels),
                       pixels=pixels)

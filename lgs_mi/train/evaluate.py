@@ -2,10 +2,10 @@
 layer renders (``gt/body``: the inner layer including what the outer garment hides; ``gt/garment``).
 
 All renders are exact (no margin proxies) over white, in the observed pose, from the held-out cameras, with
-``RAYS_PER_SIDE`` × ``RAYS_PER_SIDE`` rays in each pixel at the centres of its sub-pixels, averaged
-(``Camera.supersampled``, ``render.box_average``; the low-pass stays the pixel's), as the dataset box-filters its
-own renders (3 × 3 samples): one ray per pixel scored 0.3–0.7 dB lower against the same images
-(docs/animation.md, "Rays per pixel").
+``render.SCORED_RAYS_PER_SIDE``² rays per pixel, averaged (``render.render_scored``), as the dataset box-filters
+its own renders: with one ray the final layers of both 256² test runs scored 0.35–0.6 dB lower, stage 1 within
+0.06 dB (docs/decomposition.md, "Held-out scores at 2 × 2 rays per pixel"). Each result records its
+``rays_per_side``.
 
 Regions of a held-out view, from its label mask and the GT inner-layer render:
 - ``visible``: pixels the test view labels inner (body or inner garment), which the training views saw too;
@@ -21,16 +21,11 @@ import numpy as np
 
 WHITE = (1.0, 1.0, 1.0)
 LABEL_OUTER = 2
-RAYS_PER_SIDE = 2      # every scored render: n × n rays per pixel (module docstring; also pipeline.repose)
 
 
-def render_scored(ctx, clouds, camera, **kw) -> tuple:
-    """(rgb clipped to [0, 1], alpha) of ``ctx.render(clouds, camera, WHITE, exact=True, **kw)`` with
-    ``RAYS_PER_SIDE``² rays per pixel."""
-    from ..render import box_average
-    o = ctx.render(clouds, camera.supersampled(RAYS_PER_SIDE), WHITE, exact=True, **kw)
-    return (np.clip(box_average(o.numpy("rgb"), RAYS_PER_SIDE), 0, 1),
-            box_average(o.numpy("alpha"), RAYS_PER_SIDE))
+def _scored(ctx, clouds, camera, **kw) -> tuple:
+    from ..render import render_scored
+    return render_scored(lambda cam: ctx.render(clouds, cam, WHITE, exact=True, **kw), camera)
 
 
 def _gt_layer(ctx, view, which: str):
@@ -72,13 +67,15 @@ def evaluate_composite(ctx, clouds, out_dir: Path | None = None, deltas: dict | 
     with dr.suspend_grad():
         for v in ctx.test:
             d = mi.Float(deltas[v.name].astype(np.float32)) if deltas else None
-            pred, _ = render_scored(ctx, clouds, v.camera, delta=d)
+            pred, _ = _scored(ctx, clouds, v.camera, delta=d)
             gt = v.rgb * v.alpha + (1 - v.alpha)
             mask = (v.alpha > 0.5).astype(np.float64)
             rows.append({"view": v.name, **_scores(pred, gt, {"masked": mask})})
             if out_dir is not None:
                 save_png(Path(out_dir) / f"{v.name}.png", np.concatenate([gt, pred, np.abs(gt - pred) * 4], 1))
-    return {"mean": _mean(rows, ["psnr", "ssim", "psnr_masked", "ssim_masked"]), "views": rows}
+    from ..render import SCORED_RAYS_PER_SIDE
+    return {"mean": _mean(rows, ["psnr", "ssim", "psnr_masked", "ssim_masked"]), "views": rows,
+            "rays_per_side": SCORED_RAYS_PER_SIDE}
 
 
 def evaluate_layers(ctx, inner, outer=None, out_dir: Path | None = None, prefix: str = "") -> dict:
@@ -96,7 +93,7 @@ def evaluate_layers(ctx, inner, outer=None, out_dir: Path | None = None, prefix:
             if gb is None:
                 continue
             row = {"view": v.name}
-            pred, _ = render_scored(ctx, inner, v.camera)
+            pred, _ = _scored(ctx, inner, v.camera)
             inner_lab = (v.labels > 0) & (v.labels != LABEL_OUTER)
             hidden = (gb[1][..., 0] > 0.5) & (v.labels == LABEL_OUTER)
             s = _scores(pred, gb[0], {"visible": inner_lab[..., None].astype(float),
@@ -106,7 +103,7 @@ def evaluate_layers(ctx, inner, outer=None, out_dir: Path | None = None, prefix:
             tiles = [gb[0], pred, np.where(hidden[..., None], np.array([1.0, 0.2, 0.2]), gb[0] * 0.5 + 0.5)]
             gg = _gt_layer(ctx, v, "garment") if outer is not None else None
             if gg is not None:
-                po, ao = render_scored(ctx, outer, v.camera)
+                po, ao = _scored(ctx, outer, v.camera)
                 s = _scores(po, gg[0], {})
                 row.update({f"outer_{k}": val for k, val in s.items()})
                 a_pred = ao[..., 0] > 0.5
@@ -118,4 +115,5 @@ def evaluate_layers(ctx, inner, outer=None, out_dir: Path | None = None, prefix:
                 save_png(Path(out_dir) / f"{prefix}{v.name}.png", np.concatenate(tiles, 1))
     if not rows:
         return {"views": 0}
-    return {"views": len(rows), "mean": _mean(rows), "per_view": rows}
+    from ..render import SCORED_RAYS_PER_SIDE
+    return {"views": len(rows), "mean": _mean(rows), "per_view": rows, "rays_per_side": SCORED_RAYS_PER_SIDE}
