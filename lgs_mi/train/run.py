@@ -80,9 +80,12 @@ def run_stage(stage, cfg, run_dir, data_dir, resume: bool = False, progress: boo
     while tr.it < cfg.iterations:
         nxt = min(cfg.iterations, (tr.it // cfg.eval_every + 1) * cfg.eval_every)
         tr.train(until=nxt)
-        evaluate()
+        if tr.it < cfg.iterations:   # the last iteration's evaluation is the final one, below
+            evaluate()
     with TIMER.phase("final evaluation + images"):
         final = stage.evaluate(tr.params, tr.layers, run / "eval")
+    if not evals or evals[-1]["it"] != tr.it:
+        evals.append({"it": tr.it, **final["mean"]})
     with TIMER.phase("outputs + report"):
         tr.write_history()
         stage.outputs(tr.params, tr.layers, run)
