@@ -454,3 +454,15 @@ def test_scored_renders_average_n_by_n_rays_per_pixel_with_the_pixels_low_pass()
             np.testing.assert_array_equal(rc[1], alpha)
     with pytest.raises(ValueError, match="not 2 × n rays"):
         box_average(np.zeros((5, 4, 3)), 2)
+
+
+def test_options_computed_with_numpy_render_as_plain_numbers():
+    """Options that are numpy scalars (a σ or a floor computed with numpy) render the bits of the same plain numbers:
+    held as Python numbers, they never meet a Dr.Jit array inside the traced loop."""
+    cloud = _cloud()
+    o = RenderOptions(K=8, lowpass_sigma_px=np.float64(0.6), lowpass_extent=np.float32(0.01), max_steps=np.int64(20))
+    assert type(o.lowpass_sigma_px) is float and type(o.lowpass_extent) is float and type(o.max_steps) is int
+    a = render(cloud, CAM, o).numpy("rgb")
+    b = render(cloud, CAM, RenderOptions(K=8, lowpass_sigma_px=0.6, lowpass_extent=float(np.float32(0.01)),
+                                         max_steps=20)).numpy("rgb")
+    np.testing.assert_array_equal(a, b)

@@ -2,7 +2,8 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from numbers import Integral, Real
 from typing import Optional, Sequence, Union
 
 
@@ -75,6 +76,14 @@ class RenderOptions:
     proxy_max_age: int = 20
     proxy_shape: str = "auto"
     deterministic: bool = True
+
+    def __post_init__(self):
+        # a numpy scalar (a value computed with numpy) would meet Dr.Jit arrays inside the traced loop, where numpy
+        # tries to read them and the loop refuses: every real-valued option is held as a Python int or float
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, Real) and type(v) not in (bool, int, float):   # np.float64 subclasses float
+                setattr(self, f.name, int(v) if isinstance(v, Integral) else float(v))
 
     def shape_for(self, rays: int | None, surfels: int, fast: bool = False) -> str:
         """The proxy shape of a render that traces ``rays`` rays (None: octagons) through ``surfels`` surfels;
