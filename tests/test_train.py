@@ -144,6 +144,22 @@ def test_a_killed_and_resumed_run_reports_the_uninterrupted_run(tiny_dataset, tm
         read_checkpoint(tmp_path / "b" / "checkpoint.npz")
 
 
+def test_held_out_evaluations_change_nothing_the_training_makes(tiny_dataset, tmp_path):
+    """The quick presets evaluate once, at the end (train.config): a run evaluated every 10 iterations ends with the
+    surfels and final scores of one evaluated only at its end (evaluation draws no random numbers, and the proxies
+    it leaves are dropped at the checkpoint after it)."""
+    from lgs_mi.train.run import run_stage
+    from lgs_mi.train.stages.whole import Stage1
+    runs = {}
+    for every in (10, 30):
+        cfg = _cfg(iterations=30, checkpoint_every=10, eval_every=every, **{"densify.stop": 20})
+        runs[every] = run_stage(Stage1(tiny_dataset, cfg), cfg, tmp_path / str(every), tiny_dataset, progress=False)
+    assert [e["it"] for e in runs[10]["evals"]] == [10, 20, 30] and [e["it"] for e in runs[30]["evals"]] == [30]
+    assert runs[10]["final"]["mean"] == runs[30]["final"]["mean"]
+    assert (tmp_path / "10" / "surfels_canonical.ply").read_bytes() == \
+        (tmp_path / "30" / "surfels_canonical.ply").read_bytes()
+
+
 def test_a_nan_stop_names_a_checkpoint_only_if_there_is_one(tiny_dataset, tmp_path):
     from lgs_mi.train.stages.whole import Stage1
     from lgs_mi.train.trainer import NaNError, Trainer

@@ -180,7 +180,9 @@ class Stage4Config(LayerStageConfig):
 SDS_AT_PRIOR_SIZE = dict(resolution=64, lowpass_scale=2.0)
 PRESETS = {
     # why each preset is what it is, with the runs that chose it: docs/training.md (Presets)
-    "quick": dict(iterations=900, surfels=8000, K=64, resolution_scale=1.0, eval_every=300, checkpoint_every=300,
+    # quick evaluates the held-out views once, at the end, in every stage: an evaluation changes nothing the training
+    # makes (tests/test_train.py) and the ones between cost time (docs/speed.md, "One held-out evaluation per stage")
+    "quick": dict(iterations=900, surfels=8000, K=64, resolution_scale=1.0, eval_every=900, checkpoint_every=300,
                   eval_views=6, lr=dict(sh=0.01), densify=dict(start=0, stop=0),
                   loss=dict(distortion_from=450, normal_from=600), guidance=dict(cameras=SDS_AT_PRIOR_SIZE)),
     "default": dict(iterations=2400, surfels=16000, K=64, lr=dict(sh=0.005), eval_every=600, checkpoint_every=600,
@@ -200,7 +202,7 @@ PRESETS = {
 # scaled to them (600 until 2026-12-25: at 256² the last third moved the recomposition by 0.05 dB or less on both
 # scenes, and cost a sixth of the decomposition's time: docs/decomposition.md, "Stages 2 and 3 at 400 iterations")
 STAGE2_PRESETS = {
-    "quick": dict(iterations=400, surfels=6000, K=64, eval_every=300, checkpoint_every=300, eval_views=6,
+    "quick": dict(iterations=400, surfels=6000, K=64, eval_every=400, checkpoint_every=300, eval_views=6,
                   lr=dict(sh=0.01), densify=dict(start=0, stop=0), loss=dict(distortion_from=200, normal_from=270),
                   dummy_stride=2, guidance=dict(prior="none", weight=1.5e-5, start=0)),
     "default": dict(iterations=1800, surfels=12000, K=64, lr=dict(sh=0.005), eval_every=600, checkpoint_every=600,
@@ -213,7 +215,7 @@ STAGE2_PRESETS = {
 }
 STAGE3_PRESETS = {
     # quick: 8,000 outer surfels (4,000 until 2026-12-22: the stripes at 256² need twice as many; docs/training.md)
-    "quick": dict(iterations=400, surfels=8000, K=64, eval_every=300, checkpoint_every=300, eval_views=6,
+    "quick": dict(iterations=400, surfels=8000, K=64, eval_every=400, checkpoint_every=300, eval_views=6,
                   lr=dict(sh=0.01), densify=dict(start=0, stop=0), loss=dict(distortion_from=200, normal_from=270),
                   dummy_normal_from=170, prune_every=100, prune_from=100, dummy_stride=2,
                   guidance=dict(prior="none", weight=8e-6, start=50)),
