@@ -134,7 +134,8 @@ def write_layers(data, run: Path, cfg, progress=print) -> dict:
     s2_comp = evaluate_composite(ctx, [inner2, coarse_outer])
     s2_outer = evaluate_layers(ctx, inner2, coarse_outer).get("mean", {})
     s1 = json.loads((run / "stage1" / "metrics.json").read_text())
-    metrics = {"views": len(ctx.test), "rays_per_side": composite["rays_per_side"], "composite": composite["mean"], "layers": layers.get("mean", {}),
+    metrics = {"views": len(ctx.test), "rays_per_side": composite["rays_per_side"], "composite": composite["mean"],
+               "layers": layers.get("mean", {}),
                "layer_views": layers.get("views", 0), "stage1_composite": s1["final"]["mean"],
                "stage1_coarse_inner": coarse.get("mean", {}),
                "stage2_only": {"composite": s2_comp["mean"],
