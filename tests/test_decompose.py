@@ -144,6 +144,59 @@ def test_decompose_writes_layers_and_scores_them(decomposed):
     assert "garment-hidden region" in html and "layers_test_" in html and "before stage 4" in html
 
 
+def test_the_layers_step_takes_a_stages_recorded_composite_only_where_it_is_what_evaluating_gives(decomposed,
+                                                                                                    tmp_path):
+    """The layers step reuses the composites stages 2, 3 and 4 scored at their end: each equals a fresh evaluation
+    of the stage's saved layers to the bit, with its images; a stage scored with other rays, other views, another K
+    or without its images is evaluated again (planted: a check dropped)."""
+    import shutil
+
+    from lgs_mi.pipeline.decompose import decompose_config
+    from lgs_mi.pipeline.layers import recorded_composite
+    from lgs_mi.surfels import SurfelCloud
+    from lgs_mi.train.context import SubjectContext
+    from lgs_mi.train.evaluate import evaluate_composite
+    from lgs_mi.train.stages.base import INNER, OUTER
+    run, m = decomposed
+    data = json.loads((run / "stage3" / "config.json").read_text())["data"]
+    ctx = SubjectContext(data, decompose_config("quick", _overrides()).stage3)
+    load = lambda s, n, layer: SurfelCloud.load_ply(run / s / f"{n}_canonical.ply").with_layer(layer)
+    coarse = SurfelCloud.load_ply(run / "stage1" / "mesh" / "garment_surfels.ply").with_layer(OUTER)
+    cases = {"stage2": [load("stage2", "inner", INNER), coarse],
+             "stage3": [load("stage2", "inner", INNER), load("stage3", "outer", OUTER)],
+             "stage4": [load("stage4", "inner", INNER), load("stage4", "outer", OUTER)]}
+    with one_thread():
+        for stage, clouds in cases.items():
+            fresh = evaluate_composite(ctx, clouds, tmp_path / f"fresh_{stage}")
+            got = recorded_composite(run / stage, ctx, tmp_path / f"kept_{stage}")
+            assert got is not None, stage
+            assert got["mean"] == fresh["mean"] and got["views"] == fresh["views"], stage
+            for v in ctx.test:
+                assert (tmp_path / f"kept_{stage}" / f"{v.name}.png").read_bytes() == \
+                    (run / stage / "eval" / f"{v.name}.png").read_bytes()
+    assert m["composite"] == recorded_composite(run / "stage4", ctx)["mean"]
+    assert m["stage2_only"]["composite"] == recorded_composite(run / "stage2", ctx)["mean"]
+    assert m["before_stage4"]["composite"] == recorded_composite(run / "stage3", ctx)["mean"]
+    assert m["stage1_rays_per_side"] == m["rays_per_side"] == 2
+
+    def altered(name, edit):
+        d = tmp_path / name
+        shutil.copytree(run / "stage4", d)
+        edit(d)
+        return recorded_composite(d, ctx, tmp_path / f"out_{name}")
+
+    def rewrite(d, file, change):
+        j = json.loads((d / file).read_text())
+        change(j)
+        (d / file).write_text(json.dumps(j))
+    assert altered("rays", lambda d: rewrite(d, "metrics.json", lambda j: j["final"].update(rays_per_side=1))) is None
+    assert altered("views", lambda d: rewrite(d, "metrics.json", lambda j: j["final"]["views"].pop())) is None
+    assert altered("K", lambda d: rewrite(d, "config.json", lambda j: j["config"].update(K=ctx.cfg.K + 1))) is None
+    assert altered("data", lambda d: rewrite(d, "config.json", lambda j: j.update(data=str(tmp_path)))) is None
+    assert altered("image", lambda d: (d / "eval" / f"{ctx.test[0].name}.png").unlink()) is None
+    assert altered("same", lambda d: None) is not None
+
+
 def test_the_viewer_offers_the_layers_and_the_frozen_dummy_layers(decomposed):
     """Each stage saves its frozen dummy layer (2 × surfels, opaque, layer 2); the viewer shows inner and outer on
     and the dummy body and dummy garment off, in both poses; the dummy garment lies on the garment mesh."""

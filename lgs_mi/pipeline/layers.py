@@ -12,6 +12,9 @@ Measured (on every held-out view the stages evaluate; metrics.json says how many
   GT garment within ``COVER_DISTANCE`` — and their distance to the inner layer's TSDF mesh: mean / std / max (m),
   the paper's Table 3b; the same for the stage-1 mesh as the baseline;
 - the outer surfels' distance to the GT canonical garment mesh (median, 99th percentile).
+
+The recompositions that stages 2, 3 and 4 scored at their end (``recorded_composite``) are taken from their
+``metrics.json`` where the views, rays per pixel and render settings are this step's; anything else is evaluated here.
 """
 from __future__ import annotations
 
@@ -125,25 +128,29 @@ def write_layers(data, run: Path, cfg, progress=print) -> dict:
         np.savez_compressed(out / f"{name}_mesh_skin.npz", **skin_weights(name, ctx.can, ctx.grid, v, f))
     progress("  held-out evaluation of the composite and of each layer")
     ev = run / "eval"
-    composite = evaluate_composite(ctx, [inner, outer], ev)
+    # the composites the stages scored at their end are these layers' (stage 4's, or stage 3's with stage 2's inner)
+    final_stage = run / ("stage4" if cfg.stage4.enabled else "stage3")
+    composite = recorded_composite(final_stage, ctx, ev) or evaluate_composite(ctx, [inner, outer], ev)
     layers = evaluate_layers(ctx, inner, outer, ev, prefix="layers_")
     coarse_p = run / "stage1" / "mesh" / "inner_surfels.ply"
     coarse = evaluate_layers(ctx, SurfelCloud.load_ply(coarse_p).with_layer(INNER)) if coarse_p.is_file() else {}
     # stage 2 alone: the inner layer with the coarse garment it was trained beside (the ablation "without stage 3")
     coarse_outer = SurfelCloud.load_ply(run / "stage1" / "mesh" / "garment_surfels.ply").with_layer(OUTER)
-    s2_comp = evaluate_composite(ctx, [inner2, coarse_outer])
+    s2_comp = recorded_composite(run / "stage2", ctx) or evaluate_composite(ctx, [inner2, coarse_outer])
     s2_outer = evaluate_layers(ctx, inner2, coarse_outer).get("mean", {})
     s1 = json.loads((run / "stage1" / "metrics.json").read_text())
     metrics = {"views": len(ctx.test), "rays_per_side": composite["rays_per_side"], "composite": composite["mean"],
                "layers": layers.get("mean", {}),
                "layer_views": layers.get("views", 0), "stage1_composite": s1["final"]["mean"],
+               "stage1_rays_per_side": s1["final"].get("rays_per_side", 1),   # a run scored before 2 x 2: 1
                "stage1_coarse_inner": coarse.get("mean", {}),
                "stage2_only": {"composite": s2_comp["mean"],
                                "outer": {k: v for k, v in s2_outer.items() if k.startswith("outer_")}},
                "surfels": {"inner": len(inner), "outer": len(outer)}}
     if inner is not inner2:     # stage 4's ablation: the layers of stages 2 and 3 as they came
         before = [inner2, load(run / "stage3", "outer", OUTER)]
-        metrics["before_stage4"] = {"composite": evaluate_composite(ctx, before)["mean"],
+        b4 = recorded_composite(run / "stage3", ctx) or evaluate_composite(ctx, before)
+        metrics["before_stage4"] = {"composite": b4["mean"],
                                     "layers": evaluate_layers(ctx, *before).get("mean", {})}
     from ..mesh.evaluate import load_gt_scan
     gt = load_gt_scan(data, "canonical")
@@ -161,6 +168,35 @@ def write_layers(data, run: Path, cfg, progress=print) -> dict:
     return metrics
 
 
+def recorded_composite(stage_dir: Path, ctx, out_dir: Path | None = None) -> dict | None:
+    """The final held-out scores a stage recorded for its layers (its ``metrics.json``'s 'final': what
+    ``evaluate_composite`` returned at its end, ``train.run``) where they are what ``evaluate_composite(ctx, those
+    layers)`` gives here: the same dataset, views, rays per pixel and render settings (``HELD_OUT_FIELDS``). With
+    ``out_dir``, the stage's images of those views are copied there. None where any of it differs or is missing:
+    evaluate again (a stage scored with other rays, e.g. one ray per pixel before 2 × 2, is scored anew)."""
+    import shutil
+
+    from ..render import SCORED_RAYS_PER_SIDE
+    from ..train.context import HELD_OUT_FIELDS
+    m_p, c_p = stage_dir / "metrics.json", stage_dir / "config.json"
+    if not (m_p.is_file() and c_p.is_file()):
+        return None
+    final, info = json.loads(m_p.read_text()).get("final", {}), json.loads(c_p.read_text())
+    conf, names = info.get("config", {}), [v.name for v in ctx.test]
+    if (final.get("rays_per_side") != SCORED_RAYS_PER_SIDE or [r.get("view") for r in final.get("views", [])] != names
+            or Path(info.get("data", "")) != ctx.data_dir.resolve()
+            or any(conf.get(k) != getattr(ctx.cfg, k) for k in HELD_OUT_FIELDS)):
+        return None
+    if out_dir is not None:
+        shots = [stage_dir / "eval" / f"{n}.png" for n in names]
+        if not all(p.is_file() for p in shots):
+            return None
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        for p in shots:
+            shutil.copyfile(p, Path(out_dir) / p.name)
+    return final
+
+
 def _fmt(d: dict, k: str, unit: str = "", scale: float = 1.0, nd: int = 2) -> str:
     return f"{scale * d[k]:.{nd}f}{unit}" if k in d else "–"
 
@@ -171,11 +207,13 @@ def _report(run: Path, data: Path, m: dict, layers: dict) -> None:
     rep.p(f"Orbit the layers in the browser (inner, outer, poses, the GT scan, the cameras): lgs-mi view {run}")
     c, s1, L, cz = m["composite"], m["stage1_composite"], m["layers"], m["stage1_coarse_inner"]
     s2c, s2o = m["stage2_only"]["composite"], m["stage2_only"]["outer"]
+    n1 = m.get("stage1_rays_per_side", 1)
+    s1_rays = "" if n1 == m["rays_per_side"] else f" (scored at {n1} × {n1} rays per pixel)"
     rep.p(f"Held-out views: {m['views']} (layer renders on {m['layer_views']}). Inner layer {m['surfels']['inner']} "
           f"surfels, outer layer {m['surfels']['outer']} surfels.")
     rows = [["recomposition (inner + outer) vs GT image", _fmt(c, "psnr"), _fmt(c, "psnr_masked"),
              _fmt(c, "ssim", nd=4), _fmt(c, "ssim_masked", nd=4)],
-            ["stage 1 alone (one layer) vs GT image", _fmt(s1, "psnr"), _fmt(s1, "psnr_masked"),
+            [f"stage 1 alone (one layer) vs GT image{s1_rays}", _fmt(s1, "psnr"), _fmt(s1, "psnr_masked"),
              _fmt(s1, "ssim", nd=4), _fmt(s1, "ssim_masked", nd=4)],
             ["inner alone vs gt/body (full | visible)", _fmt(L, "inner_psnr"), _fmt(L, "inner_psnr_visible"),
              _fmt(L, "inner_ssim", nd=4), _fmt(L, "inner_ssim_visible", nd=4)],

@@ -28,6 +28,10 @@ from .. import backend
 from .data import load_dataset
 
 POSES = ("observed", "canonical", "sds")
+# the stage-config fields that a held-out render of a SubjectContext depends on: which views and at what resolution,
+# the skinning grid that poses the surfels, the K-buffer, and the training view whose footprint sets the low-pass
+# floor (``train_azimuth`` picks it); ``proxy_margin`` does not enter, held-out renders build exact proxies
+HELD_OUT_FIELDS = ("resolution_scale", "eval_views", "grid_resolution", "train_azimuth", "K")
 
 
 class SubjectContext:
