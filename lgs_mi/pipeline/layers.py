@@ -128,9 +128,8 @@ def write_layers(data, run: Path, cfg, progress=print) -> dict:
         np.savez_compressed(out / f"{name}_mesh_skin.npz", **skin_weights(name, ctx.can, ctx.grid, v, f))
     progress("  held-out evaluation of the composite and of each layer")
     ev = run / "eval"
-    # the composites the stages scored at their end are these layers' (stage 4's, or stage 3's with stage 2's inner)
-    final_stage = run / ("stage4" if cfg.stage4.enabled else "stage3")
-    composite = recorded_composite(final_stage, ctx, ev) or evaluate_composite(ctx, [inner, outer], ev)
+    # the stage of the final outer layer (stage 4, or stage 3 beside stage 2's inner) scored these layers at its end
+    composite = recorded_composite(outer_dir, ctx, ev) or evaluate_composite(ctx, [inner, outer], ev)
     layers = evaluate_layers(ctx, inner, outer, ev, prefix="layers_")
     coarse_p = run / "stage1" / "mesh" / "inner_surfels.ply"
     coarse = evaluate_layers(ctx, SurfelCloud.load_ply(coarse_p).with_layer(INNER)) if coarse_p.is_file() else {}
